@@ -1,0 +1,1 @@
+"""Benchmarks: each prints one JSON line (medians of repeated runs, peers in the same run)."""

@@ -1,0 +1,1 @@
+"""The SAC actor, the shared observation builder and the onboard companion."""

@@ -1,0 +1,195 @@
+"""The paper's MDP on the JSBSim AR.Drone: go to a (possibly moving) target.
+
+Observation: :func:`policy.observation.build_observation` (22 values).
+Action: 4 values in [-1, 1] -> PWM by :func:`flightsim.constants.action_to_pwm`; values
+outside [-1, 1] are clipped (documented), NaN/inf raise ``ValueError``.
+Reward (paper): 1.5 - |e| - 0.05|p| - 0.05|q| - 0.1|r|.
+``info["eval_return"]``: the paper's evaluation return of the step, 4.0 - 1.25 |e|.
+Termination: distance > 6.5 m, or a ground strike after being airborne (our scene has a
+floor, the paper's had none).  Truncation: 250 steps (a time-out is not a terminal).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+
+from flightsim import constants as C
+from flightsim.model import ArDroneModel, ModelOptions, VehicleState, euler_to_quaternion
+from policy.observation import OBSERVATION_SIZE, build_observation, rotation_matrix_from_euler
+
+PAPER_TARGET_ZUP = (0.0, 0.0, 1.7)
+PAPER_TARGET_NED = tuple(C.zup_to_ned(PAPER_TARGET_ZUP))
+START_XY_VALUES = tuple(np.round(np.arange(-1.5, 1.5001, 0.5), 6))
+START_Z_UP_VALUES = tuple(np.round(np.arange(1.2, 2.2001, 0.1), 6))
+START_ANGLE_VALUES = (0.0, 0.16, -0.16, 0.31, -0.31, 0.47, -0.47, 0.63, -0.63, 0.78, -0.78)
+
+
+def paper_reward(distance: float, p: float, q: float, r: float) -> float:
+    return 1.5 - distance - 0.05 * abs(p) - 0.05 * abs(q) - 0.1 * abs(r)
+
+
+def eval_return_step(distance: float) -> float:
+    return 4.0 - 1.25 * distance
+
+
+def start_state_zup(xyz_up, rpy_up) -> VehicleState:
+    """A start state from the paper's z-up position and attitude, converted once to NED/FRD."""
+    pos = C.zup_to_ned(xyz_up)
+    roll, pitch, yaw = C.zup_euler_to_ned(*rpy_up)
+    return VehicleState(
+        position_ned_m=pos,
+        quaternion_wxyz=euler_to_quaternion(roll, pitch, yaw),
+        motor_pwm=np.full(4, C.HOVER_PWM),
+    )
+
+
+def sample_paper_start(rng: np.random.Generator) -> VehicleState:
+    """The paper's training start distribution (SPEC §3)."""
+    x, y = rng.choice(START_XY_VALUES, size=2)
+    z = rng.choice(START_Z_UP_VALUES)
+    rpy = rng.choice(START_ANGLE_VALUES, size=3)
+    return start_state_zup((x, y, z), rpy)
+
+
+class ArDroneGoToTargetEnv(gym.Env):
+    """Fly the AR.Drone to a target with per-motor PWM.  See module docstring.
+
+    reset options (all optional): ``start_state`` (VehicleState), ``target_ned`` (3,),
+    ``target_path_ned`` ((T, 3) target position per step; the episode then lasts T-1
+    steps unless ``max_steps`` says otherwise), ``model_options`` (dict or ModelOptions),
+    ``max_steps``, ``termination_distance_m``.
+    """
+
+    metadata = {"render_modes": []}
+
+    def __init__(
+        self,
+        target_ned=PAPER_TARGET_NED,
+        max_steps: int = 250,
+        termination_distance_m: float = 6.5,
+        model_options: dict | ModelOptions | None = None,
+        reward_fn: str = "paper",
+    ):
+        self.observation_space = gym.spaces.Box(-np.inf, np.inf, (OBSERVATION_SIZE,), np.float32)
+        self.action_space = gym.spaces.Box(-1.0, 1.0, (4,), np.float32)
+        self._default_target = self._check_target(target_ned)
+        self._default_max_steps = int(max_steps)
+        self._default_term = float(termination_distance_m)
+        self._default_model_options = ModelOptions.from_dict(model_options) if not isinstance(
+            model_options, ModelOptions) else model_options
+        if reward_fn != "paper":
+            raise ValueError(f"unknown reward_fn {reward_fn!r}; valid: ['paper']")
+        self.model = ArDroneModel()
+        self._obs = np.zeros(OBSERVATION_SIZE, dtype=np.float32)
+        self._prev_action = np.zeros(4, dtype=np.float32)
+        self._target = np.array(self._default_target)
+        self._path: np.ndarray | None = None
+        self._path_vel: np.ndarray | None = None
+        self._steps = 0
+        self._max_steps = self._default_max_steps
+        self._term = self._default_term
+        self._airborne = True
+        self._raw: tuple = ()
+
+    @staticmethod
+    def _check_target(t) -> np.ndarray:
+        arr = np.asarray(t, dtype=np.float64)
+        if arr.shape != (3,) or not np.all(np.isfinite(arr)):
+            raise ValueError(f"target must be 3 finite NED values, got {t}")
+        return arr
+
+    # ------------------------------------------------------------------
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
+        super().reset(seed=seed)
+        options = dict(options or {})
+        known = {"start_state", "target_ned", "target_path_ned", "target_velocity_ned", "model_options",
+                 "max_steps", "termination_distance_m"}
+        unknown = set(options) - known
+        if unknown:
+            raise ValueError(f"unknown reset option(s) {sorted(unknown)}; valid: {sorted(known)}")
+        model_opts = options.get("model_options", self._default_model_options)
+        self._path = None
+        self._path_vel = None
+        if options.get("target_path_ned") is not None:
+            path = np.asarray(options["target_path_ned"], dtype=np.float64)
+            if path.ndim != 2 or path.shape[1] != 3 or len(path) < 2 or not np.all(np.isfinite(path)):
+                raise ValueError("target_path_ned must be a (T>=2, 3) finite array")
+            self._path = path
+            if options.get("target_velocity_ned") is not None:
+                vel = np.asarray(options["target_velocity_ned"], dtype=np.float64)
+                if vel.shape != path.shape or not np.all(np.isfinite(vel)):
+                    raise ValueError("target_velocity_ned must match target_path_ned's shape and be finite")
+                self._path_vel = vel
+            self._target = path[0].copy()
+            self._max_steps = int(options.get("max_steps", len(path) - 1))
+        else:
+            self._target = self._check_target(options.get("target_ned", self._default_target))
+            self._max_steps = int(options.get("max_steps", self._default_max_steps))
+        self._term = float(options.get("termination_distance_m", self._default_term))
+        start = options.get("start_state")
+        if start is None:
+            start = sample_paper_start(self.np_random)
+        elif not isinstance(start, VehicleState):
+            raise ValueError("start_state must be a flightsim.model.VehicleState")
+        self.model.reset(start, model_opts)
+        self._airborne = not self.model.on_ground()
+        self._steps = 0
+        self._prev_action[:] = 0.0
+        self._raw = self.model.raw_state()
+        obs = self._observe()
+        return obs.copy(), {"distance_m": self._distance()}
+
+    def _observe(self) -> np.ndarray:
+        s = self._raw
+        return build_observation(s[0:3], self._target, rotation_matrix_from_euler(s[6], s[7], s[8]),
+                                 s[9:12], s[3:6], self._prev_action, self._obs)
+
+    def _distance(self) -> float:
+        s = self._raw
+        t = self._target
+        return math.sqrt((s[0] - t[0]) ** 2 + (s[1] - t[1]) ** 2 + (s[2] - t[2]) ** 2)
+
+    def step(self, action):
+        a = action.tolist() if isinstance(action, np.ndarray) else list(action)
+        if len(a) != 4 or isinstance(a[0], list):
+            raise ValueError(f"action must have shape (4,), got {np.shape(action)}")
+        for v in a:
+            if not math.isfinite(v):
+                raise ValueError(f"action contains NaN or infinity: {a}")
+        a = [min(max(v, -1.0), 1.0) for v in a]
+        self.model.step_unchecked([(v + 1.0) * 50.0 for v in a])  # == action_to_pwm
+        self._prev_action[:] = a
+        self._steps += 1
+        if self._path is not None:
+            self._target = self._path[min(self._steps, len(self._path) - 1)]
+        self._raw = s = self.model.raw_state()
+        d = self._distance()
+        on_ground = self.model.on_ground(s)
+        crashed = on_ground and self._airborne
+        if not on_ground:
+            self._airborne = True
+        terminated = d > self._term or crashed
+        truncated = (not terminated) and self._steps >= self._max_steps
+        reward = paper_reward(d, s[9], s[10], s[11])
+        info = {"distance_m": d, "eval_return": eval_return_step(d), "crashed": crashed}
+        return self._observe().copy(), reward, terminated, truncated, info
+
+    # convenience for evaluation/plots
+    @property
+    def target_ned(self) -> np.ndarray:
+        return np.array(self._target)
+
+    @property
+    def target_velocity_ned(self) -> np.ndarray | None:
+        """Target velocity of a moving target when the path gave one (the PID's feed-forward)."""
+        if self._path_vel is None:
+            return None
+        return self._path_vel[min(self._steps, len(self._path_vel) - 1)]
+
+    @property
+    def pwm(self) -> np.ndarray:
+        return (self._prev_action.astype(np.float64) + 1.0) * 50.0

@@ -1,0 +1,205 @@
+"""The paper's evaluation protocols (SPEC §3) for any agent: a SAC policy or the PID baseline.
+
+Episodes run in lock-step over a pool of environments so a policy is evaluated in batches.
+Deterministic actions (the policy's mean).  Results use the paper's metrics: survival,
+distance to the target, and the evaluation return 4.0 - 1.25 d per step.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Protocol
+
+import numpy as np
+
+from flightsim import constants as C
+from flightsim.model import VehicleState
+from training import protocols as P
+from training.env import ArDroneGoToTargetEnv
+
+
+class Agent(Protocol):
+    name: str
+
+    def reset(self, index: int, env: ArDroneGoToTargetEnv) -> None: ...
+
+    def act(self, obs: np.ndarray, envs: list[ArDroneGoToTargetEnv]) -> np.ndarray:
+        """(N, 22) observations -> (N, 4) actions in [-1, 1]."""
+
+
+class PidAgent:
+    """The firmware's cascaded controller as an agent (PWM -> action by the one inverse map)."""
+
+    name = "pid"
+
+    def __init__(self, gains=None):
+        from firmware_bridge.controller import DEFAULT_GAINS, CascadedController
+
+        self._gains = gains or DEFAULT_GAINS
+        self._make = lambda: CascadedController(gains=self._gains)
+        self._ctl: dict[int, object] = {}
+
+    def reset(self, index: int, env: ArDroneGoToTargetEnv) -> None:
+        ctl = self._ctl.get(index) or self._make()
+        ctl.reset()
+        self._ctl[index] = ctl
+
+    def act(self, obs: np.ndarray, envs: list[ArDroneGoToTargetEnv], slots: list[int] | None = None) -> np.ndarray:
+        out = np.zeros((len(envs), 4), dtype=np.float32)
+        for i, env in enumerate(envs):
+            s = env.model.raw_state()
+            ctl = self._ctl[slots[i] if slots else i]
+            pwm = ctl.update(s[0:3], s[3:6], s[6:9], s[9:12], env.target_ned, env.target_velocity_ned)
+            out[i] = C.pwm_to_action(pwm)
+        return out
+
+
+class PolicyAgent:
+    """A SAC actor (deterministic mean action), evaluated in batches."""
+
+    name = "sac"
+
+    def __init__(self, actor):
+        self.actor = actor
+
+    def reset(self, index: int, env: ArDroneGoToTargetEnv) -> None:
+        pass
+
+    def act(self, obs: np.ndarray, envs, slots=None) -> np.ndarray:
+        return self.actor.act_batch(obs)
+
+
+@dataclass
+class EpisodeSpec:
+    start: VehicleState
+    options: dict = field(default_factory=dict)
+
+
+@dataclass
+class EpisodeResult:
+    survived: bool
+    steps: int
+    distances: np.ndarray
+    eval_return: float
+    trace: dict | None = None
+
+    @property
+    def mean_distance_m(self) -> float:
+        return float(np.mean(self.distances)) if len(self.distances) else float("nan")
+
+    @property
+    def final_distance_m(self) -> float:
+        return float(self.distances[-1]) if len(self.distances) else float("nan")
+
+
+def run_episodes(agent, specs: list[EpisodeSpec], parallel: int = 24, record: bool = False,
+                 env_pool: list[ArDroneGoToTargetEnv] | None = None) -> list[EpisodeResult]:
+    """Run every spec to its end (termination or truncation), ``parallel`` at a time."""
+    results: list[EpisodeResult | None] = [None] * len(specs)
+    n = min(parallel, len(specs))
+    envs = env_pool[:n] if env_pool and len(env_pool) >= n else [ArDroneGoToTargetEnv() for _ in range(n)]
+    queue = list(range(len(specs)))
+    slot_spec: list[int | None] = [None] * n
+    obs = np.zeros((n, 22), dtype=np.float32)
+    dists: list[list[float]] = [[] for _ in range(n)]
+    rets = [0.0] * n
+    traces: list[dict | None] = [None] * n
+
+    def start(slot: int) -> None:
+        idx = queue.pop(0)
+        slot_spec[slot] = idx
+        spec = specs[idx]
+        opts = dict(spec.options)
+        opts["start_state"] = spec.start
+        obs[slot], info = envs[slot].reset(options=opts)
+        agent.reset(slot, envs[slot])
+        dists[slot] = []
+        rets[slot] = 0.0
+        traces[slot] = _new_trace(envs[slot]) if record else None
+
+    for s in range(n):
+        if queue:
+            start(s)
+    while any(x is not None for x in slot_spec):
+        active = [s for s in range(n) if slot_spec[s] is not None]
+        acts = agent.act(obs[active], [envs[s] for s in active], active)
+        for j, s in enumerate(active):
+            o, _, term, trunc, info = envs[s].step(acts[j])
+            obs[s] = o
+            dists[s].append(info["distance_m"])
+            rets[s] += info["eval_return"]
+            if record:
+                _append_trace(traces[s], envs[s])
+            if term or trunc:
+                results[slot_spec[s]] = EpisodeResult(
+                    survived=not term, steps=len(dists[s]), distances=np.array(dists[s]),
+                    eval_return=rets[s], trace=_finish_trace(traces[s]) if record else None)
+                slot_spec[s] = None
+                if queue:
+                    start(s)
+    return results  # type: ignore[return-value]
+
+
+def _new_trace(env) -> dict:
+    t = {k: [] for k in ("time_s", "position_ned", "target_ned", "euler_rad", "body_rates", "pwm")}
+    _append_trace(t, env, initial=True)
+    return t
+
+
+def _append_trace(t: dict, env, initial: bool = False) -> None:
+    s = env.model.raw_state()
+    t["time_s"].append(env.model.time_s)
+    t["position_ned"].append(s[0:3])
+    t["target_ned"].append(tuple(env.target_ned))
+    t["euler_rad"].append(s[6:9])
+    t["body_rates"].append(s[9:12])
+    t["pwm"].append(tuple(env.model.motor_pwm))
+
+
+def _finish_trace(t: dict) -> dict:
+    return {k: np.asarray(v) for k, v in t.items()}
+
+
+# --- protocols ---------------------------------------------------------------------
+
+def robustness(agent, record: bool = False, parallel: int = 24, env_pool=None) -> tuple[dict, list[EpisodeResult]]:
+    specs = [EpisodeSpec(s, {"max_steps": 250, "termination_distance_m": 6.5}) for s in P.robustness_start_states()]
+    res = run_episodes(agent, specs, parallel=parallel, record=record, env_pool=env_pool)
+    rets = np.array([r.eval_return for r in res])
+    summary = {
+        "episodes": len(res),
+        "survived": int(sum(r.survived for r in res)),
+        "mean_distance_m": float(np.mean([r.mean_distance_m for r in res])),
+        "median_final_distance_m": float(np.median([r.final_distance_m for r in res])),
+        "mean_eval_return": float(np.mean(rets)),
+        "median_eval_return": float(np.median(rets)),
+        "std_eval_return": float(np.std(rets)),
+        "min_eval_return": float(np.min(rets)),
+    }
+    return summary, res
+
+
+def trajectories(agent, record: bool = False, speeds=P.SPEEDS, paths=P.PATHS) -> tuple[list[dict], list[EpisodeResult]]:
+    trajs = [P.trajectory(p, v) for p in paths for v in speeds]
+    specs = [
+        EpisodeSpec(P.trajectory_start_state(t), {
+            "target_path_ned": t.positions_ned, "target_velocity_ned": t.velocities_ned,
+            "max_steps": t.steps, "termination_distance_m": P.TRAJECTORY_ABORT_DISTANCE_M})
+        for t in trajs
+    ]
+    res = run_episodes(agent, specs, parallel=len(specs), record=record)
+    out = [
+        {"path": t.path, "speed_mps": t.speed_mps, "steps": t.steps, "survived": r.survived,
+         "steps_flown": r.steps, "mean_distance_m": r.mean_distance_m,
+         "paper_mean_distance_m": P.PAPER_TRAJECTORY_MEAN_DISTANCE_M[(t.path, t.speed_mps)]}
+        for t, r in zip(trajs, res, strict=True)
+    ]
+    return out, res
+
+
+def recovery(agent, record: bool = False) -> tuple[dict, list[EpisodeResult]]:
+    specs = [EpisodeSpec(P.recovery_start_state(), {"max_steps": 250, "termination_distance_m": 6.5})]
+    res = run_episodes(agent, specs, parallel=1, record=record)
+    r = res[0]
+    return {"survived": r.survived, "final_distance_m": r.final_distance_m,
+            "mean_distance_m": r.mean_distance_m, "steps": r.steps}, res

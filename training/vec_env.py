@@ -1,0 +1,111 @@
+"""Vectorised environments for training and benchmarks.
+
+:class:`VecArDrone` steps N environments in one process (the training default: SAC updates
+own the CPU anyway).  :class:`SubprocVecArDrone` spreads N environments over W worker
+processes, each stepping its share per message, so IPC is paid once per batch rather than
+once per environment (gymnasium's AsyncVectorEnv pays it per environment).
+Both auto-reset: a finished episode's final observation is in ``infos["final_obs"]``.
+"""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+from typing import Any
+
+import numpy as np
+
+from policy.observation import OBSERVATION_SIZE
+
+
+class VecArDrone:
+    def __init__(self, num_envs: int, seed: int = 0, env_kwargs: dict | None = None):
+        from training.env import ArDroneGoToTargetEnv
+
+        self.num_envs = num_envs
+        self.envs = [ArDroneGoToTargetEnv(**(env_kwargs or {})) for _ in range(num_envs)]
+        self._seed = seed
+        self.obs = np.zeros((num_envs, OBSERVATION_SIZE), dtype=np.float32)
+
+    def reset(self) -> np.ndarray:
+        for i, e in enumerate(self.envs):
+            self.obs[i], _ = e.reset(seed=self._seed + i)
+        return self.obs.copy()
+
+    def step(self, actions: np.ndarray):
+        n = self.num_envs
+        rew = np.zeros(n, dtype=np.float32)
+        term = np.zeros(n, dtype=bool)
+        trunc = np.zeros(n, dtype=bool)
+        final_obs = np.zeros((n, OBSERVATION_SIZE), dtype=np.float32)
+        dist = np.zeros(n, dtype=np.float32)
+        for i, e in enumerate(self.envs):
+            o, r, te, tr, info = e.step(actions[i])
+            rew[i], term[i], trunc[i], dist[i] = r, te, tr, info["distance_m"]
+            if te or tr:
+                final_obs[i] = o
+                o, _ = e.reset()
+            self.obs[i] = o
+        return self.obs.copy(), rew, term, trunc, {"final_obs": final_obs, "distance_m": dist}
+
+    def close(self) -> None:
+        self.envs = []
+
+
+def _worker(conn, n: int, seed: int, env_kwargs: dict) -> None:
+    vec = VecArDrone(n, seed, env_kwargs)
+    try:
+        while True:
+            cmd, data = conn.recv()
+            if cmd == "reset":
+                conn.send(vec.reset())
+            elif cmd == "step":
+                conn.send(vec.step(data))
+            else:
+                break
+    except (EOFError, KeyboardInterrupt):
+        pass
+    finally:
+        conn.close()
+
+
+class SubprocVecArDrone:
+    def __init__(self, num_workers: int, envs_per_worker: int, seed: int = 0, env_kwargs: dict | None = None):
+        ctx = mp.get_context("forkserver" if "forkserver" in mp.get_all_start_methods() else "spawn")
+        self.num_envs = num_workers * envs_per_worker
+        self._k = envs_per_worker
+        self._conns = []
+        self._procs = []
+        for w in range(num_workers):
+            parent, child = ctx.Pipe()
+            p = ctx.Process(target=_worker, args=(child, envs_per_worker, seed + w * envs_per_worker,
+                                                  env_kwargs or {}), daemon=True)
+            p.start()
+            child.close()
+            self._conns.append(parent)
+            self._procs.append(p)
+
+    def reset(self) -> np.ndarray:
+        for c in self._conns:
+            c.send(("reset", None))
+        return np.concatenate([c.recv() for c in self._conns])
+
+    def step(self, actions: np.ndarray):
+        k = self._k
+        for w, c in enumerate(self._conns):
+            c.send(("step", actions[w * k:(w + 1) * k]))
+        parts = [c.recv() for c in self._conns]
+        obs = np.concatenate([p[0] for p in parts])
+        infos: dict[str, Any] = {key: np.concatenate([p[4][key] for p in parts]) for key in parts[0][4]}
+        return (obs, np.concatenate([p[1] for p in parts]), np.concatenate([p[2] for p in parts]),
+                np.concatenate([p[3] for p in parts]), infos)
+
+    def close(self) -> None:
+        for c in self._conns:
+            try:
+                c.send(("close", None))
+            except (BrokenPipeError, OSError):
+                pass
+        for p in self._procs:
+            p.join(timeout=5)
+            if p.is_alive():
+                p.kill()

@@ -1,0 +1,121 @@
+"""The one console command, ``uav``: each subcommand lives in its room and is imported lazily."""
+
+from __future__ import annotations
+
+import json
+import sys
+from enum import Enum
+from pathlib import Path
+
+import typer
+
+app = typer.Typer(help="SAC low-level control of a JSBSim AR.Drone 2.0 over MAVLink.", no_args_is_help=True,
+                  add_completion=False)
+bench_app = typer.Typer(help="Benchmarks (each prints one JSON line).", no_args_is_help=True)
+app.add_typer(bench_app, name="bench")
+
+
+class Protocol(str, Enum):
+    robustness = "robustness"
+    trajectories = "trajectories"
+    recovery = "recovery"
+
+
+def _fail(msg: str) -> None:
+    typer.secho(f"error: {msg}", fg=typer.colors.RED, err=True)
+    raise typer.Exit(2)
+
+
+@bench_app.command("env")
+def bench_env(json_out: bool = typer.Option(False, "--json", help="print only the JSON line"),
+              steps: int = typer.Option(20000, help="steps per timed repeat"),
+              repeats: int = typer.Option(3, help="timed repeats (median reported)")) -> None:
+    """Environment steps/s: one env, the best vectorised layout, the bare JSBSim FDM."""
+    from benchmarks.bench_env import run
+
+    result = run(steps=steps, repeats=repeats)
+    print(json.dumps(result))
+    if not json_out:
+        typer.echo(f"single env {result['env_steps_per_s']:.0f} steps/s, vectorised "
+                   f"{result['vector_env_steps_per_s']:.0f} ({result['vector_env_layout']}), raw JSBSim "
+                   f"{result['raw_jsbsim_steps_per_s']:.0f} control periods/s", err=True)
+
+
+@app.command("eval")
+def eval_cmd(
+    protocol: Protocol = typer.Argument(..., help="which of the paper's protocols"),
+    policy: str = typer.Option(None, "--policy", help="'default' (shipped) or a checkpoint/weights path"),
+    controller: str = typer.Option(None, "--controller", help="'pid' for the classical baseline"),
+    json_path: Path = typer.Option(None, "--json", help="write the results as JSON here"),
+    plots: Path = typer.Option(Path("eval_plots"), "--plots", help="folder for the PNG figures"),
+    compare: bool = typer.Option(True, help="also run the PID baseline beside a policy"),
+) -> None:
+    """Run a paper protocol; print ours beside the paper's; write JSON and PNGs."""
+    from training import evaluate as E
+    from training import report as R
+
+    agents = {}
+    if policy is None and controller is None:
+        _fail("give --policy default|PATH or --controller pid")
+    if controller is not None:
+        if controller != "pid":
+            _fail(f"unknown controller {controller!r}; valid: pid")
+        agents["pid"] = E.PidAgent()
+    if policy is not None:
+        from policy.actor import load_actor
+
+        try:
+            actor = load_actor(policy)
+        except (FileNotFoundError, ValueError) as exc:
+            _fail(str(exc))
+        agents = {"sac": E.PolicyAgent(actor), **agents}
+        if compare and "pid" not in agents:
+            agents["pid"] = E.PidAgent()
+    primary = next(iter(agents))
+    results = {}
+    for name, agent in agents.items():
+        if protocol is Protocol.robustness:
+            summary, res = E.robustness(agent, record=True)
+            R.plot_robustness(res, f"{name}: 216 robustness starts", plots / f"robustness_{name}.png")
+            worst = max(range(len(res)), key=lambda i: res[i].mean_distance_m)
+            R.plot_episode(res[0].trace, f"{name}: robustness start 0", plots / f"robustness_{name}_ep0.png")
+            R.plot_episode(res[worst].trace, f"{name}: worst start {worst}", plots / f"robustness_{name}_worst.png")
+        elif protocol is Protocol.trajectories:
+            summary, res = E.trajectories(agent, record=True)
+            for t, r in zip(summary, res, strict=True):
+                R.plot_episode(r.trace, f"{name}: {t['path']} at {t['speed_mps']} m/s",
+                               plots / f"trajectory_{name}_{t['path']}_{t['speed_mps']}.png")
+        else:
+            summary, res = E.recovery(agent, record=True)
+            R.plot_episode(res[0].trace, f"{name}: recovery", plots / f"recovery_{name}.png")
+        results[name] = summary
+    table = {Protocol.robustness: R.robustness_table, Protocol.trajectories: R.trajectories_table,
+             Protocol.recovery: R.recovery_table}[protocol](results)
+    typer.echo(table)
+    typer.echo(f"figures: {plots}/")
+    if json_path is not None:
+        payload = {protocol.value: results[primary], "agent": primary,
+                   "others": {k: v for k, v in results.items() if k != primary}}
+        json_path.parent.mkdir(parents=True, exist_ok=True)
+        json_path.write_text(json.dumps(payload, indent=2))
+        typer.echo(f"json: {json_path}")
+
+
+@app.command("demo")
+def demo(spawn: bool = typer.Option(False, help="open the Rerun viewer live")) -> None:
+    """The main job: fly the drone and report where it went."""
+    from training import evaluate as E
+
+    summary, res = E.recovery(E.PidAgent(), record=True)
+    tr = res[0].trace
+    typer.echo(f"start {tr['position_ned'][0].round(2)} NED, pitch 90 deg; target {tr['target_ned'][0]} NED")
+    typer.echo(f"after {res[0].steps} steps: position {tr['position_ned'][-1].round(3)}, "
+               f"distance {summary['final_distance_m']:.3f} m")
+
+
+def main() -> None:  # pragma: no cover
+    app()
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(app())
