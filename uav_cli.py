@@ -101,6 +101,44 @@ def eval_cmd(
         typer.echo(f"json: {json_path}")
 
 
+@app.command("train")
+def train_cmd(
+    run_dir: Path = typer.Option(Path("runs/sac"), "--run-dir", help="folder for checkpoints, metrics, plots"),
+    recipe: str = typer.Option("fast", help="named recipe: fast (shipped) or paper"),
+    config: Path = typer.Option(None, "--config", help="JSON file of config overrides"),
+    seed: int = typer.Option(None, help="seed (overrides the recipe's)"),
+    total_env_steps: int = typer.Option(None, help="env steps (overrides the recipe's)"),
+    resume: bool = typer.Option(False, "--resume", help="continue from run-dir/checkpoint.pt"),
+    progress: bool = typer.Option(True, help="show the progress bar"),
+) -> None:
+    """Train SAC; periodic evaluation on the 216 set keeps the best actor."""
+    from training.sac import RECIPES, SACConfig, train
+
+    if recipe not in RECIPES:
+        _fail(f"unknown recipe {recipe!r}; valid: {sorted(RECIPES)}")
+    values: dict = {"recipe": recipe}
+    if config is not None:
+        try:
+            values.update(json.loads(config.read_text()))
+        except (OSError, json.JSONDecodeError) as exc:
+            _fail(f"cannot read config {config}: {exc}")
+    if seed is not None:
+        values["seed"] = seed
+    if total_env_steps is not None:
+        values["total_env_steps"] = total_env_steps
+    try:
+        cfg = SACConfig.from_dict(values)
+    except ValueError as exc:
+        _fail(str(exc))
+    try:
+        state = train(cfg, run_dir, resume=resume, progress=progress)
+    except (FileNotFoundError, ValueError) as exc:
+        _fail(str(exc))
+    typer.echo(f"done: {state.env_steps} env steps, {state.wallclock_s:.0f} s; best actor: {run_dir}/best_actor.npz")
+    if state.bar_env_steps is not None:
+        typer.echo(f"bar met at {state.bar_env_steps} env steps, {state.bar_wallclock_s:.0f} s")
+
+
 @app.command("demo")
 def demo(spawn: bool = typer.Option(False, help="open the Rerun viewer live")) -> None:
     """The main job: fly the drone and report where it went."""

@@ -1,0 +1,114 @@
+"""The SAC actor for flight: a numpy forward pass of the trained network, no torch needed.
+
+Weights ship as ``.npz`` (layer matrices) with a JSON sidecar (sizes, observation layout,
+action map, provenance).  Training checkpoints (``.pt``) load too, through torch.
+Deterministic action = tanh(mean), the evaluation protocol's choice.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+from policy.observation import OBSERVATION_SIZE
+
+DEFAULT_WEIGHTS = Path(__file__).parent / "weights" / "sac_ardrone.npz"
+ACTION_SIZE = 4
+
+
+class NumpyActor:
+    """MLP obs -> ReLU hidden layers -> mean; action = tanh(mean)."""
+
+    def __init__(self, layers: list[tuple[np.ndarray, np.ndarray]], metadata: dict | None = None):
+        if not layers:
+            raise ValueError("actor has no layers")
+        self.layers = [(np.ascontiguousarray(w, dtype=np.float32), np.ascontiguousarray(b, dtype=np.float32))
+                       for w, b in layers]
+        in_size = self.layers[0][0].shape[0]
+        out_size = self.layers[-1][0].shape[1]
+        if in_size != OBSERVATION_SIZE:
+            raise ValueError(f"policy expects {in_size} observation values, this build produces "
+                             f"{OBSERVATION_SIZE} (policy.observation): wrong or stale policy")
+        if out_size != ACTION_SIZE:
+            raise ValueError(f"policy outputs {out_size} values, expected {ACTION_SIZE} motor actions")
+        for (w1, _), (w2, b2) in zip(self.layers, self.layers[1:], strict=False):
+            if w1.shape[1] != w2.shape[0]:
+                raise ValueError("actor layer shapes do not chain")
+        self.metadata = metadata or {}
+
+    def act_batch(self, obs: np.ndarray) -> np.ndarray:
+        x = np.asarray(obs, dtype=np.float32)
+        if x.ndim != 2 or x.shape[1] != OBSERVATION_SIZE:
+            raise ValueError(f"observation batch must be (N, {OBSERVATION_SIZE}), got {x.shape}")
+        for w, b in self.layers[:-1]:
+            x = x @ w
+            x += b
+            np.maximum(x, 0.0, out=x)
+        w, b = self.layers[-1]
+        return np.tanh(x @ w + b)
+
+    def act(self, obs: np.ndarray) -> np.ndarray:
+        x = np.asarray(obs, dtype=np.float32)
+        if x.shape != (OBSERVATION_SIZE,):
+            raise ValueError(f"observation must have {OBSERVATION_SIZE} values, got shape {x.shape}")
+        for w, b in self.layers[:-1]:
+            x = np.maximum(x @ w + b, 0.0)
+        w, b = self.layers[-1]
+        return np.tanh(x @ w + b)
+
+    def save(self, path: Path, metadata: dict | None = None) -> None:
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        arrays = {}
+        for i, (w, b) in enumerate(self.layers):
+            arrays[f"w{i}"] = w
+            arrays[f"b{i}"] = b
+        tmp = path.with_suffix(".tmp.npz")
+        np.savez(tmp, **arrays)
+        tmp.replace(path)
+        meta = dict(self.metadata)
+        meta.update(metadata or {})
+        path.with_suffix(".json").write_text(json.dumps(meta, indent=2))
+
+
+def load_actor(spec: str | Path) -> NumpyActor:
+    """'default' (the shipped policy), a weights ``.npz``, or a training checkpoint ``.pt``."""
+    path = DEFAULT_WEIGHTS if str(spec) == "default" else Path(spec)
+    if not path.exists():
+        raise FileNotFoundError(f"policy not found: {path}")
+    if path.suffix == ".pt":
+        return _load_checkpoint(path)
+    try:
+        with np.load(path) as data:
+            n = len([k for k in data.files if k.startswith("w")])
+            if n == 0:
+                raise ValueError("no layers")
+            layers = [(data[f"w{i}"], data[f"b{i}"]) for i in range(n)]
+    except (OSError, ValueError, KeyError) as exc:
+        raise ValueError(f"policy file {path} is corrupt or not a weights file: {exc}") from exc
+    meta_path = path.with_suffix(".json")
+    meta = json.loads(meta_path.read_text()) if meta_path.exists() else {}
+    return NumpyActor(layers, meta)
+
+
+def _load_checkpoint(path: Path) -> NumpyActor:
+    import torch
+
+    try:
+        ckpt = torch.load(path, map_location="cpu", weights_only=False)
+        state = ckpt["actor"]
+    except Exception as exc:  # torch raises many types for a bad file
+        raise ValueError(f"checkpoint {path} is corrupt or not a training checkpoint: {exc}") from exc
+    return actor_from_state_dict(state, {"source": str(path)})
+
+
+def actor_from_state_dict(state: dict, metadata: dict | None = None) -> NumpyActor:
+    """Torch actor state dict (Linear layers named ``net.{i}`` and ``mean``) -> NumpyActor."""
+    layers = []
+    idx = sorted({int(k.split(".")[1]) for k in state if k.startswith("net.") and k.endswith(".weight")})
+    for i in idx:
+        layers.append((state[f"net.{i}.weight"].detach().cpu().numpy().T, state[f"net.{i}.bias"].detach().cpu().numpy()))
+    layers.append((state["mean.weight"].detach().cpu().numpy().T, state["mean.bias"].detach().cpu().numpy()))
+    return NumpyActor(layers, metadata)

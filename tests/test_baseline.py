@@ -1,0 +1,92 @@
+"""The cascaded baseline controller flies the default model: hover, land, recover, protocols."""
+
+import numpy as np
+import pytest
+
+from firmware_bridge.controller import DEFAULT_GAINS, MIXER, CascadedController, LandingController, mix
+from flightsim import constants as C
+from flightsim.model import ArDroneModel, state_at
+
+
+def fly(model, ctl, target, steps):
+    trace = []
+    for _ in range(steps):
+        s = model.raw_state()
+        pwm = ctl.update(s[0:3], s[3:6], s[6:9], s[9:12], target)
+        model.step_fast(pwm)
+        trace.append(model.raw_state())
+    return np.array(trace)
+
+
+def test_mixer_inverts_the_wrench():
+    t = mix(4.2, np.array([0.01, -0.02, 0.003]))
+    wrench = MIXER @ t
+    assert np.allclose(wrench, [4.2, 0.01, -0.02, 0.003], atol=1e-9)
+
+
+def test_mixer_keeps_attitude_authority_when_saturated():
+    t = mix(0.0, np.array([0.05, 0.0, 0.0]))  # zero collective: airmode lifts the floor
+    assert (MIXER @ t)[1] == pytest.approx(0.05, rel=1e-6)
+    assert t.min() >= C.thrust_newtons(0) - 1e-12
+
+
+def test_holds_hover_within_2cm():
+    m = ArDroneModel()
+    m.reset(state_at((0.5, -0.5, -1.5)))
+    ctl = CascadedController()
+    tr = fly(m, ctl, np.array([0.5, -0.5, -1.5]), 200)
+    err = np.linalg.norm(tr[:, 0:3] - [0.5, -0.5, -1.5], axis=1)
+    assert err.max() < 0.02
+
+
+def test_reaches_target_and_settles():
+    m = ArDroneModel()
+    m.reset(state_at((-1.5, 1.5, -1.2)))
+    tr = fly(m, CascadedController(), np.array([0, 0, -1.7]), 200)
+    assert np.linalg.norm(tr[-1, 0:3] - [0, 0, -1.7]) < 0.02
+
+
+def test_recovers_from_45_degree_tilt():
+    m = ArDroneModel()
+    m.reset(state_at((0, 0, -2.0), euler=(np.radians(45), np.radians(-45) * 0, 0.3)))
+    tr = fly(m, CascadedController(), np.array([0, 0, -2.0]), 100)
+    assert np.abs(tr[-1, 6:8]).max() < np.radians(2)
+    assert np.linalg.norm(tr[-1, 0:3] - [0, 0, -2.0]) < 0.05
+    assert -tr[:, 2].max() > 0.5  # never near the ground
+
+
+def test_lands_from_2m_softly_and_cuts_motors():
+    m = ArDroneModel()
+    m.reset(state_at((0.3, 0.2, -2.0)))
+    land = LandingController()
+    touchdown_speed = None
+    stopped = False
+    for _ in range(400):
+        s = m.raw_state()
+        pwm, stopped = land.update(s[0:3], s[3:6], s[6:9], s[9:12])
+        was_air = not m.on_ground()
+        m.step_fast(pwm, stopped=stopped)
+        if was_air and m.on_ground() and touchdown_speed is None:
+            touchdown_speed = abs(m.raw_state()[5])
+        if stopped:
+            break
+    assert stopped and land.landed
+    assert touchdown_speed is not None and touchdown_speed < 0.5
+    # motors off: it rests, and stays
+    for _ in range(20):
+        m.step_fast([0, 0, 0, 0], stopped=True)
+    s = m.raw_state()
+    assert m.on_ground() and abs(s[5]) < 1e-3
+    assert np.hypot(s[0] - 0.3, s[1] - 0.2) < 0.05
+
+
+def test_gains_fly_the_default_model_on_hard_starts():
+    """Pins the documented gains: the hardest robustness corners (all angles at +-0.78) survive."""
+    from training.evaluate import EpisodeSpec, PidAgent, run_episodes
+    from training.protocols import robustness_start_states
+
+    hard = [s for s in robustness_start_states() if np.count_nonzero(np.abs(s.quaternion_wxyz[1:]) > 0.1) >= 3]
+    hard = hard[::4]
+    res = run_episodes(PidAgent(DEFAULT_GAINS), [EpisodeSpec(s, {}) for s in hard], parallel=len(hard))
+    assert all(r.survived for r in res)
+    assert np.median([r.final_distance_m for r in res]) < 0.03

@@ -1,0 +1,163 @@
+"""The Gymnasium environment: registration, checker, MDP, bad input, shared observation."""
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from gymnasium.utils.env_checker import check_env
+
+from flightsim import constants as C
+from flightsim.model import state_at
+from policy.observation import OBSERVATION_LAYOUT, OBSERVATION_SIZE, build_observation
+from training.env import START_ANGLE_VALUES, ArDroneGoToTargetEnv
+
+
+def test_registered_and_passes_checker():
+    env = gym.make("training:ArDroneGoToTarget-v0")
+    check_env(env.unwrapped, skip_render_check=True)
+    assert env.observation_space.shape == (22,)
+    assert env.action_space.shape == (4,)
+
+
+def test_observation_layout_pinned():
+    assert OBSERVATION_SIZE == 22
+    assert OBSERVATION_LAYOUT["relative_position_ned"] == slice(0, 3)
+    assert OBSERVATION_LAYOUT["previous_action"] == slice(18, 22)
+    env = ArDroneGoToTargetEnv()
+    st = state_at((1.0, 2.0, -3.0), euler=(0.1, 0.2, 0.3), velocity_ned=(0.4, 0.5, 0.6), body_rates=(0.7, 0.8, 0.9))
+    obs, _ = env.reset(options={"start_state": st, "target_ned": (0.5, 0.5, -1.0)})
+    assert np.allclose(obs[0:3], [0.5, 1.5, -2.0], atol=1e-6)
+    s = env.model.state()
+    assert np.allclose(obs[3:12], s.rotation_matrix.ravel(), atol=1e-6)
+    assert np.allclose(obs[12:15], [0.7, 0.8, 0.9], atol=1e-6)
+    assert np.allclose(obs[15:18], [0.4, 0.5, 0.6], atol=1e-6)
+    assert np.allclose(obs[18:22], 0)
+    # the env's observation is exactly the shared builder's
+    ref = build_observation(s.position_ned_m, (0.5, 0.5, -1.0), s.rotation_matrix, s.body_rates_radps,
+                            s.velocity_ned_mps, np.zeros(4))
+    assert np.array_equal(obs, ref)
+
+
+def test_action_maps_affinely_to_pwm():
+    assert np.allclose(C.action_to_pwm(np.array([-1, 0, 0.5, 1])), [0, 50, 75, 100])
+    env = ArDroneGoToTargetEnv()
+    env.reset(seed=0)
+    obs, *_ = env.step(np.array([-1, 0, 0.5, 1], dtype=np.float32))
+    assert np.allclose(env.model.motor_pwm, [0, 50, 75, 100])
+    assert np.allclose(obs[18:22], [-1, 0, 0.5, 1])
+
+
+def test_reward_and_eval_return():
+    env = ArDroneGoToTargetEnv()
+    st = state_at((0.0, 0.0, -1.7 + 0.5))
+    env.reset(options={"start_state": st})
+    hover = C.pwm_to_action(np.full(4, C.HOVER_PWM)).astype(np.float32)
+    _, r, term, trunc, info = env.step(hover)
+    d = info["distance_m"]
+    assert d == pytest.approx(0.5, abs=0.01)
+    p, q, rr = env.model.raw_state()[9:12]
+    assert r == pytest.approx(1.5 - d - 0.05 * abs(p) - 0.05 * abs(q) - 0.1 * abs(rr))
+    assert info["eval_return"] == pytest.approx(4.0 - 1.25 * d)
+
+
+def test_termination_beyond_6_5_m_and_truncation_at_250():
+    env = ArDroneGoToTargetEnv()
+    env.reset(options={"start_state": state_at((0, 0, -1.7 - 6.4), velocity_ned=(0, 0, -3.0))})
+    _, _, term, trunc, info = env.step(np.zeros(4, dtype=np.float32))
+    assert term and not trunc and info["distance_m"] > 6.5
+    env.reset(options={"start_state": state_at((0, 0, -1.7))})
+    hover = C.pwm_to_action(np.full(4, C.HOVER_PWM)).astype(np.float32)
+    for k in range(250):
+        _, _, term, trunc, _ = env.step(hover)
+        assert not term
+        if k < 249:
+            assert not trunc
+    assert trunc
+
+
+def test_ground_strike_in_flight_is_a_crash_but_takeoff_is_allowed():
+    env = ArDroneGoToTargetEnv()
+    env.reset(options={"start_state": state_at((0, 0, -0.5), velocity_ned=(0, 0, 2.0))})
+    for _ in range(20):
+        _, _, term, _, info = env.step(-np.ones(4, dtype=np.float32))
+        if term:
+            break
+    assert term and info["crashed"]
+    env.reset(options={"start_state": state_at((0, 0, -0.043), motor_pwm=np.zeros(4))})
+    for _ in range(30):
+        _, _, term, _, info = env.step(np.full(4, 0.3, dtype=np.float32))
+        assert not term
+    assert env.model.raw_state()[2] < -0.3
+
+
+def test_start_distribution_is_the_papers():
+    env = ArDroneGoToTargetEnv()
+    xs, zs, angles = set(), set(), set()
+    from flightsim.model import quaternion_to_euler
+
+    for seed in range(300):
+        env.reset(seed=seed)
+        s = env.model.raw_state()
+        xs.add(round(s[0], 6))
+        zs.add(round(-s[2], 6))
+        q = env.model.state().quaternion_wxyz
+        angles.update(round(a, 6) for a in quaternion_to_euler(q))
+        assert np.allclose(s[3:6], 0) and np.allclose(s[9:12], 0)
+    assert xs == {-1.5, -1.0, -0.5, 0.0, 0.5, 1.0, 1.5}
+    assert zs <= {round(1.2 + 0.1 * k, 6) for k in range(11)} and len(zs) == 11
+    assert angles <= {round(a, 6) for a in START_ANGLE_VALUES} | {round(-a, 6) for a in START_ANGLE_VALUES}
+
+
+def test_seed_reproduces():
+    a, b = ArDroneGoToTargetEnv(), ArDroneGoToTargetEnv()
+    oa, _ = a.reset(seed=7)
+    ob, _ = b.reset(seed=7)
+    assert np.array_equal(oa, ob)
+    acts = np.random.default_rng(0).uniform(-1, 1, (30, 4)).astype(np.float32)
+    for act in acts:
+        ra = a.step(act)
+        rb = b.step(act)
+        assert np.array_equal(ra[0], rb[0]) and ra[1] == rb[1]
+
+
+def test_moving_target_option():
+    env = ArDroneGoToTargetEnv()
+    path = np.stack([np.linspace(0, 1, 11), np.zeros(11), np.full(11, -1.7)], axis=1)
+    env.reset(options={"start_state": state_at((0, 0, -1.7)), "target_path_ned": path})
+    hover = C.pwm_to_action(np.full(4, C.HOVER_PWM)).astype(np.float32)
+    for k in range(10):
+        obs, _, term, trunc, _ = env.step(hover)
+        assert np.allclose(env.target_ned, path[k + 1])
+    assert trunc and obs[0] == pytest.approx(-1.0, abs=1e-3)
+
+
+def test_bad_input_is_refused_clearly():
+    env = ArDroneGoToTargetEnv()
+    env.reset(seed=0)
+    with pytest.raises(ValueError, match="NaN"):
+        env.step(np.array([0, np.nan, 0, 0], dtype=np.float32))
+    with pytest.raises(ValueError, match="shape"):
+        env.step(np.zeros(3, dtype=np.float32))
+    with pytest.raises(ValueError, match="unknown model option"):
+        env.reset(options={"model_options": {"gravity": 2}})
+    with pytest.raises(ValueError, match="unknown reset option"):
+        env.reset(options={"start": 1})
+    with pytest.raises(ValueError, match="below the ground"):
+        env.reset(options={"start_state": state_at((0, 0, 1.0))})
+    with pytest.raises(ValueError, match="target"):
+        env.reset(options={"target_ned": (0, np.nan, -1)})
+    # out-of-range actions are clipped (documented)
+    env.reset(seed=0)
+    obs, *_ = env.step(np.array([5, -5, 0, 0], dtype=np.float32))
+    assert np.allclose(obs[18:22], [1, -1, 0, 0]) and np.isfinite(obs).all()
+
+
+def test_random_actions_never_produce_nonfinite_states():
+    env = ArDroneGoToTargetEnv()
+    env.reset(seed=1)
+    rng = np.random.default_rng(1)
+    for _ in range(3000):
+        obs, r, term, trunc, _ = env.step(rng.uniform(-1, 1, 4).astype(np.float32))
+        assert np.isfinite(obs).all() and np.isfinite(r)
+        assert np.abs(obs[12:15]).max() < 100  # no contact explosion
+        if term or trunc:
+            env.reset()

@@ -1,0 +1,646 @@
+"""Soft Actor-Critic for the AR.Drone, in one file (CleanRL's layout: config, networks, loop).
+
+Two named recipes:
+- ``fast`` (shipped): twin Q with target networks, automatic entropy temperature, a small
+  batch of in-process environments and fewer updates per environment step.  Learns the
+  task in minutes on 2 CPU cores.
+- ``paper``: the paper's variant to reproduce it: a V network with a target V, twin Q, a
+  fixed temperature, Adam lr 1e-4, batch 4000, buffer 1e6, one update per env step.
+
+Speed levers used (measured by ``uav bench train``): the twin critics are one batched
+network (one bmm per layer for both), polyak averaging with ``torch._foreach`` ops, the
+replay buffer lives in torch tensors (sampling is one gather), float32 everywhere, a
+fixed small number of torch threads, environments stepped in-process with the
+observation written straight into a preallocated array.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import json
+import math
+import os
+import signal
+import time
+from dataclasses import dataclass, field, fields
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+from policy.actor import actor_from_state_dict
+from policy.observation import OBSERVATION_SIZE
+
+ACTION_SIZE = 4
+LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0
+
+
+@dataclass
+class SACConfig:
+    """Every knob of a training run.  Unknown names are refused when loading a config."""
+
+    recipe: str = "fast"
+    """Name of the recipe this config came from (informational)."""
+    variant: str = "twin_q"
+    """'twin_q': twin Q + target Qs + auto alpha (modern SAC); 'paper': V network + target V."""
+    seed: int = 1
+    """Seeds torch, numpy and the environments; the same seed reproduces a run."""
+    total_env_steps: int = 600_000
+    """Environment steps (all envs together) before the run stops."""
+    num_envs: int = 16
+    """Environments stepped in lock-step in this process."""
+    learning_starts: int = 10_000
+    """Uniform-random actions for this many env steps before learning."""
+    updates_per_env_step: float = 0.25
+    """Gradient updates per environment step (the update-to-data ratio)."""
+    batch_size: int = 512
+    """Minibatch size of each update."""
+    buffer_size: int = 1_000_000
+    """Replay capacity (transitions)."""
+    gamma: float = 0.99
+    """Discount."""
+    tau: float = 0.005
+    """Polyak factor of the target networks."""
+    actor_lr: float = 3e-4
+    """Adam learning rate of the actor."""
+    critic_lr: float = 3e-4
+    """Adam learning rate of the critics (and V)."""
+    alpha_lr: float = 3e-4
+    """Adam learning rate of log(alpha) when autotuned."""
+    actor_hidden: tuple[int, ...] = (64, 64)
+    """Actor hidden layers (ReLU); the paper's policy is (64, 64)."""
+    critic_hidden: tuple[int, ...] = (256, 256)
+    """Q (and V) hidden layers (ReLU); the paper's are (256, 256)."""
+    autotune_alpha: bool = True
+    """Learn the entropy temperature toward ``target_entropy``."""
+    alpha: float = 0.2
+    """Fixed temperature (or the initial one when autotuned)."""
+    target_entropy: float = -4.0
+    """Entropy target per step when autotuned (-|A| is the usual choice)."""
+    final_target_entropy: float | None = None
+    """If set, the target entropy moves linearly to this value over the run (sharper hover)."""
+    policy_frequency: int = 1
+    """Actor/alpha update every this many critic updates."""
+    eval_every_env_steps: int = 25_000
+    """Evaluate on the 216 robustness starts this often; the best checkpoint is kept by it."""
+    checkpoint_every_env_steps: int = 50_000
+    """Write the resumable checkpoint this often (and at the end / on SIGTERM)."""
+    torch_threads: int = 2
+    """torch intra-op threads (the machine has 2 cores)."""
+    stop_at_bar: bool = False
+    """Stop at the first evaluation that meets the bar (216/216, mean distance <= 0.20 m)."""
+    max_wallclock_s: float = 0.0
+    """Stop after this much wall-clock time (0 = no limit)."""
+
+    @classmethod
+    def from_dict(cls, values: dict) -> SACConfig:
+        known = {f.name for f in fields(cls)}
+        unknown = set(values) - known
+        if unknown:
+            raise ValueError(f"unknown config field(s) {sorted(unknown)}; valid: {sorted(known)}")
+        base = RECIPES.get(values.get("recipe", "fast"), RECIPES["fast"])
+        conv = {k: (tuple(v) if isinstance(v, list) else v) for k, v in values.items()}
+        cfg = dataclasses.replace(base, **conv)
+        cfg.validate()
+        return cfg
+
+    def validate(self) -> None:
+        if self.variant not in ("twin_q", "paper"):
+            raise ValueError(f"variant must be 'twin_q' or 'paper', got {self.variant!r}")
+        for name in ("total_env_steps", "num_envs", "batch_size", "buffer_size"):
+            if getattr(self, name) <= 0:
+                raise ValueError(f"{name} must be > 0")
+        if not 0 < self.gamma < 1:
+            raise ValueError("gamma must be in (0, 1)")
+
+
+RECIPES: dict[str, SACConfig] = {
+    "fast": SACConfig(),
+    "paper": SACConfig(
+        recipe="paper", variant="paper", num_envs=1, learning_starts=4000, updates_per_env_step=1.0,
+        batch_size=4000, buffer_size=1_000_000, actor_lr=1e-4, critic_lr=1e-4, autotune_alpha=False,
+        alpha=0.2, total_env_steps=1_000_000, critic_hidden=(256, 256), actor_hidden=(64, 64),
+        eval_every_env_steps=50_000,
+    ),
+}
+
+
+# ----------------------------------------------------------------------------- networks
+class Actor(nn.Module):
+    """Gaussian policy squashed by tanh; ``net.*`` and ``mean`` export to policy.actor."""
+
+    def __init__(self, hidden: tuple[int, ...]):
+        super().__init__()
+        layers: list[nn.Module] = []
+        size = OBSERVATION_SIZE
+        for h in hidden:
+            layers += [nn.Linear(size, h), nn.ReLU()]
+            size = h
+        self.net = nn.Sequential(*layers)
+        self.mean = nn.Linear(size, ACTION_SIZE)
+        self.log_std = nn.Linear(size, ACTION_SIZE)
+
+    def forward(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        h = self.net(obs)
+        log_std = torch.tanh(self.log_std(h))
+        log_std = LOG_STD_MIN + 0.5 * (LOG_STD_MAX - LOG_STD_MIN) * (log_std + 1)
+        return self.mean(h), log_std
+
+    def sample(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        mean, log_std = self(obs)
+        std = log_std.exp()
+        u = mean + std * torch.randn_like(mean)
+        a = torch.tanh(u)
+        # log N(u; mean, std) - sum log(1 - tanh(u)^2), the latter in a stable form
+        logp = (-0.5 * ((u - mean) / std) ** 2 - log_std - 0.5 * math.log(2 * math.pi)).sum(-1)
+        logp = logp - (2 * (math.log(2) - u - F.softplus(-2 * u))).sum(-1)
+        return a, logp
+
+
+class EnsembleMLP(nn.Module):
+    """E independent MLPs evaluated with one batched matmul per layer."""
+
+    def __init__(self, ensemble: int, in_size: int, hidden: tuple[int, ...], out_size: int = 1):
+        super().__init__()
+        sizes = [in_size, *hidden, out_size]
+        self.weights = nn.ParameterList()
+        self.biases = nn.ParameterList()
+        for a, b in zip(sizes[:-1], sizes[1:], strict=True):
+            w = torch.empty(ensemble, a, b)
+            for e in range(ensemble):  # same init as nn.Linear
+                nn.init.kaiming_uniform_(w[e].T, a=math.sqrt(5))
+            bound = 1 / math.sqrt(a)
+            self.weights.append(nn.Parameter(w))
+            self.biases.append(nn.Parameter(torch.empty(ensemble, 1, b).uniform_(-bound, bound)))
+        self.ensemble = ensemble
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """x: (B, in) shared by all members -> (E, B)."""
+        return ensemble_forward(list(self.weights), list(self.biases), x.unsqueeze(0).expand(self.ensemble, -1, -1))
+
+
+def ensemble_forward(weights: list[torch.Tensor], biases: list[torch.Tensor], h: torch.Tensor) -> torch.Tensor:
+    """(E, B, in) -> (E, B): one baddbmm per layer for all members."""
+    n = len(weights)
+    for i in range(n):
+        h = torch.baddbmm(biases[i], h, weights[i])
+        if i < n - 1:
+            h = torch.relu(h)
+    return h.squeeze(-1)
+
+
+# ----------------------------------------------------------------------------- buffer
+class ReplayBuffer:
+    def __init__(self, capacity: int):
+        self.capacity = capacity
+        self.obs = torch.zeros(capacity, OBSERVATION_SIZE)
+        self.act = torch.zeros(capacity, ACTION_SIZE)
+        self.rew = torch.zeros(capacity)
+        self.next_obs = torch.zeros(capacity, OBSERVATION_SIZE)
+        self.done = torch.zeros(capacity)
+        self.pos = 0
+        self.size = 0
+
+    def add(self, obs, act, rew, next_obs, done) -> None:
+        n = len(obs)
+        idx = (torch.arange(n) + self.pos) % self.capacity
+        self.obs[idx] = torch.from_numpy(obs)
+        self.act[idx] = torch.from_numpy(act)
+        self.rew[idx] = torch.from_numpy(rew)
+        self.next_obs[idx] = torch.from_numpy(next_obs)
+        self.done[idx] = torch.from_numpy(done.astype(np.float32))
+        self.pos = (self.pos + n) % self.capacity
+        self.size = min(self.size + n, self.capacity)
+
+    def sample(self, batch: int, gen: torch.Generator):
+        idx = torch.randint(0, self.size, (batch,), generator=gen)
+        return self.obs[idx], self.act[idx], self.rew[idx], self.next_obs[idx], self.done[idx]
+
+    def state(self) -> dict:
+        n = self.size
+        return {"obs": self.obs[:n].clone(), "act": self.act[:n].clone(), "rew": self.rew[:n].clone(),
+                "next_obs": self.next_obs[:n].clone(), "done": self.done[:n].clone(), "pos": self.pos}
+
+    def load(self, st: dict) -> None:
+        n = len(st["rew"])
+        if n > self.capacity:
+            raise ValueError("checkpoint buffer larger than the configured capacity")
+        for k in ("obs", "act", "rew", "next_obs", "done"):
+            getattr(self, k)[:n] = st[k]
+        self.size = n
+        self.pos = int(st["pos"]) % self.capacity
+
+
+# ----------------------------------------------------------------------------- agent
+class SAC:
+    """Networks, optimisers and the update step for both variants."""
+
+    def __init__(self, cfg: SACConfig):
+        self.cfg = cfg
+        in_q = OBSERVATION_SIZE + ACTION_SIZE
+        self.actor = Actor(cfg.actor_hidden)
+        self.q = EnsembleMLP(2, in_q, cfg.critic_hidden)
+        self.q_target = EnsembleMLP(2, in_q, cfg.critic_hidden)
+        self.q_target.load_state_dict(self.q.state_dict())
+        critic_params = list(self.q.parameters())
+        if cfg.variant == "paper":
+            self.v = EnsembleMLP(1, OBSERVATION_SIZE, cfg.critic_hidden)
+            self.v_target = EnsembleMLP(1, OBSERVATION_SIZE, cfg.critic_hidden)
+            self.v_target.load_state_dict(self.v.state_dict())
+            critic_params += list(self.v.parameters())
+            self._target_pairs = (list(self.v_target.parameters()), list(self.v.parameters()))
+        else:
+            self._target_pairs = (list(self.q_target.parameters()), list(self.q.parameters()))
+        self.log_alpha = torch.tensor(math.log(cfg.alpha), requires_grad=cfg.autotune_alpha)
+        if cfg.variant == "twin_q":
+            # one optimiser (and one foreach kernel set) for the fused update of all three losses
+            groups = [{"params": critic_params, "lr": cfg.critic_lr},
+                      {"params": list(self.actor.parameters()), "lr": cfg.actor_lr}]
+            if cfg.autotune_alpha:
+                groups.append({"params": [self.log_alpha], "lr": cfg.alpha_lr})
+            self.opt = torch.optim.Adam(groups, foreach=True)
+        else:
+            self.critic_opt = torch.optim.Adam(critic_params, lr=cfg.critic_lr, foreach=True)
+            self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=cfg.actor_lr, foreach=True)
+            self.alpha_opt = (torch.optim.Adam([self.log_alpha], lr=cfg.alpha_lr)
+                              if cfg.autotune_alpha else None)
+        self.target_entropy = cfg.target_entropy
+        self.updates = 0
+
+    @property
+    def alpha(self) -> float:
+        return float(self.log_alpha.detach().exp())
+
+    def update(self, batch) -> dict:
+        if self.cfg.variant == "twin_q":
+            return self._update_twin_q(batch)
+        return self._update_paper(batch)
+
+    def _update_twin_q(self, batch) -> dict:
+        """Critic, actor and temperature losses from one forward/backward pass.
+
+        The actor runs once on [s; s'] (the s' half, detached, feeds the target); the
+        online critics with detached weights (for the actor's gradient) and the target
+        critics run as one 4-member batched pass; one Adam step updates everything.  The
+        actor thus sees the critic from before this step's critic update (a simultaneous
+        rather than sequential update), which is SAC's original formulation.
+        """
+        obs, act, rew, next_obs, done = batch
+        cfg = self.cfg
+        b = obs.shape[0]
+        alpha = self.log_alpha.detach().exp()
+        a_all, logp_all = self.actor.sample(torch.cat([obs, next_obs]))
+        a_pi, logp_pi = a_all[:b], logp_all[:b]
+        a_next, logp_next = a_all[b:].detach(), logp_all[b:].detach()
+        w4 = [torch.cat([w.detach(), wt]) for w, wt in zip(self.q.weights, self.q_target.weights, strict=True)]
+        b4 = [torch.cat([v.detach(), vt]) for v, vt in zip(self.q.biases, self.q_target.biases, strict=True)]
+        x_pi = torch.cat([obs, a_pi], 1)
+        x_next = torch.cat([next_obs, a_next], 1)
+        q4 = ensemble_forward(w4, b4, torch.stack([x_pi, x_pi, x_next, x_next]))
+        q_pi = q4[:2].min(0).values
+        y = (rew + cfg.gamma * (1 - done) * (q4[2:].min(0).values.detach() - alpha * logp_next))
+        q_data = self.q(torch.cat([obs, act], 1))
+        critic_loss = ((q_data - y) ** 2).mean(1).sum()
+        actor_loss = (alpha * logp_pi - q_pi).mean()
+        loss = critic_loss + actor_loss
+        if cfg.autotune_alpha:
+            loss = loss - (self.log_alpha * (logp_pi.detach() + self.target_entropy)).mean()
+        self.opt.zero_grad(set_to_none=True)
+        loss.backward()
+        self.opt.step()
+        with torch.no_grad():
+            tgt, src = self._target_pairs
+            torch._foreach_mul_(tgt, 1 - cfg.tau)
+            torch._foreach_add_(tgt, src, alpha=cfg.tau)
+        self.updates += 1
+        return {"critic_loss": critic_loss.detach(), "actor_loss": actor_loss.detach(),
+                "entropy": -logp_pi.detach().mean()}
+
+    def _update_paper(self, batch) -> dict:
+        """The paper's SAC (v1): V and target V, twin Q, fixed or tuned alpha, sequential steps."""
+        obs, act, rew, next_obs, done = batch
+        cfg = self.cfg
+        alpha = self.log_alpha.detach().exp()
+        if cfg.variant == "paper":
+            with torch.no_grad():
+                y = rew + cfg.gamma * (1 - done) * self.v_target(next_obs)[0]
+                a_new, logp_new = self.actor.sample(obs)
+                v_y = self.q(torch.cat([obs, a_new], 1)).min(0).values - alpha * logp_new
+            q = self.q(torch.cat([obs, act], 1))
+            v = self.v(obs)[0]
+            critic_loss = ((q - y) ** 2).mean(1).sum() + 0.5 * ((v - v_y) ** 2).mean()
+        else:
+            with torch.no_grad():
+                next_a, next_logp = self.actor.sample(next_obs)
+                q_next = self.q_target(torch.cat([next_obs, next_a], 1)).min(0).values - alpha * next_logp
+                y = rew + cfg.gamma * (1 - done) * q_next
+            q = self.q(torch.cat([obs, act], 1))
+            critic_loss = ((q - y) ** 2).mean(1).sum()
+        self.critic_opt.zero_grad(set_to_none=True)
+        critic_loss.backward()
+        self.critic_opt.step()
+        out = {"critic_loss": critic_loss.detach()}
+        if self.updates % cfg.policy_frequency == 0:
+            for p in self.q.parameters():
+                p.requires_grad_(False)
+            a, logp = self.actor.sample(obs)
+            q_pi = self.q(torch.cat([obs, a], 1)).min(0).values
+            actor_loss = (alpha * logp - q_pi).mean()
+            self.actor_opt.zero_grad(set_to_none=True)
+            actor_loss.backward()
+            self.actor_opt.step()
+            for p in self.q.parameters():
+                p.requires_grad_(True)
+            out["actor_loss"] = actor_loss.detach()
+            out["entropy"] = -logp.detach().mean()
+            if self.alpha_opt is not None:
+                alpha_loss = -(self.log_alpha * (logp.detach() + self.target_entropy)).mean()
+                self.alpha_opt.zero_grad(set_to_none=True)
+                alpha_loss.backward()
+                self.alpha_opt.step()
+        with torch.no_grad():
+            tgt, src = self._target_pairs
+            torch._foreach_mul_(tgt, 1 - cfg.tau)
+            torch._foreach_add_(tgt, src, alpha=cfg.tau)
+        self.updates += 1
+        return out
+
+    def act(self, obs: np.ndarray) -> np.ndarray:
+        with torch.no_grad():
+            a, _ = self.actor.sample(torch.from_numpy(obs))
+        return a.numpy()
+
+    def numpy_actor(self, metadata: dict | None = None):
+        return actor_from_state_dict(self.actor.state_dict(), metadata)
+
+    def state(self) -> dict:
+        st = {"actor": self.actor.state_dict(), "q": self.q.state_dict(), "q_target": self.q_target.state_dict(),
+              "log_alpha": self.log_alpha.detach().clone(), "updates": self.updates,
+              "target_entropy": self.target_entropy}
+        if self.cfg.variant == "paper":
+            st["v"] = self.v.state_dict()
+            st["v_target"] = self.v_target.state_dict()
+            st["critic_opt"] = self.critic_opt.state_dict()
+            st["actor_opt"] = self.actor_opt.state_dict()
+            if self.alpha_opt is not None:
+                st["alpha_opt"] = self.alpha_opt.state_dict()
+        else:
+            st["opt"] = self.opt.state_dict()
+        return st
+
+    def load(self, st: dict) -> None:
+        self.actor.load_state_dict(st["actor"])
+        self.q.load_state_dict(st["q"])
+        self.q_target.load_state_dict(st["q_target"])
+        with torch.no_grad():
+            self.log_alpha.copy_(st["log_alpha"])
+        self.updates = int(st["updates"])
+        self.target_entropy = float(st["target_entropy"])
+        if self.cfg.variant == "paper":
+            self.v.load_state_dict(st["v"])
+            self.v_target.load_state_dict(st["v_target"])
+            self.critic_opt.load_state_dict(st["critic_opt"])
+            self.actor_opt.load_state_dict(st["actor_opt"])
+            if self.alpha_opt is not None and "alpha_opt" in st:
+                self.alpha_opt.load_state_dict(st["alpha_opt"])
+        else:
+            self.opt.load_state_dict(st["opt"])
+
+
+# ----------------------------------------------------------------------------- training loop
+BAR_MEAN_DISTANCE_M = 0.20
+CSV_FIELDS = ["wallclock_s", "env_steps", "updates", "episodes", "train_return", "train_success",
+              "critic_loss", "actor_loss", "alpha", "entropy", "eval_survived", "eval_mean_distance_m",
+              "eval_median_final_distance_m", "eval_mean_eval_return", "best", "bar_met"]
+
+
+@dataclass
+class RunState:
+    env_steps: int = 0
+    episodes: int = 0
+    wallclock_s: float = 0.0
+    best_score: tuple = (-1, -1e9)
+    bar_env_steps: int | None = None
+    bar_wallclock_s: float | None = None
+    last_eval: dict = field(default_factory=dict)
+
+
+def _atomic_torch_save(obj, path: Path) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    torch.save(obj, tmp)
+    os.replace(tmp, path)
+
+
+def load_checkpoint(path: Path) -> dict:
+    if not path.exists():
+        raise FileNotFoundError(f"checkpoint not found: {path}")
+    try:
+        return torch.load(path, map_location="cpu", weights_only=False)
+    except Exception as exc:
+        raise ValueError(f"checkpoint {path} is corrupt: {exc}") from exc
+
+
+def evaluate_actor(actor, pool=None) -> dict:
+    from training.evaluate import PolicyAgent, robustness
+
+    summary, _ = robustness(PolicyAgent(actor), parallel=27, env_pool=pool)
+    return summary
+
+
+def train(cfg: SACConfig, run_dir: Path, resume: bool = False, progress: bool = True,
+          log_fn=None) -> RunState:
+    """Train; writes config.json, metrics.csv, learning_curve.png, checkpoint.pt, best_actor.npz."""
+    from tqdm import tqdm
+
+    from training.env import ArDroneGoToTargetEnv
+    from training.vec_env import VecArDrone
+
+    cfg.validate()
+    run_dir = Path(run_dir)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    torch.set_num_threads(cfg.torch_threads)
+    ckpt_path = run_dir / "checkpoint.pt"
+    cfg_path = run_dir / "config.json"
+    metrics_path = run_dir / "metrics.csv"
+    torch.manual_seed(cfg.seed)
+    np_rng = np.random.default_rng(cfg.seed)
+    gen = torch.Generator().manual_seed(cfg.seed + 1)
+    agent = SAC(cfg)
+    buffer = ReplayBuffer(min(cfg.buffer_size, cfg.total_env_steps + cfg.num_envs))
+    state = RunState()
+    if resume:
+        ckpt = load_checkpoint(ckpt_path)
+        saved_cfg = ckpt["config"]
+        if saved_cfg != dataclasses.asdict(cfg) | {"actor_hidden": list(cfg.actor_hidden),
+                                                     "critic_hidden": list(cfg.critic_hidden)}:
+            cfg = SACConfig.from_dict(saved_cfg)
+            agent = SAC(cfg)
+            buffer = ReplayBuffer(min(cfg.buffer_size, cfg.total_env_steps + cfg.num_envs))
+        agent.load(ckpt["agent"])
+        buffer.load(ckpt["buffer"])
+        state = RunState(**ckpt["run_state"])
+        state.best_score = tuple(state.best_score)
+        torch.set_rng_state(ckpt["torch_rng"])
+        gen.set_state(ckpt["gen_rng"])
+        np_rng = np.random.default_rng()
+        np_rng.bit_generator.state = ckpt["np_rng"]
+    else:
+        cfg_path.write_text(json.dumps(_jsonable(cfg), indent=2))
+        with metrics_path.open("w", newline="") as fh:
+            csv.writer(fh).writerow(CSV_FIELDS)
+    # in-flight episodes restart on resume (JSBSim state is not picklable); a seed offset by the
+    # env-step count keeps the resumed start states fresh
+    vec = VecArDrone(cfg.num_envs, seed=cfg.seed * 1000 + state.env_steps)
+    obs = vec.reset()
+    eval_pool = [ArDroneGoToTargetEnv() for _ in range(27)]
+    ep_ret = np.zeros(cfg.num_envs)
+    recent_ret: list[float] = []
+    recent_success: list[float] = []
+    last_losses: dict = {}
+    debt = 0.0
+    t0 = time.perf_counter() - state.wallclock_s
+    next_eval = (state.env_steps // cfg.eval_every_env_steps + 1) * cfg.eval_every_env_steps
+    next_ckpt = (state.env_steps // cfg.checkpoint_every_env_steps + 1) * cfg.checkpoint_every_env_steps
+    stop = {"flag": False}
+
+    def on_term(signum, frame):
+        stop["flag"] = True
+
+    old = signal.signal(signal.SIGTERM, on_term)
+
+    def save_checkpoint() -> None:
+        state.wallclock_s = time.perf_counter() - t0
+        _atomic_torch_save({
+            "config": _jsonable(cfg), "agent": agent.state(), "buffer": buffer.state(),
+            "run_state": dataclasses.asdict(state), "torch_rng": torch.get_rng_state(),
+            "gen_rng": gen.get_state(), "np_rng": np_rng.bit_generator.state,
+        }, ckpt_path)
+
+    bar = tqdm(total=cfg.total_env_steps, initial=state.env_steps, disable=not progress, unit="step",
+               dynamic_ncols=True, mininterval=1.0)
+    try:
+        while state.env_steps < cfg.total_env_steps and not stop["flag"]:
+            if state.env_steps < cfg.learning_starts:
+                actions = np_rng.uniform(-1, 1, (cfg.num_envs, ACTION_SIZE)).astype(np.float32)
+            else:
+                actions = agent.act(obs)
+            next_obs, rew, term, trunc, infos = vec.step(actions)
+            done = term | trunc
+            real_next = next_obs.copy()
+            if done.any():
+                real_next[done] = infos["final_obs"][done]
+            buffer.add(obs, actions, rew, real_next, term)
+            obs = next_obs
+            ep_ret += rew
+            for i in np.flatnonzero(done):
+                recent_ret.append(float(ep_ret[i]))
+                recent_success.append(float(trunc[i]))
+                ep_ret[i] = 0.0
+                state.episodes += 1
+            recent_ret = recent_ret[-50:]
+            recent_success = recent_success[-50:]
+            state.env_steps += cfg.num_envs
+            bar.update(cfg.num_envs)
+            if state.env_steps >= cfg.learning_starts:
+                if cfg.final_target_entropy is not None and cfg.autotune_alpha:
+                    frac = min(1.0, state.env_steps / cfg.total_env_steps)
+                    agent.target_entropy = cfg.target_entropy + frac * (cfg.final_target_entropy - cfg.target_entropy)
+                debt += cfg.num_envs * cfg.updates_per_env_step
+                while debt >= 1.0:
+                    last_losses = agent.update(buffer.sample(cfg.batch_size, gen))
+                    debt -= 1.0
+            if state.env_steps >= next_eval or state.env_steps >= cfg.total_env_steps:
+                next_eval += cfg.eval_every_env_steps
+                state.wallclock_s = time.perf_counter() - t0
+                ev = evaluate_actor(agent.numpy_actor(), eval_pool)
+                score = (ev["survived"], -ev["mean_distance_m"])
+                best = score > tuple(state.best_score)
+                bar_met = ev["survived"] == ev["episodes"] and ev["mean_distance_m"] <= BAR_MEAN_DISTANCE_M
+                if bar_met and state.bar_env_steps is None:
+                    state.bar_env_steps = state.env_steps
+                    state.bar_wallclock_s = state.wallclock_s
+                if best:
+                    state.best_score = score
+                    agent.numpy_actor(_provenance(cfg, state, ev)).save(run_dir / "best_actor.npz")
+                state.last_eval = ev
+                row = [round(state.wallclock_s, 1), state.env_steps, agent.updates, state.episodes,
+                       _mean(recent_ret), _mean(recent_success), _num(last_losses.get("critic_loss")),
+                       _num(last_losses.get("actor_loss")), agent.alpha, _num(last_losses.get("entropy")),
+                       ev["survived"],
+                       ev["mean_distance_m"], ev["median_final_distance_m"], ev["mean_eval_return"], int(best),
+                       int(bar_met)]
+                with metrics_path.open("a", newline="") as fh:
+                    csv.writer(fh).writerow(row)
+                msg = (f"[{state.wallclock_s:7.1f}s {state.env_steps:>8d} steps] eval survived "
+                       f"{ev['survived']}/216 mean dist {ev['mean_distance_m']:.3f} m median final "
+                       f"{ev['median_final_distance_m']:.3f} m{' *best*' if best else ''}")
+                (log_fn or bar.write)(msg)
+                plot_learning_curve(metrics_path, run_dir / "learning_curve.png")
+                if bar_met and cfg.stop_at_bar:
+                    break
+            if state.env_steps >= next_ckpt:
+                next_ckpt += cfg.checkpoint_every_env_steps
+                save_checkpoint()
+            if cfg.max_wallclock_s and time.perf_counter() - t0 > cfg.max_wallclock_s:
+                break
+            bar.set_postfix(ret=f"{_mean(recent_ret):.0f}", success=f"{_mean(recent_success):.2f}",
+                            alpha=f"{agent.alpha:.3f}", refresh=False)
+    finally:
+        bar.close()
+        signal.signal(signal.SIGTERM, old)
+    save_checkpoint()
+    return state
+
+
+def _num(x) -> float | None:
+    return None if x is None else round(float(x), 5)
+
+
+def _mean(xs) -> float:
+    return float(np.mean(xs)) if len(xs) else float("nan")
+
+
+def _jsonable(cfg: SACConfig) -> dict:
+    d = dataclasses.asdict(cfg)
+    d["actor_hidden"] = list(cfg.actor_hidden)
+    d["critic_hidden"] = list(cfg.critic_hidden)
+    return d
+
+
+def _provenance(cfg: SACConfig, state: RunState, ev: dict) -> dict:
+    return {"config": _jsonable(cfg), "env_steps": state.env_steps, "wallclock_s": round(state.wallclock_s, 1),
+            "eval": ev, "observation": "policy.observation.build_observation (22 values)",
+            "action_map": "flightsim.constants.action_to_pwm: pwm = (a + 1) * 50",
+            "motor_order": "front_right, front_left, rear_left, rear_right"}
+
+
+def plot_learning_curve(metrics_csv: Path, out: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    with metrics_csv.open() as fh:
+        rows = list(csv.DictReader(fh))
+    if not rows:
+        return
+    steps = [int(r["env_steps"]) for r in rows]
+    fig, axes = plt.subplots(1, 3, figsize=(13, 3.6))
+    axes[0].plot(steps, [float(r["train_return"] or "nan") for r in rows])
+    axes[0].set_title("training return (last 50 episodes)")
+    axes[1].plot(steps, [int(r["eval_survived"]) for r in rows])
+    axes[1].set_title("robustness: survived of 216")
+    axes[2].plot(steps, [float(r["eval_mean_distance_m"]) for r in rows], label="mean distance")
+    axes[2].plot(steps, [float(r["eval_median_final_distance_m"]) for r in rows], label="median final")
+    axes[2].axhline(BAR_MEAN_DISTANCE_M, color="k", ls="--", lw=0.8, label="bar 0.20 m")
+    axes[2].set_yscale("log")
+    axes[2].legend(fontsize=8)
+    axes[2].set_title("robustness distance [m]")
+    for ax in axes:
+        ax.set_xlabel("env steps")
+    fig.tight_layout()
+    fig.savefig(out, dpi=80)
+    plt.close(fig)
