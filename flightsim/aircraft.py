@@ -104,7 +104,8 @@ def aircraft_xml() -> str:
             f'<spring_coeff unit="LBS/FT">{CONTACT_SPRING_LBF_PER_FT}</spring_coeff>'
             f'<damping_coeff unit="LBS/FT/SEC">{CONTACT_DAMPING_LBF_PER_FPS}</damping_coeff></contact>'
         )
-    for i, (x, y, _z) in enumerate(C.MOTOR_POSITIONS_FRD_M * (C.ARM_LENGTH_M + C.ROTOR_GUARD_MARGIN_M) / C.ARM_LENGTH_M):
+    guard_scale = (C.ARM_LENGTH_M + C.ROTOR_GUARD_MARGIN_M) / C.ARM_LENGTH_M
+    for i, (x, y, _z) in enumerate(C.MOTOR_POSITIONS_FRD_M * guard_scale):
         contacts.append(
             f'    <contact type="STRUCTURE" name="rotor_guard{i}">{_xyz((-x, y, 0.0))}'
             "<static_friction>0.8</static_friction><dynamic_friction>0.5</dynamic_friction>"
@@ -142,7 +143,10 @@ def aircraft_xml() -> str:
 {nl.join(wind)}
   </external_reactions>
   <flight_control name="none"/>
-  <aerodynamics><axis name="DRAG"/><axis name="SIDE"/><axis name="LIFT"/><axis name="ROLL"/><axis name="PITCH"/><axis name="YAW"/></aerodynamics>
+  <aerodynamics>
+    <axis name="DRAG"/><axis name="SIDE"/><axis name="LIFT"/>
+    <axis name="ROLL"/><axis name="PITCH"/><axis name="YAW"/>
+  </aerodynamics>
 </fdm_config>
 """
 

@@ -33,7 +33,7 @@ class NumpyActor:
                              f"{OBSERVATION_SIZE} (policy.observation): wrong or stale policy")
         if out_size != ACTION_SIZE:
             raise ValueError(f"policy outputs {out_size} values, expected {ACTION_SIZE} motor actions")
-        for (w1, _), (w2, b2) in zip(self.layers, self.layers[1:], strict=False):
+        for (w1, _), (w2, _b2) in zip(self.layers, self.layers[1:], strict=False):
             if w1.shape[1] != w2.shape[0]:
                 raise ValueError("actor layer shapes do not chain")
         self.metadata = metadata or {}
@@ -109,6 +109,10 @@ def actor_from_state_dict(state: dict, metadata: dict | None = None) -> NumpyAct
     layers = []
     idx = sorted({int(k.split(".")[1]) for k in state if k.startswith("net.") and k.endswith(".weight")})
     for i in idx:
-        layers.append((state[f"net.{i}.weight"].detach().cpu().numpy().T, state[f"net.{i}.bias"].detach().cpu().numpy()))
-    layers.append((state["mean.weight"].detach().cpu().numpy().T, state["mean.bias"].detach().cpu().numpy()))
+        layers.append((_np(state[f"net.{i}.weight"]).T, _np(state[f"net.{i}.bias"])))
+    layers.append((_np(state["mean.weight"]).T, _np(state["mean.bias"])))
     return NumpyActor(layers, metadata)
+
+
+def _np(t) -> np.ndarray:
+    return t.detach().cpu().numpy()
