@@ -139,6 +139,147 @@ def train_cmd(
         typer.echo(f"bar met at {state.bar_env_steps} env steps, {state.bar_wallclock_s:.0f} s")
 
 
+def _parse_start(text: str | None):
+    if not text:
+        return None
+    from flightsim.model import state_at
+
+    try:
+        vals = [float(v) for v in text.split(",")]
+    except ValueError:
+        _fail(f"--start must be 'n,e,d[,roll,pitch,yaw]' in m and rad (NED), got {text!r}")
+    if len(vals) not in (3, 6):
+        _fail(f"--start needs 3 or 6 values, got {len(vals)}")
+    euler = vals[3:6] if len(vals) == 6 else (0.0, 0.0, 0.0)
+    return state_at(vals[0:3], euler=euler)
+
+
+def _parse_model_options(text: str | None):
+    if not text:
+        return None
+    from flightsim.model import ModelOptions
+
+    try:
+        return ModelOptions.from_dict(json.loads(text))
+    except (json.JSONDecodeError, ValueError, TypeError) as exc:
+        _fail(f"bad --model-options: {exc}")
+
+
+@app.command("simulator", hidden=True)
+def simulator_cmd(firmware_port: int = typer.Option(4560, help="the firmware's HIL port"),
+                  lockstep: bool = typer.Option(True, "--lockstep/--realtime"),
+                  start: str = typer.Option(None, help="start state n,e,d[,roll,pitch,yaw] (NED, rad)"),
+                  model_options: str = typer.Option(None, help="JSON model options")) -> None:
+    """The simulator process alone (HIL link to the firmware)."""
+    from flightsim.sim_process import main
+
+    try:
+        main(firmware_port, lockstep, _parse_start(start), _parse_model_options(model_options))
+    except ValueError as exc:
+        _fail(str(exc))
+
+
+@app.command("firmware", hidden=True)
+def firmware_cmd(hil_port: int = typer.Option(4560), gcs_port: list[int] = typer.Option([14550]),
+                 api_port: list[int] = typer.Option([14540]), signing_key: str = typer.Option(None),
+                 param: list[str] = typer.Option([], help="NAME=VALUE initial parameter")) -> None:
+    """The firmware process alone."""
+    from firmware_bridge.vehicle import FirmwareConfig, main
+    from mavlink_links import signing_key as derive
+
+    params = {}
+    for item in param:
+        name, _, value = item.partition("=")
+        try:
+            params[name] = float(value)
+        except ValueError:
+            _fail(f"--param wants NAME=VALUE, got {item!r}")
+    try:
+        cfg = FirmwareConfig(hil_port=hil_port, gcs_ports=list(gcs_port), api_ports=list(api_port),
+                             signing_key=derive(signing_key) if signing_key else None, params=params)
+        main(cfg)
+    except (KeyError, ValueError) as exc:
+        _fail(str(exc))
+
+
+@app.command("sim")
+def sim_cmd(
+    lockstep: bool = typer.Option(True, "--lockstep/--realtime", help="lockstep (as fast as the loop) or wall clock"),
+    hil_port: int = typer.Option(4560, help="HIL port (simulator -> firmware)"),
+    gcs_port: list[int] = typer.Option([14550], help="ground-station port(s) the vehicle sends to"),
+    api_port: list[int] = typer.Option([14540], help="companion/API port(s) the vehicle sends to"),
+    signing_key: str = typer.Option(None, "--signing-key", help="MAVLink 2 signing passphrase"),
+    start: str = typer.Option(None, help="start state n,e,d[,roll,pitch,yaw] (NED m, rad); default on the ground"),
+    model_options: str = typer.Option(None, help='JSON model options, e.g. {"motor_time_constant_s": 0.02}'),
+    param: list[str] = typer.Option([], help="NAME=VALUE initial firmware parameter (repeatable)"),
+    controller: str = typer.Option("companion", help="who flies OFFBOARD/LOITER: companion or pid"),
+) -> None:
+    """Start the sim vehicle: the simulator and the firmware, two processes over the HIL link."""
+    import signal
+    import subprocess
+
+    if controller not in ("companion", "pid"):
+        _fail("--controller must be companion or pid")
+    _parse_start(start)
+    _parse_model_options(model_options)
+    exe = [sys.executable, "-m", "uav_cli"]
+    fw = exe + ["firmware", "--hil-port", str(hil_port)]
+    for p in gcs_port:
+        fw += ["--gcs-port", str(p)]
+    for p in api_port:
+        fw += ["--api-port", str(p)]
+    if signing_key:
+        fw += ["--signing-key", signing_key]
+    for item in list(param) + ([] if controller == "companion" else ["CTRL_SRC=1"]):
+        fw += ["--param", item]
+    sim = exe + ["simulator", "--firmware-port", str(hil_port), "--lockstep" if lockstep else "--realtime"]
+    if start:
+        sim += ["--start", start]
+    if model_options:
+        sim += ["--model-options", model_options]
+    procs = [subprocess.Popen(fw), subprocess.Popen(sim)]
+
+    def forward(signum, _frame):
+        for p in procs:
+            if p.poll() is None:
+                p.send_signal(signal.SIGTERM)
+
+    signal.signal(signal.SIGTERM, forward)
+    signal.signal(signal.SIGINT, forward)
+    typer.echo(f"sim vehicle: {'lockstep' if lockstep else 'real time'}, HIL {hil_port}, GCS {list(gcs_port)}, "
+               f"API {list(api_port)}", err=True)
+    # the firmware is the vehicle: when it ends, end the simulator; a simulator crash is the
+    # firmware's to report (STATUSTEXT, heartbeat CRITICAL), so the firmware keeps running
+    rc = procs[0].wait()
+    forward(signal.SIGTERM, None)
+    for p in procs:
+        try:
+            p.wait(timeout=5)
+        except subprocess.TimeoutExpired:
+            p.kill()
+    raise typer.Exit(rc if rc > 0 else 0)
+
+
+@app.command("companion")
+def companion_cmd(
+    policy: str = typer.Option("default", "--policy", help="'default' (shipped) or a weights/checkpoint path"),
+    port: int = typer.Option(14540, help="the API port the vehicle sends to (the companion listens)"),
+    signing_key: str = typer.Option(None, "--signing-key", help="MAVLink 2 signing passphrase"),
+    report_every: float = typer.Option(10.0, help="print latency stats every N s (0 = only at exit)"),
+) -> None:
+    """Run the SAC policy onboard: answer every vehicle state with four motor commands."""
+    from mavlink_links import signing_key as derive
+    from policy.actor import load_actor
+    from policy.companion import main
+
+    try:
+        actor = load_actor(policy)
+    except (FileNotFoundError, ValueError) as exc:
+        _fail(str(exc))
+    typer.echo(f"companion: policy {policy}, listening on UDP {port}", err=True)
+    main(actor, port, derive(signing_key) if signing_key else None, report_every)
+
+
 @app.command("demo")
 def demo(spawn: bool = typer.Option(False, help="open the Rerun viewer live")) -> None:
     """The main job: fly the drone and report where it went."""
@@ -156,4 +297,4 @@ def main() -> None:  # pragma: no cover
 
 
 if __name__ == "__main__":  # pragma: no cover
-    sys.exit(app())
+    app()

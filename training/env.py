@@ -32,6 +32,18 @@ def paper_reward(distance: float, p: float, q: float, r: float) -> float:
     return 1.5 - distance - 0.05 * abs(p) - 0.05 * abs(q) - 0.1 * abs(r)
 
 
+PRECISION_BONUS = 0.5
+PRECISION_SCALE_M = 0.1
+
+
+def precision_reward(distance: float, p: float, q: float, r: float) -> float:
+    """The paper's reward plus a bonus that peaks at the target (sharpens the last 10 cm)."""
+    return paper_reward(distance, p, q, r) + PRECISION_BONUS * math.exp(-((distance / PRECISION_SCALE_M) ** 2))
+
+
+REWARDS = {"paper": paper_reward, "precision": precision_reward}
+
+
 def eval_return_step(distance: float) -> float:
     return 4.0 - 1.25 * distance
 
@@ -81,8 +93,9 @@ class ArDroneGoToTargetEnv(gym.Env):
         self._default_term = float(termination_distance_m)
         self._default_model_options = ModelOptions.from_dict(model_options) if not isinstance(
             model_options, ModelOptions) else model_options
-        if reward_fn != "paper":
-            raise ValueError(f"unknown reward_fn {reward_fn!r}; valid: ['paper']")
+        if reward_fn not in REWARDS:
+            raise ValueError(f"unknown reward_fn {reward_fn!r}; valid: {sorted(REWARDS)}")
+        self._reward = REWARDS[reward_fn]
         self.model = ArDroneModel()
         self._obs = np.zeros(OBSERVATION_SIZE, dtype=np.float32)
         self._prev_action = np.zeros(4, dtype=np.float32)
@@ -174,7 +187,7 @@ class ArDroneGoToTargetEnv(gym.Env):
             self._airborne = True
         terminated = d > self._term or crashed
         truncated = (not terminated) and self._steps >= self._max_steps
-        reward = paper_reward(d, s[9], s[10], s[11])
+        reward = self._reward(d, s[9], s[10], s[11])
         info = {"distance_m": d, "eval_return": eval_return_step(d), "crashed": crashed}
         return self._observe().copy(), reward, terminated, truncated, info
 

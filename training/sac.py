@@ -94,6 +94,9 @@ class SACConfig:
     """Stop at the first evaluation that meets the bar (216/216, mean distance <= 0.20 m)."""
     max_wallclock_s: float = 0.0
     """Stop after this much wall-clock time (0 = no limit)."""
+    reward: str = "paper"
+    """Training reward: 'paper' (1.5 - d - rate terms) or 'precision' (paper + a bonus peaking at
+    the target).  Evaluation always uses the paper's metrics."""
 
     @classmethod
     def from_dict(cls, values: dict) -> SACConfig:
@@ -493,7 +496,7 @@ def train(cfg: SACConfig, run_dir: Path, resume: bool = False, progress: bool = 
             csv.writer(fh).writerow(CSV_FIELDS)
     # in-flight episodes restart on resume (JSBSim state is not picklable); a seed offset by the
     # env-step count keeps the resumed start states fresh
-    vec = VecArDrone(cfg.num_envs, seed=cfg.seed * 1000 + state.env_steps)
+    vec = VecArDrone(cfg.num_envs, seed=cfg.seed * 1000 + state.env_steps, env_kwargs={"reward_fn": cfg.reward})
     obs = vec.reset()
     eval_pool = [ArDroneGoToTargetEnv() for _ in range(27)]
     ep_ret = np.zeros(cfg.num_envs)

@@ -1,0 +1,167 @@
+"""The simulator process: serves the JSBSim model over the HIL MAVLink link.
+
+Every control step it publishes the vehicle state (HIL_STATE_QUATERNION, integer-quantised
+as the standard message is, plus ODOMETRY with float32 position/quaternion/velocity/rates)
+to the firmware, and applies the motor commands that come back in HIL_ACTUATOR_CONTROLS
+(controls[0:4] = PWM / 100; the armed flag in ``mode``; disarmed = motors stopped).
+
+- Lockstep: the model advances only when the answer to the latest state (same time_usec)
+  has arrived, so a flight runs as fast as the loop allows and reproduces exactly.  While
+  disarmed, the loop is paced at real time (an idle vehicle on the ground does not burn the
+  CPU); an airborne start is held (not integrated) until the first armed command.
+- Real time: it advances with the wall clock and holds the last command.
+"""
+
+from __future__ import annotations
+
+import math
+import select
+import signal
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from flightsim import constants as C
+from flightsim.model import ArDroneModel, ModelOptions, VehicleState, state_at
+from mavlink_links import HIL_ARMED_FLAG, SIM_COMPID, VEHICLE_SYSID, UdpLink, mavlink, new_mav
+
+GROUND_REST_Z_NED = -0.0428
+"""CG height of the drone resting on its legs (legs 5 cm below the CG, spring compression)."""
+
+
+def ground_start() -> VehicleState:
+    return state_at((0.0, 0.0, GROUND_REST_Z_NED), motor_pwm=np.zeros(4))
+
+
+@dataclass
+class SimConfig:
+    firmware_port: int
+    lockstep: bool = True
+    start: VehicleState | None = None
+    model_options: ModelOptions | None = None
+    resend_s: float = 0.2
+    """Lockstep: re-publish the state if no answer came for this long (firmware starting)."""
+
+
+def state_messages(mav: mavlink.MAVLink, s: VehicleState, time_usec: int):
+    """The two HIL state messages for one state (pure function, tested)."""
+    q = s.quaternion_wxyz
+    vel = s.velocity_ned_mps
+    rates = s.body_rates_radps
+    lat0, lon0 = HOME_LAT_DEG, HOME_LON_DEG
+    lat = lat0 + math.degrees(s.position_ned_m[0] / EARTH_RADIUS_M)
+    lon = lon0 + math.degrees(s.position_ned_m[1] / (EARTH_RADIUS_M * math.cos(math.radians(lat0))))
+    hil = mavlink.MAVLink_hil_state_quaternion_message(
+        time_usec, [float(v) for v in q], float(rates[0]), float(rates[1]), float(rates[2]),
+        int(round(lat * 1e7)), int(round(lon * 1e7)), int(round((HOME_ALT_M - s.position_ned_m[2]) * 1000)),
+        int(round(vel[0] * 100)), int(round(vel[1] * 100)), int(round(vel[2] * 100)),
+        int(round(np.linalg.norm(vel) * 100)), int(round(np.linalg.norm(vel) * 100)), 0, 0, 0)
+    odo = mavlink.MAVLink_odometry_message(
+        time_usec, mavlink.MAV_FRAME_LOCAL_NED, mavlink.MAV_FRAME_LOCAL_NED,
+        float(s.position_ned_m[0]), float(s.position_ned_m[1]), float(s.position_ned_m[2]),
+        [float(v) for v in q], float(vel[0]), float(vel[1]), float(vel[2]),
+        float(rates[0]), float(rates[1]), float(rates[2]), [float("nan")] * 21, [float("nan")] * 21,
+        0, mavlink.MAV_ESTIMATOR_TYPE_NAIVE, 100 if s.on_ground else 0)
+    return hil, odo
+
+
+# Home of the local frame (PX4 SITL's default), for the integer-degree HIL/GLOBAL messages.
+HOME_LAT_DEG = 47.397742
+HOME_LON_DEG = 8.545594
+HOME_ALT_M = 488.0
+EARTH_RADIUS_M = 6378137.0
+
+
+class Simulator:
+    def __init__(self, cfg: SimConfig):
+        self.cfg = cfg
+        self.model = ArDroneModel()
+        start = cfg.start or ground_start()
+        self.state = self.model.reset(start, cfg.model_options)
+        self.link = UdpLink.send_to("hil", cfg.firmware_port, new_mav(VEHICLE_SYSID, SIM_COMPID))
+        self.hold = not self.model.on_ground()
+        self.pwm = [0.0] * 4
+        self.armed = False
+        self.steps = 0
+        self._stop = False
+        self.last_cmd_wall = 0.0
+
+    def time_usec(self) -> int:
+        return int(round(self.model.time_s * 1e6))
+
+    def publish(self) -> None:
+        hil, odo = state_messages(self.link.mav, self.state, self.time_usec())
+        self.link.send(hil)
+        self.link.send(odo)
+
+    def _apply(self, msg) -> bool:
+        """Take the command; True if it answers the current state."""
+        self.pwm = [min(max(float(c), 0.0), 1.0) * C.PWM_MAX for c in msg.controls[:4]]
+        if not all(math.isfinite(v) for v in self.pwm):
+            self.pwm = [0.0] * 4
+        self.armed = bool(msg.mode & HIL_ARMED_FLAG)
+        self.last_cmd_wall = time.monotonic()
+        return msg.time_usec == self.time_usec()
+
+    def step(self) -> None:
+        if self.hold and self.armed:
+            self.hold = False
+        if not self.hold:
+            self.model.step_fast(self.pwm, stopped=not self.armed)
+            self.state = self.model.state()
+            self.steps += 1
+
+    def stop(self, *_args) -> None:
+        self._stop = True
+
+    def run(self, max_steps: int | None = None) -> None:
+        sock = self.link.sock
+        dt = self.model.control_dt_s
+        self.publish()
+        last_pub = time.monotonic()
+        next_tick = time.monotonic() + dt
+        while not self._stop and (max_steps is None or self.steps < max_steps):
+            if self.cfg.lockstep:
+                r, _, _ = select.select([sock], [], [], self.cfg.resend_s)
+                answered = False
+                for m in self.link.receive():
+                    if m.get_type() == "HIL_ACTUATOR_CONTROLS" and self._apply(m):
+                        answered = True
+                if answered:
+                    if not self.armed or self.hold:
+                        # idle or held: pace at real time
+                        delay = next_tick - time.monotonic()
+                        if delay > 0:
+                            time.sleep(delay)
+                        next_tick = max(next_tick + dt, time.monotonic())
+                    else:
+                        next_tick = time.monotonic() + dt
+                    self.step()
+                    self.publish()
+                    last_pub = time.monotonic()
+                elif time.monotonic() - last_pub > self.cfg.resend_s:
+                    self.publish()
+                    last_pub = time.monotonic()
+            else:
+                timeout = max(0.0, next_tick - time.monotonic())
+                r, _, _ = select.select([sock], [], [], timeout)
+                for m in self.link.receive():
+                    if m.get_type() == "HIL_ACTUATOR_CONTROLS":
+                        self._apply(m)
+                now = time.monotonic()
+                if now >= next_tick:
+                    next_tick += dt
+                    if now - next_tick > 1.0:  # fell far behind (suspended): resync
+                        next_tick = now + dt
+                    self.step()
+                    self.publish()
+        self.link.close()
+
+
+def main(firmware_port: int, lockstep: bool = True, start: VehicleState | None = None,
+         model_options: ModelOptions | None = None) -> None:
+    sim = Simulator(SimConfig(firmware_port, lockstep, start, model_options))
+    signal.signal(signal.SIGTERM, sim.stop)
+    signal.signal(signal.SIGINT, sim.stop)
+    sim.run()

@@ -1,0 +1,229 @@
+"""The one module the processes share: MAVLink set-up, ids, ports, UDP links and signing.
+
+Processes (simulator, firmware, companion, ground station) meet only over MAVLink; this is
+where their common wire conventions live.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import socket
+import struct
+import time
+import types
+from dataclasses import dataclass
+
+os.environ.setdefault("MAVLINK20", "1")
+
+from pymavlink import mavutil  # noqa: E402
+from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
+
+# Ports (PX4 SITL defaults; all configurable, tests use free ones)
+DEFAULT_HIL_PORT = 4560
+"""The firmware listens here; the simulator sends its state here."""
+DEFAULT_GCS_PORT = 14550
+"""The vehicle sends to the ground station here (MAVProxy, QGC, ``uav gcs``)."""
+DEFAULT_API_PORT = 14540
+"""The vehicle sends to the companion / API here (``uav companion``, MAVSDK)."""
+
+# Identities
+VEHICLE_SYSID = 1
+FIRMWARE_COMPID = mavlink.MAV_COMP_ID_AUTOPILOT1  # 1
+SIM_COMPID = mavlink.MAV_COMP_ID_USER1  # the simulator's HIL link
+COMPANION_COMPID = mavlink.MAV_COMP_ID_ONBOARD_COMPUTER  # 191
+GCS_SYSID = 255
+GCS_COMPID = mavlink.MAV_COMP_ID_MISSIONPLANNER  # 190
+
+# Normalised actuator range on the wire: SET_ACTUATOR_CONTROL_TARGET.controls[0:4] carry the
+# policy's action a in [-1, 1] (PWM = (a + 1) * 50, flightsim.constants.action_to_pwm);
+# HIL_ACTUATOR_CONTROLS.controls[0:4] carry PWM / 100 in [0, 1].
+HIL_ARMED_FLAG = mavlink.MAV_MODE_FLAG_SAFETY_ARMED
+
+
+def free_udp_port() -> int:
+    """A UDP port on loopback that is free right now (for tests and ``--port 0``)."""
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def signing_key(passphrase: str | bytes) -> bytes:
+    """32-byte key from a passphrase, as MAVProxy's ``signing setup`` derives it (SHA-256)."""
+    if isinstance(passphrase, bytes) and len(passphrase) == 32:
+        return passphrase
+    text = passphrase.decode() if isinstance(passphrase, bytes) else passphrase
+    if not text:
+        raise ValueError("empty signing passphrase")
+    return hashlib.sha256(text.encode()).digest()
+
+
+_SIGN_UNPACK = struct.Struct("<IH")
+
+
+def _safe_check_signature(self, msgbuf, src_system: int, src_component: int) -> bool:
+    """pymavlink's check with the HMAC verified BEFORE the stream timestamp is stored.
+
+    pymavlink records a stream's timestamp before it verifies the signature, so one forged
+    packet with a far-future timestamp locks the genuine sender out.  Here a packet that
+    fails the HMAC changes no replay state.
+    """
+    signing = self.signing
+    h = hashlib.new("sha256")
+    h.update(signing.secret_key)
+    h.update(msgbuf[:-6])
+    if h.digest()[:6] != bytes(msgbuf[-6:]):
+        return False
+    tlow, thigh = _SIGN_UNPACK.unpack(bytes(msgbuf[-12:-6]))
+    timestamp = tlow + (thigh << 32)
+    key = (msgbuf[-13], src_system, src_component)
+    last = signing.stream_timestamps.get(key)
+    if last is not None:
+        if timestamp <= last:
+            return False  # replay
+    elif timestamp + 6000 * 1000 < signing.timestamp:
+        return False  # a new stream more than a minute in the past
+    signing.stream_timestamps[key] = timestamp
+    signing.timestamp = max(signing.timestamp, timestamp)
+    return True
+
+
+def _now_signing_timestamp() -> int:
+    """MAVLink signing time: 10 us units since 2015-01-01."""
+    return int((time.time() - 1420070400) * 100_000)
+
+
+def enable_signing(mav: mavlink.MAVLink, key: bytes, link_id: int = 0, sign_outgoing: bool = True,
+                   allow_unsigned: tuple[int, ...] = ()) -> None:
+    """Sign outgoing packets and reject unsigned / wrongly signed / replayed incoming ones.
+
+    ``allow_unsigned``: message ids accepted unsigned (e.g. RADIO_STATUS); empty by default.
+    """
+    mav.signing.secret_key = key
+    mav.signing.link_id = link_id
+    mav.signing.sign_outgoing = sign_outgoing
+    mav.signing.timestamp = _now_signing_timestamp()
+    allowed = frozenset(allow_unsigned)
+    mav.signing.allow_unsigned_callback = (lambda _mav, msgid: msgid in allowed) if allowed else None
+    mav.check_signature = types.MethodType(_safe_check_signature, mav)
+
+
+def new_mav(source_system: int, source_component: int, key: bytes | None = None) -> mavlink.MAVLink:
+    """A MAVLink 2 encoder/decoder that never raises on bad input (robust parsing)."""
+    mav = mavlink.MAVLink(None, srcSystem=source_system, srcComponent=source_component)
+    mav.robust_parsing = True
+    if key is not None:
+        enable_signing(mav, key)
+    return mav
+
+
+@dataclass
+class UdpLink:
+    """One UDP socket and one MAVLink parser: bound (listen) or aimed at a peer (send-to).
+
+    A bound link answers whoever last sent to it; a send-to link also receives the replies
+    that come back to its ephemeral port (like pymavlink's udpout / PX4's GCS link).
+    """
+
+    name: str
+    mav: mavlink.MAVLink
+    sock: socket.socket
+    peer: tuple[str, int] | None = None
+    learn_peer: bool = False
+    """Bound links answer whoever last sent them a valid message."""
+    sent: int = 0
+    received: int = 0
+    bad: int = 0
+    last_rx_wall: float = 0.0
+
+    @classmethod
+    def listen(cls, name: str, port: int, mav: mavlink.MAVLink, host: str = "127.0.0.1") -> UdpLink:
+        sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 20)
+        sock.bind((host, port))
+        sock.setblocking(False)
+        return cls(name, mav, sock, learn_peer=True)
+
+    @classmethod
+    def send_to(cls, name: str, port: int, mav: mavlink.MAVLink, host: str = "127.0.0.1") -> UdpLink:
+        sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 20)
+        sock.bind(("127.0.0.1", 0))
+        sock.setblocking(False)
+        return cls(name, mav, sock, peer=(host, port))
+
+    @property
+    def port(self) -> int:
+        return self.sock.getsockname()[1]
+
+    def fileno(self) -> int:
+        return self.sock.fileno()
+
+    def send(self, msg) -> None:
+        if self.peer is None:
+            return
+        buf = msg.pack(self.mav)
+        try:
+            self.sock.sendto(buf, self.peer)
+            self.sent += 1
+        except (BlockingIOError, ConnectionRefusedError, OSError):
+            pass  # nobody listening, or the buffer is full: UDP drops it, as a radio would
+
+    def send_raw(self, buf: bytes) -> None:
+        if self.peer is not None:
+            try:
+                self.sock.sendto(buf, self.peer)
+            except OSError:
+                pass
+
+    def receive(self, max_datagrams: int = 64) -> list:
+        """Every complete, valid message waiting (bad bytes are counted and dropped)."""
+        out = []
+        for _ in range(max_datagrams):
+            try:
+                data, addr = self.sock.recvfrom(65535)
+            except (BlockingIOError, InterruptedError):
+                break
+            except OSError:
+                break
+            try:
+                msgs = self.mav.parse_buffer(data) or []
+            except Exception:  # pymavlink raises assorted errors on hostile input
+                self.bad += 1
+                self.mav.buf = bytearray()
+                self.mav.buf_index = 0
+                continue
+            good = False
+            for m in msgs:
+                if m.get_type() == "BAD_DATA":
+                    self.bad += 1
+                    continue
+                good = True
+                out.append(m)
+            if good and self.learn_peer:
+                self.peer = addr
+            self.received += len(msgs)
+            self.last_rx_wall = time.monotonic()
+        return out
+
+    def close(self) -> None:
+        self.sock.close()
+
+
+def connect(url: str, source_system: int = GCS_SYSID, source_component: int = GCS_COMPID,
+            key: bytes | None = None, **kwargs):
+    """pymavlink connection (``udpin:127.0.0.1:14550`` listens where the vehicle sends)."""
+    conn = mavutil.mavlink_connection(url, source_system=source_system, source_component=source_component,
+                                      dialect="common", **kwargs)
+    conn.mav.robust_parsing = True
+    if key is not None:
+        enable_signing(conn.mav, key)
+    return conn
+
+
+__all__ = [
+    "mavlink", "mavutil", "DEFAULT_HIL_PORT", "DEFAULT_GCS_PORT", "DEFAULT_API_PORT", "VEHICLE_SYSID",
+    "FIRMWARE_COMPID", "SIM_COMPID", "COMPANION_COMPID", "GCS_SYSID", "GCS_COMPID", "HIL_ARMED_FLAG",
+    "free_udp_port", "signing_key", "enable_signing", "new_mav", "UdpLink", "connect",
+]

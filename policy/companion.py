@@ -1,0 +1,151 @@
+"""The onboard companion: reads the vehicle state and target over MAVLink, answers every state
+with four motor commands from the SAC policy.
+
+Wire contract (mavlink_links): the vehicle sends POSITION_TARGET_LOCAL_NED (the target in
+force) then ODOMETRY (float position, quaternion, NED velocity, body rates) every control
+step to the API port; the companion answers each ODOMETRY with SET_ACTUATOR_CONTROL_TARGET,
+controls[0:4] = the policy's action in [-1, 1] (PWM = (a + 1) * 50, motor order of
+flightsim.constants) and time_usec = the state's.  The observation is built by
+policy.observation.build_observation, the function the training environment uses.
+
+A state seen again (same time_usec: the simulator re-publishing a held or unanswered state)
+gets the same answer and does not advance the previous action, so a MAVLink flight steps
+exactly like the environment.
+"""
+
+from __future__ import annotations
+
+import math
+import select
+import signal
+import sys
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from mavlink_links import COMPANION_COMPID, VEHICLE_SYSID, UdpLink, mavlink, new_mav
+from policy.actor import NumpyActor
+from policy.observation import build_observation
+
+
+def quaternion_to_matrix_rows(q) -> tuple[float, ...]:
+    w, x, y, z = (float(v) for v in q)
+    return (
+        1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
+        2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
+        2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y),
+    )
+
+
+@dataclass
+class CompanionStats:
+    answered: int = 0
+    repeated: int = 0
+    dropped: int = 0
+    inference_us: list[float] = field(default_factory=list)
+    loop_us: list[float] = field(default_factory=list)
+
+    def summary(self) -> dict:
+        def p(xs, q):
+            if not xs:
+                return None
+            s = sorted(xs)
+            return round(s[min(len(s) - 1, int(q * len(s)))], 1)
+
+        return {"answered": self.answered, "repeated": self.repeated, "dropped": self.dropped,
+                "inference_us_p50": p(self.inference_us, 0.5), "inference_us_p99": p(self.inference_us, 0.99),
+                "loop_us_p50": p(self.loop_us, 0.5), "loop_us_p99": p(self.loop_us, 0.99)}
+
+
+class Companion:
+    def __init__(self, actor: NumpyActor, port: int, signing_key: bytes | None = None, host: str = "127.0.0.1"):
+        self.actor = actor
+        self.link = UdpLink.listen("companion", port, new_mav(VEHICLE_SYSID, COMPANION_COMPID, signing_key), host)
+        self.target: np.ndarray | None = None
+        self.prev_action = np.zeros(4, dtype=np.float32)
+        self.last_time_usec: int | None = None
+        self.last_answer: list[float] | None = None
+        self.obs = np.zeros(22, dtype=np.float32)
+        self.stats = CompanionStats()
+        self._stop = False
+        self._last_hb = 0.0
+
+    def stop(self, *_args) -> None:
+        self._stop = True
+
+    def on_odometry(self, msg) -> None:
+        t0 = time.perf_counter()
+        vals = (msg.x, msg.y, msg.z, msg.vx, msg.vy, msg.vz, msg.rollspeed, msg.pitchspeed, msg.yawspeed, *msg.q)
+        if not all(math.isfinite(v) for v in vals) or self.target is None:
+            self.stats.dropped += 1
+            return
+        if self.last_time_usec is not None and msg.time_usec == self.last_time_usec and self.last_answer:
+            self.stats.repeated += 1
+            self._send(msg.time_usec, self.last_answer)
+            return
+        if self.last_time_usec is not None and msg.time_usec < self.last_time_usec:
+            self.prev_action[:] = 0.0  # the vehicle restarted: a new flight
+        build_observation((msg.x, msg.y, msg.z), self.target, quaternion_to_matrix_rows(msg.q),
+                          (msg.rollspeed, msg.pitchspeed, msg.yawspeed), (msg.vx, msg.vy, msg.vz),
+                          self.prev_action, self.obs)
+        t1 = time.perf_counter()
+        action = self.actor.act(self.obs)
+        t2 = time.perf_counter()
+        answer = [float(a) for a in action]
+        self._send(msg.time_usec, answer)
+        self.prev_action[:] = action
+        self.last_time_usec = msg.time_usec
+        self.last_answer = answer
+        self.stats.answered += 1
+        if len(self.stats.inference_us) < 200_000:
+            self.stats.inference_us.append((t2 - t1) * 1e6)
+            self.stats.loop_us.append((time.perf_counter() - t0) * 1e6)
+
+    def _send(self, time_usec: int, answer: list[float]) -> None:
+        self.link.send(mavlink.MAVLink_set_actuator_control_target_message(
+            time_usec, 0, VEHICLE_SYSID, 1, answer + [0.0] * 4))
+
+    def on_message(self, msg) -> None:
+        t = msg.get_type()
+        if t == "POSITION_TARGET_LOCAL_NED":
+            tgt = (msg.x, msg.y, msg.z)
+            if all(math.isfinite(v) for v in tgt):
+                self.target = np.array(tgt, dtype=np.float64)
+        elif t == "ODOMETRY":
+            self.on_odometry(msg)
+
+    def run(self, until=None) -> None:
+        sock = self.link.sock
+        while not self._stop and (until is None or not until()):
+            r, _, _ = select.select([sock], [], [], 0.2)
+            if r:
+                for msg in self.link.receive():
+                    self.on_message(msg)
+            now = time.monotonic()
+            if now - self._last_hb > 1.0 and self.link.peer is not None:
+                self._last_hb = now
+                self.link.send(mavlink.MAVLink_heartbeat_message(mavlink.MAV_TYPE_ONBOARD_CONTROLLER,
+                                                                 mavlink.MAV_AUTOPILOT_INVALID, 0, 0,
+                                                                 mavlink.MAV_STATE_ACTIVE, 3))
+        self.link.close()
+
+
+def main(actor: NumpyActor, port: int, signing_key: bytes | None = None, report_every_s: float = 10.0) -> dict:
+    comp = Companion(actor, port, signing_key)
+    signal.signal(signal.SIGTERM, comp.stop)
+    signal.signal(signal.SIGINT, comp.stop)
+    last = [time.monotonic()]
+
+    def report() -> bool:
+        if report_every_s > 0 and time.monotonic() - last[0] > report_every_s and comp.stats.answered:
+            last[0] = time.monotonic()
+            s = comp.stats.summary()
+            print(f"companion: {s['answered']} answered, inference p50 {s['inference_us_p50']} us, "
+                  f"loop p50 {s['loop_us_p50']} us", file=sys.stderr, flush=True)
+        return False
+
+    comp.run(until=report)
+    summary = comp.stats.summary()
+    print(f"companion stopped: {summary}", file=sys.stderr, flush=True)
+    return summary
