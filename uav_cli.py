@@ -13,6 +13,153 @@ app = typer.Typer(help="SAC low-level control of a JSBSim AR.Drone 2.0 over MAVL
                   add_completion=False)
 bench_app = typer.Typer(help="Benchmarks (each prints one JSON line).", no_args_is_help=True)
 app.add_typer(bench_app, name="bench")
+gcs_app = typer.Typer(help="Ground station: command the vehicle (waits for the ACK or the effect).",
+                      no_args_is_help=True)
+app.add_typer(gcs_app, name="gcs")
+params_app = typer.Typer(help="The vehicle's parameters.", no_args_is_help=True)
+gcs_app.add_typer(params_app, name="params")
+_GCS: dict = {}
+
+
+@gcs_app.callback()
+def gcs_options(port: int = typer.Option(14550, help="UDP port the vehicle sends ground-station traffic to"),
+                signing_key: str = typer.Option(None, "--signing-key", help="MAVLink 2 signing passphrase"),
+                timeout: float = typer.Option(10.0, help="seconds to wait for the vehicle")) -> None:
+    _GCS.update(port=port, signing_key=signing_key, timeout=timeout)
+
+
+def _client():
+    from gcs.client import GcsError, VehicleClient
+    from mavlink_links import signing_key as derive
+
+    key = derive(_GCS["signing_key"]) if _GCS.get("signing_key") else None
+    try:
+        return VehicleClient(_GCS.get("port", 14550), key, _GCS.get("timeout", 10.0))
+    except GcsError as exc:
+        typer.secho(f"error: {exc}", fg=typer.colors.RED, err=True)
+        raise typer.Exit(1) from None
+
+
+def _fmt_ned(p) -> str:
+    return "(" + ", ".join(f"{float(v):+.3f}" for v in p) + ")"
+
+
+def _run(fn) -> None:
+    from gcs.client import GcsError
+
+    c = _client()
+    try:
+        out = fn(c)
+        if out:
+            typer.echo(out)
+    except GcsError as exc:
+        typer.secho(f"error: {exc}", fg=typer.colors.RED, err=True)
+        raise typer.Exit(1) from None
+    finally:
+        c.close()
+
+
+@gcs_app.command("arm")
+def gcs_arm() -> None:
+    """Arm (refused without a fresh state or when tilted on the ground)."""
+    _run(lambda c: (c.arm(), "armed")[1])
+
+
+@gcs_app.command("disarm")
+def gcs_disarm() -> None:
+    """Disarm (refused in the air)."""
+    _run(lambda c: (c.disarm(), "disarmed")[1])
+
+
+@gcs_app.command("takeoff")
+def gcs_takeoff(alt: float = typer.Argument(None, help="height above home in m (default MIS_TAKEOFF_ALT)")) -> None:
+    """Take off (the firmware climbs), then hold (AUTO.LOITER, flown by the companion)."""
+    def go(c):
+        if not c.armed():
+            c.arm()
+        c.takeoff(alt)
+        return f"airborne at {-c.position()[2]:.2f} m, mode {c.mode()}"
+    _run(go)
+
+
+@gcs_app.command("goto", context_settings={"ignore_unknown_options": True})
+def gcs_goto(x: float, y: float, z: float,
+             up: bool = typer.Option(False, "--up", help="x, y, z in the paper's z-up frame (z = height)"),
+             tolerance: float = typer.Option(0.1, help="m: success radius"),
+             timeout: float = typer.Option(60.0, help="s (wall clock)")) -> None:
+    """Fly to a position (NED, or --up for the paper's z-up) and wait until there."""
+    from flightsim.constants import zup_to_ned
+
+    target = zup_to_ned((x, y, z)) if up else (x, y, z)
+    def go(c):
+        d = c.goto(target, tolerance, timeout_s=timeout)
+        return f"reached {_fmt_ned(c.position())} NED ({d:.3f} m from the target)"
+    _run(go)
+
+
+@gcs_app.command("track")
+def gcs_track(path: str = typer.Argument(..., help="line | square | sine (the paper's paths)"),
+              speed: float = typer.Option(0.2, help="m/s"),
+              json_path: Path = typer.Option(None, "--json", help="write the tracking figures here")) -> None:
+    """Stream a paper path as a moving target in the vehicle's time; print the tracking error."""
+    from training.protocols import PATHS, TRAJECTORY_STEPS, path_length_m, trajectory
+
+    if path not in PATHS:
+        _fail(f"unknown path {path!r}; valid: {list(PATHS)}")
+    if not speed > 0:
+        _fail("--speed must be > 0")
+    # the paper's horizon at its two speeds, else one pass along the path
+    steps = TRAJECTORY_STEPS.get((path, speed)) or int(path_length_m(path) / (speed * 0.05))
+    traj = trajectory(path, speed, steps)
+
+    def go(c):
+        res = c.track(traj.positions_ned, traj.velocities_ned)
+        res.update(path=path, speed_mps=speed)
+        if json_path:
+            json_path.write_text(json.dumps(res, indent=2))
+        return (f"{path} at {speed} m/s: mean distance {res['mean_distance_m']:.3f} m, max "
+                f"{res['max_distance_m']:.3f} m over {res['samples']} samples")
+    _run(go)
+
+
+@gcs_app.command("land")
+def gcs_land(timeout: float = typer.Option(60.0)) -> None:
+    """Land (the firmware descends, detects touchdown, disarms)."""
+    _run(lambda c: (c.land(timeout), f"landed at {_fmt_ned(c.position())} NED")[1])
+
+
+@gcs_app.command("mode")
+def gcs_mode(name: str = typer.Argument(..., help="POSCTL|OFFBOARD|AUTO.LOITER|AUTO.TAKEOFF|AUTO.LAND")) -> None:
+    """Change flight mode (e.g. give control back to the companion after a failsafe)."""
+    _run(lambda c: (c.set_mode(name), f"mode {name}")[1])
+
+
+@gcs_app.command("status")
+def gcs_status(watch: bool = typer.Option(False, help="refresh every second until Ctrl-C")) -> None:
+    """One screen: mode, armed, position, target, distance, motor PWM, link health."""
+    def go(c):
+        while True:
+            c.pump(1.0 if watch else 0.3)
+            text = "\n".join(c.status_lines())
+            if not watch:
+                return text
+            typer.echo("\x1b[2J\x1b[H" + text)
+    _run(go)
+
+
+@params_app.command("list")
+def params_list() -> None:
+    _run(lambda c: "\n".join(f"{k:<16} {v:g}" for k, v in sorted(c.params_list().items())))
+
+
+@params_app.command("get")
+def params_get(name: str) -> None:
+    _run(lambda c: f"{name} = {c.param_get(name):g}")
+
+
+@params_app.command("set")
+def params_set(name: str, value: float) -> None:
+    _run(lambda c: f"{name} = {c.param_set(name, value):g}")
 
 
 class Protocol(str, Enum):

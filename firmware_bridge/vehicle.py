@@ -394,7 +394,7 @@ class Firmware:
             self.statustext(f"param {name}: unknown, refused", mavlink.MAV_SEVERITY_WARNING)
             return
         except ValueError as exc:
-            self.statustext(f"param refused: {exc}"[:50], mavlink.MAV_SEVERITY_WARNING)
+            self.statustext(f"refused {exc}"[:50], mavlink.MAV_SEVERITY_WARNING)
             link.send(self.param_value(name))
             return
         if name == "MIS_TAKEOFF_ALT":
@@ -543,6 +543,7 @@ class Firmware:
         self.target_yaw = float(self.state.euler[2])
         self.last_companion_cmd_wall = time.monotonic() if self.companion_alive() else -1e9
         self.statustext("armed")
+        self.broadcast(self.heartbeat())
         return True, ""
 
     def disarm(self, why: str) -> None:
@@ -554,6 +555,7 @@ class Firmware:
         if self.mode in ("AUTO.LAND", "AUTO.TAKEOFF"):
             self.mode = "POSCTL"
         self.statustext(f"disarmed ({why})")
+        self.broadcast(self.heartbeat())
 
     def set_mode(self, mode: str, announce: bool) -> bool:
         if mode not in MODES:
@@ -582,6 +584,7 @@ class Firmware:
         self.mode = mode
         if announce:
             self.statustext(f"mode {mode}")
+        self.broadcast(self.heartbeat())  # clients see the change now, not at the next 1 Hz beat
         return True
 
     def accept_setpoint(self, frame: int, type_mask: int, x: float, y: float, z: float, yaw: float,

@@ -1,0 +1,321 @@
+"""Ground-station client: a pymavlink link to the vehicle with waits on ACKs and effects.
+
+Every call either returns what it waited for or raises :class:`GcsError` with a message a
+person can act on (refused, timed out, no vehicle).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from mavlink_links import DEFAULT_GCS_PORT, connect, mavlink, mavutil
+
+PX4_MODES = {
+    "POSCTL": (3, 0), "OFFBOARD": (6, 0), "AUTO.TAKEOFF": (4, 2), "AUTO.LOITER": (4, 3), "AUTO.LAND": (4, 6),
+}
+RESULT_NAMES = {v: k.replace("MAV_RESULT_", "") for k, v in vars(mavlink).items() if k.startswith("MAV_RESULT_")
+                and isinstance(v, int)}
+
+
+class GcsError(RuntimeError):
+    """A refusal or a timeout, with the reason."""
+
+
+def mode_name(custom_mode: int) -> str:
+    main, sub = (custom_mode >> 16) & 0xFF, (custom_mode >> 24) & 0xFF
+    for name, (m, s) in PX4_MODES.items():
+        if m == main and s == sub:
+            return name
+    return f"PX4 {main}/{sub}"
+
+
+@dataclass
+class Snapshot:
+    latest: dict = field(default_factory=dict)
+    statustexts: list[str] = field(default_factory=list)
+    heartbeat_wall: float = 0.0
+    counts: dict = field(default_factory=dict)
+
+
+class VehicleClient:
+    POSITION_MASK = 0b110111111000  # use x, y, z only
+    POSITION_VELOCITY_MASK = 0b110111000000  # x, y, z and vx, vy, vz
+
+    def __init__(self, port: int = DEFAULT_GCS_PORT, signing_key: bytes | None = None, timeout_s: float = 10.0):
+        self.port = port
+        self.conn = connect(f"udpin:127.0.0.1:{port}", key=signing_key)
+        self.snap = Snapshot()
+        self.timeout_s = timeout_s
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            self.pump(0.2)
+            if "HEARTBEAT" in self.snap.latest and "LOCAL_POSITION_NED" in self.snap.latest:
+                return
+        raise GcsError(f"no vehicle heard on UDP port {port} within {timeout_s:.0f} s "
+                       "(is `uav sim` running with this --gcs-port? a signing key mismatch also looks like this)")
+
+    def close(self) -> None:
+        self.conn.close()
+
+    def vehicle_address(self) -> tuple[str, int]:
+        """Where the vehicle's ground-station link sends from (and listens for replies)."""
+        return next(iter(self.conn.clients))
+
+    # ------------------------------------------------------------------ receiving
+    def _take(self, m) -> None:
+        t = m.get_type()
+        if t == "BAD_DATA":
+            return
+        if m.get_srcSystem() != 1 and t != "COMMAND_ACK":
+            return
+        self.snap.latest[t] = m
+        self.snap.counts[t] = self.snap.counts.get(t, 0) + 1
+        if t == "HEARTBEAT" and m.get_srcComponent() == 1:
+            self.snap.heartbeat_wall = time.monotonic()
+        elif t == "STATUSTEXT":
+            self.snap.statustexts.append(m.text)
+
+    def pump(self, wait_s: float = 0.0, until=None):
+        """Read everything waiting (and up to ``wait_s`` more); returns the first message ``until`` accepts."""
+        deadline = time.monotonic() + wait_s
+        while True:
+            m = self.conn.recv_match(blocking=False)
+            if m is None:
+                if time.monotonic() >= deadline:
+                    return None
+                time.sleep(0.0005)
+                continue
+            self._take(m)
+            if until is not None and until(m):
+                return m
+
+    def latest(self, kind: str):
+        return self.snap.latest.get(kind)
+
+    def position(self) -> np.ndarray:
+        lp = self.latest("LOCAL_POSITION_NED")
+        return np.array([lp.x, lp.y, lp.z])
+
+    def sim_time_ms(self) -> int:
+        lp = self.latest("LOCAL_POSITION_NED")
+        return int(lp.time_boot_ms)
+
+    def armed(self) -> bool:
+        hb = self.latest("HEARTBEAT")
+        return bool(hb and hb.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED)
+
+    def mode(self) -> str:
+        hb = self.latest("HEARTBEAT")
+        return mode_name(hb.custom_mode) if hb else "unknown"
+
+    # ------------------------------------------------------------------ commands
+    def command(self, command: int, *params: float, timeout_s: float = 3.0, retries: int = 2) -> None:
+        p = list(params) + [0.0] * (7 - len(params))
+        name = mavlink.enums["MAV_CMD"][command].name if command in mavlink.enums["MAV_CMD"] else str(command)
+        for attempt in range(retries + 1):
+            n_text = len(self.snap.statustexts)
+            self.conn.mav.command_long_send(1, 1, command, attempt, *p)
+            ack = self.pump(timeout_s / (retries + 1),
+                            until=lambda m: m.get_type() == "COMMAND_ACK" and m.command == command)
+            if ack is not None:
+                if ack.result != mavlink.MAV_RESULT_ACCEPTED:
+                    self.pump(0.2)  # the reason, in a STATUSTEXT, may follow the ACK
+                    reason = "; ".join(self.snap.statustexts[n_text:]) or "no reason given"
+                    raise GcsError(f"{name} refused ({RESULT_NAMES.get(ack.result, ack.result)}): {reason}")
+                return
+        raise GcsError(f"{name}: no COMMAND_ACK within {timeout_s:.1f} s")
+
+    def arm(self) -> None:
+        self.command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1)
+        self.wait(lambda: self.armed(), 3.0, "vehicle did not report armed")
+
+    def disarm(self) -> None:
+        self.command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 0)
+        self.wait(lambda: not self.armed(), 3.0, "vehicle did not report disarmed")
+
+    def set_mode(self, name: str) -> None:
+        if name not in PX4_MODES:
+            raise GcsError(f"unknown mode {name!r}; valid: {sorted(PX4_MODES)}")
+        main, sub = PX4_MODES[name]
+        self.command(mavlink.MAV_CMD_DO_SET_MODE, mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, main, sub)
+        self.wait(lambda: self.mode() == name, 3.0, f"vehicle did not enter {name}")
+
+    def takeoff(self, altitude_m: float | None, timeout_s: float = 30.0) -> None:
+        alt = float("nan") if altitude_m is None else float(altitude_m)
+        n_text = len(self.snap.statustexts)
+        self.command(mavlink.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, float("nan"), float("nan"), float("nan"), alt)
+        self.wait(lambda: "takeoff complete" in self.snap.statustexts[n_text:] or not self.armed(), timeout_s,
+                  "takeoff did not complete")
+        if not self.armed():
+            raise GcsError("vehicle disarmed during takeoff: " + "; ".join(self.snap.statustexts[n_text:]))
+        self.pump(0.2)
+
+    def land(self, timeout_s: float = 60.0) -> None:
+        self.command(mavlink.MAV_CMD_NAV_LAND)
+        self.wait(lambda: not self.armed(), timeout_s, "did not land and disarm")
+
+    def wait(self, cond, timeout_s: float, what: str) -> None:
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            self.pump(0.01)
+            if cond():
+                return
+        raise GcsError(f"timeout after {timeout_s:.0f} s: {what}")
+
+    def send_setpoint(self, position_ned, velocity_ned=None, time_boot_ms: int = 0) -> None:
+        p = [float(v) for v in position_ned]
+        if velocity_ned is None:
+            self.conn.mav.set_position_target_local_ned_send(time_boot_ms, 1, 1, mavlink.MAV_FRAME_LOCAL_NED,
+                                                             self.POSITION_MASK, *p, 0, 0, 0, 0, 0, 0, 0, 0)
+        else:
+            v = [float(x) for x in velocity_ned]
+            self.conn.mav.set_position_target_local_ned_send(time_boot_ms, 1, 1, mavlink.MAV_FRAME_LOCAL_NED,
+                                                             self.POSITION_VELOCITY_MASK, *p, *v, 0, 0, 0, 0, 0)
+
+    def target_in_force(self) -> np.ndarray | None:
+        t = self.latest("POSITION_TARGET_LOCAL_NED")
+        return None if t is None else np.array([t.x, t.y, t.z])
+
+    def goto(self, position_ned, tolerance_m: float = 0.1, settle_s: float = 1.0, timeout_s: float = 60.0) -> float:
+        """Send a setpoint, check it was taken (echo), wait until within tolerance for ``settle_s`` sim s."""
+        target = np.asarray(position_ned, dtype=np.float64)
+        if not np.all(np.isfinite(target)):
+            raise GcsError("target must be finite")
+        if not self.armed():
+            raise GcsError("vehicle is disarmed: arm and take off first")
+        n_text = len(self.snap.statustexts)
+        self.send_setpoint(target)
+        deadline = time.monotonic() + timeout_s
+        inside_since = None
+        while time.monotonic() < deadline:
+            self.pump(0.01)
+            refused = [t for t in self.snap.statustexts[n_text:] if "refused" in t]
+            if refused:
+                raise GcsError(refused[0])
+            if not self.armed():
+                raise GcsError("vehicle disarmed during goto: " + "; ".join(self.snap.statustexts[n_text:]))
+            d = float(np.linalg.norm(self.position() - target))
+            now = self.sim_time_ms()
+            if d <= tolerance_m:
+                inside_since = now if inside_since is None else inside_since
+                if now - inside_since >= settle_s * 1000:
+                    return d
+            else:
+                inside_since = None
+        raise GcsError(f"timeout: still {np.linalg.norm(self.position() - target):.2f} m from the target")
+
+    def set_message_interval(self, msg_id: int, hz: float) -> None:
+        self.command(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, msg_id, 1e6 / hz if hz > 0 else -1)
+
+    def track(self, positions: np.ndarray, velocities: np.ndarray, dt: float = 0.05, tolerance_m: float = 0.1,
+              timeout_s: float = 300.0) -> dict:
+        """Go to the path's start, then stream it in the vehicle's time; returns tracking figures.
+
+        Setpoints carry the path velocity so the vehicle extrapolates between them; distances are
+        sampled from LOCAL_POSITION_NED (asked at the control rate) against the path at that time.
+        """
+        self.set_message_interval(mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED, 1.0 / dt)
+        self.goto(positions[0], tolerance_m=tolerance_m, settle_s=1.0)
+        self.pump(0.05)
+        t0 = self.sim_time_ms()
+        steps = len(positions) - 1
+        dists: dict[int, float] = {}
+        deadline = time.monotonic() + timeout_s
+        last_sent = -1
+        while time.monotonic() < deadline:
+            m = self.pump(0.002, until=lambda m: m.get_type() == "LOCAL_POSITION_NED")
+            if m is None:
+                continue
+            if not self.armed():
+                raise GcsError("vehicle disarmed during track: " + "; ".join(self.snap.statustexts[-3:]))
+            k = int(round((m.time_boot_ms - t0) / (dt * 1000)))
+            if 0 < k <= steps:
+                pos = np.array([m.x, m.y, m.z])
+                dists[k] = float(np.linalg.norm(pos - positions[k]))
+            if k >= steps:
+                break
+            nxt = max(0, k)
+            if nxt != last_sent:
+                self.send_setpoint(positions[nxt], velocities[nxt], t0 + int(round(nxt * dt * 1000)))
+                last_sent = nxt
+        else:
+            raise GcsError("timeout while tracking")
+        self.send_setpoint(positions[-1])
+        vals = np.array(list(dists.values()))
+        return {"steps": steps, "samples": len(vals), "mean_distance_m": float(vals.mean()) if len(vals) else math.nan,
+                "max_distance_m": float(vals.max()) if len(vals) else math.nan}
+
+    # ------------------------------------------------------------------ parameters
+    def params_list(self, timeout_s: float = 5.0) -> dict[str, float]:
+        got: dict[str, float] = {}
+        total = [None]
+
+        def take(m):
+            if m.get_type() == "PARAM_VALUE":
+                got[m.param_id] = m.param_value
+                total[0] = m.param_count
+                return total[0] is not None and len(got) >= total[0]
+            return False
+
+        self.conn.mav.param_request_list_send(1, 1)
+        if self.pump(timeout_s, until=take) is None and (total[0] is None or len(got) < total[0]):
+            raise GcsError(f"parameter list incomplete: {len(got)} of {total[0]}")
+        return got
+
+    def param_get(self, name: str, timeout_s: float = 3.0) -> float:
+        self.conn.mav.param_request_read_send(1, 1, name.encode(), -1)
+        m = self.pump(timeout_s, until=lambda m: m.get_type() == "PARAM_VALUE" and m.param_id == name)
+        if m is None:
+            reason = self.snap.statustexts[-1] if self.snap.statustexts else "no answer"
+            raise GcsError(f"parameter {name}: {reason}")
+        return float(m.param_value)
+
+    def param_set(self, name: str, value: float, timeout_s: float = 3.0) -> float:
+        n_text = len(self.snap.statustexts)
+        self.conn.mav.param_set_send(1, 1, name.encode(), float(value), mavlink.MAV_PARAM_TYPE_REAL32)
+        m = self.pump(timeout_s, until=lambda m: (m.get_type() == "PARAM_VALUE" and m.param_id == name) or
+                      (m.get_type() == "STATUSTEXT" and name in m.text))
+        if m is None:
+            raise GcsError(f"parameter {name}: no answer")
+        if m.get_type() == "STATUSTEXT" or abs(m.param_value - float(value)) > 1e-6 * max(1.0, abs(value)):
+            self.pump(0.2)
+            reason = "; ".join(t for t in self.snap.statustexts[n_text:] if name in t or "refused" in t)
+            raise GcsError(f"parameter {name} refused: {reason or 'value not taken'}")
+        return float(m.param_value)
+
+    # ------------------------------------------------------------------ status
+    def status_lines(self) -> list[str]:
+        hb = self.latest("HEARTBEAT")
+        lp = self.latest("LOCAL_POSITION_NED")
+        tgt = self.target_in_force()
+        act = self.latest("ACTUATOR_OUTPUT_STATUS")
+        pos = self.position()
+        lines = [
+            f"mode      {self.mode()}   {'ARMED' if self.armed() else 'disarmed'}   "
+            f"state {_state_name(hb.system_status) if hb else '?'}",
+            f"position  N {pos[0]:+.3f}  E {pos[1]:+.3f}  D {pos[2]:+.3f} m   "
+            f"(v {lp.vx:+.2f} {lp.vy:+.2f} {lp.vz:+.2f} m/s)   sim t {lp.time_boot_ms / 1000:.2f} s",
+        ]
+        if tgt is not None:
+            lines.append(f"target    N {tgt[0]:+.3f}  E {tgt[1]:+.3f}  D {tgt[2]:+.3f} m   "
+                         f"distance {np.linalg.norm(pos - tgt):.3f} m")
+        if act is not None:
+            lines.append("motor PWM " + "  ".join(f"{v:5.1f}" for v in act.actuator[:4]) +
+                         "   (front-right, front-left, rear-left, rear-right)")
+        age = time.monotonic() - self.snap.heartbeat_wall
+        lines.append(f"link      heartbeat {age:.1f} s ago, {sum(self.snap.counts.values())} messages")
+        if self.snap.statustexts:
+            lines.append("events    " + " | ".join(self.snap.statustexts[-4:]))
+        return lines
+
+
+def _state_name(s: int) -> str:
+    e = mavlink.enums["MAV_STATE"]
+    return e[s].name.replace("MAV_STATE_", "") if s in e else str(s)
+
+
+_ = mavutil
