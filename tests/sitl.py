@@ -54,7 +54,7 @@ class Stack:
             p.wait(timeout=10)
 
     def stop(self) -> None:
-        for name, p in list(self.procs.items()):
+        for p in list(self.procs.values()):
             if p.poll() is None:
                 p.send_signal(signal.SIGTERM)
         deadline = time.monotonic() + 10
