@@ -427,16 +427,62 @@ def companion_cmd(
     main(actor, port, derive(signing_key) if signing_key else None, report_every)
 
 
-@app.command("demo")
-def demo(spawn: bool = typer.Option(False, help="open the Rerun viewer live")) -> None:
-    """The main job: fly the drone and report where it went."""
-    from training import evaluate as E
+@app.command("view")
+def view_cmd(
+    port: int = typer.Option(14550, help="UDP port the vehicle sends ground-station telemetry to"),
+    spawn: bool = typer.Option(False, "--spawn", help="open the native Rerun viewer"),
+    web: bool = typer.Option(False, "--web", help="serve the Rerun web viewer on localhost"),
+    web_port: int = typer.Option(9090, help="web viewer port"),
+    save: Path = typer.Option(None, "--save", help="write the recording to FILE.rrd"),
+    tlog: Path = typer.Option(None, "--tlog", help="convert this recorded tlog instead of listening"),
+    tlog_out: Path = typer.Option(None, "--tlog-out", help="also record the raw telemetry as a tlog"),
+    duration: float = typer.Option(None, help="stop after N seconds (default: until Ctrl-C)"),
+    signing_key: str = typer.Option(None, "--signing-key"),
+) -> None:
+    """Rerun telemetry: the drone, target, trail, motor PWM, rates, distance, events on sim time."""
+    import signal
 
-    summary, res = E.recovery(E.PidAgent(), record=True)
-    tr = res[0].trace
-    typer.echo(f"start {tr['position_ned'][0].round(2)} NED, pitch 90 deg; target {tr['target_ned'][0]} NED")
-    typer.echo(f"after {res[0].steps} steps: position {tr['position_ned'][-1].round(3)}, "
-               f"distance {summary['final_distance_m']:.3f} m")
+    from gcs import viewer
+    from mavlink_links import signing_key as derive
+
+    if not (spawn or web or save):
+        _fail("choose at least one of --spawn, --web, --save FILE.rrd")
+    rec = viewer.new_recording(spawn=spawn, save=save, web=web, web_port=web_port)
+    if tlog is not None:
+        try:
+            n = viewer.tlog_to_recording(tlog, rec)
+        except FileNotFoundError as exc:
+            _fail(str(exc))
+        rec.flush()
+        typer.echo(f"{n} messages from {tlog}" + (f" -> {save}" if save else ""))
+        return
+    live = viewer.LiveRecorder(port, rec, tlog_out, derive(signing_key) if signing_key else None)
+    signal.signal(signal.SIGTERM, lambda *_: live._stop.set())
+    try:
+        live.run(duration)
+    except KeyboardInterrupt:
+        pass
+    finally:
+        live.stop()
+        rec.flush()
+    typer.echo(f"recorded {live.recorder.rows} positions" + (f" -> {save}" if save else ""))
+
+
+@app.command("demo")
+def demo(
+    out: Path = typer.Option(Path("demo_out"), help="folder for flight.rrd, flight.tlog, flight.png"),
+    spawn: bool = typer.Option(False, "--spawn", help="watch live in the native Rerun viewer"),
+    policy: str = typer.Option("default", help="the companion's policy"),
+    lockstep: bool = typer.Option(True, "--lockstep/--realtime"),
+) -> None:
+    """The main job: sim vehicle + SAC companion; arm, take off, goto, the square at 0.2 m/s, land."""
+    from gcs.demo import run_demo
+
+    try:
+        result = run_demo(out, policy=policy, spawn=spawn, lockstep=lockstep, echo=typer.echo)
+    except RuntimeError as exc:
+        _fail(str(exc))
+    typer.echo(json.dumps(result))
 
 
 def main() -> None:  # pragma: no cover

@@ -1,0 +1,162 @@
+"""``uav demo``: the whole stack as processes, one flight, its recording and a summary.
+
+Starts the sim vehicle (simulator + firmware) and the SAC companion, then as a ground station:
+arm, take off, goto, fly the paper's square at 0.2 m/s, land.  Writes flight.rrd (Rerun),
+flight.tlog (pymavlink) and flight.png, prints the mean tracking error.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from mavlink_links import free_udp_port
+
+UAV = [sys.executable, "-m", "uav_cli"]
+
+
+def _start(cmd: list[str], log: Path) -> subprocess.Popen:
+    fh = log.open("w")
+    return subprocess.Popen(cmd, stdout=fh, stderr=subprocess.STDOUT, start_new_session=True)
+
+
+def _stop(procs: list[subprocess.Popen]) -> None:
+    for p in procs:
+        if p.poll() is None:
+            p.send_signal(signal.SIGTERM)
+    for p in procs:
+        try:
+            p.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            os.killpg(p.pid, signal.SIGKILL)
+            p.wait()
+
+
+def run_demo(out: Path, policy: str = "default", spawn: bool = False, lockstep: bool = True, echo=print) -> dict:
+    from gcs.client import GcsError, VehicleClient
+    from gcs.viewer import LiveRecorder, new_recording
+    from training.protocols import trajectory
+
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    hil, gcs, view, api = (free_udp_port() for _ in range(4))
+    procs = [
+        _start(UAV + ["sim", "--lockstep" if lockstep else "--realtime", "--hil-port", str(hil), "--gcs-port",
+                      str(gcs), "--gcs-port", str(view), "--api-port", str(api)], out / "sim.log"),
+        _start(UAV + ["companion", "--policy", policy, "--port", str(api), "--report-every", "0"],
+               out / "companion.log"),
+    ]
+    rrd, tlog = out / "flight.rrd", out / "flight.tlog"
+    rec = new_recording(spawn=spawn, save=rrd)
+    recorder = LiveRecorder(view, rec, tlog).start()
+    result: dict = {}
+    t0 = time.monotonic()
+    try:
+        c = VehicleClient(gcs, timeout_s=30)
+        echo("vehicle up; arming")
+        c.arm()
+        c.takeoff(1.7)
+        echo(f"took off: {_ned(c.position())} NED, mode {c.mode()} (the SAC companion flies)")
+        goal = (1.0, -0.5, -2.0)
+        d = c.goto(goal)
+        echo(f"goto {goal}: reached {_ned(c.position())} ({d:.3f} m)")
+        square = trajectory("square", 0.2)
+        track = c.track(square.positions_ned, square.velocities_ned)
+        echo(f"square at 0.2 m/s: mean tracking error {track['mean_distance_m']:.3f} m "
+             f"(max {track['max_distance_m']:.3f} m, {track['samples']} samples; paper 0.23 m)")
+        c.land()
+        echo(f"landed at {_ned(c.position())} NED, disarmed")
+        result = {"goto_error_m": d, "square_mean_distance_m": track["mean_distance_m"],
+                  "square_max_distance_m": track["max_distance_m"], "landed": not c.armed()}
+        c.close()
+    except GcsError as exc:
+        raise RuntimeError(f"demo flight failed: {exc} (logs in {out})") from exc
+    finally:
+        time.sleep(0.3)
+        recorder.stop()
+        rec.flush()
+        _stop(procs)
+    result["wall_s"] = round(time.monotonic() - t0, 1)
+    png = out / "flight.png"
+    summarise_tlog(tlog, png)
+    result.update(rrd=str(rrd), tlog=str(tlog), png=str(png))
+    echo(f"wrote {rrd}, {tlog}, {png}")
+    return result
+
+
+def _ned(p) -> str:
+    return "(" + ", ".join(f"{float(v):+.2f}" for v in p) + ")"
+
+
+def summarise_tlog(tlog: Path, png: Path) -> None:
+    """A PNG of the flight from the tlog: position vs target, distance, motor PWM."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from mavlink_links import mavutil
+
+    log = mavutil.mavlink_connection(str(tlog), dialect="common")
+    pos, tgt, pwm = [], [], []
+    last_tgt = None
+    while True:
+        m = log.recv_match(type=["LOCAL_POSITION_NED", "POSITION_TARGET_LOCAL_NED", "ACTUATOR_OUTPUT_STATUS"])
+        if m is None:
+            break
+        if m.get_type() == "LOCAL_POSITION_NED":
+            pos.append((m.time_boot_ms / 1000, m.x, m.y, m.z))
+            if last_tgt is not None:
+                tgt.append((m.time_boot_ms / 1000, *last_tgt))
+        elif m.get_type() == "POSITION_TARGET_LOCAL_NED":
+            last_tgt = (m.x, m.y, m.z)
+        else:
+            pwm.append((m.time_usec / 1e6, *m.actuator[:4]))
+    pos_a, tgt_a, pwm_a = np.array(pos), np.array(tgt), np.array(pwm)
+    fig, axes = plt.subplots(2, 2, figsize=(12, 7))
+    ax = axes[0, 0]
+    if len(pos_a):
+        ax.plot(pos_a[:, 2], pos_a[:, 1], label="drone")
+    if len(tgt_a):
+        ax.plot(tgt_a[:, 2], tgt_a[:, 1], "--", label="target")
+    ax.set_xlabel("east [m]")
+    ax.set_ylabel("north [m]")
+    ax.set_aspect("equal", adjustable="datalim")
+    _legend(ax)
+    ax.set_title("top view (NED)")
+    ax = axes[0, 1]
+    if len(pos_a):
+        ax.plot(pos_a[:, 0], -pos_a[:, 3], label="height (drone)")
+    if len(tgt_a):
+        ax.plot(tgt_a[:, 0], -tgt_a[:, 3], "--", label="height (target)")
+    ax.set_xlabel("sim time [s]")
+    ax.set_ylabel("height [m]")
+    _legend(ax)
+    ax = axes[1, 0]
+    if len(tgt_a):
+        n = min(len(tgt_a), len(pos_a))
+        d = np.linalg.norm(pos_a[-n:, 1:] - tgt_a[-n:, 1:], axis=1)
+        ax.plot(pos_a[-n:, 0], d)
+    ax.set_xlabel("sim time [s]")
+    ax.set_ylabel("distance to target [m]")
+    ax = axes[1, 1]
+    if len(pwm_a):
+        for i, name in enumerate(("front-right", "front-left", "rear-left", "rear-right")):
+            ax.plot(pwm_a[:, 0], pwm_a[:, 1 + i], lw=0.7, label=name)
+    ax.set_xlabel("sim time [s]")
+    ax.set_ylabel("PWM")
+    _legend(ax, fontsize=7)
+    fig.tight_layout()
+    fig.savefig(png, dpi=85)
+    plt.close(fig)
+
+
+def _legend(ax, **kw) -> None:
+    if ax.get_legend_handles_labels()[0]:
+        ax.legend(**kw)
