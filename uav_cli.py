@@ -188,6 +188,16 @@ def bench_env(json_out: bool = typer.Option(False, "--json", help="print only th
                    f"{result['raw_jsbsim_steps_per_s']:.0f} control periods/s", err=True)
 
 
+@bench_app.command("loop")
+def bench_loop(json_out: bool = typer.Option(False, "--json", help="print only the JSON line"),
+               window: float = typer.Option(3.0, help="seconds per timed window"),
+               repeats: int = typer.Option(3, help="timed windows (median reported)")) -> None:
+    """The MAVLink loop: lockstep steps/s (minimal and SAC companion), real-time latency, inference."""
+    from benchmarks.bench_loop import run
+
+    print(json.dumps(run(window, repeats)))
+
+
 @app.command("eval")
 def eval_cmd(
     protocol: Protocol = typer.Argument(..., help="which of the paper's protocols"),

@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import math
 import select
+from collections import deque
 import signal
 import time
 from dataclasses import dataclass, field
@@ -158,11 +159,16 @@ class Firmware:
         self.sim_ever = False
         self.intervals: dict[int, float] = {}  # msg id -> interval (s), overrides
         self.next_send: dict[int, float] = {}
+        self._next_any = 0.0  # sim time of the next due telemetry message
         self.last_hb_wall = 0.0
         self.boot_wall = time.monotonic()
         self._stop = False
         self.events: list[str] = []
         self.prev_sim_time = 0.0
+        # state-out -> motor-command-in latency (wall clock), reported as NAMED_VALUE_FLOAT
+        self._state_sent_wall: dict[int, float] = {}
+        self.latency_s: deque[float] = deque(maxlen=5000)
+        self._last_latency_report = 0.0
 
     # ------------------------------------------------------------------ helpers
     @property
@@ -217,6 +223,11 @@ class Firmware:
         if now - self.last_hb_wall >= 1.0:
             self.last_hb_wall = now
             self.broadcast(self.heartbeat())
+            if self.latency_s:
+                lat = sorted(self.latency_s)
+                for name, q in ((b"LAT_P50_MS", 0.5), (b"LAT_P99_MS", 0.99)):
+                    v = lat[min(len(lat) - 1, int(q * len(lat)))] * 1e3
+                    self.broadcast(mavlink.MAVLink_named_value_float_message(self.time_boot_ms(), name, v))
         if self.sim_ever and not self.sim_lost and now - self.state.wall > self.cfg.sim_lost_s:
             self.sim_lost = True
             self.statustext("simulator lost: no vehicle state", mavlink.MAV_SEVERITY_CRITICAL)
@@ -265,18 +276,25 @@ class Firmware:
             self.statustext("simulator connected")
         if new_step:
             self.advance_target()
+        # every state (a held or re-published one too) goes to the companion first, so it works
+        # while we do the rest; target before state in one datagram: it answers the state with
+        # the latest target, and repeats its answer for a repeated state
+        batch = [self.position_target_msg(), msg_odometry_forward(msg)]
+        for link in self.api:
+            link.send_batch(batch)
+        self._state_sent_wall[s.time_usec] = time.monotonic()
+        if len(self._state_sent_wall) > 64:
+            self._state_sent_wall.pop(next(iter(self._state_sent_wall)))
+        if new_step:
             self.update_mode_logic()
-            self.send_telemetry()
-            target_msg = self.position_target_msg()
-            for link in self.api:  # target first: the companion answers the state with the latest target
-                link.send(target_msg)
-                link.send(msg_odometry_forward(msg))
         if self.companion_in_control():
             self.pending_time_usec = s.time_usec
             self.pending_wall = time.monotonic()
         else:
             self.pending_time_usec = None
             self.answer_state()
+        if new_step:
+            self.send_telemetry()
 
     def hold_at(self, position: np.ndarray) -> None:
         """A fixed setpoint (no velocity), from now."""
@@ -357,6 +375,9 @@ class Firmware:
             return
         self.last_companion_cmd_wall = time.monotonic()
         self.companion_cmds += 1
+        sent = self._state_sent_wall.pop(msg.time_usec, None)
+        if sent is not None:
+            self.latency_s.append(self.last_companion_cmd_wall - sent)
         if self.pending_time_usec is not None and msg.time_usec == self.pending_time_usec:
             self.answer_state(companion_controls=controls)
 
@@ -401,6 +422,7 @@ class Firmware:
             self.takeoff_alt = self.params[name]
         if name == "LND_SPEED":
             self.lander.descent_speed_mps = self.params[name]
+        self._next_any = 0.0  # a rate parameter may have changed
         self.broadcast(self.param_value(name))
 
     def param_value(self, name: str):
@@ -495,6 +517,7 @@ class Firmware:
             else:
                 self.intervals[mid] = interval / 1e6
             self.next_send[mid] = self.sim_time_s
+            self._next_any = 0.0
             self.ack(link, msg, M.MAV_RESULT_ACCEPTED)
         elif cmd == M.MAV_CMD_GET_MESSAGE_INTERVAL:
             mid = int(_or(p[0], -1))
@@ -662,18 +685,25 @@ class Firmware:
         return -1.0 if hz <= 0 else 1.0 / hz
 
     def send_telemetry(self) -> None:
+        """Due telemetry (intervals in sim time), one datagram per client link."""
         t = self.sim_time_s
+        if t + 1e-9 < self._next_any:
+            return
+        due = []
+        next_any = math.inf
         for mid in DEFAULT_INTERVAL_PARAM:
             iv = self.interval_s(mid)
             if iv is None or iv < 0:
                 continue
             nxt = self.next_send.get(mid, 0.0)
             if t + 1e-9 >= nxt:
-                self.next_send[mid] = max(nxt + iv, t) if t - nxt < iv else t + iv
-                built = self.build_message(mid, for_gcs=True)
-                for m in built if isinstance(built, list) else [built]:
-                    for link in self.clients:
-                        link.send(m)
+                nxt = max(nxt + iv, t) if t - nxt < iv else t + iv
+                self.next_send[mid] = nxt
+                due.append(self.build_message(mid))
+            next_any = min(next_any, nxt)
+        self._next_any = next_any
+        for link in self.clients:
+            link.send_batch(due)
 
     def telemetry_builders(self) -> dict:
         M = mavlink

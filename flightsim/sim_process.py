@@ -92,8 +92,7 @@ class Simulator:
 
     def publish(self) -> None:
         hil, odo = state_messages(self.link.mav, self.state, self.time_usec())
-        self.link.send(hil)
-        self.link.send(odo)
+        self.link.send_batch([odo, hil])
 
     def _apply(self, msg) -> bool:
         """Take the command; True if it answers the current state."""

@@ -170,6 +170,18 @@ class UdpLink:
         except (BlockingIOError, ConnectionRefusedError, OSError):
             pass  # nobody listening, or the buffer is full: UDP drops it, as a radio would
 
+    def send_batch(self, msgs) -> None:
+        """Several messages in one datagram (one syscall, one wake-up at the peer); MAVLink parsers
+        are stream parsers, so pymavlink, MAVProxy and MAVSDK all read them."""
+        if self.peer is None or not msgs:
+            return
+        buf = b"".join(m.pack(self.mav) for m in msgs)
+        try:
+            self.sock.sendto(buf, self.peer)
+            self.sent += len(msgs)
+        except (BlockingIOError, ConnectionRefusedError, OSError):
+            pass
+
     def send_raw(self, buf: bytes) -> None:
         if self.peer is not None:
             try:

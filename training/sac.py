@@ -48,7 +48,7 @@ class SACConfig:
     """'twin_q': twin Q + target Qs + auto alpha (modern SAC); 'paper': V network + target V."""
     seed: int = 1
     """Seeds torch, numpy and the environments; the same seed reproduces a run."""
-    total_env_steps: int = 600_000
+    total_env_steps: int = 400_000
     """Environment steps (all envs together) before the run stops."""
     num_envs: int = 16
     """Environments stepped in lock-step in this process."""
@@ -80,7 +80,7 @@ class SACConfig:
     """Fixed temperature (or the initial one when autotuned)."""
     target_entropy: float = -4.0
     """Entropy target per step when autotuned (-|A| is the usual choice)."""
-    final_target_entropy: float | None = None
+    final_target_entropy: float | None = -12.0
     """If set, the target entropy moves linearly to this value over the run (sharper hover)."""
     policy_frequency: int = 1
     """Actor/alpha update every this many critic updates."""
@@ -94,7 +94,7 @@ class SACConfig:
     """Stop at the first evaluation that meets the bar (216/216, mean distance <= 0.20 m)."""
     max_wallclock_s: float = 0.0
     """Stop after this much wall-clock time (0 = no limit)."""
-    reward: str = "paper"
+    reward: str = "precision"
     """Training reward: 'paper' (1.5 - d - rate terms) or 'precision' (paper + a bonus peaking at
     the target).  Evaluation always uses the paper's metrics."""
 
@@ -126,7 +126,7 @@ RECIPES: dict[str, SACConfig] = {
         recipe="paper", variant="paper", num_envs=1, learning_starts=4000, updates_per_env_step=1.0,
         batch_size=4000, buffer_size=1_000_000, actor_lr=1e-4, critic_lr=1e-4, autotune_alpha=False,
         alpha=0.2, total_env_steps=1_000_000, critic_hidden=(256, 256), actor_hidden=(64, 64),
-        eval_every_env_steps=50_000,
+        eval_every_env_steps=50_000, final_target_entropy=None, reward="paper",
     ),
 }
 

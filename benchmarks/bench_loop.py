@@ -1,0 +1,134 @@
+"""The whole loop as processes: simulator + firmware + companion, over real UDP MAVLink.
+
+- ``lockstep_steps_per_s``: lockstep control steps per wall second with a minimal companion
+  process that answers every state with a constant command (the MAVLink plumbing alone);
+- ``lockstep_steps_per_s_sac``: the same with the SAC companion (``uav companion``);
+- ``latency_p50_ms`` / ``latency_p99_ms``: real time, state out of the firmware to the motor
+  command back in, as the firmware measures it (NAMED_VALUE_FLOAT LAT_P50_MS / LAT_P99_MS);
+- ``inference_us_p50``: one observation through the shipped actor, in process.
+Medians over ``repeats`` timed windows.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import select
+import statistics
+import subprocess
+import sys
+import time
+
+import numpy as np
+
+from mavlink_links import COMPANION_COMPID, VEHICLE_SYSID, UdpLink, free_udp_port, mavlink, new_mav
+
+UAV = [sys.executable, "-m", "uav_cli"]
+
+
+def echo_companion(port: int) -> None:
+    """Minimal companion: answers every ODOMETRY with a hover command."""
+    link = UdpLink.listen("echo", port, new_mav(VEHICLE_SYSID, COMPANION_COMPID))
+    from flightsim.constants import HOVER_PWM, pwm_to_action
+
+    hover = [float(pwm_to_action(HOVER_PWM))] * 4 + [0.0] * 4
+    while True:
+        r, _, _ = select.select([link.sock], [], [], 1.0)
+        if r:
+            for m in link.receive():
+                if m.get_type() == "ODOMETRY":
+                    link.send(mavlink.MAVLink_set_actuator_control_target_message(m.time_usec, 0, 1, 1, hover))
+
+
+def _fly(companion_cmd: list[str], lockstep: bool, window_s: float, repeats: int) -> dict:
+    from gcs.client import VehicleClient
+
+    hil, gcs, api = free_udp_port(), free_udp_port(), free_udp_port()
+    sim = subprocess.Popen(UAV + ["sim", "--lockstep" if lockstep else "--realtime", "--hil-port", str(hil),
+                                  "--gcs-port", str(gcs), "--api-port", str(api), "--start", "0,0,-1.7"],
+                           stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    comp = subprocess.Popen(companion_cmd + [str(api)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        c = VehicleClient(gcs, timeout_s=30)
+        c.pump(2.0)  # let the companion process come up
+        c.param_set("GF_MAX_ALT", 200)
+        c.send_setpoint((0.0, 0.0, -1.7))
+        c.pump(1.0)
+        c.set_mode("OFFBOARD")
+        c.arm()
+        rates, lat50, lat99 = [], [], []
+        for _ in range(repeats):
+            c.pump(0.2)
+            t0w, t0s = time.monotonic(), c.sim_time_ms()
+            c.pump(window_s)
+            rates.append((c.sim_time_ms() - t0s) / 50.0 / (time.monotonic() - t0w))
+            for name, store in (("LAT_P50_MS", lat50), ("LAT_P99_MS", lat99)):
+                m = c.pump(1.5, until=lambda m, n=name: m.get_type() == "NAMED_VALUE_FLOAT" and m.name == n)
+                if m is not None:
+                    store.append(m.value)
+        ok = c.armed() and abs(c.position()[2] + 1.7) < 1.0
+        c.close()
+        return {"steps_per_s": statistics.median(rates), "lat50": statistics.median(lat50) if lat50 else None,
+                "lat99": statistics.median(lat99) if lat99 else None, "flying": ok}
+    finally:
+        for p in (comp, sim):
+            p.terminate()
+            try:
+                p.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                p.kill()
+
+
+def inference_us(repeats: int = 20000) -> float:
+    from policy.actor import load_actor
+
+    actor = load_actor("default")
+    obs = np.random.default_rng(0).normal(size=22).astype(np.float32) * 0.3
+    for _ in range(200):
+        actor.act(obs)
+    samples = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        actor.act(obs)
+        samples.append((time.perf_counter() - t) * 1e6)
+    return statistics.median(samples)
+
+
+def run(window_s: float = 3.0, repeats: int = 3) -> dict:
+    echo = [sys.executable, "-m", "benchmarks.bench_loop", "--echo-companion"]
+    sac = UAV + ["companion", "--policy", "default", "--report-every", "0", "--port"]
+    lock_echo = _fly(echo, True, window_s, repeats)
+    lock_sac = _fly(sac, True, window_s, repeats)
+    rt_sac = _fly(sac, False, window_s, repeats)
+    return {
+        "benchmark": "loop",
+        "lockstep_steps_per_s": round(lock_echo["steps_per_s"], 1),
+        "lockstep_steps_per_s_sac": round(lock_sac["steps_per_s"], 1),
+        "lockstep_realtime_factor_sac": round(lock_sac["steps_per_s"] * 0.05, 1),
+        "latency_p50_ms": _r(rt_sac["lat50"]),
+        "latency_p99_ms": _r(rt_sac["lat99"]),
+        "lockstep_latency_p50_ms": _r(lock_sac["lat50"]),
+        "lockstep_latency_p99_ms": _r(lock_sac["lat99"]),
+        "realtime_steps_per_s": round(rt_sac["steps_per_s"], 1),
+        "inference_us_p50": round(inference_us(), 1),
+        "still_flying": bool(lock_echo["flying"] and lock_sac["flying"] and rt_sac["flying"]),
+        "window_s": window_s, "repeats": repeats,
+    }
+
+
+def _r(v):
+    return None if v is None else round(v, 3)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--echo-companion", type=int, default=None)
+    args = ap.parse_args()
+    if args.echo_companion is not None:
+        echo_companion(args.echo_companion)
+        return
+    print(json.dumps(run()))
+
+
+if __name__ == "__main__":
+    main()
