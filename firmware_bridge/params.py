@@ -16,7 +16,7 @@ class ParamSpec:
 
 
 PARAM_SPECS: tuple[ParamSpec, ...] = (
-    ParamSpec("FS_TIMEOUT", 0.15, 0.05, 5.0,
+    ParamSpec("FS_TIMEOUT", 0.25, 0.05, 5.0,
               "s without a companion motor command (armed, companion in control) before the failsafe lands"),
     ParamSpec("GF_RADIUS", 10.0, 0.5, 1000.0, "m: horizontal geofence radius around home for targets"),
     ParamSpec("GF_FLOOR", 0.3, 0.0, 10.0, "m: lowest accepted target height above home (below = refused)"),

@@ -30,9 +30,9 @@ from __future__ import annotations
 
 import math
 import select
-from collections import deque
 import signal
 import time
+from collections import deque
 from dataclasses import dataclass, field
 
 import numpy as np

@@ -9,8 +9,9 @@ flightsim.constants) and time_usec = the state's.  The observation is built by
 policy.observation.build_observation, the function the training environment uses.
 
 A state seen again (same time_usec: the simulator re-publishing a held or unanswered state)
-gets the same answer and does not advance the previous action, so a MAVLink flight steps
-exactly like the environment.
+gets the same answer and does not advance the previous action (with a new target it is
+recomputed from the same previous action), so a MAVLink flight steps exactly like the
+environment.
 """
 
 from __future__ import annotations
@@ -64,6 +65,8 @@ class Companion:
         self.link = UdpLink.listen("companion", port, new_mav(VEHICLE_SYSID, COMPANION_COMPID, signing_key), host)
         self.target: np.ndarray | None = None
         self.prev_action = np.zeros(4, dtype=np.float32)
+        self.prev_before = np.zeros(4, dtype=np.float32)
+        self.last_target: np.ndarray | None = None
         self.last_time_usec: int | None = None
         self.last_answer: list[float] | None = None
         self.obs = np.zeros(22, dtype=np.float32)
@@ -80,12 +83,17 @@ class Companion:
         if not all(math.isfinite(v) for v in vals) or self.target is None:
             self.stats.dropped += 1
             return
-        if self.last_time_usec is not None and msg.time_usec == self.last_time_usec and self.last_answer:
+        same_step = self.last_time_usec is not None and msg.time_usec == self.last_time_usec
+        if same_step and self.last_answer and np.array_equal(self.target, self.last_target):
             self.stats.repeated += 1
             self._send(msg.time_usec, self.last_answer)
             return
-        if self.last_time_usec is not None and msg.time_usec < self.last_time_usec:
+        if same_step:
+            self.prev_action[:] = self.prev_before  # the same step again, with a new target: redo it
+        elif self.last_time_usec is not None and msg.time_usec < self.last_time_usec:
             self.prev_action[:] = 0.0  # the vehicle restarted: a new flight
+        self.prev_before[:] = self.prev_action
+        self.last_target = self.target.copy()
         build_observation((msg.x, msg.y, msg.z), self.target, quaternion_to_matrix_rows(msg.q),
                           (msg.rollspeed, msg.pitchspeed, msg.yawspeed), (msg.vx, msg.vy, msg.vz),
                           self.prev_action, self.obs)

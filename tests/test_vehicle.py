@@ -130,7 +130,7 @@ def test_parameter_protocol_changes_behaviour(stack):
     from firmware_bridge.params import PARAM_SPECS
 
     assert set(params) == {p.name for p in PARAM_SPECS}
-    assert c.param_get("FS_TIMEOUT") == pytest.approx(0.15)
+    assert c.param_get("FS_TIMEOUT") == pytest.approx(0.25)
     assert c.param_set("GF_RADIUS", 3.0) == pytest.approx(3.0)
     with pytest.raises(GcsError, match="refused"):
         c.param_set("GF_RADIUS", 1e6)

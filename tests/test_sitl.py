@@ -1,0 +1,141 @@
+"""The whole stack as processes (simulator, firmware, SAC companion, ground station) flies in CI."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from gcs.client import VehicleClient
+from mavlink_links import mavlink
+from tests.sitl import ROOT, UAV
+
+START = (0.6, -0.4, -1.2, 0.15, -0.1, 0.3)  # NED m, roll/pitch/yaw rad
+TARGET = (0.0, 0.0, -1.7)
+
+
+def test_parity_mavlink_flight_matches_the_environment_within_1mm(stack):
+    """Same policy, same start: the lockstep MAVLink flight and the in-process rollout agree."""
+    from flightsim.model import state_at
+    from policy.actor import load_actor
+    from training.env import ArDroneGoToTargetEnv
+
+    actor = load_actor("default")
+    env = ArDroneGoToTargetEnv()
+    obs, _ = env.reset(options={"start_state": state_at(START[:3], euler=START[3:]), "target_ned": TARGET})
+    ref = []
+    for _ in range(250):
+        obs, _, term, _, _ = env.step(actor.act(obs))
+        ref.append(env.model.raw_state()[0:3])
+        assert not term
+    ref = np.array(ref)
+
+    stack.start_sim("--start", ",".join(str(v) for v in START))
+    stack.start_companion()
+    c = VehicleClient(stack.gcs, timeout_s=20)
+    c.set_message_interval(mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED, 20.0)  # every control step
+    c.send_setpoint(TARGET)
+    c.pump(1.5)  # the companion is up and answering the held start state
+    c.set_mode("OFFBOARD")
+    samples: dict[int, np.ndarray] = {}
+
+    def take(m):
+        if m.get_type() == "LOCAL_POSITION_NED" and m.time_boot_ms > 0:
+            samples[int(round(m.time_boot_ms / 50))] = np.array([m.x, m.y, m.z])
+        return len(samples) >= 250 and max(samples) >= 250
+
+    c.arm()
+    c.pump(60.0, until=take)
+    got = np.array([samples[k] for k in range(1, 251)])
+    err = np.linalg.norm(got - ref, axis=1)
+    assert err.max() < 1e-3, f"max deviation {err.max() * 1000:.3f} mm at step {int(err.argmax()) + 1}"
+    assert np.linalg.norm(ref[-1] - TARGET) < 0.2  # and it flew to the target
+
+
+def _takeoff(stack) -> None:
+    r = stack.gcs_cli("takeoff")
+    assert r.returncode == 0, r.stderr + r.stdout
+
+
+def test_gcs_goto_brings_the_drone_within_10cm(stack):
+    stack.start_sim()
+    stack.start_companion()
+    _takeoff(stack)
+    r = stack.gcs_cli("goto", "1.0", "-0.5", "-2.0")
+    assert r.returncode == 0, r.stderr + r.stdout
+    c = VehicleClient(stack.gcs)
+    c.pump(0.5)
+    assert np.linalg.norm(c.position() - [1.0, -0.5, -2.0]) < 0.1
+    # the z-up form goes to the same kind of place; a refused target exits non-zero with the reason
+    r = stack.gcs_cli("goto", "--up", "0", "0", "1.7")
+    assert r.returncode == 0, r.stderr
+    r = stack.gcs_cli("goto", "0", "0", "5")
+    assert r.returncode == 1 and "refused" in r.stderr
+
+
+def test_gcs_track_square_matches_the_in_process_evaluation(stack, tmp_path):
+    from policy.actor import load_actor
+    from training.evaluate import PolicyAgent, trajectories
+
+    inproc, _ = trajectories(PolicyAgent(load_actor("default")), paths=("square",), speeds=(0.2,))
+    expected = inproc[0]["mean_distance_m"]
+    stack.start_sim()
+    stack.start_companion()
+    _takeoff(stack)
+    out = tmp_path / "track.json"
+    r = stack.gcs_cli("track", "square", "--speed", "0.2", "--json", str(out), timeout=300)
+    assert r.returncode == 0, r.stderr + r.stdout
+    res = json.loads(out.read_text())
+    assert res["samples"] >= 0.95 * res["steps"]
+    assert res["mean_distance_m"] == pytest.approx(expected, rel=0.10), (res, expected)
+
+
+def test_cli_errors_are_clear(stack):
+    r = subprocess.run(UAV + ["gcs", "--port", "1", "--timeout", "1", "status"], cwd=ROOT, capture_output=True,
+                       text=True, timeout=30)
+    assert r.returncode == 1 and "no vehicle heard" in r.stderr
+    r = subprocess.run(UAV + ["gcs", "track", "circle"], cwd=ROOT, capture_output=True, text=True, timeout=30)
+    assert r.returncode == 2 and "unknown path" in r.stderr
+    r = subprocess.run(UAV + ["companion", "--policy", "/nonexistent.npz"], cwd=ROOT, capture_output=True, text=True,
+                       timeout=30)
+    assert r.returncode == 2 and "not found" in r.stderr
+
+
+def test_demo_writes_a_recording_that_reads_back(tmp_path):
+    from gcs.viewer import rrd_row_counts
+
+    out = tmp_path / "demo"
+    r = subprocess.run(UAV + ["demo", "--out", str(out)], cwd=ROOT, capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr[-3000:] + r.stdout[-3000:]
+    result = json.loads(r.stdout.strip().splitlines()[-1])
+    assert result["landed"] and result["goto_error_m"] < 0.1
+    for name in ("flight.rrd", "flight.tlog", "flight.png"):
+        assert (out / name).stat().st_size > 1000
+    counts = rrd_row_counts(out / "flight.rrd")
+    # the tlog (pymavlink reads it) and the recording agree on what was flown
+    from mavlink_links import mavutil
+
+    log = mavutil.mavlink_connection(str(out / "flight.tlog"), dialect="common")
+    n_pos = n_act = 0
+    while (m := log.recv_match(type=["LOCAL_POSITION_NED", "ACTUATOR_OUTPUT_STATUS"])) is not None:
+        n_pos += m.get_type() == "LOCAL_POSITION_NED"
+        n_act += m.get_type() == "ACTUATOR_OUTPUT_STATUS"
+    assert n_pos > 500
+    assert counts["/world/drone"] == n_pos
+    assert counts["/distance"] >= n_pos - 20
+    for name in ("front_right", "front_left", "rear_left", "rear_right"):
+        assert counts[f"/motors/{name}"] == n_act
+    for ent in ("/rates/p", "/world/target", "/world/trail", "/events"):
+        assert counts[ent] > 0, ent
+    # a tlog converts to the same recording
+    rrd2 = tmp_path / "from_tlog.rrd"
+    r = subprocess.run(UAV + ["view", "--tlog", str(out / "flight.tlog"), "--save", str(rrd2)], cwd=ROOT,
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    assert rrd_row_counts(rrd2)["/world/drone"] == n_pos
+
+
+_ = sys
