@@ -188,6 +188,16 @@ def bench_env(json_out: bool = typer.Option(False, "--json", help="print only th
                    f"{result['raw_jsbsim_steps_per_s']:.0f} control periods/s", err=True)
 
 
+@bench_app.command("train")
+def bench_train(json_out: bool = typer.Option(False, "--json", help="print only the JSON line"),
+                updates: int = typer.Option(100, help="updates per timed block"),
+                repeats: int = typer.Option(3, help="timed blocks (median reported)")) -> None:
+    """Gradient updates/s of our SAC vs SB3's (same sizes, batch, run); time-to-bar of the shipped recipe."""
+    from benchmarks.bench_train import run
+
+    print(json.dumps(run(updates, repeats)))
+
+
 @bench_app.command("loop")
 def bench_loop(json_out: bool = typer.Option(False, "--json", help="print only the JSON line"),
                window: float = typer.Option(3.0, help="seconds per timed window"),

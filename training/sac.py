@@ -285,9 +285,10 @@ class SAC:
     def _update_twin_q(self, batch) -> dict:
         """Critic, actor and temperature losses from one forward/backward pass.
 
-        The actor runs once on [s; s'] (the s' half, detached, feeds the target); the
-        online critics with detached weights (for the actor's gradient) and the target
-        critics run as one 4-member batched pass; one Adam step updates everything.  The
+        The actor runs once on [s; s'] (the s' half, detached, feeds the target); the twin
+        critics run as one batched network per pass (target on s', online with detached
+        weights on (s, pi(s)) for the actor, online on the batch); one Adam step updates
+        everything.  The
         actor thus sees the critic from before this step's critic update (a simultaneous
         rather than sequential update), which is SAC's original formulation.
         """
@@ -298,13 +299,13 @@ class SAC:
         a_all, logp_all = self.actor.sample(torch.cat([obs, next_obs]))
         a_pi, logp_pi = a_all[:b], logp_all[:b]
         a_next, logp_next = a_all[b:].detach(), logp_all[b:].detach()
-        w4 = [torch.cat([w.detach(), wt]) for w, wt in zip(self.q.weights, self.q_target.weights, strict=True)]
-        b4 = [torch.cat([v.detach(), vt]) for v, vt in zip(self.q.biases, self.q_target.biases, strict=True)]
-        x_pi = torch.cat([obs, a_pi], 1)
-        x_next = torch.cat([next_obs, a_next], 1)
-        q4 = ensemble_forward(w4, b4, torch.stack([x_pi, x_pi, x_next, x_next]))
-        q_pi = q4[:2].min(0).values
-        y = (rew + cfg.gamma * (1 - done) * (q4[2:].min(0).values.detach() - alpha * logp_next))
+        with torch.no_grad():
+            q_next = self.q_target(torch.cat([next_obs, a_next], 1)).min(0).values
+            y = rew + cfg.gamma * (1 - done) * (q_next - alpha * logp_next)
+        # the actor's gradient flows through the critics' detached weights into a_pi only
+        x_pi = torch.cat([obs, a_pi], 1).unsqueeze(0).expand(2, -1, -1)
+        q_pi = ensemble_forward([w.detach() for w in self.q.weights], [v.detach() for v in self.q.biases],
+                                x_pi).min(0).values
         q_data = self.q(torch.cat([obs, act], 1))
         critic_loss = ((q_data - y) ** 2).mean(1).sum()
         actor_loss = (alpha * logp_pi - q_pi).mean()

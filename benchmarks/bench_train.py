@@ -1,0 +1,124 @@
+"""SAC gradient updates/s: ours vs stable-baselines3's SAC at the same network sizes and batch,
+in the same run; and the shipped recipe's time to the bar, read from its training log.
+
+Both agents train on buffers filled with the same environment's transitions; each figure is
+the median of ``repeats`` timed blocks of ``updates`` updates (after a warm-up).
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import statistics
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+SHIPPED_LOG = Path(__file__).resolve().parents[1] / "policy" / "weights" / "train_metrics.csv"
+
+
+def _ours(cfg, obs, act, rew, nxt, done, updates: int, repeats: int) -> float:
+    from training.sac import SAC, ReplayBuffer
+
+    agent = SAC(cfg)
+    buf = ReplayBuffer(len(obs))
+    buf.add(obs, act, rew, nxt, done)
+    gen = torch.Generator().manual_seed(0)
+    for _ in range(20):
+        agent.update(buf.sample(cfg.batch_size, gen))
+    rates = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        for _ in range(updates):
+            agent.update(buf.sample(cfg.batch_size, gen))
+        rates.append(updates / (time.perf_counter() - t))
+    return statistics.median(rates)
+
+
+def _sb3(cfg, obs, act, rew, nxt, done, updates: int, repeats: int) -> float | None:
+    try:
+        from stable_baselines3 import SAC as SB3SAC
+    except ImportError:
+        return None
+    from training.env import ArDroneGoToTargetEnv
+
+    env = ArDroneGoToTargetEnv()
+    model = SB3SAC("MlpPolicy", env, batch_size=cfg.batch_size, learning_starts=0, buffer_size=len(obs) + 10,
+                   learning_rate=cfg.critic_lr, gamma=cfg.gamma, tau=cfg.tau, device="cpu", verbose=0,
+                   policy_kwargs={"net_arch": {"pi": list(cfg.actor_hidden), "qf": list(cfg.critic_hidden)}},
+                   seed=0)
+    for i in range(len(obs)):
+        model.replay_buffer.add(obs[i:i + 1], nxt[i:i + 1], act[i:i + 1], rew[i:i + 1], done[i:i + 1],
+                                [{}])
+    model._setup_learn(total_timesteps=1)
+    model.train(gradient_steps=20, batch_size=cfg.batch_size)
+    rates = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        model.train(gradient_steps=updates, batch_size=cfg.batch_size)
+        rates.append(updates / (time.perf_counter() - t))
+    return statistics.median(rates)
+
+
+def _transitions(n: int, seed: int = 0):
+    from training.vec_env import VecArDrone
+
+    vec = VecArDrone(16, seed)
+    o = vec.reset()
+    rng = np.random.default_rng(seed)
+    obs, act, rew, nxt, done = [], [], [], [], []
+    while len(obs) * 16 < n:
+        a = rng.uniform(-1, 1, (16, 4)).astype(np.float32)
+        o2, r, te, tr, info = vec.step(a)
+        real = o2.copy()
+        d = te | tr
+        real[d] = info["final_obs"][d]
+        obs.append(o), act.append(a), rew.append(r), nxt.append(real), done.append(te)
+        o = o2
+    return (np.concatenate(obs), np.concatenate(act), np.concatenate(rew), np.concatenate(nxt),
+            np.concatenate(done))
+
+
+def bar_from_log(path: Path = SHIPPED_LOG) -> dict:
+    if not path.exists():
+        return {"wallclock_to_bar_s": None, "env_steps_to_bar": None}
+    with path.open() as fh:
+        for row in csv.DictReader(fh):
+            if row.get("bar_met") == "1":
+                return {"wallclock_to_bar_s": float(row["wallclock_s"]), "env_steps_to_bar": int(row["env_steps"])}
+    return {"wallclock_to_bar_s": None, "env_steps_to_bar": None}
+
+
+def run(updates: int = 100, repeats: int = 3, threads: int = 2) -> dict:
+    from training.sac import SACConfig
+
+    torch.set_num_threads(threads)
+    cfg = SACConfig()  # the shipped recipe's sizes and batch
+    data = _transitions(20_000)
+    ours = _ours(cfg, *data, updates, repeats)
+    sb3 = _sb3(cfg, *data, updates, repeats)
+    small = SACConfig(critic_hidden=(64, 64), batch_size=256)
+    ours_small = _ours(small, *data, updates, repeats)
+    sb3_small = _sb3(small, *data, updates, repeats)
+    out = {
+        "benchmark": "train",
+        "critic_hidden": list(cfg.critic_hidden), "actor_hidden": list(cfg.actor_hidden),
+        "batch_size": cfg.batch_size, "torch_threads": threads,
+        "updates_per_s": round(ours, 1), "sb3_updates_per_s": None if sb3 is None else round(sb3, 1),
+        "ratio": None if not sb3 else round(ours / sb3, 2),
+        "small_nets": {"critic_hidden": [64, 64], "batch_size": 256, "updates_per_s": round(ours_small, 1),
+                       "sb3_updates_per_s": None if sb3_small is None else round(sb3_small, 1),
+                       "ratio": None if not sb3_small else round(ours_small / sb3_small, 2)},
+    }
+    out.update(bar_from_log())
+    return out
+
+
+def main() -> None:
+    print(json.dumps(run()))
+
+
+if __name__ == "__main__":
+    main()
