@@ -4,11 +4,14 @@ It is the firmware's fallback (failsafe landing) and the classical baseline of e
 evaluation.  It runs at the control period (0.05 s, the rate the firmware receives state),
 so the gains are modest: the inner rate loop closes at K*dt < 1.
 
-Tuning (how the gains were found, see docs/baseline.md): the rate loop was set for a
-~0.4 deadbeat fraction per step (K_rate*dt), the attitude loop a factor ~3 below it, then
-velocity and position loops a further factor ~2-3 below each, and the set was refined by a
-grid search on the 216 robustness starts of the default model (survival first, then mean
-distance).  tests/test_baseline.py pins that these gains fly the default model.
+Tuning (how the gains were found, see docs/baseline.md): loop separation from the inside
+out.  The rate loop closes once per 0.05 s control period, so its gain was set to a ~0.45
+step fraction (K_rate*dt = 9 * 0.05); the attitude loop sits a factor ~1.3-3 below it, the
+velocity loop ~2 below that, the position loop ~2 below that again.  The set was then
+checked, not searched, on the 216 robustness starts of the default model: the first version
+survived 200/216; the failures were all-axes 0.78 rad starts where the mixer had clipped
+the collective to zero and lost attitude authority, and the airmode-style mixer below
+brought it to 216/216.  tests/test_baseline.py pins that these gains fly the default model.
 """
 
 from __future__ import annotations

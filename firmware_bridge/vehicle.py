@@ -72,6 +72,7 @@ MODES = {
 }
 MODE_BY_CUSTOM = {v: k for k, v in MODES.items()}
 COMPANION_MODES = ("OFFBOARD", "AUTO.LOITER")
+HIL_INPUT_IDS = frozenset({mavlink.MAVLINK_MSG_ID_ODOMETRY})  # HIL_STATE_QUATERNION is not decoded
 
 MSG = mavlink  # short alias for message ids below
 DEFAULT_INTERVAL_PARAM = {
@@ -160,6 +161,7 @@ class Firmware:
         self.intervals: dict[int, float] = {}  # msg id -> interval (s), overrides
         self.next_send: dict[int, float] = {}
         self._next_any = 0.0  # sim time of the next due telemetry message
+        self._last_tel_wall = 0.0
         self.last_hb_wall = 0.0
         self.boot_wall = time.monotonic()
         self._stop = False
@@ -209,7 +211,7 @@ class Firmware:
             readable, _, _ = select.select(socks, [], [], timeout)
             for sock in readable:
                 link = by_fd[sock.fileno()]
-                for msg in link.receive():
+                for msg in link.receive(only=HIL_INPUT_IDS if link is self.hil else None):
                     if link is self.hil:
                         self.on_hil(msg)
                     else:
@@ -295,6 +297,8 @@ class Firmware:
             self.answer_state()
         if new_step:
             self.send_telemetry()
+        elif time.monotonic() - self._last_tel_wall > 0.2:
+            self.send_telemetry(held=True)  # sim time stands still (a held start): keep clients fed
 
     def hold_at(self, position: np.ndarray) -> None:
         """A fixed setpoint (no velocity), from now."""
@@ -684,11 +688,21 @@ class Firmware:
         hz = self.params[pname]
         return -1.0 if hz <= 0 else 1.0 / hz
 
-    def send_telemetry(self) -> None:
-        """Due telemetry (intervals in sim time), one datagram per client link."""
+    def send_telemetry(self, held: bool = False) -> None:
+        """Due telemetry (intervals in sim time), one datagram per client link.
+
+        ``held``: sim time is not advancing; send every enabled message now (5 Hz wall clock).
+        """
         t = self.sim_time_s
+        if held:
+            self._last_tel_wall = time.monotonic()
+            due = [self.build_message(mid) for mid in DEFAULT_INTERVAL_PARAM
+                   if (iv := self.interval_s(mid)) is not None and iv >= 0]
+            self._send_all(due)
+            return
         if t + 1e-9 < self._next_any:
             return
+        self._last_tel_wall = time.monotonic()
         due = []
         next_any = math.inf
         for mid in DEFAULT_INTERVAL_PARAM:
@@ -702,8 +716,19 @@ class Firmware:
                 due.append(self.build_message(mid))
             next_any = min(next_any, nxt)
         self._next_any = next_any
-        for link in self.clients:
-            link.send_batch(due)
+        self._send_all(due)
+
+    def _send_all(self, msgs) -> None:
+        """Telemetry to every client; packed once when unsigned (the bytes are the same)."""
+        if not msgs:
+            return
+        if self.cfg.signing_key is None and self.clients:
+            buf = b"".join(m.pack(self.clients[0].mav) for m in msgs)
+            for link in self.clients:
+                link.send_raw(buf)
+        else:
+            for link in self.clients:
+                link.send_batch(msgs)
 
     def telemetry_builders(self) -> dict:
         M = mavlink

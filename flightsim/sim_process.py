@@ -23,7 +23,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from flightsim import constants as C
-from flightsim.model import ArDroneModel, ModelOptions, VehicleState, state_at
+from flightsim.model import ArDroneModel, ModelOptions, VehicleState, euler_to_quaternion, state_at
 from mavlink_links import HIL_ARMED_FLAG, SIM_COMPID, VEHICLE_SYSID, UdpLink, mavlink, new_mav
 
 GROUND_REST_Z_NED = -0.0428
@@ -44,26 +44,23 @@ class SimConfig:
     """Lockstep: re-publish the state if no answer came for this long (firmware starting)."""
 
 
-def state_messages(mav: mavlink.MAVLink, s: VehicleState, time_usec: int):
-    """The two HIL state messages for one state (pure function, tested)."""
-    q = s.quaternion_wxyz
-    vel = s.velocity_ned_mps
-    rates = s.body_rates_radps
-    lat0, lon0 = HOME_LAT_DEG, HOME_LON_DEG
-    lat = lat0 + math.degrees(s.position_ned_m[0] / EARTH_RADIUS_M)
-    lon = lon0 + math.degrees(s.position_ned_m[1] / (EARTH_RADIUS_M * math.cos(math.radians(lat0))))
+def state_messages(raw: tuple, on_ground: bool, time_usec: int):
+    """The two HIL state messages for one state (``ArDroneModel.raw_state()`` floats)."""
+    n, e, d, vn, ve, vd, roll, pitch, yaw, p, q, r = raw
+    qw, qx, qy, qz = (float(v) for v in euler_to_quaternion(roll, pitch, yaw))
+    lat = HOME_LAT_DEG + math.degrees(n / EARTH_RADIUS_M)
+    lon = HOME_LON_DEG + math.degrees(e / (EARTH_RADIUS_M * math.cos(math.radians(HOME_LAT_DEG))))
+    speed = int(math.sqrt(vn * vn + ve * ve + vd * vd) * 100)
     hil = mavlink.MAVLink_hil_state_quaternion_message(
-        time_usec, [float(v) for v in q], float(rates[0]), float(rates[1]), float(rates[2]),
-        int(round(lat * 1e7)), int(round(lon * 1e7)), int(round((HOME_ALT_M - s.position_ned_m[2]) * 1000)),
-        int(round(vel[0] * 100)), int(round(vel[1] * 100)), int(round(vel[2] * 100)),
-        int(round(np.linalg.norm(vel) * 100)), int(round(np.linalg.norm(vel) * 100)), 0, 0, 0)
+        time_usec, [qw, qx, qy, qz], p, q, r, int(round(lat * 1e7)), int(round(lon * 1e7)),
+        int(round((HOME_ALT_M - d) * 1000)), int(vn * 100), int(ve * 100), int(vd * 100), speed, speed, 0, 0, 0)
     odo = mavlink.MAVLink_odometry_message(
-        time_usec, mavlink.MAV_FRAME_LOCAL_NED, mavlink.MAV_FRAME_LOCAL_NED,
-        float(s.position_ned_m[0]), float(s.position_ned_m[1]), float(s.position_ned_m[2]),
-        [float(v) for v in q], float(vel[0]), float(vel[1]), float(vel[2]),
-        float(rates[0]), float(rates[1]), float(rates[2]), [float("nan")] * 21, [float("nan")] * 21,
-        0, mavlink.MAV_ESTIMATOR_TYPE_NAIVE, 100 if s.on_ground else 0)
+        time_usec, mavlink.MAV_FRAME_LOCAL_NED, mavlink.MAV_FRAME_LOCAL_NED, n, e, d, [qw, qx, qy, qz],
+        vn, ve, vd, p, q, r, _NAN21, _NAN21, 0, mavlink.MAV_ESTIMATOR_TYPE_NAIVE, 100 if on_ground else 0)
     return hil, odo
+
+
+_NAN21 = [float("nan")] * 21
 
 
 # Home of the local frame (PX4 SITL's default), for the integer-degree HIL/GLOBAL messages.
@@ -78,7 +75,8 @@ class Simulator:
         self.cfg = cfg
         self.model = ArDroneModel()
         start = cfg.start or ground_start()
-        self.state = self.model.reset(start, cfg.model_options)
+        self.model.reset(start, cfg.model_options)
+        self.raw = self.model.raw_state()
         self.link = UdpLink.send_to("hil", cfg.firmware_port, new_mav(VEHICLE_SYSID, SIM_COMPID))
         self.hold = not self.model.on_ground()
         self.pwm = [0.0] * 4
@@ -91,7 +89,7 @@ class Simulator:
         return int(round(self.model.time_s * 1e6))
 
     def publish(self) -> None:
-        hil, odo = state_messages(self.link.mav, self.state, self.time_usec())
+        hil, odo = state_messages(self.raw, self.model.on_ground(self.raw), self.time_usec())
         self.link.send_batch([odo, hil])
 
     def _apply(self, msg) -> bool:
@@ -107,8 +105,8 @@ class Simulator:
         if self.hold and self.armed:
             self.hold = False
         if not self.hold:
-            self.model.step_fast(self.pwm, stopped=not self.armed)
-            self.state = self.model.state()
+            self.model.step_unchecked(self.pwm, stopped=not self.armed)
+            self.raw = self.model.raw_state()
             self.steps += 1
 
     def stop(self, *_args) -> None:

@@ -189,8 +189,12 @@ class UdpLink:
             except OSError:
                 pass
 
-    def receive(self, max_datagrams: int = 64) -> list:
-        """Every complete, valid message waiting (bad bytes are counted and dropped)."""
+    def receive(self, max_datagrams: int = 64, only: frozenset[int] | None = None) -> list:
+        """Every complete, valid message waiting (bad bytes are counted and dropped).
+
+        ``only``: message ids worth decoding; other well-formed MAVLink 2 frames are skipped
+        before pymavlink decodes them (the hot loop's telemetry it does not need).
+        """
         out = []
         for _ in range(max_datagrams):
             try:
@@ -199,6 +203,10 @@ class UdpLink:
                 break
             except OSError:
                 break
+            if only is not None:
+                data = filter_frames(data, only)
+                if not data:
+                    continue
             try:
                 msgs = self.mav.parse_buffer(data) or []
             except Exception:  # pymavlink raises assorted errors on hostile input
@@ -221,6 +229,25 @@ class UdpLink:
 
     def close(self) -> None:
         self.sock.close()
+
+
+def filter_frames(data: bytes, only: frozenset[int]) -> bytes:
+    """Keep the MAVLink 2 frames whose id is in ``only``; anything unparseable passes whole
+    (pymavlink then judges it), so filtering never hides bad input from the counters."""
+    kept = []
+    i, n = 0, len(data)
+    while i < n:
+        if data[i] != 0xFD or i + 10 > n:
+            return data  # not a clean run of v2 frames: let the parser deal with it
+        length = data[i + 1]
+        size = 12 + length + (13 if data[i + 2] & 0x01 else 0)
+        if i + size > n:
+            return data
+        msgid = data[i + 7] | (data[i + 8] << 8) | (data[i + 9] << 16)
+        if msgid in only:
+            kept.append(data[i:i + size])
+        i += size
+    return b"".join(kept)
 
 
 def connect(url: str, source_system: int = GCS_SYSID, source_component: int = GCS_COMPID,

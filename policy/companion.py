@@ -29,6 +29,8 @@ from mavlink_links import COMPANION_COMPID, VEHICLE_SYSID, UdpLink, mavlink, new
 from policy.actor import NumpyActor
 from policy.observation import build_observation
 
+COMPANION_INPUT_IDS = frozenset({mavlink.MAVLINK_MSG_ID_ODOMETRY, mavlink.MAVLINK_MSG_ID_POSITION_TARGET_LOCAL_NED})
+
 
 def quaternion_to_matrix_rows(q) -> tuple[float, ...]:
     w, x, y, z = (float(v) for v in q)
@@ -128,7 +130,7 @@ class Companion:
         while not self._stop and (until is None or not until()):
             r, _, _ = select.select([sock], [], [], 0.2)
             if r:
-                for msg in self.link.receive():
+                for msg in self.link.receive(only=COMPANION_INPUT_IDS):
                     self.on_message(msg)
             now = time.monotonic()
             if now - self._last_hb > 1.0 and self.link.peer is not None:

@@ -1,0 +1,141 @@
+"""SAC smoke tests (CI never runs a full training): buffer, losses, checkpoints, resume, errors."""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import signal
+import subprocess
+import time
+
+import numpy as np
+import pytest
+import torch
+
+from policy.actor import NumpyActor, load_actor
+from tests.sitl import ROOT, UAV
+from training.sac import RECIPES, SAC, ReplayBuffer, SACConfig, load_checkpoint, train
+
+TINY = {"total_env_steps": 1600, "learning_starts": 800, "num_envs": 8, "batch_size": 64,
+        "critic_hidden": [32, 32], "actor_hidden": [16, 16], "eval_every_env_steps": 800,
+        "checkpoint_every_env_steps": 800, "buffer_size": 5000}
+
+
+def test_config_refuses_unknown_fields_and_names_the_valid_ones():
+    with pytest.raises(ValueError, match="unknown config field.*learning_rate"):
+        SACConfig.from_dict({"learning_rate": 1e-3})
+    with pytest.raises(ValueError, match="variant"):
+        SACConfig.from_dict({"variant": "ddpg"})
+    assert RECIPES["paper"].batch_size == 4000 and RECIPES["paper"].variant == "paper"
+    assert RECIPES["paper"].actor_lr == 1e-4 and not RECIPES["paper"].autotune_alpha
+
+
+@pytest.mark.parametrize("variant", ["twin_q", "paper"])
+def test_updates_are_finite_and_move_the_networks(variant):
+    cfg = SACConfig.from_dict({**TINY, "variant": variant})
+    agent = SAC(cfg)
+    buf = ReplayBuffer(1000)
+    rng = np.random.default_rng(0)
+    n = 500
+    buf.add(rng.normal(size=(n, 22)).astype(np.float32), rng.uniform(-1, 1, (n, 4)).astype(np.float32),
+            rng.normal(size=n).astype(np.float32), rng.normal(size=(n, 22)).astype(np.float32), np.zeros(n, bool))
+    assert buf.size == 500
+    before = [p.detach().clone() for p in agent.actor.parameters()]
+    gen = torch.Generator().manual_seed(0)
+    for _ in range(20):
+        out = agent.update(buf.sample(cfg.batch_size, gen))
+    assert all(np.isfinite(float(v)) for v in out.values())
+    assert any(not torch.equal(a, b) for a, b in zip(before, agent.actor.parameters(), strict=True))
+
+
+def test_short_training_fills_buffer_writes_artifacts_and_round_trips(tmp_path):
+    cfg = SACConfig.from_dict(TINY)
+    state = train(cfg, tmp_path, progress=False)
+    assert state.env_steps >= cfg.total_env_steps
+    for name in ("config.json", "metrics.csv", "learning_curve.png", "checkpoint.pt", "best_actor.npz"):
+        assert (tmp_path / name).exists(), name
+    rows = list(csv.DictReader((tmp_path / "metrics.csv").open()))
+    assert len(rows) == 2 and all(np.isfinite(float(r["critic_loss"])) for r in rows)
+    ckpt = load_checkpoint(tmp_path / "checkpoint.pt")
+    assert len(ckpt["buffer"]["rew"]) == cfg.total_env_steps
+    agent = SAC(SACConfig.from_dict(ckpt["config"]))
+    agent.load(ckpt["agent"])
+    for a, b in zip(agent.actor.state_dict().values(), ckpt["agent"]["actor"].values(), strict=True):
+        assert torch.equal(a, b)
+    # the checkpoint and the exported weights give the same actions, without the training code
+    obs = np.random.default_rng(1).normal(size=(5, 22)).astype(np.float32)
+    a_ckpt = load_actor(tmp_path / "checkpoint.pt").act_batch(obs)
+    with torch.no_grad():
+        a_torch = torch.tanh(agent.actor(torch.from_numpy(obs))[0]).numpy()
+    assert np.allclose(a_ckpt, a_torch, atol=1e-6)
+
+
+def test_same_seed_reproduces_a_run(tmp_path):
+    cfg = SACConfig.from_dict({**TINY, "total_env_steps": 1200, "eval_every_env_steps": 10_000})
+    train(cfg, tmp_path / "a", progress=False)
+    train(cfg, tmp_path / "b", progress=False)
+    wa = load_checkpoint(tmp_path / "a" / "checkpoint.pt")["agent"]["actor"]
+    wb = load_checkpoint(tmp_path / "b" / "checkpoint.pt")["agent"]["actor"]
+    assert all(torch.equal(wa[k], wb[k]) for k in wa)
+
+
+def test_resume_continues_after_sigkill(tmp_path):
+    cfg = {**TINY, "total_env_steps": 4000, "checkpoint_every_env_steps": 400, "eval_every_env_steps": 100_000}
+    (tmp_path / "cfg.json").write_text(json.dumps(cfg))
+    run = tmp_path / "run"
+    p = subprocess.Popen(UAV + ["train", "--run-dir", str(run), "--config", str(tmp_path / "cfg.json"),
+                                "--no-progress"], cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                         start_new_session=True)
+    deadline = time.monotonic() + 240
+    while time.monotonic() < deadline and not (run / "checkpoint.pt").exists():
+        time.sleep(0.2)
+    time.sleep(1.0)
+    os.killpg(p.pid, signal.SIGKILL)
+    p.wait()
+    killed_at = load_checkpoint(run / "checkpoint.pt")["run_state"]["env_steps"]
+    assert 0 < killed_at < 4000
+    r = subprocess.run(UAV + ["train", "--run-dir", str(run), "--config", str(tmp_path / "cfg.json"), "--resume",
+                              "--no-progress"], cwd=ROOT, capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr[-2000:]
+    final = load_checkpoint(run / "checkpoint.pt")
+    assert final["run_state"]["env_steps"] >= 4000
+    assert len(final["buffer"]["rew"]) >= final["run_state"]["env_steps"] - cfg["num_envs"]
+
+
+def test_bad_checkpoints_and_policies_are_clear_errors(tmp_path):
+    r = subprocess.run(UAV + ["train", "--run-dir", str(tmp_path / "none"), "--resume"], cwd=ROOT,
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2 and "checkpoint not found" in r.stderr
+    bad = tmp_path / "bad.pt"
+    bad.write_bytes(b"not a checkpoint")
+    with pytest.raises(ValueError, match="corrupt"):
+        load_checkpoint(bad)
+    with pytest.raises(ValueError, match="corrupt"):
+        load_actor(bad)
+    junk = tmp_path / "junk.npz"
+    junk.write_bytes(b"PK\x03\x04garbage")
+    with pytest.raises(ValueError, match="corrupt"):
+        load_actor(junk)
+    with pytest.raises(FileNotFoundError):
+        load_actor(tmp_path / "missing.npz")
+    with pytest.raises(ValueError, match="observation values"):
+        NumpyActor([(np.zeros((25, 8)), np.zeros(8)), (np.zeros((8, 4)), np.zeros(4))])
+    r = subprocess.run(UAV + ["train", "--config", str(tmp_path / "nope.json")], cwd=ROOT, capture_output=True,
+                       text=True, timeout=120)
+    assert r.returncode == 2 and "cannot read config" in r.stderr
+    (tmp_path / "unk.json").write_text('{"lr": 1}')
+    r = subprocess.run(UAV + ["train", "--config", str(tmp_path / "unk.json")], cwd=ROOT, capture_output=True,
+                       text=True, timeout=120)
+    assert r.returncode == 2 and "unknown config field" in r.stderr
+
+
+def test_shipped_policy_loads_without_the_training_code():
+    code = ("import sys; from policy.actor import load_actor; a = load_actor('default'); "
+            "import numpy as np; print(a.act(np.zeros(22, np.float32)).shape); "
+            "print('training' in sys.modules, 'torch' in sys.modules)")
+    r = subprocess.run([UAV[0], "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.split() == ["(4,)", "False", "False"]
+    meta = json.loads((ROOT / "policy" / "weights" / "sac_ardrone.json").read_text())
+    assert meta["config"]["seed"] == 1 and meta["eval"]["survived"] == 216
