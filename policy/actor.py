@@ -80,13 +80,15 @@ def load_actor(spec: str | Path) -> NumpyActor:
         raise FileNotFoundError(f"policy not found: {path}")
     if path.suffix == ".pt":
         return _load_checkpoint(path)
+    import zipfile
+
     try:
         with np.load(path) as data:
             n = len([k for k in data.files if k.startswith("w")])
             if n == 0:
                 raise ValueError("no layers")
             layers = [(data[f"w{i}"], data[f"b{i}"]) for i in range(n)]
-    except (OSError, ValueError, KeyError) as exc:
+    except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile) as exc:
         raise ValueError(f"policy file {path} is corrupt or not a weights file: {exc}") from exc
     meta_path = path.with_suffix(".json")
     meta = json.loads(meta_path.read_text()) if meta_path.exists() else {}
@@ -98,7 +100,7 @@ def _load_checkpoint(path: Path) -> NumpyActor:
 
     try:
         ckpt = torch.load(path, map_location="cpu", weights_only=False)
-        state = ckpt["actor"]
+        state = ckpt["agent"]["actor"] if "agent" in ckpt else ckpt["actor"]
     except Exception as exc:  # torch raises many types for a bad file
         raise ValueError(f"checkpoint {path} is corrupt or not a training checkpoint: {exc}") from exc
     return actor_from_state_dict(state, {"source": str(path)})
