@@ -44,6 +44,7 @@ from flightsim.sim_process import EARTH_RADIUS_M, GROUND_REST_Z_NED, HOME_ALT_M,
 from mavlink_links import (
     FIRMWARE_COMPID,
     HIL_ARMED_FLAG,
+    SIM_COMPID,
     VEHICLE_SYSID,
     UdpLink,
     mavlink,
@@ -127,6 +128,7 @@ class Firmware:
         self.params = Params(cfg.params)
         key = cfg.signing_key
         self.hil = UdpLink.listen("hil", cfg.hil_port, new_mav(VEHICLE_SYSID, FIRMWARE_COMPID))
+        self.hil.lock_peer = True  # the first simulator to speak owns the HIL link
         self.clients: list[UdpLink] = []
         self.api: list[UdpLink] = []
         for p in cfg.gcs_ports:
@@ -232,6 +234,7 @@ class Firmware:
                     self.broadcast(mavlink.MAVLink_named_value_float_message(self.time_boot_ms(), name, v))
         if self.sim_ever and not self.sim_lost and now - self.state.wall > self.cfg.sim_lost_s:
             self.sim_lost = True
+            self.hil.unlock()  # a restarted simulator may speak from another port
             self.statustext("simulator lost: no vehicle state", mavlink.MAV_SEVERITY_CRITICAL)
         if self.pending_time_usec is not None and now - self.pending_wall > self.params["FS_TIMEOUT"]:
             self.enter_failsafe()
@@ -251,7 +254,7 @@ class Firmware:
     # ------------------------------------------------------------------ HIL side
     def on_hil(self, msg) -> None:
         t = msg.get_type()
-        if t != "ODOMETRY":
+        if t != "ODOMETRY" or msg.get_srcSystem() != VEHICLE_SYSID or msg.get_srcComponent() != SIM_COMPID:
             return
         values = [msg.x, msg.y, msg.z, msg.vx, msg.vy, msg.vz, msg.rollspeed, msg.pitchspeed, msg.yawspeed, *msg.q]
         if not all(math.isfinite(v) for v in values):

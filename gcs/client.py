@@ -266,9 +266,14 @@ class VehicleClient:
             raise GcsError(f"parameter list incomplete: {len(got)} of {total[0]}")
         return got
 
-    def param_get(self, name: str, timeout_s: float = 3.0) -> float:
-        self.conn.mav.param_request_read_send(1, 1, name.encode(), -1)
-        m = self.pump(timeout_s, until=lambda m: m.get_type() == "PARAM_VALUE" and m.param_id == name)
+    def param_get(self, name: str, timeout_s: float = 3.0, retries: int = 2) -> float:
+        m = None
+        for _ in range(retries + 1):  # UDP: a request or its answer can be lost; ask again
+            self.conn.mav.param_request_read_send(1, 1, name.encode(), -1)
+            m = self.pump(timeout_s / (retries + 1),
+                          until=lambda m: m.get_type() == "PARAM_VALUE" and m.param_id == name)
+            if m is not None:
+                break
         if m is None:
             reason = self.snap.statustexts[-1] if self.snap.statustexts else "no answer"
             raise GcsError(f"parameter {name}: {reason}")

@@ -130,7 +130,11 @@ class UdpLink:
     sock: socket.socket
     peer: tuple[str, int] | None = None
     learn_peer: bool = False
-    """Bound links answer whoever last sent them a valid message."""
+    """Bound links answer whoever last sent them a valid message..."""
+    lock_peer: bool = False
+    """...unless locked: then only the first peer is heard until :meth:`unlock` (a HIL link must
+    not be taken over by whoever sends a well-formed packet)."""
+    foreign: int = 0
     sent: int = 0
     received: int = 0
     bad: int = 0
@@ -203,16 +207,21 @@ class UdpLink:
                 break
             except OSError:
                 break
+            if self.lock_peer and self.peer is not None and addr != self.peer:
+                self.foreign += 1
+                continue
             if only is not None:
                 data = filter_frames(data, only)
                 if not data:
                     continue
+            # over UDP a frame never spans datagrams: each one is parsed from a clean state, so a
+            # truncated frame cannot swallow the next, valid datagram
+            self._reset_parser()
             try:
                 msgs = self.mav.parse_buffer(data) or []
             except Exception:  # pymavlink raises assorted errors on hostile input
                 self.bad += 1
-                self.mav.buf = bytearray()
-                self.mav.buf_index = 0
+                self._reset_parser()
                 continue
             good = False
             for m in msgs:
@@ -226,6 +235,17 @@ class UdpLink:
             self.received += len(msgs)
             self.last_rx_wall = time.monotonic()
         return out
+
+    def _reset_parser(self) -> None:
+        m = self.mav
+        m.buf = bytearray()
+        m.buf_index = 0
+        m.expected_length = mavlink.HEADER_LEN_V1 + 2
+        m.have_prefix_error = False
+
+    def unlock(self) -> None:
+        """Forget the locked peer (e.g. the simulator was lost and may come back elsewhere)."""
+        self.peer = None
 
     def close(self) -> None:
         self.sock.close()

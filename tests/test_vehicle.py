@@ -286,12 +286,15 @@ def test_fuzz_every_port_while_hovering_on_the_baseline(stack):
     rng = random.Random(0)
     raw = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     gen = M.MAVLink(None, 1, 1)
-    valid = [M.MAVLink_heartbeat_message(2, 12, 0, 0, 3, 3), M.MAVLink_command_long_message(1, 1, 400, 0, 0, 0, 0, 0,
-                                                                                           0, 0, 0),
-             M.MAVLink_odometry_message(1, 1, 1, 9, 9, 9, [1, 0, 0, 0], 0, 0, 0, 0, 0, 0, [0] * 21, [0] * 21, 0, 0, 0),
-             M.MAVLink_param_set_message(1, 1, b"GF_RADIUS", 5.0, 9),
-             M.MAVLink_set_actuator_control_target_message(1, 0, 1, 1, [1, 1, 1, 1, 0, 0, 0, 0])]
-    frames = [m.pack(gen) for m in valid]
+    # well-formed frames to mutate; the ODOMETRY claims to be the simulator (a hijack attempt on
+    # the HIL link: the firmware only hears the simulator that spoke first)
+    sim_gen = M.MAVLink(None, 1, 25)
+    valid = [M.MAVLink_heartbeat_message(2, 12, 0, 0, 3, 3).pack(gen),
+             M.MAVLink_odometry_message(10**9, 1, 1, 9, 9, 9, [1, 0, 0, 0], 0, 0, 0, 0, 0, 0, [0] * 21, [0] * 21, 0, 0,
+                                        0).pack(sim_gen),
+             M.MAVLink_set_actuator_control_target_message(1, 0, 1, 1, [1, 1, 1, 1, 0, 0, 0, 0]).pack(gen),
+             M.MAVLink_param_request_read_message(1, 1, b"GF_RADIUS", -1).pack(gen)]
+    frames = valid
     vehicle_gcs = c.vehicle_address()
     targets = [("127.0.0.1", stack.hil), vehicle_gcs, ("127.0.0.1", stack.api)]
     worst = 0.0
@@ -302,6 +305,8 @@ def test_fuzz_every_port_while_hovering_on_the_baseline(stack):
             kind = rng.random()
             if kind < 0.3:
                 data = bytes(rng.getrandbits(8) for _ in range(rng.randint(1, 300)))
+            elif kind > 0.9:
+                data = rng.choice(frames)  # intact: valid MAVLink from a stranger
             else:
                 frame = bytearray(rng.choice(frames))
                 for _ in range(rng.randint(1, 6)):
@@ -318,4 +323,4 @@ def test_fuzz_every_port_while_hovering_on_the_baseline(stack):
     assert c.armed() and c.mode() == "POSCTL"
     assert worst < 0.1, worst
     assert time.monotonic() - c.snap.heartbeat_wall < 2.0
-    assert c.param_get("GF_RADIUS") == pytest.approx(10.0)  # fuzzed frames with bad CRC changed nothing
+    assert c.param_get("GF_RADIUS") == pytest.approx(10.0)  # nothing was changed by the noise
