@@ -380,6 +380,8 @@ def sim_cmd(
     model_options: str = typer.Option(None, help='JSON model options, e.g. {"motor_time_constant_s": 0.02}'),
     param: list[str] = typer.Option([], help="NAME=VALUE initial firmware parameter (repeatable)"),
     controller: str = typer.Option("companion", help="who flies OFFBOARD/LOITER: companion or pid"),
+    cpu: int = typer.Option(None, help="pin both processes to this CPU (lockstep is a strictly sequential "
+                                       "ping-pong; one core saves the cross-core wake-ups)"),
 ) -> None:
     """Start the sim vehicle: the simulator and the firmware, two processes over the HIL link."""
     import signal
@@ -405,6 +407,11 @@ def sim_cmd(
     if model_options:
         sim += ["--model-options", model_options]
     procs = [subprocess.Popen(fw), subprocess.Popen(sim)]
+    if cpu is not None:
+        import os
+
+        for p in procs:
+            os.sched_setaffinity(p.pid, {cpu})
 
     def forward(signum, _frame):
         for p in procs:
@@ -433,8 +440,13 @@ def companion_cmd(
     port: int = typer.Option(14540, help="the API port the vehicle sends to (the companion listens)"),
     signing_key: str = typer.Option(None, "--signing-key", help="MAVLink 2 signing passphrase"),
     report_every: float = typer.Option(10.0, help="print latency stats every N s (0 = only at exit)"),
+    cpu: int = typer.Option(None, help="pin the companion to this CPU"),
 ) -> None:
     """Run the SAC policy onboard: answer every vehicle state with four motor commands."""
+    if cpu is not None:
+        import os
+
+        os.sched_setaffinity(0, {cpu})
     from mavlink_links import signing_key as derive
     from policy.actor import load_actor
     from policy.companion import main

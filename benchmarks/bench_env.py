@@ -73,9 +73,9 @@ def run(steps: int = 20000, repeats: int = 3, seed: int = 0) -> dict:
     layouts: dict[str, float] = {}
     inproc = VecArDrone(8, seed)
     layouts["inprocess_8"] = statistics.median(_vector(inproc, steps, seed + r) for r in range(repeats))
-    sub = SubprocVecArDrone(2, 8, seed)
+    sub = SubprocVecArDrone(2, 32, seed)
     try:
-        layouts["subproc_2x8"] = statistics.median(_vector(sub, steps * 2, seed + r) for r in range(repeats))
+        layouts["subproc_2x32"] = statistics.median(_vector(sub, steps * 2, seed + r) for r in range(repeats))
     finally:
         sub.close()
     layouts["gymnasium_async_2"] = _gym_async(steps // 2, seed, 2)

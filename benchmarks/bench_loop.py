@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import select
 import statistics
 import subprocess
@@ -31,23 +32,28 @@ def echo_companion(port: int) -> None:
     link = UdpLink.listen("echo", port, new_mav(VEHICLE_SYSID, COMPANION_COMPID))
     from flightsim.constants import HOVER_PWM, pwm_to_action
 
-    hover = [float(pwm_to_action(HOVER_PWM))] * 4 + [0.0] * 4
+    hover = float(pwm_to_action(HOVER_PWM))
     while True:
         r, _, _ = select.select([link.sock], [], [], 1.0)
         if r:
             for m in link.receive():
-                if m.get_type() == "ODOMETRY":
-                    link.send(mavlink.MAVLink_set_actuator_control_target_message(m.time_usec, 0, 1, 1, hover))
+                if m.get_type() == "ODOMETRY":  # hover with a one-line altitude hold at 1.7 m
+                    a = hover + 0.05 * (m.z + 1.7) + 0.05 * m.vz
+                    link.send(mavlink.MAVLink_set_actuator_control_target_message(m.time_usec, 0, 1, 1,
+                                                                                  [a] * 4 + [0.0] * 4))
 
 
-def _fly(companion_cmd: list[str], lockstep: bool, window_s: float, repeats: int) -> dict:
+def _fly(companion_cmd: list[str], lockstep: bool, window_s: float, repeats: int, cpu: int | None = None) -> dict:
     from gcs.client import VehicleClient
 
     hil, gcs, api = free_udp_port(), free_udp_port(), free_udp_port()
+    pin = [] if cpu is None else ["--cpu", str(cpu)]
     sim = subprocess.Popen(UAV + ["sim", "--lockstep" if lockstep else "--realtime", "--hil-port", str(hil),
-                                  "--gcs-port", str(gcs), "--api-port", str(api), "--start", "0,0,-1.7"],
+                                  "--gcs-port", str(gcs), "--api-port", str(api), "--start", "0,0,-1.7", *pin],
                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     comp = subprocess.Popen(companion_cmd + [str(api)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    if cpu is not None:
+        os.sched_setaffinity(comp.pid, {cpu})
     try:
         c = VehicleClient(gcs, timeout_s=30)
         c.pump(2.0)  # let the companion process come up
@@ -97,13 +103,19 @@ def inference_us(repeats: int = 20000) -> float:
 def run(window_s: float = 3.0, repeats: int = 3) -> dict:
     echo = [sys.executable, "-m", "benchmarks.bench_loop", "--echo-companion"]
     sac = UAV + ["companion", "--policy", "default", "--report-every", "0", "--port"]
-    lock_echo = _fly(echo, True, window_s, repeats)
-    lock_sac = _fly(sac, True, window_s, repeats)
-    rt_sac = _fly(sac, False, window_s, repeats)
+    # the loop is a strictly sequential ping-pong: on this VM a cross-core wake-up costs ~0.1 ms,
+    # so the headline layout pins simulator, firmware and companion to one core (--cpu 0);
+    # the unpinned figures are reported beside it
+    lock_echo = _fly(echo, True, window_s, repeats, cpu=0)
+    lock_sac = _fly(sac, True, window_s, repeats, cpu=0)
+    lock_sac_free = _fly(sac, True, window_s, repeats)
+    rt_sac = _fly(sac, False, window_s * 3, repeats)
     return {
         "benchmark": "loop",
+        "layout": "simulator, firmware, companion pinned to CPU 0",
         "lockstep_steps_per_s": round(lock_echo["steps_per_s"], 1),
         "lockstep_steps_per_s_sac": round(lock_sac["steps_per_s"], 1),
+        "lockstep_steps_per_s_sac_unpinned": round(lock_sac_free["steps_per_s"], 1),
         "lockstep_realtime_factor_sac": round(lock_sac["steps_per_s"] * 0.05, 1),
         "latency_p50_ms": _r(rt_sac["lat50"]),
         "latency_p99_ms": _r(rt_sac["lat99"]),
@@ -111,7 +123,8 @@ def run(window_s: float = 3.0, repeats: int = 3) -> dict:
         "lockstep_latency_p99_ms": _r(lock_sac["lat99"]),
         "realtime_steps_per_s": round(rt_sac["steps_per_s"], 1),
         "inference_us_p50": round(inference_us(), 1),
-        "still_flying": bool(lock_echo["flying"] and lock_sac["flying"] and rt_sac["flying"]),
+        "still_flying": bool(lock_echo["flying"] and lock_sac["flying"] and lock_sac_free["flying"]
+                             and rt_sac["flying"]),
         "window_s": window_s, "repeats": repeats,
     }
 

@@ -73,6 +73,7 @@ MODES = {
 }
 MODE_BY_CUSTOM = {v: k for k, v in MODES.items()}
 COMPANION_MODES = ("OFFBOARD", "AUTO.LOITER")
+TELEMETRY_FLUSH_S = 0.01
 HIL_INPUT_IDS = frozenset({mavlink.MAVLINK_MSG_ID_ODOMETRY})  # HIL_STATE_QUATERNION is not decoded
 
 MSG = mavlink  # short alias for message ids below
@@ -164,6 +165,9 @@ class Firmware:
         self.next_send: dict[int, float] = {}
         self._next_any = 0.0  # sim time of the next due telemetry message
         self._last_tel_wall = 0.0
+        self._tel_queue: list = []
+        self._api_tel_queue: list = []
+        self._last_flush_wall = 0.0
         self.last_hb_wall = 0.0
         self.boot_wall = time.monotonic()
         self._stop = False
@@ -224,6 +228,8 @@ class Firmware:
 
     def housekeeping(self) -> None:
         now = time.monotonic()
+        if self._tel_queue and now - self._last_flush_wall >= TELEMETRY_FLUSH_S:
+            self.flush_telemetry()
         if now - self.last_hb_wall >= 1.0:
             self.last_hb_wall = now
             self.broadcast(self.heartbeat())
@@ -285,6 +291,9 @@ class Firmware:
         # while we do the rest; target before state in one datagram: it answers the state with
         # the latest target, and repeats its answer for a repeated state
         batch = [self.position_target_msg(), msg_odometry_forward(msg)]
+        if self._api_tel_queue:  # telemetry rides along in the state datagram
+            batch += self._api_tel_queue[-32:]
+            self._api_tel_queue = []
         for link in self.api:
             link.send_batch(batch)
         self._state_sent_wall[s.time_usec] = time.monotonic()
@@ -302,6 +311,8 @@ class Firmware:
             self.send_telemetry()
         elif time.monotonic() - self._last_tel_wall > 0.2:
             self.send_telemetry(held=True)  # sim time stands still (a held start): keep clients fed
+        if time.monotonic() - self._last_flush_wall >= TELEMETRY_FLUSH_S:
+            self.flush_telemetry()
 
     def hold_at(self, position: np.ndarray) -> None:
         """A fixed setpoint (no velocity), from now."""
@@ -722,16 +733,32 @@ class Firmware:
         self._send_all(due)
 
     def _send_all(self, msgs) -> None:
-        """Telemetry to every client; packed once when unsigned (the bytes are the same)."""
-        if not msgs:
+        """Queue telemetry for every client; :meth:`flush_telemetry` sends it.
+
+        Each datagram wakes a client process, which costs far more than the bytes (~0.1 ms per
+        wake-up on this VM), so telemetry leaves in batches: to ground stations at most every
+        TELEMETRY_FLUSH_S of wall clock (a lockstep flight at 50x real time would otherwise
+        send a datagram per step), to API links inside the next state datagram.
+        """
+        if msgs:
+            self._tel_queue.extend(msgs)
+            if len(self._tel_queue) > 64:
+                self.flush_telemetry()
+
+    def flush_telemetry(self) -> None:
+        if not self._tel_queue:
             return
-        if self.cfg.signing_key is None and self.clients:
-            buf = b"".join(m.pack(self.clients[0].mav) for m in msgs)
-            for link in self.clients:
+        msgs, self._tel_queue = self._tel_queue, []
+        self._last_flush_wall = time.monotonic()
+        gcs = [c for c in self.clients if c not in self.api]
+        if self.cfg.signing_key is None and gcs:
+            buf = b"".join(m.pack(gcs[0].mav) for m in msgs)
+            for link in gcs:
                 link.send_raw(buf)
         else:
-            for link in self.clients:
+            for link in gcs:
                 link.send_batch(msgs)
+        self._api_tel_queue.extend(msgs)
 
     def telemetry_builders(self) -> dict:
         M = mavlink

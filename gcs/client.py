@@ -85,10 +85,13 @@ class VehicleClient:
         while True:
             m = self.conn.recv_match(blocking=False)
             if m is None:
-                if time.monotonic() >= deadline:
+                left = deadline - time.monotonic()
+                if left <= 0:
                     return None
-                time.sleep(0.0005)
-                continue
+                # wait in the kernel (select), not in a polling loop that steals the vehicle's CPU
+                m = self.conn.recv_match(blocking=True, timeout=min(left, 0.05))
+                if m is None:
+                    continue
             self._take(m)
             if until is not None and until(m):
                 return m
