@@ -49,6 +49,7 @@ from mavlink_links import (
     UdpLink,
     mavlink,
     new_mav,
+    quiet_gc,
 )
 
 # PX4 custom mode: main mode in bits 16-23, sub mode in bits 24-31.
@@ -210,6 +211,7 @@ class Firmware:
         self._stop = True
 
     def run(self, until=None) -> None:
+        quiet_gc()
         socks = [self.hil.sock] + [c.sock for c in self.clients]
         by_fd = {self.hil.sock.fileno(): self.hil, **{c.sock.fileno(): c for c in self.clients}}
         while not self._stop and (until is None or not until()):

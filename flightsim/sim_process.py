@@ -24,7 +24,7 @@ import numpy as np
 
 from flightsim import constants as C
 from flightsim.model import ArDroneModel, ModelOptions, VehicleState, euler_to_quaternion, state_at
-from mavlink_links import HIL_ARMED_FLAG, SIM_COMPID, VEHICLE_SYSID, UdpLink, mavlink, new_mav
+from mavlink_links import HIL_ARMED_FLAG, SIM_COMPID, VEHICLE_SYSID, UdpLink, mavlink, new_mav, quiet_gc
 
 GROUND_REST_Z_NED = -0.0428
 """CG height of the drone resting on its legs (legs 5 cm below the CG, spring compression)."""
@@ -113,6 +113,7 @@ class Simulator:
         self._stop = True
 
     def run(self, max_steps: int | None = None) -> None:
+        quiet_gc()
         sock = self.link.sock
         dt = self.model.control_dt_s
         self.publish()

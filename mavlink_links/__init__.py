@@ -41,6 +41,17 @@ GCS_COMPID = mavlink.MAV_COMP_ID_MISSIONPLANNER  # 190
 HIL_ARMED_FLAG = mavlink.MAV_MODE_FLAG_SAFETY_ARMED
 
 
+def quiet_gc() -> None:
+    """Keep the cyclic garbage collector out of a real-time loop: freeze what start-up built and
+    collect rarely (reference counting frees the per-message objects); its full passes were
+    the multi-millisecond outliers of the state-to-command latency."""
+    import gc
+
+    gc.collect()
+    gc.freeze()
+    gc.set_threshold(100_000, 50, 1000)
+
+
 def free_udp_port() -> int:
     """A UDP port on loopback that is free right now (for tests and ``--port 0``)."""
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
@@ -284,5 +295,5 @@ def connect(url: str, source_system: int = GCS_SYSID, source_component: int = GC
 __all__ = [
     "mavlink", "mavutil", "DEFAULT_HIL_PORT", "DEFAULT_GCS_PORT", "DEFAULT_API_PORT", "VEHICLE_SYSID",
     "FIRMWARE_COMPID", "SIM_COMPID", "COMPANION_COMPID", "GCS_SYSID", "GCS_COMPID", "HIL_ARMED_FLAG",
-    "free_udp_port", "signing_key", "enable_signing", "new_mav", "UdpLink", "connect",
+    "free_udp_port", "quiet_gc", "signing_key", "enable_signing", "new_mav", "UdpLink", "connect",
 ]

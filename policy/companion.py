@@ -25,7 +25,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from mavlink_links import COMPANION_COMPID, VEHICLE_SYSID, UdpLink, mavlink, new_mav
+from mavlink_links import COMPANION_COMPID, VEHICLE_SYSID, UdpLink, mavlink, new_mav, quiet_gc
 from policy.actor import NumpyActor
 from policy.observation import build_observation
 
@@ -126,6 +126,7 @@ class Companion:
             self.on_odometry(msg)
 
     def run(self, until=None) -> None:
+        quiet_gc()
         sock = self.link.sock
         while not self._stop and (until is None or not until()):
             r, _, _ = select.select([sock], [], [], 0.2)

@@ -112,7 +112,8 @@ def test_arming_refused_when_tilted_on_ground():
         q = euler_to_quaternion(0.7, 0.0, 0.0)
         odo = M.MAVLink_odometry_message(1000, M.MAV_FRAME_LOCAL_NED, M.MAV_FRAME_LOCAL_NED, 0, 0, -0.043,
                                          list(q), 0, 0, 0, 0, 0, 0, [math.nan] * 21, [math.nan] * 21, 0, 0, 100)
-        fw.on_hil(odo)
+        sim_mav = M.MAVLink(None, 1, 25)  # as the simulator sends it (the firmware checks the source)
+        fw.on_hil(sim_mav.decode(bytearray(odo.pack(sim_mav))))
         ok, why = fw.arm()
         assert not ok and "tilted" in why
         fw.params.set("COM_ARM_TILT", 60)
