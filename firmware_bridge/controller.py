@@ -22,6 +22,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from flightsim import constants as C
+from flightsim.frames import rotation_rows_from_euler
 
 
 @dataclass(frozen=True)
@@ -165,7 +166,7 @@ class CascadedController:
         y_b /= np.linalg.norm(y_b)
         x_b = np.cross(y_b, z_b)
         r_des = np.stack([x_b, y_b, z_b], axis=1)
-        r = _euler_to_matrix(roll, pitch, yaw)
+        r = np.array(rotation_rows_from_euler(roll, pitch, yaw)).reshape(3, 3)
         collective = float(-f @ r[:, 2])
         collective = max(collective, 0.0)
         # attitude error (geometric, SO(3)) -> rate command
@@ -186,17 +187,6 @@ class CascadedController:
             self._rate_int = np.clip(self._rate_int + np.asarray(g.rate_i) * w_err * self.dt,
                                      -g.rate_i_limit, g.rate_i_limit)
         return np.clip(pwm, C.PWM_MIN, C.PWM_MAX)
-
-
-def _euler_to_matrix(roll: float, pitch: float, yaw: float) -> np.ndarray:
-    cr, sr = math.cos(roll), math.sin(roll)
-    cp, sp = math.cos(pitch), math.sin(pitch)
-    cy, sy = math.cos(yaw), math.sin(yaw)
-    return np.array([
-        [cp * cy, sr * sp * cy - cr * sy, cr * sp * cy + sr * sy],
-        [cp * sy, sr * sp * sy + cr * cy, cr * sp * sy - sr * cy],
-        [-sp, sr * cp, cr * cp],
-    ])
 
 
 @dataclass

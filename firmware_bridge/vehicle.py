@@ -40,10 +40,15 @@ import numpy as np
 from firmware_bridge.controller import CascadedController, Gains, LandingController
 from firmware_bridge.params import Params
 from flightsim import constants as C
-from flightsim.sim_process import EARTH_RADIUS_M, GROUND_REST_Z_NED, HOME_ALT_M, HOME_LAT_DEG, HOME_LON_DEG
+from flightsim.constants import GROUND_REST_Z_NED
+from flightsim.frames import quaternion_to_euler
 from mavlink_links import (
+    EARTH_RADIUS_M,
     FIRMWARE_COMPID,
     HIL_ARMED_FLAG,
+    HOME_ALT_M,
+    HOME_LAT_DEG,
+    HOME_LON_DEG,
     SIM_COMPID,
     VEHICLE_SYSID,
     UdpLink,
@@ -113,15 +118,6 @@ class State:
     euler: np.ndarray = field(default_factory=lambda: np.zeros(3))
     rates: np.ndarray = field(default_factory=lambda: np.zeros(3))
     wall: float = -1e9
-
-
-def quaternion_to_euler(q) -> np.ndarray:
-    w, x, y, z = (float(v) for v in q)
-    return np.array([
-        math.atan2(2 * (w * x + y * z), 1 - 2 * (x * x + y * y)),
-        math.asin(max(-1.0, min(1.0, 2 * (w * y - z * x)))),
-        math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z)),
-    ])
 
 
 class Firmware:
@@ -273,7 +269,7 @@ class Firmware:
         s.position = np.array([msg.x, msg.y, msg.z], dtype=np.float64)
         s.velocity = np.array([msg.vx, msg.vy, msg.vz], dtype=np.float64)
         s.quaternion = np.array(msg.q, dtype=np.float64)
-        s.euler = quaternion_to_euler(s.quaternion)
+        s.euler = np.array(quaternion_to_euler(s.quaternion))
         s.rates = np.array([msg.rollspeed, msg.pitchspeed, msg.yawspeed], dtype=np.float64)
         s.wall = time.monotonic()
         if not self.sim_ever:

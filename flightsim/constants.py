@@ -81,6 +81,9 @@ LANDING_LEG_DROP_M = 0.05
 """Contact points sit this far below the CG (ground contact model)."""
 LEG_OFFSET_M = 0.10
 """Legs at (+-0.10, +-0.10) m in body x-y."""
+GROUND_REST_Z_NED = -0.0428
+"""CG height (NED z) of the drone resting on its legs: legs 5 cm below the CG, minus the
+contact springs' compression (measured, tests/test_model.py pins the range)."""
 ROTOR_GUARD_MARGIN_M = 0.05
 """Rotor-guard contact points sit this far beyond the rotor centres, in the rotor plane."""
 

@@ -14,6 +14,7 @@ import jsbsim
 import numpy as np
 
 from flightsim import constants as C
+from flightsim import frames
 from flightsim.aircraft import AIRCRAFT_NAME, PLANET_RADIUS_M, model_root, pointmass_layout
 
 _M_PER_RAD = PLANET_RADIUS_M  # at the equator, 1 rad of latitude/longitude is R metres
@@ -110,40 +111,19 @@ class VehicleState:
 
 
 def euler_to_quaternion(roll: float, pitch: float, yaw: float) -> np.ndarray:
-    cr, sr = math.cos(roll / 2), math.sin(roll / 2)
-    cp, sp = math.cos(pitch / 2), math.sin(pitch / 2)
-    cy, sy = math.cos(yaw / 2), math.sin(yaw / 2)
-    return np.array(
-        [
-            cr * cp * cy + sr * sp * sy,
-            sr * cp * cy - cr * sp * sy,
-            cr * sp * cy + sr * cp * sy,
-            cr * cp * sy - sr * sp * cy,
-        ]
-    )
+    return np.array(frames.euler_to_quaternion(roll, pitch, yaw))
 
 
-def quaternion_to_euler(q: np.ndarray) -> tuple[float, float, float]:
-    w, x, y, z = (float(v) for v in q)
-    roll = math.atan2(2 * (w * x + y * z), 1 - 2 * (x * x + y * y))
-    pitch = math.asin(max(-1.0, min(1.0, 2 * (w * y - z * x))))
-    yaw = math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
-    return roll, pitch, yaw
+def quaternion_to_euler(q) -> tuple[float, float, float]:
+    return frames.quaternion_to_euler(q)
 
 
-def quaternion_to_rotation_matrix(q: np.ndarray) -> np.ndarray:
-    w, x, y, z = (float(v) for v in q)
-    return np.array(
-        [
-            [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
-        ]
-    )
+def quaternion_to_rotation_matrix(q) -> np.ndarray:
+    return np.array(frames.rotation_rows_from_quaternion(q)).reshape(3, 3)
 
 
 def euler_to_rotation_matrix(roll: float, pitch: float, yaw: float) -> np.ndarray:
-    return quaternion_to_rotation_matrix(euler_to_quaternion(roll, pitch, yaw))
+    return np.array(frames.rotation_rows_from_euler(roll, pitch, yaw)).reshape(3, 3)
 
 
 class ArDroneModel:

@@ -23,11 +23,21 @@ from dataclasses import dataclass
 import numpy as np
 
 from flightsim import constants as C
+from flightsim.constants import GROUND_REST_Z_NED
 from flightsim.model import ArDroneModel, ModelOptions, VehicleState, euler_to_quaternion, state_at
-from mavlink_links import HIL_ARMED_FLAG, SIM_COMPID, VEHICLE_SYSID, UdpLink, mavlink, new_mav, quiet_gc
-
-GROUND_REST_Z_NED = -0.0428
-"""CG height of the drone resting on its legs (legs 5 cm below the CG, spring compression)."""
+from mavlink_links import (
+    EARTH_RADIUS_M,
+    HIL_ARMED_FLAG,
+    HOME_ALT_M,
+    HOME_LAT_DEG,
+    HOME_LON_DEG,
+    SIM_COMPID,
+    VEHICLE_SYSID,
+    UdpLink,
+    mavlink,
+    new_mav,
+    quiet_gc,
+)
 
 
 def ground_start() -> VehicleState:
@@ -63,11 +73,6 @@ def state_messages(raw: tuple, on_ground: bool, time_usec: int):
 _NAN21 = [float("nan")] * 21
 
 
-# Home of the local frame (PX4 SITL's default), for the integer-degree HIL/GLOBAL messages.
-HOME_LAT_DEG = 47.397742
-HOME_LON_DEG = 8.545594
-HOME_ALT_M = 488.0
-EARTH_RADIUS_M = 6378137.0
 
 
 class Simulator:

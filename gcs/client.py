@@ -160,6 +160,7 @@ class VehicleClient:
     def land(self, timeout_s: float = 60.0) -> None:
         self.command(mavlink.MAV_CMD_NAV_LAND)
         self.wait(lambda: not self.armed(), timeout_s, "did not land and disarm")
+        self.pump(0.3)  # the last positions may trail the disarm heartbeat
 
     def wait(self, cond, timeout_s: float, what: str) -> None:
         deadline = time.monotonic() + timeout_s

@@ -27,6 +27,13 @@ DEFAULT_GCS_PORT = 14550
 DEFAULT_API_PORT = 14540
 """The vehicle sends to the companion / API here (``uav companion``, MAVSDK)."""
 
+# The fixed home of the local NED frame (PX4 SITL's), for the integer-degree messages
+# (HIL_STATE_QUATERNION, GLOBAL_POSITION_INT, HOME_POSITION); flat-earth around it.
+HOME_LAT_DEG = 47.397742
+HOME_LON_DEG = 8.545594
+HOME_ALT_M = 488.0
+EARTH_RADIUS_M = 6378137.0
+
 # Identities
 VEHICLE_SYSID = 1
 FIRMWARE_COMPID = mavlink.MAV_COMP_ID_AUTOPILOT1  # 1
@@ -293,7 +300,8 @@ def connect(url: str, source_system: int = GCS_SYSID, source_component: int = GC
 
 
 __all__ = [
-    "mavlink", "mavutil", "DEFAULT_HIL_PORT", "DEFAULT_GCS_PORT", "DEFAULT_API_PORT", "VEHICLE_SYSID",
+    "mavlink", "mavutil", "HOME_LAT_DEG", "HOME_LON_DEG", "HOME_ALT_M", "EARTH_RADIUS_M",
+    "DEFAULT_HIL_PORT", "DEFAULT_GCS_PORT", "DEFAULT_API_PORT", "VEHICLE_SYSID",
     "FIRMWARE_COMPID", "SIM_COMPID", "COMPANION_COMPID", "GCS_SYSID", "GCS_COMPID", "HIL_ARMED_FLAG",
     "free_udp_port", "quiet_gc", "signing_key", "enable_signing", "new_mav", "UdpLink", "connect",
 ]

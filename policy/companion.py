@@ -25,20 +25,12 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from flightsim.frames import rotation_rows_from_quaternion
 from mavlink_links import COMPANION_COMPID, VEHICLE_SYSID, UdpLink, mavlink, new_mav, quiet_gc
 from policy.actor import NumpyActor
 from policy.observation import build_observation
 
 COMPANION_INPUT_IDS = frozenset({mavlink.MAVLINK_MSG_ID_ODOMETRY, mavlink.MAVLINK_MSG_ID_POSITION_TARGET_LOCAL_NED})
-
-
-def quaternion_to_matrix_rows(q) -> tuple[float, ...]:
-    w, x, y, z = (float(v) for v in q)
-    return (
-        1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
-        2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
-        2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y),
-    )
 
 
 @dataclass
@@ -96,7 +88,7 @@ class Companion:
             self.prev_action[:] = 0.0  # the vehicle restarted: a new flight
         self.prev_before[:] = self.prev_action
         self.last_target = self.target.copy()
-        build_observation((msg.x, msg.y, msg.z), self.target, quaternion_to_matrix_rows(msg.q),
+        build_observation((msg.x, msg.y, msg.z), self.target, rotation_rows_from_quaternion(msg.q),
                           (msg.rollspeed, msg.pitchspeed, msg.yawspeed), (msg.vx, msg.vy, msg.vz),
                           self.prev_action, self.obs)
         t1 = time.perf_counter()

@@ -10,9 +10,9 @@ Layout (22 float32 values, the paper's reference code):
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
+
+from flightsim.frames import rotation_rows_from_euler
 
 OBSERVATION_SIZE = 22
 OBSERVATION_LAYOUT = {
@@ -24,16 +24,7 @@ OBSERVATION_LAYOUT = {
 }
 
 
-def rotation_matrix_from_euler(roll: float, pitch: float, yaw: float) -> tuple[float, ...]:
-    """Row-major body->world matrix for ZYX Euler angles, as 9 floats (no numpy: it is hot)."""
-    cr, sr = math.cos(roll), math.sin(roll)
-    cp, sp = math.cos(pitch), math.sin(pitch)
-    cy, sy = math.cos(yaw), math.sin(yaw)
-    return (
-        cp * cy, sr * sp * cy - cr * sy, cr * sp * cy + sr * sy,
-        cp * sy, sr * sp * sy + cr * cy, cr * sp * sy - sr * cy,
-        -sp, sr * cp, cr * cp,
-    )
+rotation_matrix_from_euler = rotation_rows_from_euler  # the env's hot path (9 floats)
 
 
 def build_observation(

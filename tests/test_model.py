@@ -200,3 +200,21 @@ def test_bad_inputs_are_refused(model):
     s = model.step([150, -20, 50, 50])
     assert np.isfinite(s.position_ned_m).all()
     assert s.motor_pwm.tolist() == [100.0, 0.0, 50.0, 50.0]
+
+
+def test_frame_conventions_agree():
+    """Euler (ZYX), quaternion (w, x, y, z) and body->NED matrix: one definition, consistent."""
+    from flightsim import frames
+
+    rng = np.random.default_rng(0)
+    for _ in range(50):
+        e = rng.uniform([-3, -1.5, -3], [3, 1.5, 3])
+        q = frames.euler_to_quaternion(*e)
+        assert np.allclose(frames.quaternion_to_euler(q), e, atol=1e-9)
+        assert np.allclose(frames.rotation_rows_from_quaternion(q), frames.rotation_rows_from_euler(*e), atol=1e-12)
+    # nose up (positive pitch) sends the body x axis up, i.e. to negative NED z
+    r = np.array(frames.rotation_rows_from_euler(0.0, 0.3, 0.0)).reshape(3, 3)
+    assert r[2, 0] < 0
+    # positive yaw turns the nose from north to east
+    r = np.array(frames.rotation_rows_from_euler(0.0, 0.0, 0.5)).reshape(3, 3)
+    assert r[1, 0] > 0

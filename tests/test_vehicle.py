@@ -207,6 +207,7 @@ def test_failsafe_lands_when_the_companion_dies_and_it_does_not_take_back(stack)
     c.goto((0.5, 0.0, -1.7))
     stack.kill("companion")
     c.wait(lambda: not c.armed(), 60, "failsafe did not land and disarm")
+    c.pump(1.0)  # telemetry is batched: the heartbeat can beat the last positions
     assert any("failsafe" in t for t in c.snap.statustexts)
     assert c.position()[2] > -0.1  # on the ground
     assert c.mode() == "POSCTL"

@@ -315,11 +315,7 @@ class SAC:
         self.opt.zero_grad(set_to_none=True)
         loss.backward()
         self.opt.step()
-        with torch.no_grad():
-            tgt, src = self._target_pairs
-            torch._foreach_mul_(tgt, 1 - cfg.tau)
-            torch._foreach_add_(tgt, src, alpha=cfg.tau)
-        self.updates += 1
+        self._polyak()
         return {"critic_loss": critic_loss.detach(), "actor_loss": actor_loss.detach(),
                 "entropy": -logp_pi.detach().mean()}
 
@@ -365,12 +361,16 @@ class SAC:
                 self.alpha_opt.zero_grad(set_to_none=True)
                 alpha_loss.backward()
                 self.alpha_opt.step()
+        self._polyak()
+        return out
+
+    def _polyak(self) -> None:
+        """Target networks <- tau * online + (1 - tau) * target, as foreach kernels."""
         with torch.no_grad():
             tgt, src = self._target_pairs
-            torch._foreach_mul_(tgt, 1 - cfg.tau)
-            torch._foreach_add_(tgt, src, alpha=cfg.tau)
+            torch._foreach_mul_(tgt, 1 - self.cfg.tau)
+            torch._foreach_add_(tgt, src, alpha=self.cfg.tau)
         self.updates += 1
-        return out
 
     def act(self, obs: np.ndarray) -> np.ndarray:
         with torch.no_grad():
