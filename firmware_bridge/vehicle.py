@@ -43,16 +43,14 @@ from flightsim import constants as C
 from flightsim.constants import GROUND_REST_Z_NED
 from flightsim.frames import quaternion_to_euler
 from mavlink_links import (
-    EARTH_RADIUS_M,
     FIRMWARE_COMPID,
     HIL_ARMED_FLAG,
     HOME_ALT_M,
-    HOME_LAT_DEG,
-    HOME_LON_DEG,
     SIM_COMPID,
     VEHICLE_SYSID,
     UdpLink,
     mavlink,
+    ned_to_latlon,
     new_mav,
     quiet_gc,
 )
@@ -856,12 +854,6 @@ class Firmware:
                 M.MAV_PROTOCOL_CAPABILITY_COMMAND_INT | M.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT)
         return M.MAVLink_autopilot_version_message(caps, 0x01000000, 0, 0, 0, [0] * 8, [0] * 8, [0] * 8, 0, 0, 1,
                                                    [0] * 18)
-
-
-def ned_to_latlon(north: float, east: float) -> tuple[float, float]:
-    lat = HOME_LAT_DEG + math.degrees(north / EARTH_RADIUS_M)
-    lon = HOME_LON_DEG + math.degrees(east / (EARTH_RADIUS_M * math.cos(math.radians(HOME_LAT_DEG))))
-    return lat, lon
 
 
 def msg_odometry_forward(msg):

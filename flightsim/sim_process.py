@@ -26,15 +26,13 @@ from flightsim import constants as C
 from flightsim.constants import GROUND_REST_Z_NED
 from flightsim.model import ArDroneModel, ModelOptions, VehicleState, euler_to_quaternion, state_at
 from mavlink_links import (
-    EARTH_RADIUS_M,
     HIL_ARMED_FLAG,
     HOME_ALT_M,
-    HOME_LAT_DEG,
-    HOME_LON_DEG,
     SIM_COMPID,
     VEHICLE_SYSID,
     UdpLink,
     mavlink,
+    ned_to_latlon,
     new_mav,
     quiet_gc,
 )
@@ -58,8 +56,7 @@ def state_messages(raw: tuple, on_ground: bool, time_usec: int):
     """The two HIL state messages for one state (``ArDroneModel.raw_state()`` floats)."""
     n, e, d, vn, ve, vd, roll, pitch, yaw, p, q, r = raw
     qw, qx, qy, qz = (float(v) for v in euler_to_quaternion(roll, pitch, yaw))
-    lat = HOME_LAT_DEG + math.degrees(n / EARTH_RADIUS_M)
-    lon = HOME_LON_DEG + math.degrees(e / (EARTH_RADIUS_M * math.cos(math.radians(HOME_LAT_DEG))))
+    lat, lon = ned_to_latlon(n, e)
     speed = int(math.sqrt(vn * vn + ve * ve + vd * vd) * 100)
     hil = mavlink.MAVLink_hil_state_quaternion_message(
         time_usec, [qw, qx, qy, qz], p, q, r, int(round(lat * 1e7)), int(round(lon * 1e7)),

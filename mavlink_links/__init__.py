@@ -34,6 +34,15 @@ HOME_LON_DEG = 8.545594
 HOME_ALT_M = 488.0
 EARTH_RADIUS_M = 6378137.0
 
+
+def ned_to_latlon(north: float, east: float) -> tuple[float, float]:
+    """Local NED (m from home) -> latitude, longitude (deg), flat earth around home."""
+    import math
+
+    lat = HOME_LAT_DEG + math.degrees(north / EARTH_RADIUS_M)
+    lon = HOME_LON_DEG + math.degrees(east / (EARTH_RADIUS_M * math.cos(math.radians(HOME_LAT_DEG))))
+    return lat, lon
+
 # Identities
 VEHICLE_SYSID = 1
 FIRMWARE_COMPID = mavlink.MAV_COMP_ID_AUTOPILOT1  # 1
@@ -300,7 +309,7 @@ def connect(url: str, source_system: int = GCS_SYSID, source_component: int = GC
 
 
 __all__ = [
-    "mavlink", "mavutil", "HOME_LAT_DEG", "HOME_LON_DEG", "HOME_ALT_M", "EARTH_RADIUS_M",
+    "mavlink", "mavutil", "HOME_LAT_DEG", "HOME_LON_DEG", "HOME_ALT_M", "EARTH_RADIUS_M", "ned_to_latlon",
     "DEFAULT_HIL_PORT", "DEFAULT_GCS_PORT", "DEFAULT_API_PORT", "VEHICLE_SYSID",
     "FIRMWARE_COMPID", "SIM_COMPID", "COMPANION_COMPID", "GCS_SYSID", "GCS_COMPID", "HIL_ARMED_FLAG",
     "free_udp_port", "quiet_gc", "signing_key", "enable_signing", "new_mav", "UdpLink", "connect",
