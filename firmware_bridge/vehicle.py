@@ -52,6 +52,7 @@ from mavlink_links import (
     mavlink,
     ned_to_latlon,
     new_mav,
+    pack_fast,
     quiet_gc,
 )
 
@@ -369,7 +370,8 @@ class Firmware:
         self.motors_stopped = stopped
         controls = [float(p) / C.PWM_MAX for p in pwm] + [0.0] * 12
         mode_flags = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | (HIL_ARMED_FLAG if self.armed else 0)
-        self.hil.send(mavlink.MAVLink_hil_actuator_controls_message(max(s.time_usec, 0), controls, mode_flags, 0))
+        self.hil.send_raw(pack_fast(self.hil.mav, mavlink.MAVLink_hil_actuator_controls_message,
+                                    max(s.time_usec, 0), controls, mode_flags, 0))
 
     # ------------------------------------------------------------------ client side
     def on_client(self, link: UdpLink, msg) -> None:

@@ -18,6 +18,7 @@ os.environ.setdefault("MAVLINK20", "1")
 
 from pymavlink import mavutil  # noqa: E402
 from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
+from pymavlink.generator.mavcrc import x25crc  # noqa: E402
 
 # Ports (PX4 SITL defaults; all configurable, tests use free ones)
 DEFAULT_HIL_PORT = 4560
@@ -241,6 +242,17 @@ class UdpLink:
                 data = filter_frames(data, only)
                 if not data:
                     continue
+            if self.mav.signing.secret_key is None:
+                frames = split_frames(data)
+                if frames is not None:
+                    fast = [fast_decode(f) for f in frames]
+                    if all(m is not None for m in fast):  # the hot loop's datagrams: all fast
+                        out.extend(fast)
+                        self.received += len(fast)
+                        self.last_rx_wall = time.monotonic()
+                        if self.learn_peer:
+                            self.peer = addr
+                        continue
             # over UDP a frame never spans datagrams: each one is parsed from a clean state, so a
             # truncated frame cannot swallow the next, valid datagram
             self._reset_parser()
@@ -295,6 +307,123 @@ def filter_frames(data: bytes, only: frozenset[int]) -> bytes:
             kept.append(data[i:i + size])
         i += size
     return b"".join(kept)
+
+
+class FastMessage:
+    """A decoded hot-loop message without pymavlink's per-message machinery (~10x cheaper).
+
+    Only for unsigned MAVLink 2 frames on links without a signing key, and only for the few
+    message types of the control loop (``FAST_TYPES``); the CRC (with CRC_EXTRA) is checked
+    like pymavlink does.  ``pack`` re-frames the payload for another link.
+    """
+
+    __slots__ = ("_type", "_cls", "_payload", "_src", "__dict__")
+
+    def __init__(self, cls, payload: bytes, src_system: int, src_component: int):
+        self._cls = cls
+        self._type = cls.msgname
+        self._payload = payload
+        self._src = (src_system, src_component)
+        vals = cls.unpacker.unpack(payload)
+        i = 0
+        for name, n in zip(cls.ordered_fieldnames, cls.array_lengths, strict=True):
+            if n:
+                setattr(self, name, list(vals[i:i + n]))
+                i += n
+            else:
+                setattr(self, name, vals[i])
+                i += 1
+
+    def get_type(self) -> str:
+        return self._type
+
+    def get_srcSystem(self) -> int:  # noqa: N802 - pymavlink's name
+        return self._src[0]
+
+    def get_srcComponent(self) -> int:  # noqa: N802
+        return self._src[1]
+
+    def to_pymavlink(self):
+        return self._cls(*(getattr(self, f) for f in self._cls.fieldnames))
+
+    def pack(self, mav) -> bytes:
+        if mav.signing.sign_outgoing:
+            return self.to_pymavlink().pack(mav)
+        payload = self._payload.rstrip(b"\x00") or b"\x00"  # MAVLink 2 payload truncation
+        msgid = self._cls.id
+        header = struct.pack("<BBBBBBBHB", 0xFD, len(payload), 0, 0, mav.seq, mav.srcSystem, mav.srcComponent,
+                             msgid & 0xFFFF, msgid >> 16)
+        crc = x25crc(header[1:] + payload)
+        crc.accumulate(struct.pack("B", self._cls.crc_extra))
+        mav.seq = (mav.seq + 1) % 256
+        mav.total_packets_sent += 1
+        mav.total_bytes_sent += len(header) + len(payload) + 2
+        return header + payload + struct.pack("<H", crc.crc)
+
+
+FAST_TYPES = {cls.id: cls for cls in (mavlink.MAVLink_odometry_message,
+                                      mavlink.MAVLink_position_target_local_ned_message,
+                                      mavlink.MAVLink_set_actuator_control_target_message,
+                                      mavlink.MAVLink_hil_actuator_controls_message)}
+
+
+def pack_fast(mav: mavlink.MAVLink, cls, *fields) -> bytes:
+    """Encode a message straight from its field values (pymavlink's ``fieldnames`` order),
+    skipping the message object; signed links go through pymavlink."""
+    if mav.signing.sign_outgoing:
+        return cls(*fields).pack(mav)
+    by_name = dict(zip(cls.fieldnames, fields, strict=True))
+    flat = []
+    for name, n in zip(cls.ordered_fieldnames, cls.array_lengths, strict=True):
+        if n:
+            flat.extend(by_name[name])
+        else:
+            flat.append(by_name[name])
+    payload = cls.unpacker.pack(*flat).rstrip(b"\x00") or b"\x00"
+    msgid = cls.id
+    header = struct.pack("<BBBBBBBHB", 0xFD, len(payload), 0, 0, mav.seq, mav.srcSystem, mav.srcComponent,
+                         msgid & 0xFFFF, msgid >> 16)
+    crc = x25crc(header[1:] + payload)
+    crc.accumulate(struct.pack("B", cls.crc_extra))
+    mav.seq = (mav.seq + 1) % 256
+    return header + payload + struct.pack("<H", crc.crc)
+
+
+def fast_decode(frame: bytes):
+    """A FastMessage for an unsigned v2 frame of a FAST_TYPES id with a good CRC; else None."""
+    if len(frame) < 12 or frame[0] != 0xFD or frame[2] & 0x01:
+        return None
+    msgid = frame[7] | (frame[8] << 8) | (frame[9] << 16)
+    cls = FAST_TYPES.get(msgid)
+    if cls is None:
+        return None
+    length = frame[1]
+    if len(frame) != 12 + length:
+        return None
+    crc = x25crc(frame[1:10 + length])
+    crc.accumulate(struct.pack("B", cls.crc_extra))
+    if crc.crc != frame[10 + length] | (frame[11 + length] << 8):
+        return None
+    payload = frame[10:10 + length]
+    size = cls.unpacker.size
+    if length > size:
+        return None
+    return FastMessage(cls, payload + b"\x00" * (size - length), frame[5], frame[6])
+
+
+def split_frames(data: bytes) -> list[bytes] | None:
+    """The MAVLink 2 frames of a datagram, or None if it is not a clean run of them."""
+    frames = []
+    i, n = 0, len(data)
+    while i < n:
+        if data[i] != 0xFD or i + 10 > n:
+            return None
+        size = 12 + data[i + 1] + (13 if data[i + 2] & 0x01 else 0)
+        if i + size > n:
+            return None
+        frames.append(data[i:i + size])
+        i += size
+    return frames
 
 
 def connect(url: str, source_system: int = GCS_SYSID, source_component: int = GCS_COMPID,

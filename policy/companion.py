@@ -26,7 +26,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from flightsim.frames import rotation_rows_from_quaternion
-from mavlink_links import COMPANION_COMPID, VEHICLE_SYSID, UdpLink, mavlink, new_mav, quiet_gc
+from mavlink_links import COMPANION_COMPID, VEHICLE_SYSID, UdpLink, mavlink, new_mav, pack_fast, quiet_gc
 from policy.actor import NumpyActor
 from policy.observation import build_observation
 
@@ -57,10 +57,10 @@ class Companion:
     def __init__(self, actor: NumpyActor, port: int, signing_key: bytes | None = None, host: str = "127.0.0.1"):
         self.actor = actor
         self.link = UdpLink.listen("companion", port, new_mav(VEHICLE_SYSID, COMPANION_COMPID, signing_key), host)
-        self.target: np.ndarray | None = None
+        self.target: tuple[float, float, float] | None = None
         self.prev_action = np.zeros(4, dtype=np.float32)
         self.prev_before = np.zeros(4, dtype=np.float32)
-        self.last_target: np.ndarray | None = None
+        self.last_target: tuple[float, float, float] | None = None
         self.last_time_usec: int | None = None
         self.last_answer: list[float] | None = None
         self.obs = np.zeros(22, dtype=np.float32)
@@ -74,11 +74,11 @@ class Companion:
     def on_odometry(self, msg) -> None:
         t0 = time.perf_counter()
         vals = (msg.x, msg.y, msg.z, msg.vx, msg.vy, msg.vz, msg.rollspeed, msg.pitchspeed, msg.yawspeed, *msg.q)
-        if not all(math.isfinite(v) for v in vals) or self.target is None:
+        if self.target is None or not math.isfinite(sum(vals)):  # NaN/inf (or absurd) anywhere
             self.stats.dropped += 1
             return
         same_step = self.last_time_usec is not None and msg.time_usec == self.last_time_usec
-        if same_step and self.last_answer and np.array_equal(self.target, self.last_target):
+        if same_step and self.last_answer and self.target == self.last_target:
             self.stats.repeated += 1
             self._send(msg.time_usec, self.last_answer)
             return
@@ -87,7 +87,7 @@ class Companion:
         elif self.last_time_usec is not None and msg.time_usec < self.last_time_usec:
             self.prev_action[:] = 0.0  # the vehicle restarted: a new flight
         self.prev_before[:] = self.prev_action
-        self.last_target = self.target.copy()
+        self.last_target = self.target
         build_observation((msg.x, msg.y, msg.z), self.target, rotation_rows_from_quaternion(msg.q),
                           (msg.rollspeed, msg.pitchspeed, msg.yawspeed), (msg.vx, msg.vy, msg.vz),
                           self.prev_action, self.obs)
@@ -105,15 +105,15 @@ class Companion:
             self.stats.loop_us.append((time.perf_counter() - t0) * 1e6)
 
     def _send(self, time_usec: int, answer: list[float]) -> None:
-        self.link.send(mavlink.MAVLink_set_actuator_control_target_message(
-            time_usec, 0, VEHICLE_SYSID, 1, answer + [0.0] * 4))
+        self.link.send_raw(pack_fast(self.link.mav, mavlink.MAVLink_set_actuator_control_target_message,
+                                     time_usec, 0, VEHICLE_SYSID, 1, answer + [0.0] * 4))
 
     def on_message(self, msg) -> None:
         t = msg.get_type()
         if t == "POSITION_TARGET_LOCAL_NED":
             tgt = (msg.x, msg.y, msg.z)
-            if all(math.isfinite(v) for v in tgt):
-                self.target = np.array(tgt, dtype=np.float64)
+            if math.isfinite(sum(tgt)):
+                self.target = tgt
         elif t == "ODOMETRY":
             self.on_odometry(msg)
 
