@@ -34,6 +34,7 @@ from mavlink_links import (
     mavlink,
     ned_to_latlon,
     new_mav,
+    pack_fast,
     quiet_gc,
 )
 
@@ -52,19 +53,23 @@ class SimConfig:
     """Lockstep: re-publish the state if no answer came for this long (firmware starting)."""
 
 
-def state_messages(raw: tuple, on_ground: bool, time_usec: int):
-    """The two HIL state messages for one state (``ArDroneModel.raw_state()`` floats)."""
+def state_fields(raw: tuple, on_ground: bool, time_usec: int) -> tuple[tuple, tuple]:
+    """Field values (pymavlink order) of the two HIL state messages for one state."""
     n, e, d, vn, ve, vd, roll, pitch, yaw, p, q, r = raw
-    qw, qx, qy, qz = (float(v) for v in euler_to_quaternion(roll, pitch, yaw))
+    quat = [float(v) for v in euler_to_quaternion(roll, pitch, yaw)]
     lat, lon = ned_to_latlon(n, e)
     speed = int(math.sqrt(vn * vn + ve * ve + vd * vd) * 100)
-    hil = mavlink.MAVLink_hil_state_quaternion_message(
-        time_usec, [qw, qx, qy, qz], p, q, r, int(round(lat * 1e7)), int(round(lon * 1e7)),
-        int(round((HOME_ALT_M - d) * 1000)), int(vn * 100), int(ve * 100), int(vd * 100), speed, speed, 0, 0, 0)
-    odo = mavlink.MAVLink_odometry_message(
-        time_usec, mavlink.MAV_FRAME_LOCAL_NED, mavlink.MAV_FRAME_LOCAL_NED, n, e, d, [qw, qx, qy, qz],
-        vn, ve, vd, p, q, r, _NAN21, _NAN21, 0, mavlink.MAV_ESTIMATOR_TYPE_NAIVE, 100 if on_ground else 0)
+    hil = (time_usec, quat, p, q, r, int(round(lat * 1e7)), int(round(lon * 1e7)), int(round((HOME_ALT_M - d) * 1000)),
+           int(vn * 100), int(ve * 100), int(vd * 100), speed, speed, 0, 0, 0)
+    odo = (time_usec, mavlink.MAV_FRAME_LOCAL_NED, mavlink.MAV_FRAME_LOCAL_NED, n, e, d, quat, vn, ve, vd, p, q, r,
+           _NAN21, _NAN21, 0, mavlink.MAV_ESTIMATOR_TYPE_NAIVE, 100 if on_ground else 0)
     return hil, odo
+
+
+def state_messages(raw: tuple, on_ground: bool, time_usec: int):
+    """The two HIL state messages (ODOMETRY: float32 state; HIL_STATE_QUATERNION: the standard one)."""
+    hil, odo = state_fields(raw, on_ground, time_usec)
+    return mavlink.MAVLink_hil_state_quaternion_message(*hil), mavlink.MAVLink_odometry_message(*odo)
 
 
 _NAN21 = [float("nan")] * 21
@@ -91,8 +96,10 @@ class Simulator:
         return int(round(self.model.time_s * 1e6))
 
     def publish(self) -> None:
-        hil, odo = state_messages(self.raw, self.model.on_ground(self.raw), self.time_usec())
-        self.link.send_batch([odo, hil])
+        hil, odo = state_fields(self.raw, self.model.on_ground(self.raw), self.time_usec())
+        mav = self.link.mav
+        self.link.send_raw(pack_fast(mav, mavlink.MAVLink_odometry_message, *odo) +
+                           pack_fast(mav, mavlink.MAVLink_hil_state_quaternion_message, *hil))
 
     def _apply(self, msg) -> bool:
         """Take the command; True if it answers the current state."""
