@@ -349,16 +349,7 @@ class FastMessage:
     def pack(self, mav) -> bytes:
         if mav.signing.sign_outgoing:
             return self.to_pymavlink().pack(mav)
-        payload = self._payload.rstrip(b"\x00") or b"\x00"  # MAVLink 2 payload truncation
-        msgid = self._cls.id
-        header = struct.pack("<BBBBBBBHB", 0xFD, len(payload), 0, 0, mav.seq, mav.srcSystem, mav.srcComponent,
-                             msgid & 0xFFFF, msgid >> 16)
-        crc = x25crc(header[1:] + payload)
-        crc.accumulate(struct.pack("B", self._cls.crc_extra))
-        mav.seq = (mav.seq + 1) % 256
-        mav.total_packets_sent += 1
-        mav.total_bytes_sent += len(header) + len(payload) + 2
-        return header + payload + struct.pack("<H", crc.crc)
+        return _frame(mav, self._cls, self._payload)
 
 
 FAST_TYPES = {cls.id: cls for cls in (mavlink.MAVLink_odometry_message,
@@ -379,13 +370,20 @@ def pack_fast(mav: mavlink.MAVLink, cls, *fields) -> bytes:
             flat.extend(by_name[name])
         else:
             flat.append(by_name[name])
-    payload = cls.unpacker.pack(*flat).rstrip(b"\x00") or b"\x00"
+    return _frame(mav, cls, cls.unpacker.pack(*flat))
+
+
+def _frame(mav: mavlink.MAVLink, cls, payload: bytes) -> bytes:
+    """An unsigned MAVLink 2 frame from ``mav``'s identity and sequence (payload zero-truncated)."""
+    payload = payload.rstrip(b"\x00") or b"\x00"
     msgid = cls.id
     header = struct.pack("<BBBBBBBHB", 0xFD, len(payload), 0, 0, mav.seq, mav.srcSystem, mav.srcComponent,
                          msgid & 0xFFFF, msgid >> 16)
     crc = x25crc(header[1:] + payload)
     crc.accumulate(struct.pack("B", cls.crc_extra))
     mav.seq = (mav.seq + 1) % 256
+    mav.total_packets_sent += 1
+    mav.total_bytes_sent += len(header) + len(payload) + 2
     return header + payload + struct.pack("<H", crc.crc)
 
 
