@@ -46,6 +46,8 @@ from mavlink_links import (
     FIRMWARE_COMPID,
     HIL_ARMED_FLAG,
     HOME_ALT_M,
+    PX4_MAIN_AUTO,
+    PX4_MODES,
     SIM_COMPID,
     VEHICLE_SYSID,
     UdpLink,
@@ -53,29 +55,12 @@ from mavlink_links import (
     ned_to_latlon,
     new_mav,
     pack_fast,
+    pwm_to_hil,
+    px4_custom_mode,
     quiet_gc,
 )
 
-# PX4 custom mode: main mode in bits 16-23, sub mode in bits 24-31.
-PX4_MAIN_POSCTL = 3
-PX4_MAIN_AUTO = 4
-PX4_MAIN_OFFBOARD = 6
-PX4_SUB_TAKEOFF = 2
-PX4_SUB_LOITER = 3
-PX4_SUB_LAND = 6
-
-
-def px4_custom_mode(main: int, sub: int = 0) -> int:
-    return (main << 16) | (sub << 24)
-
-
-MODES = {
-    "POSCTL": px4_custom_mode(PX4_MAIN_POSCTL),
-    "OFFBOARD": px4_custom_mode(PX4_MAIN_OFFBOARD),
-    "AUTO.TAKEOFF": px4_custom_mode(PX4_MAIN_AUTO, PX4_SUB_TAKEOFF),
-    "AUTO.LOITER": px4_custom_mode(PX4_MAIN_AUTO, PX4_SUB_LOITER),
-    "AUTO.LAND": px4_custom_mode(PX4_MAIN_AUTO, PX4_SUB_LAND),
-}
+MODES = {name: px4_custom_mode(main, sub) for name, (main, sub) in PX4_MODES.items()}
 MODE_BY_CUSTOM = {v: k for k, v in MODES.items()}
 COMPANION_MODES = ("OFFBOARD", "AUTO.LOITER")
 TELEMETRY_FLUSH_S = 0.01
@@ -164,6 +149,7 @@ class Firmware:
         self._tel_queue: list = []
         self._api_tel_queue: list = []
         self._last_flush_wall = 0.0
+        self._builders = self.telemetry_builders()  # message id -> builder, built once
         self.last_hb_wall = 0.0
         self.boot_wall = time.monotonic()
         self._stop = False
@@ -287,7 +273,7 @@ class Firmware:
         # every state (a held or re-published one too) goes to the companion first, so it works
         # while we do the rest; target before state in one datagram: it answers the state with
         # the latest target, and repeats its answer for a repeated state
-        batch = [self.position_target_msg(), msg_odometry_forward(msg)]
+        batch = [self.position_target_msg(), msg]  # the simulator's float ODOMETRY, unchanged
         if self._api_tel_queue:  # telemetry rides along in the state datagram
             batch += self._api_tel_queue[-32:]
             self._api_tel_queue = []
@@ -368,7 +354,7 @@ class Firmware:
                                   self.setpoint_vel if on_track else None)
         self.pwm = pwm
         self.motors_stopped = stopped
-        controls = [float(p) / C.PWM_MAX for p in pwm] + [0.0] * 12
+        controls = pwm_to_hil(pwm) + [0.0] * 12
         mode_flags = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | (HIL_ARMED_FLAG if self.armed else 0)
         self.hil.send_raw(pack_fast(self.hil.mav, mavlink.MAVLink_hil_actuator_controls_message,
                                     max(s.time_usec, 0), controls, mode_flags, 0))
@@ -523,7 +509,7 @@ class Firmware:
             self.ack(link, msg, M.MAV_RESULT_ACCEPTED if ok else M.MAV_RESULT_DENIED)
         elif cmd == M.MAV_CMD_SET_MESSAGE_INTERVAL:
             mid, interval = int(_or(p[0], -1)), _or(p[1], 0.0)
-            if mid < 0 or mid not in self.telemetry_builders():
+            if mid < 0 or mid not in self._builders:
                 self.ack(link, msg, M.MAV_RESULT_DENIED)
                 return
             if interval < 0:
@@ -612,14 +598,14 @@ class Firmware:
         if mode == "AUTO.TAKEOFF" and self.mode != "AUTO.TAKEOFF":
             self.pid.reset()
         if mode in COMPANION_MODES or mode == "POSCTL":
-            self.failsafe_active = False if mode != "AUTO.LAND" else self.failsafe_active
+            self.failsafe_active = False  # a ground station took control back
             if self.mode in ("AUTO.LAND", "AUTO.TAKEOFF"):
                 self.hold_at(self.target.copy() if self.mode == "AUTO.TAKEOFF" else self.state.position.copy())
                 self.target = self.setpoint.copy()
-        if mode in COMPANION_MODES:
-            self.last_companion_cmd_wall = max(self.last_companion_cmd_wall, time.monotonic() - 0.5 *
-                                               self.params["FS_TIMEOUT"]) if self.companion_alive() else \
-                self.last_companion_cmd_wall
+        if mode in COMPANION_MODES and self.companion_alive():
+            # an alive companion gets at least half a timeout of grace to take the first state
+            grace = time.monotonic() - 0.5 * self.params["FS_TIMEOUT"]
+            self.last_companion_cmd_wall = max(self.last_companion_cmd_wall, grace)
         self.mode = mode
         if announce:
             self.statustext(f"mode {mode}")
@@ -775,8 +761,8 @@ class Firmware:
             M.MAVLINK_MSG_ID_AUTOPILOT_VERSION: self.autopilot_version,
         }
 
-    def build_message(self, mid: int, for_gcs: bool = False):
-        b = self.telemetry_builders().get(mid)
+    def build_message(self, mid: int):
+        b = self._builders.get(mid)
         return None if b is None else b()
 
     def sys_status(self):
@@ -856,11 +842,6 @@ class Firmware:
                 M.MAV_PROTOCOL_CAPABILITY_COMMAND_INT | M.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT)
         return M.MAVLink_autopilot_version_message(caps, 0x01000000, 0, 0, 0, [0] * 8, [0] * 8, [0] * 8, 0, 0, 1,
                                                    [0] * 18)
-
-
-def msg_odometry_forward(msg):
-    """The state as the companion gets it: the simulator's float ODOMETRY, unchanged."""
-    return msg
 
 
 def _param_name(raw) -> str:

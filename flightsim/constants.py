@@ -105,14 +105,22 @@ HOVER_PWM = float(pwm_for_thrust(MASS_KG * GRAVITY_MPS2 / 4.0))
 """PWM at which the four rotors carry the weight (~50.2)."""
 
 
+PWM_PER_ACTION = 0.5 * (PWM_MAX - PWM_MIN)
+
+
 def action_to_pwm(action: np.ndarray) -> np.ndarray:
     """The one action->PWM map: affine [-1, 1] -> [0, 100] (the reference clipped 100*a instead)."""
-    return (np.clip(action, -1.0, 1.0) + 1.0) * (0.5 * (PWM_MAX - PWM_MIN)) + PWM_MIN
+    return (np.clip(action, -1.0, 1.0) + 1.0) * PWM_PER_ACTION + PWM_MIN
+
+
+def action_to_pwm_values(action: list[float]) -> list[float]:
+    """:func:`action_to_pwm` on plain floats already in [-1, 1] (the environment's hot path)."""
+    return [(a + 1.0) * PWM_PER_ACTION + PWM_MIN for a in action]
 
 
 def pwm_to_action(pwm: np.ndarray) -> np.ndarray:
     """Inverse of :func:`action_to_pwm`."""
-    return (np.asarray(pwm, dtype=np.float64) - PWM_MIN) / (0.5 * (PWM_MAX - PWM_MIN)) - 1.0
+    return (np.asarray(pwm, dtype=np.float64) - PWM_MIN) / PWM_PER_ACTION - 1.0
 
 
 def zup_to_ned(xyz_up: np.ndarray | tuple[float, float, float]) -> np.ndarray:

@@ -122,10 +122,6 @@ def quaternion_to_rotation_matrix(q) -> np.ndarray:
     return np.array(frames.rotation_rows_from_quaternion(q)).reshape(3, 3)
 
 
-def euler_to_rotation_matrix(roll: float, pitch: float, yaw: float) -> np.ndarray:
-    return np.array(frames.rotation_rows_from_euler(roll, pitch, yaw)).reshape(3, 3)
-
-
 class ArDroneModel:
     """JSBSim AR.Drone 2.0.  One instance owns one FDM (not picklable: create per worker).
 

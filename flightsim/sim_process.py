@@ -22,7 +22,6 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from flightsim import constants as C
 from flightsim.constants import GROUND_REST_Z_NED
 from flightsim.model import ArDroneModel, ModelOptions, VehicleState, euler_to_quaternion, state_at
 from mavlink_links import (
@@ -31,6 +30,7 @@ from mavlink_links import (
     SIM_COMPID,
     VEHICLE_SYSID,
     UdpLink,
+    hil_to_pwm,
     mavlink,
     ned_to_latlon,
     new_mav,
@@ -66,12 +66,6 @@ def state_fields(raw: tuple, on_ground: bool, time_usec: int) -> tuple[tuple, tu
     return hil, odo
 
 
-def state_messages(raw: tuple, on_ground: bool, time_usec: int):
-    """The two HIL state messages (ODOMETRY: float32 state; HIL_STATE_QUATERNION: the standard one)."""
-    hil, odo = state_fields(raw, on_ground, time_usec)
-    return mavlink.MAVLink_hil_state_quaternion_message(*hil), mavlink.MAVLink_odometry_message(*odo)
-
-
 _NAN21 = [float("nan")] * 21
 
 
@@ -103,9 +97,7 @@ class Simulator:
 
     def _apply(self, msg) -> bool:
         """Take the command; True if it answers the current state."""
-        self.pwm = [min(max(float(c), 0.0), 1.0) * C.PWM_MAX for c in msg.controls[:4]]
-        if not all(math.isfinite(v) for v in self.pwm):
-            self.pwm = [0.0] * 4
+        self.pwm = hil_to_pwm(msg.controls)
         self.armed = bool(msg.mode & HIL_ARMED_FLAG)
         self.last_cmd_wall = time.monotonic()
         return msg.time_usec == self.time_usec()

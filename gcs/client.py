@@ -12,25 +12,14 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from mavlink_links import DEFAULT_GCS_PORT, connect, mavlink, mavutil
+from mavlink_links import DEFAULT_GCS_PORT, PX4_MODES, connect, mavlink, mode_name
 
-PX4_MODES = {
-    "POSCTL": (3, 0), "OFFBOARD": (6, 0), "AUTO.TAKEOFF": (4, 2), "AUTO.LOITER": (4, 3), "AUTO.LAND": (4, 6),
-}
 RESULT_NAMES = {v: k.replace("MAV_RESULT_", "") for k, v in vars(mavlink).items() if k.startswith("MAV_RESULT_")
                 and isinstance(v, int)}
 
 
 class GcsError(RuntimeError):
     """A refusal or a timeout, with the reason."""
-
-
-def mode_name(custom_mode: int) -> str:
-    main, sub = (custom_mode >> 16) & 0xFF, (custom_mode >> 24) & 0xFF
-    for name, (m, s) in PX4_MODES.items():
-        if m == main and s == sub:
-            return name
-    return f"PX4 {main}/{sub}"
 
 
 @dataclass
@@ -326,5 +315,3 @@ def _state_name(s: int) -> str:
     e = mavlink.enums["MAV_STATE"]
     return e[s].name.replace("MAV_STATE_", "") if s in e else str(s)
 
-
-_ = mavutil

@@ -92,7 +92,7 @@ class FlightRecorder:
         elif t == "STATUSTEXT":
             rr.log("events", rr.TextLog(msg.text, level=_level(msg.severity)), recording=rec)
         elif t == "HEARTBEAT" and msg.get_srcComponent() == 1:
-            from gcs.client import mode_name
+            from mavlink_links import mode_name
 
             mode = mode_name(msg.custom_mode)
             armed = bool(msg.base_mode & 128)

@@ -44,6 +44,39 @@ def ned_to_latlon(north: float, east: float) -> tuple[float, float]:
     lon = HOME_LON_DEG + math.degrees(east / (EARTH_RADIUS_M * math.cos(math.radians(HOME_LAT_DEG))))
     return lat, lon
 
+# Flight modes, PX4's encoding (MAVProxy and MAVSDK decode modes only for PX4 and ArduPilot):
+# custom_mode = main mode << 16 | sub mode << 24.  The one table for firmware and clients.
+PX4_MODES = {
+    "POSCTL": (3, 0), "OFFBOARD": (6, 0), "AUTO.TAKEOFF": (4, 2), "AUTO.LOITER": (4, 3), "AUTO.LAND": (4, 6),
+}
+PX4_MAIN_AUTO = 4
+
+
+def px4_custom_mode(main: int, sub: int = 0) -> int:
+    return (main << 16) | (sub << 24)
+
+
+def mode_name(custom_mode: int) -> str:
+    """PX4 custom mode -> our name (or 'PX4 main/sub' for one this vehicle does not have)."""
+    main, sub = (custom_mode >> 16) & 0xFF, (custom_mode >> 24) & 0xFF
+    for name, (m, s) in PX4_MODES.items():
+        if (m, s) == (main, sub):
+            return name
+    return f"PX4 {main}/{sub}"
+
+
+def pwm_to_hil(pwm) -> list[float]:
+    """HIL_ACTUATOR_CONTROLS.controls[0:4] = PWM / 100 in [0, 1] (the HIL wire's normalisation)."""
+    return [float(p) / 100.0 for p in pwm]
+
+
+def hil_to_pwm(controls) -> list[float]:
+    """Inverse of :func:`pwm_to_hil`, clipped; non-finite values give 0 (motor idle)."""
+    import math
+
+    return [min(max(float(c), 0.0), 1.0) * 100.0 if math.isfinite(c) else 0.0 for c in controls[:4]]
+
+
 # Identities
 VEHICLE_SYSID = 1
 FIRMWARE_COMPID = mavlink.MAV_COMP_ID_AUTOPILOT1  # 1
@@ -293,20 +326,10 @@ class UdpLink:
 def filter_frames(data: bytes, only: frozenset[int]) -> bytes:
     """Keep the MAVLink 2 frames whose id is in ``only``; anything unparseable passes whole
     (pymavlink then judges it), so filtering never hides bad input from the counters."""
-    kept = []
-    i, n = 0, len(data)
-    while i < n:
-        if data[i] != 0xFD or i + 10 > n:
-            return data  # not a clean run of v2 frames: let the parser deal with it
-        length = data[i + 1]
-        size = 12 + length + (13 if data[i + 2] & 0x01 else 0)
-        if i + size > n:
-            return data
-        msgid = data[i + 7] | (data[i + 8] << 8) | (data[i + 9] << 16)
-        if msgid in only:
-            kept.append(data[i:i + size])
-        i += size
-    return b"".join(kept)
+    frames = split_frames(data)
+    if frames is None:
+        return data
+    return b"".join(f for f in frames if (f[7] | (f[8] << 8) | (f[9] << 16)) in only)
 
 
 class FastMessage:
@@ -436,7 +459,8 @@ def connect(url: str, source_system: int = GCS_SYSID, source_component: int = GC
 
 
 __all__ = [
-    "mavlink", "mavutil", "HOME_LAT_DEG", "HOME_LON_DEG", "HOME_ALT_M", "EARTH_RADIUS_M", "ned_to_latlon",
+    "mavlink", "mavutil", "PX4_MODES", "PX4_MAIN_AUTO", "px4_custom_mode", "mode_name", "pwm_to_hil",
+    "hil_to_pwm", "HOME_LAT_DEG", "HOME_LON_DEG", "HOME_ALT_M", "EARTH_RADIUS_M", "ned_to_latlon",
     "DEFAULT_HIL_PORT", "DEFAULT_GCS_PORT", "DEFAULT_API_PORT", "VEHICLE_SYSID",
     "FIRMWARE_COMPID", "SIM_COMPID", "COMPANION_COMPID", "GCS_SYSID", "GCS_COMPID", "HIL_ARMED_FLAG",
     "free_udp_port", "quiet_gc", "signing_key", "enable_signing", "new_mav", "UdpLink", "connect",

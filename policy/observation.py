@@ -12,8 +12,6 @@ from __future__ import annotations
 
 import numpy as np
 
-from flightsim.frames import rotation_rows_from_euler
-
 OBSERVATION_SIZE = 22
 OBSERVATION_LAYOUT = {
     "relative_position_ned": slice(0, 3),
@@ -22,9 +20,6 @@ OBSERVATION_LAYOUT = {
     "velocity_ned": slice(15, 18),
     "previous_action": slice(18, 22),
 }
-
-
-rotation_matrix_from_euler = rotation_rows_from_euler  # the env's hot path (9 floats)
 
 
 def build_observation(

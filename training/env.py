@@ -18,8 +18,9 @@ import gymnasium as gym
 import numpy as np
 
 from flightsim import constants as C
+from flightsim.frames import rotation_rows_from_euler
 from flightsim.model import ArDroneModel, ModelOptions, VehicleState, euler_to_quaternion
-from policy.observation import OBSERVATION_SIZE, build_observation, rotation_matrix_from_euler
+from policy.observation import OBSERVATION_SIZE, build_observation
 
 PAPER_TARGET_ZUP = (0.0, 0.0, 1.7)
 PAPER_TARGET_NED = tuple(C.zup_to_ned(PAPER_TARGET_ZUP))
@@ -158,7 +159,7 @@ class ArDroneGoToTargetEnv(gym.Env):
 
     def _observe(self) -> np.ndarray:
         s = self._raw
-        return build_observation(s[0:3], self._target, rotation_matrix_from_euler(s[6], s[7], s[8]),
+        return build_observation(s[0:3], self._target, rotation_rows_from_euler(s[6], s[7], s[8]),
                                  s[9:12], s[3:6], self._prev_action, self._obs)
 
     def _distance(self) -> float:
@@ -174,7 +175,7 @@ class ArDroneGoToTargetEnv(gym.Env):
             if not math.isfinite(v):
                 raise ValueError(f"action contains NaN or infinity: {a}")
         a = [min(max(v, -1.0), 1.0) for v in a]
-        self.model.step_unchecked([(v + 1.0) * 50.0 for v in a])  # == action_to_pwm
+        self.model.step_unchecked(C.action_to_pwm_values(a))
         self._prev_action[:] = a
         self._steps += 1
         if self._path is not None:
@@ -205,4 +206,4 @@ class ArDroneGoToTargetEnv(gym.Env):
 
     @property
     def pwm(self) -> np.ndarray:
-        return (self._prev_action.astype(np.float64) + 1.0) * 50.0
+        return C.action_to_pwm(self._prev_action.astype(np.float64))
