@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import dataclasses
 import json
 import os
 import signal
@@ -139,3 +140,49 @@ def test_shipped_policy_loads_without_the_training_code():
     assert r.stdout.split() == ["(4,)", "False", "False"]
     meta = json.loads((ROOT / "policy" / "weights" / "sac_ardrone.json").read_text())
     assert meta["config"]["seed"] == 1 and meta["eval"]["survived"] == 216
+
+
+@pytest.mark.parametrize("autotune", [True, False])
+def test_hand_written_gradients_equal_autograd_of_the_loss(autotune):
+    """The fast path's gradients are those of the readable loss (``_twin_q_loss``)."""
+    cfg = SACConfig.from_dict({**TINY, "critic_hidden": [48, 40], "actor_hidden": [24, 16],
+                               "autotune_alpha": autotune})
+    agent = SAC(cfg)
+    buf = ReplayBuffer(400)
+    rng = np.random.default_rng(3)
+    n = 400
+    buf.add(rng.normal(size=(n, 22)).astype(np.float32), rng.uniform(-1, 1, (n, 4)).astype(np.float32),
+            rng.normal(size=n).astype(np.float32), rng.normal(size=(n, 22)).astype(np.float32),
+            rng.uniform(size=n) < 0.2)
+    batch = buf.sample(128, torch.Generator().manual_seed(0))
+    noise = torch.randn(256, 4)
+    loss, ref_stats = agent._twin_q_loss(batch, noise)
+    wrt = [p for p in agent.trained if p.requires_grad]
+    reference = dict(zip(wrt, torch.autograd.grad(loss, wrt), strict=True))
+    stats = agent._twin_q_gradients(batch, noise)
+    for p, g in reference.items():
+        assert torch.allclose(agent.grads[p], g, rtol=1e-4, atol=1e-6 * float(g.abs().max() + 1e-3)), p.shape
+    for k, v in ref_stats.items():
+        assert torch.allclose(stats[k], v, rtol=1e-5), k
+
+
+def test_manual_and_autograd_training_steps_agree():
+    cfg = SACConfig.from_dict(TINY)
+    buf = ReplayBuffer(500)
+    rng = np.random.default_rng(4)
+    buf.add(rng.normal(size=(500, 22)).astype(np.float32), rng.uniform(-1, 1, (500, 4)).astype(np.float32),
+            rng.normal(size=500).astype(np.float32), rng.normal(size=(500, 22)).astype(np.float32),
+            np.zeros(500, bool))
+    weights = []
+    torch.manual_seed(7)
+    initial = SAC(cfg).flat.clone()
+    for manual in (True, False):
+        torch.manual_seed(7)
+        agent = SAC(dataclasses.replace(cfg, manual_gradients=manual))
+        assert torch.equal(agent.flat, initial)
+        gen = torch.Generator().manual_seed(0)
+        for _ in range(10):
+            agent.update(buf.sample(cfg.batch_size, gen))
+        weights.append(torch.cat([agent.flat, agent.flat_target]))
+    assert torch.allclose(weights[0], weights[1], atol=1e-5)
+    assert (weights[0][:len(initial)] - initial).abs().max() > 1e-3

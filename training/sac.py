@@ -8,9 +8,12 @@ Two named recipes:
   fixed temperature, Adam lr 1e-4, batch 4000, buffer 1e6, one update per env step.
 
 Speed levers used (measured by ``uav bench train``): the twin critics are one batched
-network (one bmm per layer for both), polyak averaging with ``torch._foreach`` ops, the
-replay buffer lives in torch tensors (sampling is one gather), float32 everywhere, a
-fixed small number of torch threads, environments stepped in-process with the
+network (one bmm per layer for both); the twin-Q update's gradients are written out by
+hand (``_twin_q_gradients``; ``_twin_q_loss`` is the same update as an autograd loss, and
+a test pins the two together), which removes autograd's per-op bookkeeping; every trained
+tensor is a view of one flat tensor, so Adam and the polyak average are a few kernels in
+all; the replay buffer is one torch tensor (sampling is one gather); float32 everywhere;
+a fixed small number of torch threads; environments stepped in-process with the
 observation written straight into a preallocated array.
 """
 
@@ -90,6 +93,9 @@ class SACConfig:
     """Write the resumable checkpoint this often (and at the end / on SIGTERM)."""
     torch_threads: int = 2
     """torch intra-op threads (the machine has 2 cores)."""
+    manual_gradients: bool = True
+    """twin_q: compute the update's gradients by hand (fast); False runs the same loss through
+    autograd (the readable definition, for changing the loss)."""
     stop_at_bar: bool = False
     """Stop at the first evaluation that meets the bar (216/216, mean distance <= 0.20 m)."""
     max_wallclock_s: float = 0.0
@@ -152,10 +158,10 @@ class Actor(nn.Module):
         log_std = LOG_STD_MIN + 0.5 * (LOG_STD_MAX - LOG_STD_MIN) * (log_std + 1)
         return self.mean(h), log_std
 
-    def sample(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def sample(self, obs: torch.Tensor, noise: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
         mean, log_std = self(obs)
         std = log_std.exp()
-        u = mean + std * torch.randn_like(mean)
+        u = mean + std * (torch.randn_like(mean) if noise is None else noise)
         a = torch.tanh(u)
         # log N(u; mean, std) - sum log(1 - tanh(u)^2), the latter in a stable form
         logp = (-0.5 * ((u - mean) / std) ** 2 - log_std - 0.5 * math.log(2 * math.pi)).sum(-1)
@@ -195,46 +201,127 @@ def ensemble_forward(weights: list[torch.Tensor], biases: list[torch.Tensor], h:
     return h.squeeze(-1)
 
 
+def _ensemble_forward_keeping(weights, biases, x: torch.Tensor) -> tuple[torch.Tensor, list[torch.Tensor]]:
+    """``ensemble_forward`` that also returns each layer's input, for ``_ensemble_backward``."""
+    inputs = [x]
+    for i in range(len(weights) - 1):
+        inputs.append(torch.baddbmm(biases[i], inputs[-1], weights[i]).relu_())
+    return torch.baddbmm(biases[-1], inputs[-1], weights[-1]).squeeze(-1), inputs
+
+
+def _ensemble_backward(weights, inputs, d_out: torch.Tensor, d_weights, d_biases, param_rows: int) -> torch.Tensor:
+    """Back-propagate dL/d(output) (E, B) through the ReLU ensemble; writes into
+    ``d_weights``/``d_biases`` the parameter gradients of the first ``param_rows`` rows and
+    returns dL/d(input) (E, B, in) of all rows."""
+    g = d_out.unsqueeze(-1)
+    for i in reversed(range(len(weights))):
+        torch.bmm(inputs[i][:, :param_rows].transpose(1, 2), g[:, :param_rows], out=d_weights[i])
+        torch.sum(g[:, :param_rows], 1, keepdim=True, out=d_biases[i])
+        g = torch.bmm(g, weights[i].transpose(1, 2))
+        if i > 0:
+            g = torch.ops.aten.threshold_backward(g, inputs[i], 0)
+    return g
+
+
 # ----------------------------------------------------------------------------- buffer
 class ReplayBuffer:
+    """Transitions as rows of one tensor ``[obs | act | rew | done | next_obs]``: sampling a
+    minibatch is one gather, and the fields are column views of it."""
+
+    _ACT = slice(OBSERVATION_SIZE, OBSERVATION_SIZE + ACTION_SIZE)
+    _REW = OBSERVATION_SIZE + ACTION_SIZE
+    _DONE = _REW + 1
+    _NEXT = slice(_DONE + 1, _DONE + 1 + OBSERVATION_SIZE)
+
     def __init__(self, capacity: int):
         self.capacity = capacity
-        self.obs = torch.zeros(capacity, OBSERVATION_SIZE)
-        self.act = torch.zeros(capacity, ACTION_SIZE)
-        self.rew = torch.zeros(capacity)
-        self.next_obs = torch.zeros(capacity, OBSERVATION_SIZE)
-        self.done = torch.zeros(capacity)
+        self.rows = torch.zeros(capacity, 2 * OBSERVATION_SIZE + ACTION_SIZE + 2)
         self.pos = 0
         self.size = 0
 
     def add(self, obs, act, rew, next_obs, done) -> None:
         n = len(obs)
+        block = torch.empty(n, self.rows.shape[1])
+        block[:, :OBSERVATION_SIZE] = torch.from_numpy(np.asarray(obs, np.float32))
+        block[:, self._ACT] = torch.from_numpy(np.asarray(act, np.float32))
+        block[:, self._REW] = torch.from_numpy(np.asarray(rew, np.float32))
+        block[:, self._DONE] = torch.from_numpy(np.asarray(done, np.float32))
+        block[:, self._NEXT] = torch.from_numpy(np.asarray(next_obs, np.float32))
         idx = (torch.arange(n) + self.pos) % self.capacity
-        self.obs[idx] = torch.from_numpy(obs)
-        self.act[idx] = torch.from_numpy(act)
-        self.rew[idx] = torch.from_numpy(rew)
-        self.next_obs[idx] = torch.from_numpy(next_obs)
-        self.done[idx] = torch.from_numpy(done.astype(np.float32))
+        self.rows[idx] = block
         self.pos = (self.pos + n) % self.capacity
         self.size = min(self.size + n, self.capacity)
 
     def sample(self, batch: int, gen: torch.Generator):
-        idx = torch.randint(0, self.size, (batch,), generator=gen)
-        return self.obs[idx], self.act[idx], self.rew[idx], self.next_obs[idx], self.done[idx]
+        """(obs, act, rew, next_obs, done) of ``batch`` uniformly drawn transitions."""
+        rows = self.rows.index_select(0, torch.randint(0, self.size, (batch,), generator=gen))
+        return (rows[:, :OBSERVATION_SIZE], rows[:, self._ACT], rows[:, self._REW], rows[:, self._NEXT],
+                rows[:, self._DONE])
 
     def state(self) -> dict:
-        n = self.size
-        return {"obs": self.obs[:n].clone(), "act": self.act[:n].clone(), "rew": self.rew[:n].clone(),
-                "next_obs": self.next_obs[:n].clone(), "done": self.done[:n].clone(), "pos": self.pos}
+        rows = self.rows[:self.size]
+        return {"obs": rows[:, :OBSERVATION_SIZE].clone(), "act": rows[:, self._ACT].clone(),
+                "rew": rows[:, self._REW].clone(), "next_obs": rows[:, self._NEXT].clone(),
+                "done": rows[:, self._DONE].clone(), "pos": self.pos}
 
     def load(self, st: dict) -> None:
         n = len(st["rew"])
         if n > self.capacity:
             raise ValueError("checkpoint buffer larger than the configured capacity")
-        for k in ("obs", "act", "rew", "next_obs", "done"):
-            getattr(self, k)[:n] = st[k]
-        self.size = n
+        self.pos = 0
+        self.size = 0
+        self.add(st["obs"].numpy(), st["act"].numpy(), st["rew"].numpy(), st["next_obs"].numpy(),
+                 st["done"].numpy())
         self.pos = int(st["pos"]) % self.capacity
+
+
+# ----------------------------------------------------------------------------- flat parameters
+def flatten_into_one(tensors: list[torch.Tensor]) -> torch.Tensor:
+    """Re-home each tensor as a view of one new flat tensor (values kept) and return it, so
+    an optimiser step or a polyak average over all of them is one kernel per operation."""
+    flat = torch.cat([t.detach().reshape(-1) for t in tensors])
+    views_of(flat, tensors, rebind=True)
+    return flat
+
+
+def views_of(flat: torch.Tensor, like: list[torch.Tensor], rebind: bool = False) -> list[torch.Tensor]:
+    """Views of ``flat`` shaped like ``like``, in order (``rebind``: make them the tensors' data)."""
+    out, off = [], 0
+    for t in like:
+        view = flat[off:off + t.numel()].view_as(t)
+        if rebind:
+            t.data = view
+        out.append(view)
+        off += t.numel()
+    return out
+
+
+class FlatAdam:
+    """torch.optim.Adam's update (eps added to sqrt(v_hat)) for one flat parameter tensor,
+    with a per-element learning rate so the actor, critics and temperature keep their own."""
+
+    def __init__(self, param: torch.Tensor, lr: torch.Tensor, betas=(0.9, 0.999), eps: float = 1e-8):
+        self.param, self.lr, self.betas, self.eps = param, lr, betas, eps
+        self.grad = torch.zeros_like(param)
+        self.m = torch.zeros_like(param)
+        self.v = torch.zeros_like(param)
+        self.steps = 0
+
+    def step(self) -> None:
+        b1, b2 = self.betas
+        self.steps += 1
+        self.m.lerp_(self.grad, 1 - b1)
+        self.v.mul_(b2).addcmul_(self.grad, self.grad, value=1 - b2)
+        denom = (self.v / (1 - b2 ** self.steps)).sqrt_().add_(self.eps)
+        self.param.addcmul_(self.m / denom, self.lr, value=-1 / (1 - b1 ** self.steps))
+
+    def state_dict(self) -> dict:
+        return {"m": self.m.clone(), "v": self.v.clone(), "steps": self.steps}
+
+    def load_state_dict(self, st: dict) -> None:
+        self.m.copy_(st["m"])
+        self.v.copy_(st["v"])
+        self.steps = int(st["steps"])
 
 
 # ----------------------------------------------------------------------------- agent
@@ -255,16 +342,18 @@ class SAC:
             self.v_target.load_state_dict(self.v.state_dict())
             critic_params += list(self.v.parameters())
             self._target_pairs = (list(self.v_target.parameters()), list(self.v.parameters()))
-        else:
-            self._target_pairs = (list(self.q_target.parameters()), list(self.q.parameters()))
         self.log_alpha = torch.tensor(math.log(cfg.alpha), requires_grad=cfg.autotune_alpha)
         if cfg.variant == "twin_q":
-            # one optimiser (and one foreach kernel set) for the fused update of all three losses
-            groups = [{"params": critic_params, "lr": cfg.critic_lr},
-                      {"params": list(self.actor.parameters()), "lr": cfg.actor_lr}]
-            if cfg.autotune_alpha:
-                groups.append({"params": [self.log_alpha], "lr": cfg.alpha_lr})
-            self.opt = torch.optim.Adam(groups, foreach=True)
+            # critics first, so the polyak average is one lerp over the head of the flat tensor
+            self.trained = [*critic_params, *self.actor.parameters(), self.log_alpha]
+            self.flat = flatten_into_one(self.trained)
+            self.flat_target = flatten_into_one(list(self.q_target.parameters()))
+            self.n_critic = self.flat_target.numel()
+            lr = torch.full_like(self.flat, cfg.actor_lr)
+            lr[:self.n_critic] = cfg.critic_lr
+            lr[-1] = cfg.alpha_lr if cfg.autotune_alpha else 0.0
+            self.opt = FlatAdam(self.flat, lr)
+            self.grads = dict(zip(self.trained, views_of(self.opt.grad, self.trained), strict=True))
         else:
             self.critic_opt = torch.optim.Adam(critic_params, lr=cfg.critic_lr, foreach=True)
             self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=cfg.actor_lr, foreach=True)
@@ -283,20 +372,35 @@ class SAC:
         return self._update_paper(batch)
 
     def _update_twin_q(self, batch) -> dict:
-        """Critic, actor and temperature losses from one forward/backward pass.
+        """One step of the critics, the actor and the temperature on one minibatch."""
+        noise = torch.randn(2 * batch[0].shape[0], ACTION_SIZE)
+        if self.cfg.manual_gradients:
+            stats = self._twin_q_gradients(batch, noise)
+        else:
+            loss, stats = self._twin_q_loss(batch, noise)
+            wrt = [p for p in self.trained if p.requires_grad]
+            for p, g in zip(wrt, torch.autograd.grad(loss, wrt), strict=True):
+                self.grads[p].copy_(g)
+        self.opt.step()
+        with torch.no_grad():
+            self.flat_target.lerp_(self.flat[:self.n_critic], self.cfg.tau)
+        self.updates += 1
+        return stats
+
+    def _twin_q_loss(self, batch, noise: torch.Tensor) -> tuple[torch.Tensor, dict]:
+        """The update's definition: critic, actor and temperature losses in one sum.
 
         The actor runs once on [s; s'] (the s' half, detached, feeds the target); the twin
         critics run as one batched network per pass (target on s', online with detached
-        weights on (s, pi(s)) for the actor, online on the batch); one Adam step updates
-        everything.  The
-        actor thus sees the critic from before this step's critic update (a simultaneous
-        rather than sequential update), which is SAC's original formulation.
+        weights on (s, pi(s)) for the actor, online on the batch).  The actor thus sees the
+        critic from before this step's critic update (a simultaneous rather than sequential
+        update), which is SAC's original formulation.
         """
         obs, act, rew, next_obs, done = batch
         cfg = self.cfg
         b = obs.shape[0]
         alpha = self.log_alpha.detach().exp()
-        a_all, logp_all = self.actor.sample(torch.cat([obs, next_obs]))
+        a_all, logp_all = self.actor.sample(torch.cat([obs, next_obs]), noise)
         a_pi, logp_pi = a_all[:b], logp_all[:b]
         a_next, logp_next = a_all[b:].detach(), logp_all[b:].detach()
         with torch.no_grad():
@@ -312,33 +416,89 @@ class SAC:
         loss = critic_loss + actor_loss
         if cfg.autotune_alpha:
             loss = loss - (self.log_alpha * (logp_pi.detach() + self.target_entropy)).mean()
-        self.opt.zero_grad(set_to_none=True)
-        loss.backward()
-        self.opt.step()
-        self._polyak()
-        return {"critic_loss": critic_loss.detach(), "actor_loss": actor_loss.detach(),
-                "entropy": -logp_pi.detach().mean()}
+        return loss, {"critic_loss": critic_loss.detach(), "actor_loss": actor_loss.detach(),
+                      "entropy": -logp_pi.detach().mean()}
+
+    @torch.no_grad()
+    def _twin_q_gradients(self, batch, noise: torch.Tensor) -> dict:
+        """The gradients of ``_twin_q_loss`` written out by hand into ``self.grads``.
+
+        Actor: h = MLP(x), mean and t = tanh(head) from h, log_std = MIN + c (t + 1),
+        u = mean + std * noise, a = tanh(u),
+        logp = sum(-noise^2 / 2 - log_std - log(2 pi) / 2 + log(1 - tanh(u)^2)).
+        With L_actor = mean(alpha logp - min_e Q_e(s, a)):
+        dL/du = (alpha 2a - dQ/da (1 - a^2)) / B, dL/dmean = dL/du,
+        dL/dlog_std = dL/du * std * noise - alpha / B.
+        Critics: dL/dQ_e = 2 (Q_e - y) / B for each member.  Temperature:
+        dL/dlog_alpha = -mean(logp + target_entropy).
+        """
+        obs, act, rew, next_obs, done = batch
+        cfg = self.cfg
+        b = obs.shape[0]
+        alpha = self.log_alpha.exp()
+        linears = [m for m in self.actor.net if isinstance(m, nn.Linear)]
+        hidden = [torch.cat([obs, next_obs])]
+        for lin in linears:
+            hidden.append(torch.addmm(lin.bias, hidden[-1], lin.weight.t()).relu_())
+        mean = torch.addmm(self.actor.mean.bias, hidden[-1], self.actor.mean.weight.t())
+        t = torch.tanh(torch.addmm(self.actor.log_std.bias, hidden[-1], self.actor.log_std.weight.t()))
+        c = 0.5 * (LOG_STD_MAX - LOG_STD_MIN)
+        log_std = LOG_STD_MIN + c * (t + 1)
+        std = log_std.exp()
+        u = mean + std * noise
+        a = torch.tanh(u)
+        logp = (-0.5 * noise ** 2 - log_std - 0.5 * math.log(2 * math.pi)
+                - 2 * (math.log(2) - u - F.softplus(-2 * u))).sum(-1)
+        a_pi, logp_pi = a[:b], logp[:b]
+        # target
+        q_next = ensemble_forward(list(self.q_target.weights), list(self.q_target.biases),
+                                  torch.cat([next_obs, a[b:]], 1).expand(2, -1, -1)).min(0).values
+        y = rew + cfg.gamma * (1 - done) * (q_next - alpha * logp[b:])
+        # online critics on the data (critic loss) and on (s, pi(s)) (actor loss) in one pass of
+        # 2B rows; the weight gradients take the data rows only, the input gradient the pi rows
+        weights, biases = list(self.q.weights), list(self.q.biases)
+        x = torch.cat([torch.cat([obs, act], 1), torch.cat([obs, a_pi], 1)]).expand(2, -1, -1)
+        q_both, inputs = _ensemble_forward_keeping(weights, biases, x)
+        err = q_both[:, :b] - y
+        q_pi, argmin = q_both[:, b:].min(0)
+        d_q = torch.empty_like(q_both)
+        torch.mul(err, 2.0 / b, out=d_q[:, :b])
+        d_q[:, b:].zero_().scatter_(0, argmin.unsqueeze(0), -1.0 / b)
+        d_x = _ensemble_backward(weights, inputs, d_q, [self.grads[w] for w in weights],
+                                 [self.grads[v] for v in biases], param_rows=b)
+        d_a = d_x[:, b:, OBSERVATION_SIZE:].sum(0)
+        d_u = d_a * (1 - a_pi * a_pi) + (2.0 / b) * alpha * a_pi
+        d_log_std = d_u * std[:b] * noise[:b] - alpha / b
+        d_t = d_log_std * c * (1 - t[:b] * t[:b])
+        h = hidden[-1][:b]
+        torch.mm(d_u.t(), h, out=self.grads[self.actor.mean.weight])
+        torch.sum(d_u, 0, out=self.grads[self.actor.mean.bias])
+        torch.mm(d_t.t(), h, out=self.grads[self.actor.log_std.weight])
+        torch.sum(d_t, 0, out=self.grads[self.actor.log_std.bias])
+        d_h = d_u @ self.actor.mean.weight + d_t @ self.actor.log_std.weight
+        for i in reversed(range(len(linears))):
+            d_h = torch.ops.aten.threshold_backward(d_h, hidden[i + 1][:b], 0)
+            torch.mm(d_h.t(), hidden[i][:b], out=self.grads[linears[i].weight])
+            torch.sum(d_h, 0, out=self.grads[linears[i].bias])
+            if i > 0:
+                d_h = d_h @ linears[i].weight
+        if cfg.autotune_alpha:
+            self.grads[self.log_alpha].fill_(-(logp_pi + self.target_entropy).mean())
+        return {"critic_loss": (err ** 2).mean(1).sum(), "actor_loss": (alpha * logp_pi - q_pi).mean(),
+                "entropy": -logp_pi.mean()}
 
     def _update_paper(self, batch) -> dict:
         """The paper's SAC (v1): V and target V, twin Q, fixed or tuned alpha, sequential steps."""
         obs, act, rew, next_obs, done = batch
         cfg = self.cfg
         alpha = self.log_alpha.detach().exp()
-        if cfg.variant == "paper":
-            with torch.no_grad():
-                y = rew + cfg.gamma * (1 - done) * self.v_target(next_obs)[0]
-                a_new, logp_new = self.actor.sample(obs)
-                v_y = self.q(torch.cat([obs, a_new], 1)).min(0).values - alpha * logp_new
-            q = self.q(torch.cat([obs, act], 1))
-            v = self.v(obs)[0]
-            critic_loss = ((q - y) ** 2).mean(1).sum() + 0.5 * ((v - v_y) ** 2).mean()
-        else:
-            with torch.no_grad():
-                next_a, next_logp = self.actor.sample(next_obs)
-                q_next = self.q_target(torch.cat([next_obs, next_a], 1)).min(0).values - alpha * next_logp
-                y = rew + cfg.gamma * (1 - done) * q_next
-            q = self.q(torch.cat([obs, act], 1))
-            critic_loss = ((q - y) ** 2).mean(1).sum()
+        with torch.no_grad():
+            y = rew + cfg.gamma * (1 - done) * self.v_target(next_obs)[0]
+            a_new, logp_new = self.actor.sample(obs)
+            v_y = self.q(torch.cat([obs, a_new], 1)).min(0).values - alpha * logp_new
+        q = self.q(torch.cat([obs, act], 1))
+        v = self.v(obs)[0]
+        critic_loss = ((q - y) ** 2).mean(1).sum() + 0.5 * ((v - v_y) ** 2).mean()
         self.critic_opt.zero_grad(set_to_none=True)
         critic_loss.backward()
         self.critic_opt.step()
@@ -365,7 +525,7 @@ class SAC:
         return out
 
     def _polyak(self) -> None:
-        """Target networks <- tau * online + (1 - tau) * target, as foreach kernels."""
+        """Target networks <- tau * online + (1 - tau) * target (paper variant), as foreach kernels."""
         with torch.no_grad():
             tgt, src = self._target_pairs
             torch._foreach_mul_(tgt, 1 - self.cfg.tau)
@@ -378,10 +538,14 @@ class SAC:
         return a.numpy()
 
     def numpy_actor(self, metadata: dict | None = None):
-        return actor_from_state_dict(self.actor.state_dict(), metadata)
+        """A snapshot of the actor as policy.actor's numpy network."""
+        return actor_from_state_dict({k: v.clone() for k, v in self.actor.state_dict().items()}, metadata)
 
     def state(self) -> dict:
-        st = {"actor": self.actor.state_dict(), "q": self.q.state_dict(), "q_target": self.q_target.state_dict(),
+        def copy(module: nn.Module) -> dict:  # detached from the live (flat) tensors
+            return {k: v.clone() for k, v in module.state_dict().items()}
+
+        st = {"actor": copy(self.actor), "q": copy(self.q), "q_target": copy(self.q_target),
               "log_alpha": self.log_alpha.detach().clone(), "updates": self.updates,
               "target_entropy": self.target_entropy}
         if self.cfg.variant == "paper":
