@@ -50,6 +50,7 @@ from mavlink_links import (
     PX4_MODES,
     SIM_COMPID,
     VEHICLE_SYSID,
+    Encoded,
     UdpLink,
     mavlink,
     ned_to_latlon,
@@ -769,21 +770,22 @@ class Firmware:
         sensors = (mavlink.MAV_SYS_STATUS_SENSOR_3D_GYRO | mavlink.MAV_SYS_STATUS_SENSOR_3D_ACCEL |
                    mavlink.MAV_SYS_STATUS_SENSOR_GPS | mavlink.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS)
         healthy = 0 if self.sim_lost else sensors
-        return mavlink.MAVLink_sys_status_message(sensors, sensors, healthy, 0, 12600, -1, -1, 0, 0, 0, 0, 0, 0)
+        return Encoded(mavlink.MAVLink_sys_status_message, sensors, sensors, healthy, 0, 12600, -1, -1,
+                       0, 0, 0, 0, 0, 0)
 
     def attitude(self):
         s = self.state
-        return mavlink.MAVLink_attitude_message(self.time_boot_ms(), *(float(v) for v in s.euler),
+        return Encoded(mavlink.MAVLink_attitude_message, self.time_boot_ms(), *(float(v) for v in s.euler),
                                                 *(float(v) for v in s.rates))
 
     def attitude_quaternion(self):
         s = self.state
-        return mavlink.MAVLink_attitude_quaternion_message(self.time_boot_ms(), *(float(v) for v in s.quaternion),
-                                                           *(float(v) for v in s.rates), [0.0] * 4)
+        return Encoded(mavlink.MAVLink_attitude_quaternion_message, self.time_boot_ms(),
+                       *(float(v) for v in s.quaternion), *(float(v) for v in s.rates), [0.0] * 4)
 
     def local_position(self):
         s = self.state
-        return mavlink.MAVLink_local_position_ned_message(self.time_boot_ms(), *(float(v) for v in s.position),
+        return Encoded(mavlink.MAVLink_local_position_ned_message, self.time_boot_ms(), *(float(v) for v in s.position),
                                                           *(float(v) for v in s.velocity))
 
     def global_position(self):
@@ -791,14 +793,14 @@ class Firmware:
         lat, lon = ned_to_latlon(s.position[0], s.position[1])
         rel = self.home[2] - s.position[2]
         hdg = int((math.degrees(s.euler[2]) % 360) * 100)
-        return mavlink.MAVLink_global_position_int_message(
+        return Encoded(mavlink.MAVLink_global_position_int_message,
             self.time_boot_ms(), int(round(lat * 1e7)), int(round(lon * 1e7)),
             int(round((HOME_ALT_M + rel) * 1000)), int(round(rel * 1000)),
             *(int(round(v * 100)) for v in s.velocity), hdg)
 
     def home_position(self):
         lat, lon = ned_to_latlon(self.home[0], self.home[1])
-        return mavlink.MAVLink_home_position_message(int(round(lat * 1e7)), int(round(lon * 1e7)),
+        return Encoded(mavlink.MAVLink_home_position_message, int(round(lat * 1e7)), int(round(lon * 1e7)),
                                                      int(HOME_ALT_M * 1000), float(self.home[0]), float(self.home[1]),
                                                      float(self.home[2]), [1.0, 0, 0, 0], 0, 0, 0, 0)
 
@@ -809,7 +811,7 @@ class Firmware:
                 M.POSITION_TARGET_TYPEMASK_AY_IGNORE | M.POSITION_TARGET_TYPEMASK_AZ_IGNORE |
                 M.POSITION_TARGET_TYPEMASK_YAW_RATE_IGNORE)
         t = self.lander_target() if self.mode == "AUTO.LAND" else self.target
-        return M.MAVLink_position_target_local_ned_message(self.time_boot_ms(), M.MAV_FRAME_LOCAL_NED, mask,
+        return Encoded(M.MAVLink_position_target_local_ned_message, self.time_boot_ms(), M.MAV_FRAME_LOCAL_NED, mask,
                                                            float(t[0]), float(t[1]), float(t[2]), 0, 0, 0, 0, 0, 0,
                                                            self.target_yaw, 0)
 
@@ -818,11 +820,11 @@ class Firmware:
 
     def servo_output(self):
         us = [int(1000 + 10 * p) if self.armed else 0 for p in self.pwm] + [0] * 12
-        return mavlink.MAVLink_servo_output_raw_message(int(self.sim_time_s * 1e6) & 0xFFFFFFFF, 0, *us)
+        return Encoded(mavlink.MAVLink_servo_output_raw_message, int(self.sim_time_s * 1e6) & 0xFFFFFFFF, 0, *us)
 
     def actuator_output(self):
         vals = [float(p) if self.armed else 0.0 for p in self.pwm] + [0.0] * 28
-        return mavlink.MAVLink_actuator_output_status_message(max(self.state.time_usec, 0), 4, vals)
+        return Encoded(mavlink.MAVLink_actuator_output_status_message, max(self.state.time_usec, 0), 4, vals)
 
     def extended_sys_state(self):
         M = mavlink
@@ -834,7 +836,7 @@ class Firmware:
             ls = M.MAV_LANDED_STATE_LANDING
         else:
             ls = M.MAV_LANDED_STATE_IN_AIR
-        return M.MAVLink_extended_sys_state_message(M.MAV_VTOL_STATE_MC, ls)
+        return Encoded(M.MAVLink_extended_sys_state_message, M.MAV_VTOL_STATE_MC, ls)
 
     def autopilot_version(self):
         M = mavlink

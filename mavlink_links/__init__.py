@@ -18,7 +18,14 @@ os.environ.setdefault("MAVLINK20", "1")
 
 from pymavlink import mavutil  # noqa: E402
 from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
-from pymavlink.generator.mavcrc import x25crc  # noqa: E402
+from pymavlink.generator.mavcrc import mcrf4xx, x25crc  # noqa: E402
+
+
+def mavlink_crc(data: bytes) -> int:
+    """MAVLink's CRC-16/MCRF4XX of ``data`` (fastcrc's C routine when pymavlink found it)."""
+    if mcrf4xx is not None:
+        return mcrf4xx(data, 0xFFFF)
+    return x25crc(data).crc
 
 # Ports (PX4 SITL defaults; all configurable, tests use free ones)
 DEFAULT_HIL_PORT = 4560
@@ -258,7 +265,8 @@ class UdpLink:
         """Every complete, valid message waiting (bad bytes are counted and dropped).
 
         ``only``: message ids worth decoding; other well-formed MAVLink 2 frames are skipped
-        before pymavlink decodes them (the hot loop's telemetry it does not need).
+        before anything decodes them (the hot loop's telemetry it does not need); a datagram
+        that is not a clean run of MAVLink 2 frames goes whole to pymavlink, which judges it.
         """
         out = []
         for _ in range(max_datagrams):
@@ -271,21 +279,22 @@ class UdpLink:
             if self.lock_peer and self.peer is not None and addr != self.peer:
                 self.foreign += 1
                 continue
-            if only is not None:
-                data = filter_frames(data, only)
-                if not data:
+            frames = split_frames(data)
+            if only is not None and frames is not None:
+                frames = [f for f in frames if (f[7] | (f[8] << 8) | (f[9] << 16)) in only]
+                if not frames:
                     continue
-            if self.mav.signing.secret_key is None:
-                frames = split_frames(data)
-                if frames is not None:
-                    fast = [fast_decode(f) for f in frames]
-                    if all(m is not None for m in fast):  # the hot loop's datagrams: all fast
-                        out.extend(fast)
-                        self.received += len(fast)
-                        self.last_rx_wall = time.monotonic()
-                        if self.learn_peer:
-                            self.peer = addr
-                        continue
+            if frames is not None and self.mav.signing.secret_key is None:
+                fast = [fast_decode(f) for f in frames]
+                if all(m is not None for m in fast):  # the hot loop's datagrams: all fast
+                    out.extend(fast)
+                    self.received += len(fast)
+                    self.last_rx_wall = time.monotonic()
+                    if self.learn_peer:
+                        self.peer = addr
+                    continue
+            if frames is not None and only is not None:
+                data = b"".join(frames)  # the frames worth decoding
             # over UDP a frame never spans datagrams: each one is parsed from a clean state, so a
             # truncated frame cannot swallow the next, valid datagram
             self._reset_parser()
@@ -323,15 +332,6 @@ class UdpLink:
         self.sock.close()
 
 
-def filter_frames(data: bytes, only: frozenset[int]) -> bytes:
-    """Keep the MAVLink 2 frames whose id is in ``only``; anything unparseable passes whole
-    (pymavlink then judges it), so filtering never hides bad input from the counters."""
-    frames = split_frames(data)
-    if frames is None:
-        return data
-    return b"".join(f for f in frames if (f[7] | (f[8] << 8) | (f[9] << 16)) in only)
-
-
 class FastMessage:
     """A decoded hot-loop message without pymavlink's per-message machinery (~10x cheaper).
 
@@ -348,14 +348,9 @@ class FastMessage:
         self._payload = payload
         self._src = (src_system, src_component)
         vals = cls.unpacker.unpack(payload)
-        i = 0
-        for name, n in zip(cls.ordered_fieldnames, cls.array_lengths, strict=True):
-            if n:
-                setattr(self, name, list(vals[i:i + n]))
-                i += n
-            else:
-                setattr(self, name, vals[i])
-                i += 1
+        fields = self.__dict__
+        for name, i, n in _decoding_plan(cls):
+            fields[name] = list(vals[i:i + n]) if n else vals[i]
 
     def get_type(self) -> str:
         return self._type
@@ -375,10 +370,75 @@ class FastMessage:
         return _frame(mav, self._cls, self._payload)
 
 
+_DECODING_PLANS: dict[type, tuple] = {}
+
+
+def _decoding_plan(cls) -> tuple:
+    """(field name, index in the unpacked tuple, array length or 0) in wire order."""
+    plan = _DECODING_PLANS.get(cls)
+    if plan is None:
+        plan, i = [], 0
+        for name, n in zip(cls.ordered_fieldnames, cls.array_lengths, strict=True):
+            plan.append((name, i, n))
+            i += n or 1
+        plan = _DECODING_PLANS[cls] = tuple(plan)
+    return plan
+
+
 FAST_TYPES = {cls.id: cls for cls in (mavlink.MAVLink_odometry_message,
                                       mavlink.MAVLink_position_target_local_ned_message,
                                       mavlink.MAVLink_set_actuator_control_target_message,
                                       mavlink.MAVLink_hil_actuator_controls_message)}
+
+
+class Encoded:
+    """An outgoing message as its encoded payload (struct-packed once from its field values,
+    pymavlink's ``fieldnames`` order), framed per link with that link's sequence number:
+    telemetry going to several links costs one encoding.  Signed links go through pymavlink."""
+
+    __slots__ = ("cls", "fields", "payload")
+
+    def __init__(self, cls, *fields):
+        plan = _ENCODING_PLANS.get(cls)
+        if plan is None:
+            plan = _ENCODING_PLANS[cls] = _encoding_plan(cls)
+        if len(fields) > len(cls.fieldnames):
+            raise TypeError(f"{cls.msgname} takes {len(cls.fieldnames)} fields, got {len(fields)}")
+        self.cls = cls
+        self.fields = fields
+        if plan is _IN_ORDER and len(fields) == len(cls.fieldnames):
+            self.payload = cls.unpacker.pack(*fields)
+            return
+        flat = []
+        n_given = len(fields)
+        for i, n in plan:  # omitted trailing (extension) fields are 0
+            if n:
+                flat.extend(fields[i] if i < n_given else (0,) * n)
+            else:
+                flat.append(fields[i] if i < n_given else 0)
+        self.payload = cls.unpacker.pack(*flat)
+
+    def get_type(self) -> str:
+        return self.cls.msgname
+
+    def pack(self, mav: mavlink.MAVLink) -> bytes:
+        if mav.signing.sign_outgoing:
+            return self.cls(*self.fields).pack(mav)
+        return _frame(mav, self.cls, self.payload)
+
+
+_IN_ORDER = ()
+_ENCODING_PLANS: dict[type, tuple] = {}
+
+
+def _encoding_plan(cls) -> tuple:
+    """(index in ``fieldnames``, array length) per wire field; ``_IN_ORDER`` when the wire order
+    is the constructor's and nothing is an array (the payload is then one struct.pack)."""
+    pos = {name: i for i, name in enumerate(cls.fieldnames)}
+    plan = tuple((pos[name], n) for name, n in zip(cls.ordered_fieldnames, cls.array_lengths, strict=True))
+    if all(n == 0 for _, n in plan) and [i for i, _ in plan] == list(range(len(plan))):
+        return _IN_ORDER
+    return plan
 
 
 def pack_fast(mav: mavlink.MAVLink, cls, *fields) -> bytes:
@@ -386,14 +446,7 @@ def pack_fast(mav: mavlink.MAVLink, cls, *fields) -> bytes:
     skipping the message object; signed links go through pymavlink."""
     if mav.signing.sign_outgoing:
         return cls(*fields).pack(mav)
-    by_name = dict(zip(cls.fieldnames, fields, strict=True))
-    flat = []
-    for name, n in zip(cls.ordered_fieldnames, cls.array_lengths, strict=True):
-        if n:
-            flat.extend(by_name[name])
-        else:
-            flat.append(by_name[name])
-    return _frame(mav, cls, cls.unpacker.pack(*flat))
+    return Encoded(cls, *fields).pack(mav)
 
 
 def _frame(mav: mavlink.MAVLink, cls, payload: bytes) -> bytes:
@@ -402,12 +455,15 @@ def _frame(mav: mavlink.MAVLink, cls, payload: bytes) -> bytes:
     msgid = cls.id
     header = struct.pack("<BBBBBBBHB", 0xFD, len(payload), 0, 0, mav.seq, mav.srcSystem, mav.srcComponent,
                          msgid & 0xFFFF, msgid >> 16)
-    crc = x25crc(header[1:] + payload)
-    crc.accumulate(struct.pack("B", cls.crc_extra))
+    body = header + payload
+    crc = mavlink_crc(body[1:] + _CRC_EXTRA_BYTE[cls.crc_extra])
     mav.seq = (mav.seq + 1) % 256
     mav.total_packets_sent += 1
-    mav.total_bytes_sent += len(header) + len(payload) + 2
-    return header + payload + struct.pack("<H", crc.crc)
+    mav.total_bytes_sent += len(body) + 2
+    return body + struct.pack("<H", crc)
+
+
+_CRC_EXTRA_BYTE = [bytes([i]) for i in range(256)]
 
 
 def fast_decode(frame: bytes):
@@ -421,9 +477,8 @@ def fast_decode(frame: bytes):
     length = frame[1]
     if len(frame) != 12 + length:
         return None
-    crc = x25crc(frame[1:10 + length])
-    crc.accumulate(struct.pack("B", cls.crc_extra))
-    if crc.crc != frame[10 + length] | (frame[11 + length] << 8):
+    crc = frame[10 + length] | (frame[11 + length] << 8)
+    if mavlink_crc(frame[1:10 + length] + _CRC_EXTRA_BYTE[cls.crc_extra]) != crc:
         return None
     payload = frame[10:10 + length]
     size = cls.unpacker.size
@@ -463,5 +518,6 @@ __all__ = [
     "hil_to_pwm", "HOME_LAT_DEG", "HOME_LON_DEG", "HOME_ALT_M", "EARTH_RADIUS_M", "ned_to_latlon",
     "DEFAULT_HIL_PORT", "DEFAULT_GCS_PORT", "DEFAULT_API_PORT", "VEHICLE_SYSID",
     "FIRMWARE_COMPID", "SIM_COMPID", "COMPANION_COMPID", "GCS_SYSID", "GCS_COMPID", "HIL_ARMED_FLAG",
-    "free_udp_port", "quiet_gc", "signing_key", "enable_signing", "new_mav", "UdpLink", "connect",
+    "free_udp_port", "quiet_gc", "Encoded", "pack_fast",
+    "signing_key", "enable_signing", "new_mav", "UdpLink", "connect",
 ]

@@ -348,3 +348,13 @@ def test_hot_loop_codec_matches_pymavlink():
     bad = bytearray(odo.pack(sim))
     bad[20] ^= 0xFF
     assert fast_decode(bytes(bad)) is None  # CRC checked
+    # telemetry encoded once and framed per link: byte-identical to pymavlink (extensions too)
+    from mavlink_links import Encoded
+
+    for cls, fields in [(M.MAVLink_sys_status_message, (1, 1, 1, 0, 12600, -1, -1, 0, 0, 0, 0, 0, 0)),
+                        (M.MAVLink_attitude_quaternion_message, (5, 1.0, 0.0, 0.0, 0.0, 0.1, 0.2, 0.3, [0.0] * 4)),
+                        (M.MAVLink_home_position_message, (1, 2, 3, 0.5, 0.6, 0.7, [1.0, 0, 0, 0], 0, 0, 0, 0)),
+                        (M.MAVLink_servo_output_raw_message, (7, 0, *([1100] * 4 + [0] * 12))),
+                        (M.MAVLink_actuator_output_status_message, (9, 4, [1.0] * 32)),
+                        (M.MAVLink_global_position_int_message, (1, 2, 3, 4, 5, 6, 7, 8, 9))]:
+        assert Encoded(cls, *fields).pack(new_mav(1, 1)) == cls(*fields).pack(new_mav(1, 1)), cls.msgname
