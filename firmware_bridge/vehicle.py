@@ -137,6 +137,7 @@ class Firmware:
         self.pwm = np.zeros(4)
         self.motors_stopped = True
         self.pending_time_usec: int | None = None  # state awaiting the companion's answer
+        self._telemetry_due = False  # this step's telemetry, sent after the motor command
         self.pending_wall = 0.0
         self.last_companion_cmd_wall = -1e9
         self.companion_cmds = 0
@@ -229,6 +230,7 @@ class Firmware:
         if self.pending_time_usec is not None and now - self.pending_wall > self.params["FS_TIMEOUT"]:
             self.enter_failsafe()
             self.answer_state()
+            self.after_answer()
         elif (self.companion_in_control() and self.pending_time_usec is None
               and now - self.last_companion_cmd_wall > self.params["FS_TIMEOUT"]
               and now - self.state.wall < self.cfg.sim_lost_s and not self.landed):
@@ -285,16 +287,24 @@ class Firmware:
             self._state_sent_wall.pop(next(iter(self._state_sent_wall)))
         if new_step:
             self.update_mode_logic()
+        if new_step:
+            self._telemetry_due = True
+        elif time.monotonic() - self._last_tel_wall > 0.2:
+            self.send_telemetry(held=True)  # sim time stands still (a held start): keep clients fed
         if self.companion_in_control():
             self.pending_time_usec = s.time_usec
             self.pending_wall = time.monotonic()
         else:
             self.pending_time_usec = None
             self.answer_state()
-        if new_step:
+            self.after_answer()
+
+    def after_answer(self) -> None:
+        """Work off the control path, done once the simulator has its command: this step's
+        telemetry (so it never sits between a state and its motor command)."""
+        if self._telemetry_due:
+            self._telemetry_due = False
             self.send_telemetry()
-        elif time.monotonic() - self._last_tel_wall > 0.2:
-            self.send_telemetry(held=True)  # sim time stands still (a held start): keep clients fed
         if time.monotonic() - self._last_flush_wall >= TELEMETRY_FLUSH_S:
             self.flush_telemetry()
 
@@ -383,6 +393,7 @@ class Firmware:
             self.latency_s.append(self.last_companion_cmd_wall - sent)
         if self.pending_time_usec is not None and msg.time_usec == self.pending_time_usec:
             self.answer_state(companion_controls=controls)
+            self.after_answer()
 
     def msg_heartbeat(self, link, msg) -> None:
         pass
