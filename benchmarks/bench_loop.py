@@ -5,8 +5,12 @@
 - ``lockstep_steps_per_s_sac``: the same with the SAC companion (``uav companion``);
 - ``latency_p50_ms`` / ``latency_p99_ms``: real time, state out of the firmware to the motor
   command back in, as the firmware measures it (NAMED_VALUE_FLOAT LAT_P50_MS / LAT_P99_MS);
+- ``floor_pingpong_p50_ms`` / ``floor_pingpong_p99_ms``: the machine's own floor for that
+  latency, measured in the same run: two bare Python processes bouncing one small UDP
+  datagram at the same 20 Hz (no MAVLink, no work), round trip from send to receive;
 - ``inference_us_p50``: one observation through the shipped actor, in process.
-Medians over ``repeats`` timed windows.
+Medians over ``repeats`` timed windows (the latencies: percentiles over the firmware's window
+of recent samples).
 """
 
 from __future__ import annotations
@@ -15,6 +19,7 @@ import argparse
 import json
 import os
 import select
+import socket
 import statistics
 import subprocess
 import sys
@@ -41,6 +46,47 @@ def echo_companion(port: int) -> None:
                     a = hover + 0.05 * (m.z + 1.7) + 0.05 * m.vz
                     link.send(mavlink.MAVLink_set_actuator_control_target_message(m.time_usec, 0, 1, 1,
                                                                                   [a] * 4 + [0.0] * 4))
+
+
+def udp_echo(port: int) -> None:
+    """The floor's other end: send every datagram straight back."""
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    sock.bind(("127.0.0.1", port))
+    while True:
+        data, addr = sock.recvfrom(64)
+        if data == b"stop":
+            return
+        sock.sendto(data, addr)
+
+
+def pingpong_floor(duration_s: float, period_s: float = 0.05) -> tuple[float, float]:
+    """p50/p99 (ms) of a bare two-process UDP round trip at the control rate."""
+    port = free_udp_port()
+    echo = subprocess.Popen([sys.executable, "-m", "benchmarks.bench_loop", "--udp-echo", str(port)],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    sock.bind(("127.0.0.1", 0))
+    try:
+        time.sleep(1.0)
+        rtts = []
+        deadline = time.monotonic() + period_s
+        for _ in range(int(duration_s / period_s)):
+            time.sleep(max(0.0, deadline - time.monotonic()))
+            deadline += period_s
+            t = time.monotonic()
+            sock.sendto(b"state", ("127.0.0.1", port))
+            r, _, _ = select.select([sock], [], [], 1.0)
+            if r:
+                sock.recvfrom(64)
+                rtts.append((time.monotonic() - t) * 1e3)
+        sock.sendto(b"stop", ("127.0.0.1", port))
+        echo.wait(timeout=5)
+    finally:
+        if echo.poll() is None:
+            echo.kill()
+        sock.close()
+    rtts.sort()
+    return rtts[len(rtts) // 2], rtts[min(len(rtts) - 1, int(0.99 * len(rtts)))]
 
 
 def _fly(companion_cmd: list[str], lockstep: bool, window_s: float, repeats: int, cpu: int | None = None) -> dict:
@@ -110,6 +156,7 @@ def run(window_s: float = 3.0, repeats: int = 3) -> dict:
     lock_sac = _fly(sac, True, window_s, repeats, cpu=0)
     lock_sac_free = _fly(sac, True, window_s, repeats)
     rt_sac = _fly(sac, False, window_s * 3, repeats)
+    floor50, floor99 = pingpong_floor(window_s * 3 * repeats)
     return {
         "benchmark": "loop",
         "layout": "simulator, firmware, companion pinned to CPU 0",
@@ -119,6 +166,8 @@ def run(window_s: float = 3.0, repeats: int = 3) -> dict:
         "lockstep_realtime_factor_sac": round(lock_sac["steps_per_s"] * 0.05, 1),
         "latency_p50_ms": _r(rt_sac["lat50"]),
         "latency_p99_ms": _r(rt_sac["lat99"]),
+        "floor_pingpong_p50_ms": _r(floor50),
+        "floor_pingpong_p99_ms": _r(floor99),
         "lockstep_latency_p50_ms": _r(lock_sac["lat50"]),
         "lockstep_latency_p99_ms": _r(lock_sac["lat99"]),
         "realtime_steps_per_s": round(rt_sac["steps_per_s"], 1),
@@ -136,7 +185,11 @@ def _r(v):
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--echo-companion", type=int, default=None)
+    ap.add_argument("--udp-echo", type=int, default=None)
     args = ap.parse_args()
+    if args.udp_echo is not None:
+        udp_echo(args.udp_echo)
+        return
     if args.echo_companion is not None:
         echo_companion(args.echo_companion)
         return

@@ -213,9 +213,12 @@ class Firmware:
 
     def housekeeping(self) -> None:
         now = time.monotonic()
-        if self._tel_queue and now - self._last_flush_wall >= TELEMETRY_FLUSH_S:
+        # a state is out and its command on the way: only the failsafe checks below, the rest
+        # would sit between the two (the 1 Hz report sorts the latency window)
+        waiting = self.pending_time_usec is not None and now - self.pending_wall < 0.05
+        if not waiting and self._tel_queue and now - self._last_flush_wall >= TELEMETRY_FLUSH_S:
             self.flush_telemetry()
-        if now - self.last_hb_wall >= 1.0:
+        if not waiting and now - self.last_hb_wall >= 1.0:
             self.last_hb_wall = now
             self.broadcast(self.heartbeat())
             if self.latency_s:
