@@ -191,7 +191,7 @@ def bench_env(json_out: bool = typer.Option(False, "--json", help="print only th
 @bench_app.command("train")
 def bench_train(json_out: bool = typer.Option(False, "--json", help="print only the JSON line"),
                 updates: int = typer.Option(100, help="updates per timed block"),
-                repeats: int = typer.Option(3, help="timed blocks (median reported)")) -> None:
+                repeats: int = typer.Option(5, help="timed blocks (median reported)")) -> None:
     """Gradient updates/s of our SAC vs SB3's (same sizes, batch, run); time-to-bar of the shipped recipe."""
     from benchmarks.bench_train import run
 

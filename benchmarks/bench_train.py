@@ -91,7 +91,7 @@ def bar_from_log(path: Path = SHIPPED_LOG) -> dict:
     return {"wallclock_to_bar_s": None, "env_steps_to_bar": None}
 
 
-def run(updates: int = 100, repeats: int = 3, threads: int = 2) -> dict:
+def run(updates: int = 100, repeats: int = 5, threads: int = 2) -> dict:
     from training.sac import SACConfig
 
     torch.set_num_threads(threads)
@@ -99,18 +99,20 @@ def run(updates: int = 100, repeats: int = 3, threads: int = 2) -> dict:
     data = _transitions(20_000)
     ours = _ours(cfg, *data, updates, repeats)
     sb3 = _sb3(cfg, *data, updates, repeats)
-    small = SACConfig(critic_hidden=(64, 64), batch_size=256)
-    ours_small = _ours(small, *data, updates, repeats)
-    sb3_small = _sb3(small, *data, updates, repeats)
+    sizes = []
+    for critic, batch in (((128, 128), 512), ((128, 128), 256), ((64, 64), 256)):
+        other = SACConfig(critic_hidden=critic, batch_size=batch)
+        o, s = _ours(other, *data, updates, repeats), _sb3(other, *data, updates, repeats)
+        sizes.append({"critic_hidden": list(critic), "batch_size": batch, "updates_per_s": round(o, 1),
+                      "sb3_updates_per_s": None if s is None else round(s, 1),
+                      "ratio": None if not s else round(o / s, 2)})
     out = {
         "benchmark": "train",
         "critic_hidden": list(cfg.critic_hidden), "actor_hidden": list(cfg.actor_hidden),
         "batch_size": cfg.batch_size, "torch_threads": threads,
         "updates_per_s": round(ours, 1), "sb3_updates_per_s": None if sb3 is None else round(sb3, 1),
         "ratio": None if not sb3 else round(ours / sb3, 2),
-        "small_nets": {"critic_hidden": [64, 64], "batch_size": 256, "updates_per_s": round(ours_small, 1),
-                       "sb3_updates_per_s": None if sb3_small is None else round(sb3_small, 1),
-                       "ratio": None if not sb3_small else round(ours_small / sb3_small, 2)},
+        "other_sizes": sizes,
     }
     out.update(bar_from_log())
     return out

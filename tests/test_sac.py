@@ -16,11 +16,20 @@ import torch
 
 from policy.actor import NumpyActor, load_actor
 from tests.sitl import ROOT, UAV
-from training.sac import RECIPES, SAC, ReplayBuffer, SACConfig, load_checkpoint, train
+from training.sac import (
+    RECIPES,
+    SAC,
+    ReplayBuffer,
+    SACConfig,
+    load_checkpoint,
+    train,
+    twin_q_gradients,
+    views_of,
+)
 
 TINY = {"total_env_steps": 1600, "learning_starts": 800, "num_envs": 8, "batch_size": 64,
         "critic_hidden": [32, 32], "actor_hidden": [16, 16], "eval_every_env_steps": 800,
-        "checkpoint_every_env_steps": 800, "buffer_size": 5000}
+        "checkpoint_every_env_steps": 800, "buffer_size": 5000, "compile": False}
 
 
 def test_config_refuses_unknown_fields_and_names_the_valid_ones():
@@ -142,11 +151,11 @@ def test_shipped_policy_loads_without_the_training_code():
     assert meta["config"]["seed"] == 1 and meta["eval"]["survived"] == 216
 
 
-@pytest.mark.parametrize("autotune", [True, False])
-def test_hand_written_gradients_equal_autograd_of_the_loss(autotune):
+@pytest.mark.parametrize("autotune,critic,actor", [(True, [48, 40], [24, 16]), (False, [48, 40], [24, 16]),
+                                                   (True, [32, 32, 24], [16, 16, 8])])
+def test_hand_written_gradients_equal_autograd_of_the_loss(autotune, critic, actor):
     """The fast path's gradients are those of the readable loss (``_twin_q_loss``)."""
-    cfg = SACConfig.from_dict({**TINY, "critic_hidden": [48, 40], "actor_hidden": [24, 16],
-                               "autotune_alpha": autotune})
+    cfg = SACConfig.from_dict({**TINY, "critic_hidden": critic, "actor_hidden": actor, "autotune_alpha": autotune})
     agent = SAC(cfg)
     buf = ReplayBuffer(400)
     rng = np.random.default_rng(3)
@@ -159,11 +168,32 @@ def test_hand_written_gradients_equal_autograd_of_the_loss(autotune):
     loss, ref_stats = agent._twin_q_loss(batch, noise)
     wrt = [p for p in agent.trained if p.requires_grad]
     reference = dict(zip(wrt, torch.autograd.grad(loss, wrt), strict=True))
-    stats = agent._twin_q_gradients(batch, noise)
+    with torch.no_grad():
+        flat, *stats = agent._hand_gradients(batch, noise)
+    grads = dict(zip(agent.trained, views_of(flat, agent.trained), strict=True))
     for p, g in reference.items():
-        assert torch.allclose(agent.grads[p], g, rtol=1e-4, atol=1e-6 * float(g.abs().max() + 1e-3)), p.shape
-    for k, v in ref_stats.items():
-        assert torch.allclose(stats[k], v, rtol=1e-5), k
+        assert torch.allclose(grads[p], g, rtol=1e-4, atol=1e-6 * float(g.abs().max() + 1e-3)), p.shape
+    for k, v in zip(("critic_loss", "actor_loss", "entropy"), stats, strict=True):
+        assert torch.allclose(v, ref_stats[k], rtol=1e-5), k
+
+
+def test_compiled_gradients_equal_eager_ones():
+    cfg = SACConfig.from_dict({**TINY, "critic_hidden": [64, 64, 64], "batch_size": 256})
+    eager = SAC(cfg)
+    compiled = SAC(dataclasses.replace(cfg, compile=True))
+    compiled.load(eager.state())
+    buf = ReplayBuffer(1000)
+    rng = np.random.default_rng(5)
+    buf.add(rng.normal(size=(1000, 22)).astype(np.float32), rng.uniform(-1, 1, (1000, 4)).astype(np.float32),
+            rng.normal(size=1000).astype(np.float32), rng.normal(size=(1000, 22)).astype(np.float32),
+            rng.uniform(size=1000) < 0.1)
+    batch = buf.sample(256, torch.Generator().manual_seed(1))
+    noise = torch.randn(512, 4)
+    with torch.no_grad():
+        a, *_ = eager._hand_gradients(batch, noise)
+        b, *_ = compiled._hand_gradients(batch, noise)
+    assert compiled._gradients is not twin_q_gradients  # really compiled (a C++ toolchain is present)
+    assert torch.allclose(a, b, rtol=1e-4, atol=1e-6 * float(a.abs().max()))
 
 
 def test_manual_and_autograd_training_steps_agree():
@@ -186,3 +216,24 @@ def test_manual_and_autograd_training_steps_agree():
         weights.append(torch.cat([agent.flat, agent.flat_target]))
     assert torch.allclose(weights[0], weights[1], atol=1e-5)
     assert (weights[0][:len(initial)] - initial).abs().max() > 1e-3
+
+
+def test_flat_adam_matches_torch_adam():
+    from training.sac import FlatAdam, flatten_into_one
+
+    torch.manual_seed(0)
+    a = [torch.randn(5, 3), torch.randn(7)]
+    b = [t.clone().requires_grad_(True) for t in a]
+    flat = flatten_into_one(a)
+    lr = torch.cat([torch.full((15,), 1e-2), torch.full((7,), 3e-3)])
+    ours = FlatAdam(flat, lr)
+    ref = torch.optim.Adam([{"params": [b[0]], "lr": 1e-2}, {"params": [b[1]], "lr": 3e-3}])
+    for _ in range(25):
+        grads = [torch.randn(5, 3), torch.randn(7)]
+        ours.grad.copy_(torch.cat([g.reshape(-1) for g in grads]))
+        ours.step()
+        for p, g in zip(b, grads, strict=True):
+            p.grad = g
+        ref.step()
+    assert torch.allclose(a[0], b[0].detach(), atol=1e-6) and torch.allclose(a[1], b[1].detach(), atol=1e-6)
+    assert a[0].data_ptr() == flat.data_ptr()  # the tensors live in the flat one

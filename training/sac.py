@@ -9,8 +9,8 @@ Two named recipes:
 
 Speed levers used (measured by ``uav bench train``): the twin critics are one batched
 network (one bmm per layer for both); the twin-Q update's gradients are written out by
-hand (``_twin_q_gradients``; ``_twin_q_loss`` is the same update as an autograd loss, and
-a test pins the two together), which removes autograd's per-op bookkeeping; every trained
+hand (``twin_q_gradients``, a pure function that torch.compile fuses; ``SAC._twin_q_loss``
+is the same update as an autograd loss, and a test pins the two together); every trained
 tensor is a view of one flat tensor, so Adam and the polyak average are a few kernels in
 all; the replay buffer is one torch tensor (sampling is one gather); float32 everywhere;
 a fixed small number of torch threads; environments stepped in-process with the
@@ -26,6 +26,7 @@ import math
 import os
 import signal
 import time
+import warnings
 from dataclasses import dataclass, field, fields
 from pathlib import Path
 
@@ -96,6 +97,9 @@ class SACConfig:
     manual_gradients: bool = True
     """twin_q: compute the update's gradients by hand (fast); False runs the same loss through
     autograd (the readable definition, for changing the loss)."""
+    compile: bool = True
+    """twin_q: torch.compile the hand-written gradient (fuses its small ops; ~10 s to compile
+    once per process, cached on disk by torch)."""
     stop_at_bar: bool = False
     """Stop at the first evaluation that meets the bar (216/216, mean distance <= 0.20 m)."""
     max_wallclock_s: float = 0.0
@@ -201,26 +205,76 @@ def ensemble_forward(weights: list[torch.Tensor], biases: list[torch.Tensor], h:
     return h.squeeze(-1)
 
 
-def _ensemble_forward_keeping(weights, biases, x: torch.Tensor) -> tuple[torch.Tensor, list[torch.Tensor]]:
-    """``ensemble_forward`` that also returns each layer's input, for ``_ensemble_backward``."""
+def twin_q_gradients(nets: tuple, obs, act, rew, next_obs, done, noise, log_alpha, target_entropy,
+                     gamma: float) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The gradient of ``SAC._twin_q_loss`` written out by hand, as one flat vector in the
+    order of ``SAC.trained`` (critic weights, critic biases, actor layers, log alpha); plus
+    the critic loss, actor loss and entropy.  A pure function of tensors, so torch.compile
+    fuses it (``SACConfig.compile``).
+
+    Actor: h = MLP(x), mean and t = tanh(head) from h, log_std = MIN + c (t + 1),
+    u = mean + std * noise, a = tanh(u),
+    logp = sum(-noise^2 / 2 - log_std - log(2 pi) / 2 + log(1 - tanh(u)^2)).
+    With L_actor = mean(alpha logp - min_e Q_e(s, a)):
+    dL/du = (alpha 2a - dQ/da (1 - a^2)) / B, dL/dmean = dL/du,
+    dL/dlog_std = dL/du * std * noise - alpha / B.
+    Critics: dL/dQ_e = 2 (Q_e - y) / B for each member.  Temperature:
+    dL/dlog_alpha = -mean(logp + target_entropy).
+    """
+    actor_w, actor_b, mean_w, mean_b, std_w, std_b, q_w, q_b, target_w, target_b = nets
+    b = obs.shape[0]
+    alpha = log_alpha.exp()
+    # actor on [s; s'] (the s' half feeds the target only)
+    hidden = [torch.cat([obs, next_obs])]
+    for w, v in zip(actor_w, actor_b, strict=True):
+        hidden.append(torch.relu(torch.addmm(v, hidden[-1], w.t())))
+    mean = torch.addmm(mean_b, hidden[-1], mean_w.t())
+    t = torch.tanh(torch.addmm(std_b, hidden[-1], std_w.t()))
+    c = 0.5 * (LOG_STD_MAX - LOG_STD_MIN)
+    log_std = LOG_STD_MIN + c * (t + 1)
+    std = log_std.exp()
+    u = mean + std * noise
+    a = torch.tanh(u)
+    logp = (-0.5 * noise ** 2 - log_std - 0.5 * math.log(2 * math.pi)
+            - 2 * (math.log(2) - u - F.softplus(-2 * u))).sum(-1)
+    a_pi, logp_pi = a[:b], logp[:b]
+    # target
+    q_next = ensemble_forward(target_w, target_b, torch.cat([next_obs, a[b:]], 1).expand(2, -1, -1)).min(0).values
+    y = rew + gamma * (1 - done) * (q_next - alpha * logp[b:])
+    # online critics on the data (critic loss) and on (s, pi(s)) (actor loss) in one pass of
+    # 2B rows; the weight gradients take the data rows only, the input gradient the pi rows
+    x = torch.cat([torch.cat([obs, act], 1), torch.cat([obs, a_pi], 1)]).expand(2, -1, -1)
     inputs = [x]
-    for i in range(len(weights) - 1):
-        inputs.append(torch.baddbmm(biases[i], inputs[-1], weights[i]).relu_())
-    return torch.baddbmm(biases[-1], inputs[-1], weights[-1]).squeeze(-1), inputs
-
-
-def _ensemble_backward(weights, inputs, d_out: torch.Tensor, d_weights, d_biases, param_rows: int) -> torch.Tensor:
-    """Back-propagate dL/d(output) (E, B) through the ReLU ensemble; writes into
-    ``d_weights``/``d_biases`` the parameter gradients of the first ``param_rows`` rows and
-    returns dL/d(input) (E, B, in) of all rows."""
-    g = d_out.unsqueeze(-1)
-    for i in reversed(range(len(weights))):
-        torch.bmm(inputs[i][:, :param_rows].transpose(1, 2), g[:, :param_rows], out=d_weights[i])
-        torch.sum(g[:, :param_rows], 1, keepdim=True, out=d_biases[i])
-        g = torch.bmm(g, weights[i].transpose(1, 2))
+    for w, v in zip(q_w[:-1], q_b[:-1], strict=True):
+        inputs.append(torch.relu(torch.baddbmm(v, inputs[-1], w)))
+    q_both = torch.baddbmm(q_b[-1], inputs[-1], q_w[-1]).squeeze(-1)
+    err = q_both[:, :b] - y
+    q_pi, argmin = q_both[:, b:].min(0)
+    d_pi = torch.zeros_like(q_pi).expand(2, -1).scatter(0, argmin.unsqueeze(0), -1.0 / b)
+    g = torch.cat([err * (2.0 / b), d_pi], 1).unsqueeze(-1)
+    grad_q_w, grad_q_b = [], []
+    for i in reversed(range(len(q_w))):
+        grad_q_w.insert(0, torch.bmm(inputs[i][:, :b].transpose(1, 2), g[:, :b]))
+        grad_q_b.insert(0, g[:, :b].sum(1, keepdim=True))
+        g = torch.bmm(g, q_w[i].transpose(1, 2))
         if i > 0:
             g = torch.ops.aten.threshold_backward(g, inputs[i], 0)
-    return g
+    # actor through the critics' input gradient, the squash and the heads
+    d_a = g[:, b:, OBSERVATION_SIZE:].sum(0)
+    d_u = d_a * (1 - a_pi * a_pi) + (2.0 / b) * alpha * a_pi
+    d_log_std = d_u * std[:b] * noise[:b] - alpha / b
+    d_t = d_log_std * c * (1 - t[:b] * t[:b])
+    h = hidden[-1][:b]
+    grad_actor = [d_u.t() @ h, d_u.sum(0), d_t.t() @ h, d_t.sum(0)]  # mean, log_std heads
+    d_h = d_u @ mean_w + d_t @ std_w
+    for i in reversed(range(len(actor_w))):
+        d_h = torch.ops.aten.threshold_backward(d_h, hidden[i + 1][:b], 0)
+        grad_actor[:0] = [d_h.t() @ hidden[i][:b], d_h.sum(0)]
+        if i > 0:
+            d_h = d_h @ actor_w[i]
+    grad_alpha = -(logp_pi + target_entropy).mean()
+    flat = torch.cat([*(p.reshape(-1) for p in (*grad_q_w, *grad_q_b, *grad_actor)), grad_alpha.reshape(1)])
+    return flat, (err ** 2).mean(1).sum(), (alpha * logp_pi - q_pi).mean(), -logp_pi.mean()
 
 
 # ----------------------------------------------------------------------------- buffer
@@ -354,6 +408,13 @@ class SAC:
             lr[-1] = cfg.alpha_lr if cfg.autotune_alpha else 0.0
             self.opt = FlatAdam(self.flat, lr)
             self.grads = dict(zip(self.trained, views_of(self.opt.grad, self.trained), strict=True))
+            linears = [m for m in self.actor.net if isinstance(m, nn.Linear)]
+            self.nets = ([m.weight for m in linears], [m.bias for m in linears], self.actor.mean.weight,
+                         self.actor.mean.bias, self.actor.log_std.weight, self.actor.log_std.bias,
+                         list(self.q.weights), list(self.q.biases), list(self.q_target.weights),
+                         list(self.q_target.biases))
+            self._target_entropy = torch.tensor(cfg.target_entropy)  # a tensor: no recompiles as it moves
+            self._gradients = torch.compile(twin_q_gradients, dynamic=False) if cfg.compile else twin_q_gradients
         else:
             self.critic_opt = torch.optim.Adam(critic_params, lr=cfg.critic_lr, foreach=True)
             self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=cfg.actor_lr, foreach=True)
@@ -361,6 +422,16 @@ class SAC:
                               if cfg.autotune_alpha else None)
         self.target_entropy = cfg.target_entropy
         self.updates = 0
+
+    @property
+    def target_entropy(self) -> float:
+        return self._target_entropy_value
+
+    @target_entropy.setter
+    def target_entropy(self, value: float) -> None:
+        self._target_entropy_value = float(value)
+        if hasattr(self, "_target_entropy"):
+            self._target_entropy.fill_(value)
 
     @property
     def alpha(self) -> float:
@@ -375,7 +446,10 @@ class SAC:
         """One step of the critics, the actor and the temperature on one minibatch."""
         noise = torch.randn(2 * batch[0].shape[0], ACTION_SIZE)
         if self.cfg.manual_gradients:
-            stats = self._twin_q_gradients(batch, noise)
+            with torch.no_grad():
+                flat, critic_loss, actor_loss, entropy = self._hand_gradients(batch, noise)
+            self.opt.grad.copy_(flat)
+            stats = {"critic_loss": critic_loss, "actor_loss": actor_loss, "entropy": entropy}
         else:
             loss, stats = self._twin_q_loss(batch, noise)
             wrt = [p for p in self.trained if p.requires_grad]
@@ -386,6 +460,20 @@ class SAC:
             self.flat_target.lerp_(self.flat[:self.n_critic], self.cfg.tau)
         self.updates += 1
         return stats
+
+    def _hand_gradients(self, batch, noise: torch.Tensor):
+        """``twin_q_gradients`` on this agent's networks (compiled when configured; if the
+        compiler is unavailable, e.g. no C++ toolchain, it says so once and runs eagerly)."""
+        args = (self.nets, *batch, noise, self.log_alpha, self._target_entropy, self.cfg.gamma)
+        try:
+            return self._gradients(*args)
+        except Exception as exc:  # torch.compile's backends raise assorted errors
+            if self._gradients is twin_q_gradients:
+                raise
+            warnings.warn(f"torch.compile unavailable ({type(exc).__name__}: {exc}); running eagerly",
+                          stacklevel=2)
+            self._gradients = twin_q_gradients
+            return twin_q_gradients(*args)
 
     def _twin_q_loss(self, batch, noise: torch.Tensor) -> tuple[torch.Tensor, dict]:
         """The update's definition: critic, actor and temperature losses in one sum.
@@ -418,74 +506,6 @@ class SAC:
             loss = loss - (self.log_alpha * (logp_pi.detach() + self.target_entropy)).mean()
         return loss, {"critic_loss": critic_loss.detach(), "actor_loss": actor_loss.detach(),
                       "entropy": -logp_pi.detach().mean()}
-
-    @torch.no_grad()
-    def _twin_q_gradients(self, batch, noise: torch.Tensor) -> dict:
-        """The gradients of ``_twin_q_loss`` written out by hand into ``self.grads``.
-
-        Actor: h = MLP(x), mean and t = tanh(head) from h, log_std = MIN + c (t + 1),
-        u = mean + std * noise, a = tanh(u),
-        logp = sum(-noise^2 / 2 - log_std - log(2 pi) / 2 + log(1 - tanh(u)^2)).
-        With L_actor = mean(alpha logp - min_e Q_e(s, a)):
-        dL/du = (alpha 2a - dQ/da (1 - a^2)) / B, dL/dmean = dL/du,
-        dL/dlog_std = dL/du * std * noise - alpha / B.
-        Critics: dL/dQ_e = 2 (Q_e - y) / B for each member.  Temperature:
-        dL/dlog_alpha = -mean(logp + target_entropy).
-        """
-        obs, act, rew, next_obs, done = batch
-        cfg = self.cfg
-        b = obs.shape[0]
-        alpha = self.log_alpha.exp()
-        linears = [m for m in self.actor.net if isinstance(m, nn.Linear)]
-        hidden = [torch.cat([obs, next_obs])]
-        for lin in linears:
-            hidden.append(torch.addmm(lin.bias, hidden[-1], lin.weight.t()).relu_())
-        mean = torch.addmm(self.actor.mean.bias, hidden[-1], self.actor.mean.weight.t())
-        t = torch.tanh(torch.addmm(self.actor.log_std.bias, hidden[-1], self.actor.log_std.weight.t()))
-        c = 0.5 * (LOG_STD_MAX - LOG_STD_MIN)
-        log_std = LOG_STD_MIN + c * (t + 1)
-        std = log_std.exp()
-        u = mean + std * noise
-        a = torch.tanh(u)
-        logp = (-0.5 * noise ** 2 - log_std - 0.5 * math.log(2 * math.pi)
-                - 2 * (math.log(2) - u - F.softplus(-2 * u))).sum(-1)
-        a_pi, logp_pi = a[:b], logp[:b]
-        # target
-        q_next = ensemble_forward(list(self.q_target.weights), list(self.q_target.biases),
-                                  torch.cat([next_obs, a[b:]], 1).expand(2, -1, -1)).min(0).values
-        y = rew + cfg.gamma * (1 - done) * (q_next - alpha * logp[b:])
-        # online critics on the data (critic loss) and on (s, pi(s)) (actor loss) in one pass of
-        # 2B rows; the weight gradients take the data rows only, the input gradient the pi rows
-        weights, biases = list(self.q.weights), list(self.q.biases)
-        x = torch.cat([torch.cat([obs, act], 1), torch.cat([obs, a_pi], 1)]).expand(2, -1, -1)
-        q_both, inputs = _ensemble_forward_keeping(weights, biases, x)
-        err = q_both[:, :b] - y
-        q_pi, argmin = q_both[:, b:].min(0)
-        d_q = torch.empty_like(q_both)
-        torch.mul(err, 2.0 / b, out=d_q[:, :b])
-        d_q[:, b:].zero_().scatter_(0, argmin.unsqueeze(0), -1.0 / b)
-        d_x = _ensemble_backward(weights, inputs, d_q, [self.grads[w] for w in weights],
-                                 [self.grads[v] for v in biases], param_rows=b)
-        d_a = d_x[:, b:, OBSERVATION_SIZE:].sum(0)
-        d_u = d_a * (1 - a_pi * a_pi) + (2.0 / b) * alpha * a_pi
-        d_log_std = d_u * std[:b] * noise[:b] - alpha / b
-        d_t = d_log_std * c * (1 - t[:b] * t[:b])
-        h = hidden[-1][:b]
-        torch.mm(d_u.t(), h, out=self.grads[self.actor.mean.weight])
-        torch.sum(d_u, 0, out=self.grads[self.actor.mean.bias])
-        torch.mm(d_t.t(), h, out=self.grads[self.actor.log_std.weight])
-        torch.sum(d_t, 0, out=self.grads[self.actor.log_std.bias])
-        d_h = d_u @ self.actor.mean.weight + d_t @ self.actor.log_std.weight
-        for i in reversed(range(len(linears))):
-            d_h = torch.ops.aten.threshold_backward(d_h, hidden[i + 1][:b], 0)
-            torch.mm(d_h.t(), hidden[i][:b], out=self.grads[linears[i].weight])
-            torch.sum(d_h, 0, out=self.grads[linears[i].bias])
-            if i > 0:
-                d_h = d_h @ linears[i].weight
-        if cfg.autotune_alpha:
-            self.grads[self.log_alpha].fill_(-(logp_pi + self.target_entropy).mean())
-        return {"critic_loss": (err ** 2).mean(1).sum(), "actor_loss": (alpha * logp_pi - q_pi).mean(),
-                "entropy": -logp_pi.mean()}
 
     def _update_paper(self, batch) -> dict:
         """The paper's SAC (v1): V and target V, twin Q, fixed or tuned alpha, sequential steps."""
