@@ -271,7 +271,7 @@ def eval_cmd(
 @app.command("train")
 def train_cmd(
     run_dir: Path = typer.Option(Path("runs/sac"), "--run-dir", help="folder for checkpoints, metrics, plots"),
-    recipe: str = typer.Option("fast", help="named recipe: fast (shipped) or paper"),
+    recipe: str = typer.Option("fast", help="named recipe: fast (shipped), wide or paper"),
     config: Path = typer.Option(None, "--config", help="JSON file of config overrides"),
     seed: int = typer.Option(None, help="seed (overrides the recipe's)"),
     total_env_steps: int = typer.Option(None, help="env steps (overrides the recipe's)"),

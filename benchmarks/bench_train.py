@@ -100,7 +100,7 @@ def run(updates: int = 100, repeats: int = 5, threads: int = 2) -> dict:
     ours = _ours(cfg, *data, updates, repeats)
     sb3 = _sb3(cfg, *data, updates, repeats)
     sizes = []
-    for critic, batch in (((128, 128), 512), ((128, 128), 256), ((64, 64), 256)):
+    for critic, batch in (((256, 256), 512), ((128, 128), 512), ((64, 64), 256)):
         other = SACConfig(critic_hidden=critic, batch_size=batch)
         o, s = _ours(other, *data, updates, repeats), _sb3(other, *data, updates, repeats)
         sizes.append({"critic_hidden": list(critic), "batch_size": batch, "updates_per_s": round(o, 1),

@@ -1,9 +1,10 @@
 """Soft Actor-Critic for the AR.Drone, in one file (CleanRL's layout: config, networks, loop).
 
-Two named recipes:
+Named recipes:
 - ``fast`` (shipped): twin Q with target networks, automatic entropy temperature, a small
-  batch of in-process environments and fewer updates per environment step.  Learns the
-  task in minutes on 2 CPU cores.
+  batch of in-process environments and fewer updates per environment step, small deep
+  critics (3 x 64).  Learns the task in under two minutes on 2 CPU cores.
+- ``wide``: the same with (256, 256) critics and batch 512 (slower, a tighter hover).
 - ``paper``: the paper's variant to reproduce it: a V network with a target V, twin Q, a
   fixed temperature, Adam lr 1e-4, batch 4000, buffer 1e6, one update per env step.
 
@@ -60,7 +61,7 @@ class SACConfig:
     """Uniform-random actions for this many env steps before learning."""
     updates_per_env_step: float = 0.25
     """Gradient updates per environment step (the update-to-data ratio)."""
-    batch_size: int = 512
+    batch_size: int = 256
     """Minibatch size of each update."""
     buffer_size: int = 1_000_000
     """Replay capacity (transitions)."""
@@ -76,7 +77,7 @@ class SACConfig:
     """Adam learning rate of log(alpha) when autotuned."""
     actor_hidden: tuple[int, ...] = (64, 64)
     """Actor hidden layers (ReLU); the paper's policy is (64, 64)."""
-    critic_hidden: tuple[int, ...] = (256, 256)
+    critic_hidden: tuple[int, ...] = (64, 64, 64)
     """Q (and V) hidden layers (ReLU); the paper's are (256, 256)."""
     autotune_alpha: bool = True
     """Learn the entropy temperature toward ``target_entropy``."""
@@ -132,6 +133,9 @@ class SACConfig:
 
 RECIPES: dict[str, SACConfig] = {
     "fast": SACConfig(),
+    # the first shipped recipe: wider critics, larger batch; a tighter hover (0.146 m mean
+    # distance, 0.007 m median final) at about a third of the update rate of "fast"
+    "wide": SACConfig(recipe="wide", critic_hidden=(256, 256), batch_size=512),
     "paper": SACConfig(
         recipe="paper", variant="paper", num_envs=1, learning_starts=4000, updates_per_env_step=1.0,
         batch_size=4000, buffer_size=1_000_000, actor_lr=1e-4, critic_lr=1e-4, autotune_alpha=False,
