@@ -252,7 +252,7 @@ class Firmware:
         if t != "ODOMETRY" or msg.get_srcSystem() != VEHICLE_SYSID or msg.get_srcComponent() != SIM_COMPID:
             return
         values = [msg.x, msg.y, msg.z, msg.vx, msg.vy, msg.vz, msg.rollspeed, msg.pitchspeed, msg.yawspeed, *msg.q]
-        if not all(math.isfinite(v) for v in values):
+        if not math.isfinite(sum(values)):  # any NaN or inf (float32 values cannot overflow the sum)
             return
         s = self.state
         new_step = msg.time_usec != s.time_usec
@@ -329,8 +329,8 @@ class Firmware:
             return
         desired = self.desired_target()
         delta = desired - self.target
-        dist = float(np.linalg.norm(delta))
-        step = (self.params["TGT_SPEED_MAX"] + float(np.linalg.norm(self.setpoint_vel))) * dt
+        dist = math.sqrt(float(delta @ delta))
+        step = (self.params["TGT_SPEED_MAX"] + math.sqrt(float(self.setpoint_vel @ self.setpoint_vel))) * dt
         self.target = desired if dist <= step else self.target + delta * (step / dist)
 
     def update_mode_logic(self) -> None:
