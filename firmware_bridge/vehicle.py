@@ -120,6 +120,7 @@ class Firmware:
             link = UdpLink.send_to(f"api:{p}", p, new_mav(VEHICLE_SYSID, FIRMWARE_COMPID, key))
             self.clients.append(link)
             self.api.append(link)
+        self.gcs_links = [c for c in self.clients if c not in self.api]
         self.state = State()
         self.armed = False
         self.mode = "POSCTL"
@@ -233,7 +234,6 @@ class Firmware:
         if self.pending_time_usec is not None and now - self.pending_wall > self.params["FS_TIMEOUT"]:
             self.enter_failsafe()
             self.answer_state()
-            self.after_answer()
         elif (self.companion_in_control() and self.pending_time_usec is None
               and now - self.last_companion_cmd_wall > self.params["FS_TIMEOUT"]
               and now - self.state.wall < self.cfg.sim_lost_s and not self.landed):
@@ -262,7 +262,7 @@ class Firmware:
         s.quaternion = np.array(msg.q, dtype=np.float64)
         s.euler = np.array(quaternion_to_euler(s.quaternion))
         s.rates = np.array([msg.rollspeed, msg.pitchspeed, msg.yawspeed], dtype=np.float64)
-        s.wall = time.monotonic()
+        now = s.wall = time.monotonic()
         if not self.sim_ever:
             self.sim_ever = True
             self.home = np.array([s.position[0], s.position[1], max(s.position[2], GROUND_REST_Z_NED)])
@@ -285,24 +285,21 @@ class Firmware:
             self._api_tel_queue = []
         for link in self.api:
             link.send_batch(batch)
-        self._state_sent_wall[s.time_usec] = time.monotonic()
+        self._state_sent_wall[s.time_usec] = now
         if len(self._state_sent_wall) > 64:
             self._state_sent_wall.pop(next(iter(self._state_sent_wall)))
         if new_step:
             self.update_mode_logic()
-        if new_step:
             self._telemetry_due = True
-        elif time.monotonic() - self._last_tel_wall > 0.2:
+        elif now - self._last_tel_wall > 0.2:
             self.send_telemetry(held=True)  # sim time stands still (a held start): keep clients fed
         if self.companion_in_control():
             self.pending_time_usec = s.time_usec
-            self.pending_wall = time.monotonic()
+            self.pending_wall = now
         else:
-            self.pending_time_usec = None
             self.answer_state()
-            self.after_answer()
 
-    def after_answer(self) -> None:
+    def _after_command(self) -> None:
         """Work off the control path, done once the simulator has its command: this step's
         telemetry (so it never sits between a state and its motor command)."""
         if self._telemetry_due:
@@ -346,7 +343,7 @@ class Firmware:
                 self.set_mode(nxt, announce=True)
 
     def answer_state(self, companion_controls=None) -> None:
-        """Send HIL_ACTUATOR_CONTROLS for the current state."""
+        """Send HIL_ACTUATOR_CONTROLS for the current state, then do the deferred work."""
         s = self.state
         self.pending_time_usec = None
         stopped = not self.armed
@@ -372,6 +369,7 @@ class Firmware:
         mode_flags = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | (HIL_ARMED_FLAG if self.armed else 0)
         self.hil.send_raw(pack_fast(self.hil.mav, mavlink.MAVLink_hil_actuator_controls_message,
                                     max(s.time_usec, 0), controls, mode_flags, 0))
+        self._after_command()
 
     # ------------------------------------------------------------------ client side
     def on_client(self, link: UdpLink, msg) -> None:
@@ -387,7 +385,7 @@ class Firmware:
         if link not in self.api:
             return
         controls = list(msg.controls[:4])
-        if not all(math.isfinite(c) for c in controls):
+        if not math.isfinite(sum(controls)):  # any NaN or inf
             return
         self.last_companion_cmd_wall = time.monotonic()
         self.companion_cmds += 1
@@ -396,7 +394,6 @@ class Firmware:
             self.latency_s.append(self.last_companion_cmd_wall - sent)
         if self.pending_time_usec is not None and msg.time_usec == self.pending_time_usec:
             self.answer_state(companion_controls=controls)
-            self.after_answer()
 
     def msg_heartbeat(self, link, msg) -> None:
         pass
@@ -749,7 +746,7 @@ class Firmware:
             return
         msgs, self._tel_queue = self._tel_queue, []
         self._last_flush_wall = time.monotonic()
-        gcs = [c for c in self.clients if c not in self.api]
+        gcs = self.gcs_links
         if self.cfg.signing_key is None and gcs:
             buf = b"".join(m.pack(gcs[0].mav) for m in msgs)
             for link in gcs:

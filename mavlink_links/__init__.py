@@ -7,6 +7,7 @@ where their common wire conventions live.
 from __future__ import annotations
 
 import hashlib
+import math
 import os
 import socket
 import struct
@@ -19,13 +20,6 @@ os.environ.setdefault("MAVLINK20", "1")
 from pymavlink import mavutil  # noqa: E402
 from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
 from pymavlink.generator.mavcrc import mcrf4xx, x25crc  # noqa: E402
-
-
-def mavlink_crc(data: bytes) -> int:
-    """MAVLink's CRC-16/MCRF4XX of ``data`` (fastcrc's C routine when pymavlink found it)."""
-    if mcrf4xx is not None:
-        return mcrf4xx(data, 0xFFFF)
-    return x25crc(data).crc
 
 # Ports (PX4 SITL defaults; all configurable, tests use free ones)
 DEFAULT_HIL_PORT = 4560
@@ -45,8 +39,6 @@ EARTH_RADIUS_M = 6378137.0
 
 def ned_to_latlon(north: float, east: float) -> tuple[float, float]:
     """Local NED (m from home) -> latitude, longitude (deg), flat earth around home."""
-    import math
-
     lat = HOME_LAT_DEG + math.degrees(north / EARTH_RADIUS_M)
     lon = HOME_LON_DEG + math.degrees(east / (EARTH_RADIUS_M * math.cos(math.radians(HOME_LAT_DEG))))
     return lat, lon
@@ -79,8 +71,6 @@ def pwm_to_hil(pwm) -> list[float]:
 
 def hil_to_pwm(controls) -> list[float]:
     """Inverse of :func:`pwm_to_hil`, clipped; non-finite values give 0 (motor idle)."""
-    import math
-
     return [min(max(float(c), 0.0), 1.0) * 100.0 if math.isfinite(c) else 0.0 for c in controls[:4]]
 
 
@@ -281,7 +271,7 @@ class UdpLink:
                 continue
             frames = split_frames(data)
             if only is not None and frames is not None:
-                frames = [f for f in frames if (f[7] | (f[8] << 8) | (f[9] << 16)) in only]
+                frames = [f for f in frames if frame_msgid(f) in only]
                 if not frames:
                     continue
             if frames is not None and self.mav.signing.secret_key is None:
@@ -399,14 +389,12 @@ class Encoded:
     __slots__ = ("cls", "fields", "payload")
 
     def __init__(self, cls, *fields):
-        plan = _ENCODING_PLANS.get(cls)
-        if plan is None:
-            plan = _ENCODING_PLANS[cls] = _encoding_plan(cls)
         if len(fields) > len(cls.fieldnames):
             raise TypeError(f"{cls.msgname} takes {len(cls.fieldnames)} fields, got {len(fields)}")
         self.cls = cls
         self.fields = fields
-        if plan is _IN_ORDER and len(fields) == len(cls.fieldnames):
+        in_order, plan = _encoding_plan(cls)
+        if in_order and len(fields) == len(cls.fieldnames):
             self.payload = cls.unpacker.pack(*fields)
             return
         flat = []
@@ -427,25 +415,25 @@ class Encoded:
         return _frame(mav, self.cls, self.payload)
 
 
-_IN_ORDER = ()
-_ENCODING_PLANS: dict[type, tuple] = {}
+_ENCODING_PLANS: dict[type, tuple[bool, tuple]] = {}
 
 
-def _encoding_plan(cls) -> tuple:
-    """(index in ``fieldnames``, array length) per wire field; ``_IN_ORDER`` when the wire order
-    is the constructor's and nothing is an array (the payload is then one struct.pack)."""
-    pos = {name: i for i, name in enumerate(cls.fieldnames)}
-    plan = tuple((pos[name], n) for name, n in zip(cls.ordered_fieldnames, cls.array_lengths, strict=True))
-    if all(n == 0 for _, n in plan) and [i for i, _ in plan] == list(range(len(plan))):
-        return _IN_ORDER
-    return plan
+def _encoding_plan(cls) -> tuple[bool, tuple]:
+    """(in order, plan): the plan is (index in ``fieldnames``, array length) per wire field;
+    in order when the wire order is the constructor's and nothing is an array (a full set of
+    fields is then one struct.pack)."""
+    cached = _ENCODING_PLANS.get(cls)
+    if cached is None:
+        pos = {name: i for i, name in enumerate(cls.fieldnames)}
+        plan = tuple((pos[name], n) for name, n in zip(cls.ordered_fieldnames, cls.array_lengths, strict=True))
+        in_order = all(n == 0 for _, n in plan) and [i for i, _ in plan] == list(range(len(plan)))
+        cached = _ENCODING_PLANS[cls] = (in_order, plan)
+    return cached
 
 
 def pack_fast(mav: mavlink.MAVLink, cls, *fields) -> bytes:
     """Encode a message straight from its field values (pymavlink's ``fieldnames`` order),
     skipping the message object; signed links go through pymavlink."""
-    if mav.signing.sign_outgoing:
-        return cls(*fields).pack(mav)
     return Encoded(cls, *fields).pack(mav)
 
 
@@ -465,13 +453,26 @@ def _frame(mav: mavlink.MAVLink, cls, payload: bytes) -> bytes:
 
 _CRC_EXTRA_BYTE = [bytes([i]) for i in range(256)]
 
+if mcrf4xx is not None:
+    def mavlink_crc(data: bytes) -> int:
+        """MAVLink's CRC-16/MCRF4XX of ``data`` (fastcrc's C routine, which pymavlink found)."""
+        return mcrf4xx(data, 0xFFFF)
+else:
+    def mavlink_crc(data: bytes) -> int:
+        """MAVLink's CRC-16/MCRF4XX of ``data`` (pymavlink's Python routine)."""
+        return x25crc(data).crc
+
+
+def frame_msgid(frame: bytes) -> int:
+    """The 24-bit message id of a MAVLink 2 frame."""
+    return frame[7] | (frame[8] << 8) | (frame[9] << 16)
+
 
 def fast_decode(frame: bytes):
     """A FastMessage for an unsigned v2 frame of a FAST_TYPES id with a good CRC; else None."""
     if len(frame) < 12 or frame[0] != 0xFD or frame[2] & 0x01:
         return None
-    msgid = frame[7] | (frame[8] << 8) | (frame[9] << 16)
-    cls = FAST_TYPES.get(msgid)
+    cls = FAST_TYPES.get(frame_msgid(frame))
     if cls is None:
         return None
     length = frame[1]

@@ -356,5 +356,6 @@ def test_hot_loop_codec_matches_pymavlink():
                         (M.MAVLink_home_position_message, (1, 2, 3, 0.5, 0.6, 0.7, [1.0, 0, 0, 0], 0, 0, 0, 0)),
                         (M.MAVLink_servo_output_raw_message, (7, 0, *([1100] * 4 + [0] * 12))),
                         (M.MAVLink_actuator_output_status_message, (9, 4, [1.0] * 32)),
-                        (M.MAVLink_global_position_int_message, (1, 2, 3, 4, 5, 6, 7, 8, 9))]:
+                        (M.MAVLink_global_position_int_message, (1, 2, 3, 4, 5, 6, 7, 8, 9)),
+                        (M.MAVLink_camera_settings_message, (5, 1, 2.0, 3.0))]:  # in wire order, extension omitted
         assert Encoded(cls, *fields).pack(new_mav(1, 1)) == cls(*fields).pack(new_mav(1, 1)), cls.msgname

@@ -88,7 +88,8 @@ class SACConfig:
     final_target_entropy: float | None = -12.0
     """If set, the target entropy moves linearly to this value over the run (sharper hover)."""
     policy_frequency: int = 1
-    """Actor/alpha update every this many critic updates."""
+    """Paper variant: actor/alpha update every this many critic updates (twin_q updates all
+    three together every step)."""
     eval_every_env_steps: int = 25_000
     """Evaluate on the 216 robustness starts this often; the best checkpoint is kept by it."""
     checkpoint_every_env_steps: int = 50_000
@@ -401,6 +402,7 @@ class SAC:
             critic_params += list(self.v.parameters())
             self._target_pairs = (list(self.v_target.parameters()), list(self.v.parameters()))
         self.log_alpha = torch.tensor(math.log(cfg.alpha), requires_grad=cfg.autotune_alpha)
+        self._target_entropy = torch.tensor(float(cfg.target_entropy))  # a tensor: no recompiles as it moves
         if cfg.variant == "twin_q":
             # critics first, so the polyak average is one lerp over the head of the flat tensor
             self.trained = [*critic_params, *self.actor.parameters(), self.log_alpha]
@@ -417,25 +419,21 @@ class SAC:
                          self.actor.mean.bias, self.actor.log_std.weight, self.actor.log_std.bias,
                          list(self.q.weights), list(self.q.biases), list(self.q_target.weights),
                          list(self.q_target.biases))
-            self._target_entropy = torch.tensor(cfg.target_entropy)  # a tensor: no recompiles as it moves
             self._gradients = torch.compile(twin_q_gradients, dynamic=False) if cfg.compile else twin_q_gradients
         else:
             self.critic_opt = torch.optim.Adam(critic_params, lr=cfg.critic_lr, foreach=True)
             self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=cfg.actor_lr, foreach=True)
             self.alpha_opt = (torch.optim.Adam([self.log_alpha], lr=cfg.alpha_lr)
                               if cfg.autotune_alpha else None)
-        self.target_entropy = cfg.target_entropy
         self.updates = 0
 
     @property
     def target_entropy(self) -> float:
-        return self._target_entropy_value
+        return float(self._target_entropy)
 
     @target_entropy.setter
     def target_entropy(self, value: float) -> None:
-        self._target_entropy_value = float(value)
-        if hasattr(self, "_target_entropy"):
-            self._target_entropy.fill_(value)
+        self._target_entropy.fill_(value)
 
     @property
     def alpha(self) -> float:
