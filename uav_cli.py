@@ -3,11 +3,13 @@
 from __future__ import annotations
 
 import json
-import sys
+import math
 from enum import Enum
 from pathlib import Path
 
 import typer
+
+from mavlink_links.ids import DEFAULT_API_PORT, DEFAULT_GCS_PORT, DEFAULT_HIL_PORT
 
 app = typer.Typer(help="SAC low-level control of a JSBSim AR.Drone 2.0 over MAVLink.", no_args_is_help=True,
                   add_completion=False)
@@ -22,7 +24,7 @@ _GCS: dict = {}
 
 
 @gcs_app.callback()
-def gcs_options(port: int = typer.Option(14550, help="UDP port the vehicle sends ground-station traffic to"),
+def gcs_options(port: int = typer.Option(DEFAULT_GCS_PORT, help="UDP port the vehicle sends ground-station traffic to"),
                 signing_key: str = typer.Option(None, "--signing-key", help="MAVLink 2 signing passphrase"),
                 timeout: float = typer.Option(10.0, help="seconds to wait for the vehicle")) -> None:
     _GCS.update(port=port, signing_key=signing_key, timeout=timeout)
@@ -34,7 +36,7 @@ def _client():
 
     key = derive(_GCS["signing_key"]) if _GCS.get("signing_key") else None
     try:
-        return VehicleClient(_GCS.get("port", 14550), key, _GCS.get("timeout", 10.0))
+        return VehicleClient(_GCS.get("port", DEFAULT_GCS_PORT), key, _GCS.get("timeout", 10.0))
     except GcsError as exc:
         typer.secho(f"error: {exc}", fg=typer.colors.RED, err=True)
         raise typer.Exit(1) from None
@@ -317,6 +319,8 @@ def _parse_start(text: str | None):
         _fail(f"--start must be 'n,e,d[,roll,pitch,yaw]' in m and rad (NED), got {text!r}")
     if len(vals) not in (3, 6):
         _fail(f"--start needs 3 or 6 values, got {len(vals)}")
+    if not all(math.isfinite(v) for v in vals):
+        _fail(f"--start values must be finite, got {text!r}")
     euler = vals[3:6] if len(vals) == 6 else (0.0, 0.0, 0.0)
     return state_at(vals[0:3], euler=euler)
 
@@ -333,7 +337,7 @@ def _parse_model_options(text: str | None):
 
 
 @app.command("simulator", hidden=True)
-def simulator_cmd(firmware_port: int = typer.Option(4560, help="the firmware's HIL port"),
+def simulator_cmd(firmware_port: int = typer.Option(DEFAULT_HIL_PORT, help="the firmware's HIL port"),
                   lockstep: bool = typer.Option(True, "--lockstep/--realtime"),
                   start: str = typer.Option(None, help="start state n,e,d[,roll,pitch,yaw] (NED, rad)"),
                   model_options: str = typer.Option(None, help="JSON model options")) -> None:
@@ -347,24 +351,22 @@ def simulator_cmd(firmware_port: int = typer.Option(4560, help="the firmware's H
 
 
 @app.command("firmware", hidden=True)
-def firmware_cmd(hil_port: int = typer.Option(4560), gcs_port: list[int] = typer.Option([14550]),
-                 api_port: list[int] = typer.Option([14540]), signing_key: str = typer.Option(None),
+def firmware_cmd(hil_port: int = typer.Option(DEFAULT_HIL_PORT), gcs_port: list[int] = typer.Option([DEFAULT_GCS_PORT]),
+                 api_port: list[int] = typer.Option([DEFAULT_API_PORT]), signing_key: str = typer.Option(None),
                  param: list[str] = typer.Option([], help="NAME=VALUE initial parameter")) -> None:
     """The firmware process alone."""
     from firmware_bridge.vehicle import FirmwareConfig, main
+    from mavlink_links import PortInUseError
     from mavlink_links import signing_key as derive
 
-    params = {}
-    for item in param:
-        name, _, value = item.partition("=")
-        try:
-            params[name] = float(value)
-        except ValueError:
-            _fail(f"--param wants NAME=VALUE, got {item!r}")
+    params = _parse_params(list(param))
     try:
         cfg = FirmwareConfig(hil_port=hil_port, gcs_ports=list(gcs_port), api_ports=list(api_port),
                              signing_key=derive(signing_key) if signing_key else None, params=params)
         main(cfg)
+    except PortInUseError as exc:
+        typer.secho(f"error: {exc.strerror}", err=True, fg=typer.colors.RED)
+        raise typer.Exit(1) from None
     except (KeyError, ValueError) as exc:
         _fail(str(exc))
 
@@ -372,9 +374,9 @@ def firmware_cmd(hil_port: int = typer.Option(4560), gcs_port: list[int] = typer
 @app.command("sim")
 def sim_cmd(
     lockstep: bool = typer.Option(True, "--lockstep/--realtime", help="lockstep (as fast as the loop) or wall clock"),
-    hil_port: int = typer.Option(4560, help="HIL port (simulator -> firmware)"),
-    gcs_port: list[int] = typer.Option([14550], help="ground-station port(s) the vehicle sends to"),
-    api_port: list[int] = typer.Option([14540], help="companion/API port(s) the vehicle sends to"),
+    hil_port: int = typer.Option(DEFAULT_HIL_PORT, help="HIL port (simulator -> firmware)"),
+    gcs_port: list[int] = typer.Option([DEFAULT_GCS_PORT], help="ground-station port(s) the vehicle sends to"),
+    api_port: list[int] = typer.Option([DEFAULT_API_PORT], help="companion/API port(s) the vehicle sends to"),
     signing_key: str = typer.Option(None, "--signing-key", help="MAVLink 2 signing passphrase"),
     start: str = typer.Option(None, help="start state n,e,d[,roll,pitch,yaw] (NED m, rad); default on the ground"),
     model_options: str = typer.Option(None, help='JSON model options, e.g. {"motor_time_constant_s": 0.02}'),
@@ -383,61 +385,96 @@ def sim_cmd(
     cpu: int = typer.Option(None, help="pin both processes to this CPU (lockstep is a strictly sequential "
                                        "ping-pong; one core saves the cross-core wake-ups)"),
 ) -> None:
-    """Start the sim vehicle: the simulator and the firmware, two processes over the HIL link."""
+    """Start the sim vehicle: the simulator and the firmware, two processes over the HIL link.
+
+    If either exits, the other is stopped and ``uav sim`` exits non-zero with its message."""
     import signal
-    import subprocess
+    import time
+
+    from mavlink_links.launch import UAV, ProcessGroup
 
     if controller not in ("companion", "pid"):
         _fail("--controller must be companion or pid")
     _parse_start(start)
     _parse_model_options(model_options)
-    exe = [sys.executable, "-m", "uav_cli"]
-    fw = exe + ["firmware", "--hil-port", str(hil_port)]
+    params = _parse_params(list(param) + ([] if controller == "companion" else ["CTRL_SRC=1"]))
+    _check_ports_free([hil_port])
+    fw = UAV + ["firmware", "--hil-port", str(hil_port)]
     for p in gcs_port:
         fw += ["--gcs-port", str(p)]
     for p in api_port:
         fw += ["--api-port", str(p)]
     if signing_key:
         fw += ["--signing-key", signing_key]
-    for item in list(param) + ([] if controller == "companion" else ["CTRL_SRC=1"]):
-        fw += ["--param", item]
-    sim = exe + ["simulator", "--firmware-port", str(hil_port), "--lockstep" if lockstep else "--realtime"]
+    for name, value in params.items():
+        fw += ["--param", f"{name}={value!r}"]
+    sim = UAV + ["simulator", "--firmware-port", str(hil_port), "--lockstep" if lockstep else "--realtime"]
     if start:
         sim += ["--start", start]
     if model_options:
         sim += ["--model-options", model_options]
-    procs = [subprocess.Popen(fw), subprocess.Popen(sim)]
-    if cpu is not None:
-        import os
+    stopping = []
+    signal.signal(signal.SIGTERM, lambda *_: stopping.append(1))
+    signal.signal(signal.SIGINT, lambda *_: stopping.append(1))
+    group = ProcessGroup()
+    rc = 0
+    try:
+        group.start("firmware", fw, cpu=cpu)
+        time.sleep(0.2)  # the firmware binds the HIL port before the simulator sends to it
+        group.start("simulator", sim, cpu=cpu)
+        typer.echo(f"sim vehicle: {'lockstep' if lockstep else 'real time'}, HIL {hil_port}, GCS {list(gcs_port)}, "
+                   f"API {list(api_port)}", err=True)
+        while not stopping:
+            dead = group.dead()
+            if dead:
+                name, code = dead[0]
+                typer.secho(f"error: the {name} exited with code {code}; stopping the sim vehicle", err=True,
+                            fg=typer.colors.RED)
+                rc = 1
+                break
+            time.sleep(0.1)
+    finally:
+        group.stop()
+    raise typer.Exit(rc)
 
-        for p in procs:
-            os.sched_setaffinity(p.pid, {cpu})
 
-    def forward(signum, _frame):
-        for p in procs:
-            if p.poll() is None:
-                p.send_signal(signal.SIGTERM)
+def _parse_params(items: list[str]) -> dict[str, float]:
+    from firmware_bridge.params import Params
 
-    signal.signal(signal.SIGTERM, forward)
-    signal.signal(signal.SIGINT, forward)
-    typer.echo(f"sim vehicle: {'lockstep' if lockstep else 'real time'}, HIL {hil_port}, GCS {list(gcs_port)}, "
-               f"API {list(api_port)}", err=True)
-    # the firmware is the vehicle: when it ends, end the simulator; a simulator crash is the
-    # firmware's to report (STATUSTEXT, heartbeat CRITICAL), so the firmware keeps running
-    rc = procs[0].wait()
-    forward(signal.SIGTERM, None)
-    for p in procs:
+    params: dict[str, float] = {}
+    for item in items:
+        name, sep, value = item.partition("=")
         try:
-            p.wait(timeout=5)
-        except subprocess.TimeoutExpired:
-            p.kill()
-    raise typer.Exit(rc if rc > 0 else 0)
+            params[name] = float(value)
+        except ValueError:
+            _fail(f"--param wants NAME=VALUE, got {item!r}")
+        if not sep:
+            _fail(f"--param wants NAME=VALUE, got {item!r}")
+    try:
+        Params(params)
+    except (KeyError, ValueError) as exc:
+        _fail(f"--param: {exc.args[0]}")
+    return params
+
+
+def _check_ports_free(ports: list[int]) -> None:
+    """A port in use is a one-line error before anything starts."""
+    import socket
+
+    for port in ports:
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+            try:
+                s.bind(("127.0.0.1", port))
+            except OSError:
+                typer.secho(f"error: UDP port {port} is in use (another vehicle running?)", err=True,
+                            fg=typer.colors.RED)
+                raise typer.Exit(1) from None
 
 
 @app.command("companion")
 def companion_cmd(
     policy: str = typer.Option("default", "--policy", help="'default' (shipped) or a weights/checkpoint path"),
-    port: int = typer.Option(14540, help="the API port the vehicle sends to (the companion listens)"),
+    port: int = typer.Option(DEFAULT_API_PORT, help="the API port the vehicle sends to (the companion listens)"),
     signing_key: str = typer.Option(None, "--signing-key", help="MAVLink 2 signing passphrase"),
     report_every: float = typer.Option(10.0, help="print latency stats every N s (0 = only at exit)"),
     cpu: int = typer.Option(None, help="pin the companion to this CPU"),
@@ -447,6 +484,7 @@ def companion_cmd(
         import os
 
         os.sched_setaffinity(0, {cpu})
+    from mavlink_links import PortInUseError
     from mavlink_links import signing_key as derive
     from policy.actor import load_actor
     from policy.companion import main
@@ -456,12 +494,16 @@ def companion_cmd(
     except (FileNotFoundError, ValueError) as exc:
         _fail(str(exc))
     typer.echo(f"companion: policy {policy}, listening on UDP {port}", err=True)
-    main(actor, port, derive(signing_key) if signing_key else None, report_every)
+    try:
+        main(actor, port, derive(signing_key) if signing_key else None, report_every)
+    except PortInUseError as exc:
+        typer.secho(f"error: {exc.strerror}", err=True, fg=typer.colors.RED)
+        raise typer.Exit(1) from None
 
 
 @app.command("view")
 def view_cmd(
-    port: int = typer.Option(14550, help="UDP port the vehicle sends ground-station telemetry to"),
+    port: int = typer.Option(DEFAULT_GCS_PORT, help="UDP port the vehicle sends ground-station telemetry to"),
     spawn: bool = typer.Option(False, "--spawn", help="open the native Rerun viewer"),
     web: bool = typer.Option(False, "--web", help="serve the Rerun web viewer on localhost"),
     web_port: int = typer.Option(9090, help="web viewer port"),

@@ -6,7 +6,8 @@ to the firmware, and applies the motor commands that come back in HIL_ACTUATOR_C
 (controls[0:4] = PWM / 100; the armed flag in ``mode``; disarmed = motors stopped).
 
 - Lockstep: the model advances only when the answer to the latest state (same time_usec)
-  has arrived, so a flight runs as fast as the loop allows and reproduces exactly.  While
+  has arrived (an answer to another state is not applied), so a flight runs as fast as the
+  loop allows and reproduces exactly.  While
   disarmed, the loop is paced at real time (an idle vehicle on the ground does not burn the
   CPU); an airborne start is held (not integrated) until the first armed command.
 - Real time: it advances with the wall clock and holds the last command.
@@ -25,6 +26,7 @@ import numpy as np
 from flightsim.constants import GROUND_REST_Z_NED
 from flightsim.model import ArDroneModel, ModelOptions, VehicleState, euler_to_quaternion, state_at
 from mavlink_links import (
+    FIRMWARE_COMPID,
     HIL_ARMED_FLAG,
     HOME_ALT_M,
     SIM_COMPID,
@@ -78,11 +80,14 @@ class Simulator:
         start = cfg.start or ground_start()
         self.model.reset(start, cfg.model_options)
         self.raw = self.model.raw_state()
-        self.link = UdpLink.send_to("hil", cfg.firmware_port, new_mav(VEHICLE_SYSID, SIM_COMPID))
+        self.link = UdpLink.send_to("hil", cfg.firmware_port, new_mav(VEHICLE_SYSID, SIM_COMPID),
+                                    trusted=(VEHICLE_SYSID, FIRMWARE_COMPID))
         self.hold = not self.model.on_ground()
         self.pwm = [0.0] * 4
         self.armed = False
         self.steps = 0
+        self.stale = 0  # commands not applied: they answered another state
+        self.applied_usec = -1
         self._stop = False
         self.last_cmd_wall = 0.0
 
@@ -96,11 +101,20 @@ class Simulator:
                            pack_fast(mav, mavlink.MAVLink_hil_state_quaternion_message, *hil))
 
     def _apply(self, msg) -> bool:
-        """Take the command; True if it answers the current state."""
+        """Take the command if it answers the current state (lockstep), or is not older than the
+        one in force (real time: a late datagram must not undo a newer command); True if taken."""
+        answers = msg.time_usec == self.time_usec()
+        if self.cfg.lockstep and not answers:
+            self.stale += 1
+            return False
+        if not self.cfg.lockstep and msg.time_usec < self.applied_usec:
+            self.stale += 1
+            return False
+        self.applied_usec = msg.time_usec
         self.pwm = hil_to_pwm(msg.controls)
         self.armed = bool(msg.mode & HIL_ARMED_FLAG)
         self.last_cmd_wall = time.monotonic()
-        return msg.time_usec == self.time_usec()
+        return answers
 
     def step(self) -> None:
         if self.hold and self.armed:

@@ -12,6 +12,17 @@ A state seen again (same time_usec: the simulator re-publishing a held or unansw
 gets the same answer and does not advance the previous action (with a new target it is
 recomputed from the same previous action), so a MAVLink flight steps exactly like the
 environment.
+
+Previous action = the action last flown.  When the vehicle's motors were not driven by this
+companion in the previous step (the baseline flew: takeoff, POSCTL, a handover to OFFBOARD or
+AUTO.LOITER), the vehicle puts that step's HIL_ACTUATOR_CONTROLS in the state datagram, before
+the ODOMETRY; the companion takes it as its previous action (PWM -> action by the one inverse
+map).  A disarmed step flew nothing: the previous action stays as it was (zeros at start, as an
+episode of the environment begins).
+
+Trust: only messages from the vehicle (sysid 1, compid 1) are read, and only from one address
+(the first vehicle heard; another may take over after it has been silent for a second, as a
+restarted firmware does).
 """
 
 from __future__ import annotations
@@ -25,12 +36,27 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from flightsim.constants import pwm_to_action
 from flightsim.frames import rotation_rows_from_quaternion
-from mavlink_links import COMPANION_COMPID, VEHICLE_SYSID, UdpLink, mavlink, new_mav, pack_fast, quiet_gc
+from mavlink_links import (
+    COMPANION_COMPID,
+    FIRMWARE_COMPID,
+    HIL_ARMED_FLAG,
+    VEHICLE_SYSID,
+    UdpLink,
+    hil_to_pwm,
+    mavlink,
+    new_mav,
+    pack_fast,
+    quiet_gc,
+)
 from policy.actor import NumpyActor
 from policy.observation import build_observation
 
-COMPANION_INPUT_IDS = frozenset({mavlink.MAVLINK_MSG_ID_ODOMETRY, mavlink.MAVLINK_MSG_ID_POSITION_TARGET_LOCAL_NED})
+COMPANION_INPUT_IDS = frozenset({mavlink.MAVLINK_MSG_ID_ODOMETRY, mavlink.MAVLINK_MSG_ID_POSITION_TARGET_LOCAL_NED,
+                                 mavlink.MAVLINK_MSG_ID_HIL_ACTUATOR_CONTROLS})
+VEHICLE_SILENT_S = 1.0
+"""A vehicle address silent this long may be replaced by another (the firmware restarted)."""
 
 
 @dataclass
@@ -56,13 +82,16 @@ class CompanionStats:
 class Companion:
     def __init__(self, actor: NumpyActor, port: int, signing_key: bytes | None = None, host: str = "127.0.0.1"):
         self.actor = actor
-        self.link = UdpLink.listen("companion", port, new_mav(VEHICLE_SYSID, COMPANION_COMPID, signing_key), host)
+        self.link = UdpLink.listen("companion", port, new_mav(VEHICLE_SYSID, COMPANION_COMPID, signing_key), host,
+                                   lock_peer=True, unlock_after_s=VEHICLE_SILENT_S,
+                                   trusted=(VEHICLE_SYSID, FIRMWARE_COMPID))
         self.target: tuple[float, float, float] | None = None
         self.prev_action = np.zeros(4, dtype=np.float32)
         self.prev_before = np.zeros(4, dtype=np.float32)
         self.last_target: tuple[float, float, float] | None = None
         self.last_time_usec: int | None = None
         self.last_answer: list[float] | None = None
+        self.flown: tuple[int, np.ndarray] | None = None  # (time_usec, action) the vehicle reported flying
         self.obs = np.zeros(22, dtype=np.float32)
         self.stats = CompanionStats()
         self._stop = False
@@ -86,6 +115,9 @@ class Companion:
             self.prev_action[:] = self.prev_before  # the same step again, with a new target: redo it
         elif self.last_time_usec is not None and msg.time_usec < self.last_time_usec:
             self.prev_action[:] = 0.0  # the vehicle restarted: a new flight
+        if self.flown is not None and self.flown[0] < msg.time_usec:
+            self.prev_action[:] = self.flown[1]  # the baseline flew the previous step: that is the action
+            self.flown = None
         self.prev_before[:] = self.prev_action
         self.last_target = self.target
         build_observation((msg.x, msg.y, msg.z), self.target, rotation_rows_from_quaternion(msg.q),
@@ -110,7 +142,11 @@ class Companion:
 
     def on_message(self, msg) -> None:
         t = msg.get_type()
-        if t == "POSITION_TARGET_LOCAL_NED":
+        if t == "HIL_ACTUATOR_CONTROLS":
+            controls = msg.controls[:4]
+            if msg.mode & HIL_ARMED_FLAG and math.isfinite(sum(controls)):
+                self.flown = (msg.time_usec, pwm_to_action(np.array(hil_to_pwm(controls))).astype(np.float32))
+        elif t == "POSITION_TARGET_LOCAL_NED":
             tgt = (msg.x, msg.y, msg.z)
             if math.isfinite(sum(tgt)):
                 self.target = tgt

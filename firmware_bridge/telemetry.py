@@ -1,0 +1,215 @@
+"""The firmware's telemetry: what ground stations and the API link read, at rates set by
+parameters or MAV_CMD_SET_MESSAGE_INTERVAL, batched into few datagrams."""
+
+from __future__ import annotations
+
+import math
+import time
+
+from firmware_bridge.commands import MODES
+from mavlink_links import HOME_ALT_M, Encoded, mavlink, ned_to_latlon
+
+TELEMETRY_FLUSH_S = 0.01
+MSG = mavlink  # short alias for message ids below
+DEFAULT_INTERVAL_PARAM = {
+    MSG.MAVLINK_MSG_ID_ATTITUDE: "TEL_RATE_ATT",
+    MSG.MAVLINK_MSG_ID_ATTITUDE_QUATERNION: "TEL_RATE_ATT",
+    MSG.MAVLINK_MSG_ID_LOCAL_POSITION_NED: "TEL_RATE_POS",
+    MSG.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: "TEL_RATE_POS",
+    MSG.MAVLINK_MSG_ID_SERVO_OUTPUT_RAW: "TEL_RATE_ACT",
+    MSG.MAVLINK_MSG_ID_ACTUATOR_OUTPUT_STATUS: "TEL_RATE_ACT",
+    MSG.MAVLINK_MSG_ID_POSITION_TARGET_LOCAL_NED: "TEL_RATE_TGT",
+    MSG.MAVLINK_MSG_ID_SYS_STATUS: "TEL_RATE_SYS",
+    MSG.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: "TEL_RATE_SYS",
+    MSG.MAVLINK_MSG_ID_HOME_POSITION: "TEL_RATE_SYS",
+}
+
+
+class RateSchedule:
+    """When each telemetry message is next due, on one time base (sim or wall seconds)."""
+
+    def __init__(self) -> None:
+        self.next_send: dict[int, float] = {}
+        self.next_any = 0.0
+
+    def reset(self, mid: int | None = None, t: float = 0.0) -> None:
+        """A rate changed: recompute (``mid`` due at ``t``)."""
+        if mid is not None:
+            self.next_send[mid] = t
+        self.next_any = 0.0
+
+    def due(self, t: float, interval_s, mids) -> list[int]:
+        if t + 1e-9 < self.next_any:
+            return []
+        out = []
+        next_any = math.inf
+        for mid in mids:
+            iv = interval_s(mid)
+            if iv is None or iv < 0:
+                continue
+            nxt = self.next_send.get(mid, 0.0)
+            if t + 1e-9 >= nxt:
+                nxt = max(nxt + iv, t) if t - nxt < iv else t + iv
+                self.next_send[mid] = nxt
+                out.append(mid)
+            next_any = min(next_any, nxt)
+        self.next_any = next_any
+        return out
+
+
+class Telemetry:
+    """Mixed into :class:`firmware_bridge.vehicle.Firmware`."""
+
+    def heartbeat(self):
+        base = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | mavlink.MAV_MODE_FLAG_STABILIZE_ENABLED | \
+            mavlink.MAV_MODE_FLAG_GUIDED_ENABLED | (mavlink.MAV_MODE_FLAG_SAFETY_ARMED if self.armed else 0)
+        if self.sim_lost or not self.sim_ever:
+            status = mavlink.MAV_STATE_CRITICAL if self.sim_lost else mavlink.MAV_STATE_BOOT
+        elif self.failsafe_active:
+            status = mavlink.MAV_STATE_CRITICAL
+        else:
+            status = mavlink.MAV_STATE_ACTIVE if self.armed else mavlink.MAV_STATE_STANDBY
+        return mavlink.MAVLink_heartbeat_message(mavlink.MAV_TYPE_QUADROTOR, mavlink.MAV_AUTOPILOT_PX4, base,
+                                                 MODES[self.mode], status, 3)
+
+    def interval_s(self, mid: int) -> float | None:
+        if mid in self.intervals:
+            return self.intervals[mid]
+        pname = DEFAULT_INTERVAL_PARAM.get(mid)
+        if pname is None:
+            return None
+        hz = self.params[pname]
+        return -1.0 if hz <= 0 else 1.0 / hz
+
+    def send_telemetry(self, wall: float | None = None) -> None:
+        """Due telemetry, one datagram per client link: in sim time (each step), or in wall time
+        (``wall``: now) while sim time stalls, so ground stations keep seeing the vehicle."""
+        schedule, t = (self.schedule, self.sim_time_s) if wall is None else (self.wall_schedule, wall)
+        due = schedule.due(t, self.interval_s, DEFAULT_INTERVAL_PARAM)
+        if due:
+            self._send_all([self.build_message(mid) for mid in due])
+
+    def _send_all(self, msgs) -> None:
+        """Queue telemetry for every client; :meth:`flush_telemetry` sends it.
+
+        Each datagram wakes a client process, which costs far more than the bytes (~0.1 ms per
+        wake-up on this VM), so telemetry leaves in batches: to ground stations at most every
+        TELEMETRY_FLUSH_S of wall clock (a lockstep flight at 50x real time would otherwise
+        send a datagram per step), to API links inside the next state datagram.
+        """
+        if msgs:
+            self._tel_queue.extend(msgs)
+            if len(self._tel_queue) > 64:
+                self.flush_telemetry()
+
+    def flush_telemetry(self) -> None:
+        if not self._tel_queue:
+            return
+        msgs, self._tel_queue = self._tel_queue, []
+        self._last_flush_wall = time.monotonic()
+        gcs = self.gcs_links
+        if self.cfg.signing_key is None and gcs:
+            buf = b"".join(m.pack(gcs[0].mav) for m in msgs)
+            for link in gcs:
+                link.send_raw(buf)
+        else:
+            for link in gcs:
+                link.send_batch(msgs)
+        self._api_tel_queue.extend(msgs)
+
+    def telemetry_builders(self) -> dict:
+        M = mavlink
+        return {
+            M.MAVLINK_MSG_ID_HEARTBEAT: self.heartbeat,
+            M.MAVLINK_MSG_ID_SYS_STATUS: self.sys_status,
+            M.MAVLINK_MSG_ID_ATTITUDE: self.attitude,
+            M.MAVLINK_MSG_ID_ATTITUDE_QUATERNION: self.attitude_quaternion,
+            M.MAVLINK_MSG_ID_LOCAL_POSITION_NED: self.local_position,
+            M.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: self.global_position,
+            M.MAVLINK_MSG_ID_HOME_POSITION: self.home_position,
+            M.MAVLINK_MSG_ID_POSITION_TARGET_LOCAL_NED: self.position_target_msg,
+            M.MAVLINK_MSG_ID_SERVO_OUTPUT_RAW: self.servo_output,
+            M.MAVLINK_MSG_ID_ACTUATOR_OUTPUT_STATUS: self.actuator_output,
+            M.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: self.extended_sys_state,
+            M.MAVLINK_MSG_ID_AUTOPILOT_VERSION: self.autopilot_version,
+        }
+
+    def build_message(self, mid: int):
+        b = self._builders.get(mid)
+        return None if b is None else b()
+
+    def sys_status(self):
+        sensors = (mavlink.MAV_SYS_STATUS_SENSOR_3D_GYRO | mavlink.MAV_SYS_STATUS_SENSOR_3D_ACCEL |
+                   mavlink.MAV_SYS_STATUS_SENSOR_GPS | mavlink.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS)
+        healthy = 0 if self.sim_lost else sensors
+        return Encoded(mavlink.MAVLink_sys_status_message, sensors, sensors, healthy, 0, 12600, -1, -1,
+                       0, 0, 0, 0, 0, 0)
+
+    def attitude(self):
+        s = self.state
+        return Encoded(mavlink.MAVLink_attitude_message, self.time_boot_ms(), *(float(v) for v in s.euler),
+                                                *(float(v) for v in s.rates))
+
+    def attitude_quaternion(self):
+        s = self.state
+        return Encoded(mavlink.MAVLink_attitude_quaternion_message, self.time_boot_ms(),
+                       *(float(v) for v in s.quaternion), *(float(v) for v in s.rates), [0.0] * 4)
+
+    def local_position(self):
+        s = self.state
+        return Encoded(mavlink.MAVLink_local_position_ned_message, self.time_boot_ms(), *(float(v) for v in s.position),
+                                                          *(float(v) for v in s.velocity))
+
+    def global_position(self):
+        s = self.state
+        lat, lon = ned_to_latlon(s.position[0], s.position[1])
+        rel = self.home[2] - s.position[2]
+        hdg = int((math.degrees(s.euler[2]) % 360) * 100)
+        return Encoded(mavlink.MAVLink_global_position_int_message,
+            self.time_boot_ms(), int(round(lat * 1e7)), int(round(lon * 1e7)),
+            int(round((HOME_ALT_M + rel) * 1000)), int(round(rel * 1000)),
+            *(int(round(v * 100)) for v in s.velocity), hdg)
+
+    def home_position(self):
+        lat, lon = ned_to_latlon(self.home[0], self.home[1])
+        return Encoded(mavlink.MAVLink_home_position_message, int(round(lat * 1e7)), int(round(lon * 1e7)),
+                                                     int(HOME_ALT_M * 1000), float(self.home[0]), float(self.home[1]),
+                                                     float(self.home[2]), [1.0, 0, 0, 0], 0, 0, 0, 0)
+
+    def position_target_msg(self):
+        M = mavlink
+        mask = (M.POSITION_TARGET_TYPEMASK_VX_IGNORE | M.POSITION_TARGET_TYPEMASK_VY_IGNORE |
+                M.POSITION_TARGET_TYPEMASK_VZ_IGNORE | M.POSITION_TARGET_TYPEMASK_AX_IGNORE |
+                M.POSITION_TARGET_TYPEMASK_AY_IGNORE | M.POSITION_TARGET_TYPEMASK_AZ_IGNORE |
+                M.POSITION_TARGET_TYPEMASK_YAW_RATE_IGNORE)
+        t = self.lander_target() if self.mode == "AUTO.LAND" else self.target
+        return Encoded(M.MAVLink_position_target_local_ned_message, self.time_boot_ms(), M.MAV_FRAME_LOCAL_NED, mask,
+                                                           float(t[0]), float(t[1]), float(t[2]), 0, 0, 0, 0, 0, 0,
+                                                           self.target_yaw, 0)
+
+    def servo_output(self):
+        us = [int(1000 + 10 * p) if self.armed else 0 for p in self.pwm] + [0] * 12
+        return Encoded(mavlink.MAVLink_servo_output_raw_message, int(self.sim_time_s * 1e6) & 0xFFFFFFFF, 0, *us)
+
+    def actuator_output(self):
+        vals = [float(p) if self.armed else 0.0 for p in self.pwm] + [0.0] * 28
+        return Encoded(mavlink.MAVLink_actuator_output_status_message, max(self.state.time_usec, 0), 4, vals)
+
+    def extended_sys_state(self):
+        M = mavlink
+        if self.landed or not self.armed:
+            ls = M.MAV_LANDED_STATE_ON_GROUND
+        elif self.mode == "AUTO.TAKEOFF":
+            ls = M.MAV_LANDED_STATE_TAKEOFF
+        elif self.mode == "AUTO.LAND":
+            ls = M.MAV_LANDED_STATE_LANDING
+        else:
+            ls = M.MAV_LANDED_STATE_IN_AIR
+        return Encoded(M.MAVLink_extended_sys_state_message, M.MAV_VTOL_STATE_MC, ls)
+
+    def autopilot_version(self):
+        M = mavlink
+        caps = (M.MAV_PROTOCOL_CAPABILITY_MAVLINK2 | M.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED |
+                M.MAV_PROTOCOL_CAPABILITY_COMMAND_INT | M.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT)
+        return M.MAVLink_autopilot_version_message(caps, 0x01000000, 0, 0, 0, [0] * 8, [0] * 8, [0] * 8, 0, 0, 1,
+                                                   [0] * 18)

@@ -1,0 +1,142 @@
+"""One launcher for the stack's processes (``uav sim``, ``uav demo``, the benchmarks, the tests).
+
+Each child runs in its own session (process group), so stopping it stops whatever it started
+(the venv's entry points are wrappers: killing only the wrapper's PID orphans the real
+process).  A group stops all of its children on exit, also on errors: nothing it started
+outlives it.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+UAV = [sys.executable, "-m", "uav_cli"]
+"""The ``uav`` command as a child process of this interpreter (no PATH look-up)."""
+
+
+class ProcessGroup:
+    """Named child processes: start, wait until ready, check, kill one, stop all."""
+
+    def __init__(self, log_dir: Path | None = None, cwd: Path | None = None):
+        self.log_dir = Path(log_dir) if log_dir is not None else None
+        self.cwd = cwd
+        self.procs: dict[str, subprocess.Popen] = {}
+        self.logs: dict[str, Path] = {}
+        self._handles: list = []
+
+    def start(self, name: str, cmd: list[str], cpu: int | None = None, env: dict | None = None) -> subprocess.Popen:
+        """Start ``cmd`` as ``name`` (output to ``log_dir/name.log``, else inherited)."""
+        if name in self.procs and self.procs[name].poll() is None:
+            raise RuntimeError(f"{name} is already running (pid {self.procs[name].pid})")
+        out = None
+        if self.log_dir is not None:
+            self.log_dir.mkdir(parents=True, exist_ok=True)
+            self.logs[name] = self.log_dir / f"{name}.log"
+            out = self.logs[name].open("a")
+            self._handles.append(out)
+        proc = subprocess.Popen(cmd, cwd=self.cwd, stdout=out, stderr=subprocess.STDOUT if out else None,
+                                start_new_session=True, env=env)
+        if cpu is not None:
+            os.sched_setaffinity(proc.pid, {cpu})
+        self.procs[name] = proc
+        return proc
+
+    def alive(self, name: str) -> bool:
+        p = self.procs.get(name)
+        return p is not None and p.poll() is None
+
+    def dead(self) -> list[tuple[str, int]]:
+        """(name, exit code) of every child that has exited."""
+        return [(n, p.returncode) for n, p in self.procs.items() if p.poll() is not None]
+
+    def log(self, name: str) -> str:
+        path = self.logs.get(name)
+        return path.read_text(errors="replace") if path is not None and path.exists() else ""
+
+    def last_error(self, name: str) -> str:
+        """The last non-empty line of a child's log: its own error message."""
+        lines = [ln.strip() for ln in self.log(name).splitlines() if ln.strip()]
+        return lines[-1] if lines else f"{name} printed nothing"
+
+    def wait_ready(self, ready: Callable[[], bool], timeout_s: float, what: str = "ready") -> None:
+        """Poll ``ready`` until true; a child that dies meanwhile is an error naming it."""
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            for name, rc in self.dead():
+                raise RuntimeError(f"{name} exited with code {rc} before {what}: {self.last_error(name)}")
+            if ready():
+                return
+            time.sleep(0.05)
+        raise TimeoutError(f"not {what} after {timeout_s:.0f} s")
+
+    def child_pids(self) -> list[int]:
+        """PIDs of every live process in the children's process groups (grandchildren too)."""
+        pids = []
+        for p in self.procs.values():
+            try:
+                pgid = os.getpgid(p.pid)
+            except ProcessLookupError:
+                continue
+            for entry in os.listdir("/proc"):
+                if entry.isdigit():
+                    try:
+                        if os.getpgid(int(entry)) == pgid:
+                            pids.append(int(entry))
+                    except (ProcessLookupError, PermissionError):
+                        pass
+        return sorted(set(pids))
+
+    def kill(self, name: str, sig: int = signal.SIGKILL, timeout_s: float = 10.0) -> None:
+        """Signal one child's whole process group and wait for the child."""
+        p = self.procs.get(name)
+        if p is None:
+            return
+        try:
+            os.killpg(p.pid, sig)
+        except ProcessLookupError:
+            pass
+        try:
+            p.wait(timeout=timeout_s)
+        except subprocess.TimeoutExpired:
+            os.killpg(p.pid, signal.SIGKILL)
+            p.wait()
+
+    def signal_all(self, sig: int = signal.SIGTERM) -> None:
+        for p in self.procs.values():
+            if p.poll() is None:
+                try:
+                    os.killpg(p.pid, sig)
+                except ProcessLookupError:
+                    pass
+
+    def stop(self, timeout_s: float = 10.0) -> None:
+        """SIGTERM every child's group, then SIGKILL what is left after ``timeout_s``."""
+        self.signal_all(signal.SIGTERM)
+        deadline = time.monotonic() + timeout_s
+        for p in self.procs.values():
+            try:
+                p.wait(timeout=max(0.1, deadline - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                pass
+        for p in self.procs.values():  # a group may hold a grandchild after the child exited
+            try:
+                os.killpg(p.pid, signal.SIGKILL)
+            except (ProcessLookupError, PermissionError):
+                pass
+            if p.poll() is None:
+                p.wait()
+        for h in self._handles:
+            h.close()
+        self._handles.clear()
+
+    def __enter__(self) -> ProcessGroup:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.stop()
