@@ -262,7 +262,9 @@ class Firmware(Commands, Setpoints, Telemetry):
             return
         s = self.state
         new_step = msg.time_usec != s.time_usec
-        if msg.time_usec < s.time_usec:  # the simulator restarted: its clock begins again
+        restarted = self.sim_ever and msg.time_usec < s.time_usec  # its clock begins again: a new vehicle
+        if restarted:
+            self.disarm("simulator restarted")
             self.prev_sim_time = 0.0
             self.schedule = RateSchedule()
         s.time_usec = msg.time_usec
@@ -272,13 +274,13 @@ class Firmware(Commands, Setpoints, Telemetry):
         s.euler = np.array(quaternion_to_euler(s.quaternion))
         s.rates = np.array([msg.rollspeed, msg.pitchspeed, msg.yawspeed], dtype=np.float64)
         now = s.wall = time.monotonic()
-        if not self.sim_ever:
+        if not self.sim_ever or restarted:
             self.sim_ever = True
+            self.sim_lost = False
             self.home = np.array([s.position[0], s.position[1], max(s.position[2], GROUND_REST_Z_NED)])
-            if msg.quality != 100:  # airborne start: hold where it is
-                self.target = s.position.copy()
-                self.setpoint = s.position.copy()
-                self.landed = False
+            self.target = s.position.copy() if msg.quality != 100 else np.array([*s.position[:2], self.home[2]])
+            self.hold_at(self.target)
+            self.landed = msg.quality == 100  # an airborne start: hold where it is
             self.statustext("simulator connected")
         elif self.sim_lost:
             self.sim_lost = False

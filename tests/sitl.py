@@ -68,3 +68,110 @@ class Stack:
 
     def log(self, name: str) -> str:
         return self.group.log(name)
+
+
+class Truth:
+    """The vehicle's true state as the simulator sent it, read on a second API port (a thread).
+
+    ``samples``: (wall s, sim s, north, east, down, v_down) per state.
+    """
+
+    def __init__(self, port: int):
+        import threading
+
+        from mavlink_links import FIRMWARE_COMPID, VEHICLE_SYSID, UdpLink, new_mav
+
+        self.link = UdpLink.listen("truth", port, new_mav(255, 190), trusted=(VEHICLE_SYSID, FIRMWARE_COMPID))
+        self.samples: list[tuple[float, float, float, float, float, float]] = []
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        import select
+        import time
+
+        from mavlink_links import mavlink
+
+        only = frozenset({mavlink.MAVLINK_MSG_ID_ODOMETRY})
+        while not self._stop.is_set():
+            r, _, _ = select.select([self.link.sock], [], [], 0.1)
+            if r:
+                now = time.monotonic()
+                for m in self.link.receive(only=only):
+                    if not self.samples or m.time_usec != self.samples[-1][1] * 1e6:
+                        self.samples.append((now, m.time_usec / 1e6, m.x, m.y, m.z, m.vz))
+
+    def height(self, ground_z: float = -0.043) -> float:
+        return ground_z - self.samples[-1][4] if self.samples else float("nan")
+
+    def since(self, wall: float) -> list:
+        return [s for s in self.samples if s[0] >= wall]
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(timeout=2)
+        self.link.close()
+
+
+class LossyRelay:
+    """A UDP relay that drops each datagram with probability ``loss`` (seeded), both ways.
+
+    Clients send to ``port``; the relay forwards to ``dest`` from its own socket and sends what
+    comes back to the last client (``client``: for a relay in front of the companion, the
+    address of the firmware's API link).
+    """
+
+    def __init__(self, dest_port: int, loss: float, seed: int = 0):
+        import random
+        import socket
+        import threading
+
+        from mavlink_links import free_udp_port
+
+        self.loss = loss
+        self.rng = random.Random(seed)
+        self.port = free_udp_port()
+        self.front = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.front.bind(("127.0.0.1", self.port))
+        self.back = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.back.bind(("127.0.0.1", 0))
+        self.dest = ("127.0.0.1", dest_port)
+        self.client = None
+        self.passed = 0
+        self.dropped = 0
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        import select
+
+        while not self._stop.is_set():
+            r, _, _ = select.select([self.front, self.back], [], [], 0.1)
+            for sock in r:
+                try:
+                    data, addr = sock.recvfrom(65535)
+                except OSError:
+                    continue
+                if sock is self.front:
+                    self.client = addr
+                    out, to = self.back, self.dest
+                else:
+                    out, to = self.front, self.client
+                if to is None:
+                    continue
+                if self.rng.random() < self.loss:
+                    self.dropped += 1
+                    continue
+                self.passed += 1
+                try:
+                    out.sendto(data, to)
+                except OSError:
+                    pass
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(timeout=2)
+        self.front.close()
+        self.back.close()

@@ -1,0 +1,219 @@
+"""Faults with real processes: the companion, the simulator or the firmware killed, lossy links,
+hostile datagrams while the companion flies.  Truth is read on a second API port (the
+simulator's own float state, forwarded unchanged), never from what the ground station shows.
+
+The failsafe tests run three times each (they were flaky before the one-rule watchdog).
+"""
+
+from __future__ import annotations
+
+import random
+import socket
+import time
+
+import numpy as np
+import pytest
+
+from gcs.client import VehicleClient
+from mavlink_links import free_udp_port, mavlink
+from tests.sitl import UAV, LossyRelay, Truth
+
+M = mavlink
+GROUND_Z = -0.043
+
+
+def _positions_after(c: VehicleClient, t0: float, until, timeout_s: float) -> list[float]:
+    """Wall times of LOCAL_POSITION_NED arrivals from t0 until ``until()`` (or the timeout)."""
+    arrivals = []
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline and not until():
+        m = c.pump(0.05, until=lambda m: m.get_type() == "LOCAL_POSITION_NED")
+        if m is not None:
+            arrivals.append(time.monotonic())
+    return arrivals
+
+
+def _touchdown_speed(samples) -> float:
+    """Fastest descent (m/s, down positive) in the last 10 cm above the ground."""
+    near = [s[5] for s in samples if GROUND_Z - s[4] < 0.10]
+    return max(near) if near else float("nan")
+
+
+@pytest.mark.parametrize("run", range(3))
+@pytest.mark.parametrize("timing", ["lockstep", "realtime"])
+def test_companion_sigkill_lands_on_the_baseline_and_telemetry_keeps_flowing(stack, timing, run):
+    truth_port = free_udp_port()
+    stack.start_sim(f"--{timing}", extra_api=[truth_port])
+    truth = Truth(truth_port)
+    try:
+        stack.start_companion()
+        c = VehicleClient(stack.gcs, timeout_s=20)
+        c.arm()
+        c.takeoff(1.5)
+        assert c.mode() == "AUTO.LOITER"  # the companion flies
+        c.pump(1.0)
+        assert stack.alive("companion")
+        height = GROUND_Z - truth.samples[-1][4]
+        assert height > 1.2, height
+        t_kill = time.monotonic()
+        stack.kill("companion")
+        arrivals = _positions_after(c, t_kill, lambda: not c.armed(), 30.0)
+        assert not c.armed(), "the failsafe did not land and disarm within 30 s"
+        c.pump(1.0)
+        assert any("failsafe" in t for t in c.snap.statustexts), c.snap.statustexts
+        gaps = np.diff([t_kill, *arrivals])
+        assert len(arrivals) >= 3 and gaps.max() < 0.5, f"ground-station positions stalled: gaps {gaps.max():.2f} s"
+        landed = truth.since(t_kill)
+        assert GROUND_Z - landed[-1][4] < 0.05, "not on the ground (truth)"
+        v_touch = _touchdown_speed(landed)
+        assert v_touch < 1.0, f"touchdown at {v_touch:.2f} m/s"
+        assert np.linalg.norm(c.position()[:2] - np.array(landed[-1][2:4])) < 0.05  # the GCS sees the truth
+    finally:
+        truth.close()
+
+
+def test_simulator_killed_mid_flight_is_reported_and_a_restarted_one_reconnects(stack):
+    stack.start_firmware("--param", "CTRL_SRC=1")
+    stack.start_simulator()
+    c = VehicleClient(stack.gcs, timeout_s=20)
+    c.arm()
+    c.takeoff(1.2)
+    stack.kill("simulator")
+    c.wait(lambda: any("simulator lost" in t for t in c.snap.statustexts), 10, "no simulator-lost report")
+    c.wait(lambda: c.latest("HEARTBEAT").system_status == M.MAV_STATE_CRITICAL, 5, "heartbeat not CRITICAL")
+    stack.start_simulator()  # a new simulator process, from another port, its clock at zero
+    c.wait(lambda: sum("simulator connected" in t for t in c.snap.statustexts) >= 2, 15, "no reconnect")
+    c.wait(lambda: c.latest("HEARTBEAT").system_status == M.MAV_STATE_STANDBY, 5, "heartbeat not STANDBY")
+    assert not c.armed()  # a restarted simulator is a new vehicle on the ground: disarmed, not flying
+    c.pump(0.5)
+    assert c.sim_time_ms() < 60_000 and c.position()[2] > -0.1
+    c.arm()
+    c.takeoff(1.0)  # and it flies again
+    assert c.position()[2] == pytest.approx(-1.043, abs=0.12)
+
+
+def test_firmware_killed_companion_and_simulator_survive_and_reconnect(stack):
+    stack.start_firmware()
+    stack.start_simulator()
+    stack.start_companion()
+    c = VehicleClient(stack.gcs, timeout_s=20)
+    c.pump(1.0)
+    c.close()
+    stack.kill("firmware")
+    time.sleep(2.0)
+    assert stack.alive("simulator") and stack.alive("companion")
+    stack.start_firmware()
+    c = VehicleClient(stack.gcs, timeout_s=20)
+    c.arm()
+    c.takeoff(1.5)
+    assert c.mode() == "AUTO.LOITER"  # the companion answers the new firmware: it flies
+    d = c.goto((0.3, 0.0, -1.6))
+    assert d < 0.1
+    assert stack.alive("companion") and stack.alive("simulator")
+
+
+def _hover_error(truth: Truth, target, seconds: float) -> float:
+    t0 = time.monotonic()
+    time.sleep(seconds)
+    pts = np.array([s[2:5] for s in truth.since(t0)])
+    assert len(pts) > 0.5 * seconds / 0.05, "too few states"
+    return float(np.linalg.norm(pts - np.asarray(target), axis=1).max())
+
+
+@pytest.mark.parametrize("loss", [0.05, 0.20])
+def test_lossy_links_in_real_time(stack, loss):
+    """5 % / 20 % of datagrams dropped on the HIL and API links, both ways."""
+    truth_port = free_udp_port()
+    hil_relay = LossyRelay(stack.hil, loss, seed=1)
+    api_relay = LossyRelay(stack.api, loss, seed=2)
+    truth = None
+    try:
+        # the companion link goes through a relay; the truth has its own, loss-free link
+        stack.group.start("firmware", UAV + ["firmware", "--hil-port", str(stack.hil), "--gcs-port", str(stack.gcs),
+                                             "--api-port", str(api_relay.port), "--api-port", str(truth_port)])
+        stack.start_simulator("--realtime", "--firmware-port", str(hil_relay.port))
+        stack.start_companion()
+        truth = Truth(truth_port)
+        c = VehicleClient(stack.gcs, timeout_s=20)
+        c.arm()
+        c.takeoff(1.5)
+        target = c.target_in_force()
+        c.pump(2.0)
+        err = _hover_error(truth, target, 10.0)
+        c.pump(0.2)
+        failsafe = any("failsafe" in t for t in c.snap.statustexts)
+        print(f"loss {loss:.0%}: hover max error {err:.3f} m, failsafe {failsafe}, "
+              f"HIL relay dropped {hil_relay.dropped}/{hil_relay.dropped + hil_relay.passed}, "
+              f"API relay {api_relay.dropped}/{api_relay.dropped + api_relay.passed}")
+        if loss <= 0.05:
+            assert not failsafe and c.mode() == "AUTO.LOITER"
+            assert err < 0.1, f"hover error {err:.3f} m at {loss:.0%} loss"
+        else:  # no bar here (the issue asks for a report): the state the vehicle reports is the truth
+            if failsafe:
+                c.wait(lambda: not c.armed(), 30, "failsafe did not land")
+                print(f"loss {loss:.0%}: failsafe landing, touchdown {_touchdown_speed(truth.samples):.2f} m/s")
+                assert truth.height() < 0.05 and c.mode() == "POSCTL"
+            else:
+                assert c.armed() and c.mode() == "AUTO.LOITER" and err < 0.5, err
+    finally:
+        if truth is not None:
+            truth.close()
+        hil_relay.close()
+        api_relay.close()
+
+
+def test_fuzz_the_companion_and_the_firmware_api_link_while_the_companion_flies(stack):
+    relay = LossyRelay(stack.api, 0.0)  # loss-free: it shows us where the firmware's API link speaks from
+    stack.group.start("sim", UAV + ["sim", "--hil-port", str(stack.hil), "--gcs-port", str(stack.gcs),
+                                    "--api-port", str(relay.port)])
+    stack.start_companion()
+    try:
+        c = VehicleClient(stack.gcs, timeout_s=20)
+        c.arm()
+        c.takeoff(1.5)
+        c.send_setpoint((0.0, 0.0, -1.6))
+        c.set_mode("OFFBOARD")
+        hold = np.array([0.0, 0.0, -1.6])
+        c.goto(hold, tolerance_m=0.05)
+        firmware_api = relay.client
+        assert firmware_api is not None
+        rng = random.Random(0)
+        gen_companion = M.MAVLink(None, 1, 191)  # claims to be the companion
+        gen_vehicle = M.MAVLink(None, 1, 1)  # claims to be the vehicle
+        valid = [
+            M.MAVLink_set_actuator_control_target_message(1, 0, 1, 1, [1, 1, 1, 1, 0, 0, 0, 0]).pack(gen_companion),
+            M.MAVLink_set_actuator_control_target_message(1, 0, 1, 1, [float("nan")] * 8).pack(gen_companion),
+            M.MAVLink_odometry_message(10**12, 1, 1, 9, 9, 9, [1, 0, 0, 0], 0, 0, 0, 0, 0, 0, [0] * 21, [0] * 21,
+                                       0, 0, 0).pack(gen_vehicle),
+            M.MAVLink_position_target_local_ned_message(1, 1, 0, 5, 5, -5, 0, 0, 0, 0, 0, 0, 0, 0).pack(gen_vehicle),
+            M.MAVLink_heartbeat_message(2, 12, 0, 0, 3, 3).pack(gen_vehicle),
+        ]
+        raw = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        targets = [("127.0.0.1", stack.api), firmware_api]
+        worst, sent = 0.0, 0
+        deadline = time.monotonic() + 6.0
+        while time.monotonic() < deadline:
+            for addr in targets:
+                kind = rng.random()
+                if kind < 0.3:
+                    data = bytes(rng.getrandbits(8) for _ in range(rng.randint(1, 300)))
+                elif kind > 0.7:
+                    data = rng.choice(valid)  # intact: well-formed MAVLink from a stranger
+                else:
+                    frame = bytearray(rng.choice(valid))
+                    for _ in range(rng.randint(1, 6)):
+                        frame[rng.randrange(len(frame))] = rng.getrandbits(8)
+                    data = bytes(frame[: rng.randint(1, len(frame))]) if kind < 0.5 else bytes(frame)
+                raw.sendto(data, addr)
+                sent += 1
+            time.sleep(0.002)
+            c.pump(0.0)
+            worst = max(worst, float(np.linalg.norm(c.position() - hold)))
+        raw.close()
+        c.pump(0.5)
+        assert sent > 1000
+        assert c.armed() and c.mode() == "OFFBOARD" and stack.alive("companion") and stack.alive("sim")
+        assert not any("failsafe" in t for t in c.snap.statustexts)
+        assert worst < 0.1, worst
+    finally:
+        relay.close()
