@@ -108,8 +108,8 @@ def gcs_track(path: str = typer.Argument(..., help="line | square | sine (the pa
 
     if path not in PATHS:
         _fail(f"unknown path {path!r}; valid: {list(PATHS)}")
-    if not speed > 0:
-        _fail("--speed must be > 0")
+    if not (math.isfinite(speed) and speed > 0):
+        _fail(f"--speed must be a finite number > 0 m/s, got {speed}")
     # the paper's horizon at its two speeds, else one pass along the path
     steps = TRAJECTORY_STEPS.get((path, speed)) or int(path_length_m(path) / (speed * 0.05))
     traj = trajectory(path, speed, steps)
@@ -273,7 +273,7 @@ def eval_cmd(
 @app.command("train")
 def train_cmd(
     run_dir: Path = typer.Option(Path("runs/sac"), "--run-dir", help="folder for checkpoints, metrics, plots"),
-    recipe: str = typer.Option("fast", help="named recipe: fast (shipped), wide or paper"),
+    recipe: str = typer.Option(None, help="named recipe: fast (shipped, the default), wide or paper"),
     config: Path = typer.Option(None, "--config", help="JSON file of config overrides"),
     seed: int = typer.Option(None, help="seed (overrides the recipe's)"),
     total_env_steps: int = typer.Option(None, help="env steps (overrides the recipe's)"),
@@ -283,18 +283,28 @@ def train_cmd(
     """Train SAC; periodic evaluation on the 216 set keeps the best actor."""
     from training.sac import RECIPES, SACConfig, train
 
-    if recipe not in RECIPES:
+    if recipe is not None and recipe not in RECIPES:
         _fail(f"unknown recipe {recipe!r}; valid: {sorted(RECIPES)}")
-    values: dict = {"recipe": recipe}
+    overrides: dict = {} if recipe is None else {"recipe": recipe}
     if config is not None:
         try:
-            values.update(json.loads(config.read_text()))
+            loaded = json.loads(config.read_text())
         except (OSError, json.JSONDecodeError) as exc:
             _fail(f"cannot read config {config}: {exc}")
+        if not isinstance(loaded, dict):
+            _fail(f"config {config} must be a JSON object of field: value, got {type(loaded).__name__}")
+        overrides.update(loaded)
     if seed is not None:
-        values["seed"] = seed
+        overrides["seed"] = seed
     if total_env_steps is not None:
-        values["total_env_steps"] = total_env_steps
+        overrides["total_env_steps"] = total_env_steps
+    values: dict = {"recipe": "fast"}
+    if resume:  # the saved run's config, with any option given here (which must not change it)
+        saved = run_dir / "config.json"
+        if not saved.exists():
+            _fail(f"--resume: no run to resume in {run_dir} ({saved.name} missing)")
+        values = json.loads(saved.read_text())
+    values.update(overrides)
     try:
         cfg = SACConfig.from_dict(values)
     except ValueError as exc:
@@ -416,7 +426,7 @@ def sim_cmd(
     stopping = []
     signal.signal(signal.SIGTERM, lambda *_: stopping.append(1))
     signal.signal(signal.SIGINT, lambda *_: stopping.append(1))
-    group = ProcessGroup()
+    group = ProcessGroup(new_session=False)  # stopping `uav sim` (its group) stops both
     rc = 0
     try:
         group.start("firmware", fw, cpu=cpu)
@@ -493,9 +503,9 @@ def companion_cmd(
         actor = load_actor(policy)
     except (FileNotFoundError, ValueError) as exc:
         _fail(str(exc))
-    typer.echo(f"companion: policy {policy}, listening on UDP {port}", err=True)
     try:
-        main(actor, port, derive(signing_key) if signing_key else None, report_every)
+        main(actor, port, derive(signing_key) if signing_key else None, report_every,
+             on_ready=lambda: typer.echo(f"companion: policy {policy}, listening on UDP {port}", err=True))
     except PortInUseError as exc:
         typer.secho(f"error: {exc.strerror}", err=True, fg=typer.colors.RED)
         raise typer.Exit(1) from None
@@ -555,7 +565,8 @@ def demo(
     try:
         result = run_demo(out, policy=policy, spawn=spawn, lockstep=lockstep, echo=typer.echo)
     except RuntimeError as exc:
-        _fail(str(exc))
+        typer.secho(f"error: {exc}", fg=typer.colors.RED, err=True)
+        raise typer.Exit(1) from None
     typer.echo(json.dumps(result))
 
 

@@ -1,44 +1,26 @@
 """``uav demo``: the whole stack as processes, one flight, its recording and a summary.
 
-Starts the sim vehicle (simulator + firmware) and the SAC companion, then as a ground station:
-arm, take off, goto, fly the paper's square at 0.2 m/s, land.  Writes flight.rrd (Rerun),
+Starts the SAC companion and the sim vehicle (simulator + firmware), then as a ground station:
+arm, take off, goto, fly the paper's square at 0.2 m/s, land.  It checks who flew: the
+companion alive and in control after takeoff and after the square, no failsafe; the result
+records the controller.  Writes flight.rrd (Rerun),
 flight.tlog (pymavlink) and flight.png, prints the mean tracking error.
 """
 
 from __future__ import annotations
 
-import os
-import signal
-import subprocess
-import sys
 import time
 from pathlib import Path
 
 import numpy as np
 
 from mavlink_links import free_udp_port
-
-UAV = [sys.executable, "-m", "uav_cli"]
-
-
-def _start(cmd: list[str], log: Path) -> subprocess.Popen:
-    fh = log.open("w")
-    return subprocess.Popen(cmd, stdout=fh, stderr=subprocess.STDOUT, start_new_session=True)
-
-
-def _stop(procs: list[subprocess.Popen]) -> None:
-    for p in procs:
-        if p.poll() is None:
-            p.send_signal(signal.SIGTERM)
-    for p in procs:
-        try:
-            p.wait(timeout=10)
-        except subprocess.TimeoutExpired:
-            os.killpg(p.pid, signal.SIGKILL)
-            p.wait()
+from mavlink_links.launch import UAV, ProcessGroup
 
 
 def run_demo(out: Path, policy: str = "default", spawn: bool = False, lockstep: bool = True, echo=print) -> dict:
+    """Fly the demo; raises RuntimeError (with the companion's own message) if the SAC companion
+    is not the one flying: a demo that the baseline flew is no SAC result."""
     from gcs.client import GcsError, VehicleClient
     from gcs.viewer import LiveRecorder, new_recording
     from training.protocols import trajectory
@@ -46,42 +28,61 @@ def run_demo(out: Path, policy: str = "default", spawn: bool = False, lockstep: 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     hil, gcs, view, api = (free_udp_port() for _ in range(4))
-    procs = [
-        _start(UAV + ["sim", "--lockstep" if lockstep else "--realtime", "--hil-port", str(hil), "--gcs-port",
-                      str(gcs), "--gcs-port", str(view), "--api-port", str(api)], out / "sim.log"),
-        _start(UAV + ["companion", "--policy", policy, "--port", str(api), "--report-every", "0"],
-               out / "companion.log"),
-    ]
+    group = ProcessGroup(log_dir=out)
     rrd, tlog = out / "flight.rrd", out / "flight.tlog"
-    rec = new_recording(spawn=spawn, save=rrd)
-    recorder = LiveRecorder(view, rec, tlog).start()
     result: dict = {}
     t0 = time.monotonic()
+    recorder = rec = None
+
+    def companion_flying(c: VehicleClient, when: str) -> None:
+        if not group.alive("companion"):
+            raise RuntimeError(f"the SAC companion died {when}: {group.last_error('companion')}")
+        if c.mode() not in ("AUTO.LOITER", "OFFBOARD"):
+            raise RuntimeError(f"the SAC companion is not flying {when} (mode {c.mode()})")
+
     try:
+        group.start("companion", UAV + ["companion", "--policy", policy, "--port", str(api), "--report-every", "0"])
+        group.wait_ready(lambda: "listening" in group.log("companion"), 60, "the companion listened")
+        group.start("sim", UAV + ["sim", "--lockstep" if lockstep else "--realtime", "--hil-port", str(hil),
+                                  "--gcs-port", str(gcs), "--gcs-port", str(view), "--api-port", str(api)])
+        rec = new_recording(spawn=spawn, save=rrd)
+        recorder = LiveRecorder(view, rec, tlog).start()
         c = VehicleClient(gcs, timeout_s=30)
         echo("vehicle up; arming")
         c.arm()
         c.takeoff(1.7)
-        echo(f"took off: {_ned(c.position())} NED, mode {c.mode()} (the SAC companion flies)")
+        companion_flying(c, "after takeoff")
+        mode_after_takeoff = c.mode()
+        echo(f"took off: {_ned(c.position())} NED, mode {mode_after_takeoff} (the SAC companion flies)")
         goal = (1.0, -0.5, -2.0)
         d = c.goto(goal)
         echo(f"goto {goal}: reached {_ned(c.position())} ({d:.3f} m)")
         square = trajectory("square", 0.2)
         track = c.track(square.positions_ned, square.velocities_ned)
+        companion_flying(c, "during the square")
         echo(f"square at 0.2 m/s: mean tracking error {track['mean_distance_m']:.3f} m "
              f"(max {track['max_distance_m']:.3f} m, {track['samples']} samples; paper 0.23 m)")
         c.land()
         echo(f"landed at {_ned(c.position())} NED, disarmed")
-        result = {"goto_error_m": d, "square_mean_distance_m": track["mean_distance_m"],
+        failsafe = any("failsafe" in t for t in c.snap.statustexts)
+        if failsafe:
+            raise RuntimeError("the failsafe fired during the demo: the baseline landed it")
+        result = {"controller": "sac", "policy": policy, "mode_after_takeoff": mode_after_takeoff,
+                  "companion_alive": group.alive("companion"), "failsafe": failsafe,
+                  "goto_error_m": d, "square_mean_distance_m": track["mean_distance_m"],
                   "square_max_distance_m": track["max_distance_m"], "landed": not c.armed()}
         c.close()
     except GcsError as exc:
+        why = "" if group.alive("companion") else f"; the companion died: {group.last_error('companion')}"
+        raise RuntimeError(f"demo flight failed: {exc}{why} (logs in {out})") from exc
+    except TimeoutError as exc:
         raise RuntimeError(f"demo flight failed: {exc} (logs in {out})") from exc
     finally:
         time.sleep(0.3)
-        recorder.stop()
-        rec.flush()
-        _stop(procs)
+        if recorder is not None:
+            recorder.stop()
+            rec.flush()
+        group.stop()
     result["wall_s"] = round(time.monotonic() - t0, 1)
     png = out / "flight.png"
     summarise_tlog(tlog, png)

@@ -3,7 +3,8 @@
 Each child runs in its own session (process group), so stopping it stops whatever it started
 (the venv's entry points are wrappers: killing only the wrapper's PID orphans the real
 process).  A group stops all of its children on exit, also on errors: nothing it started
-outlives it.
+outlives it.  A launcher that is itself a child (``uav sim``) keeps its children in its own
+process group instead (``new_session=False``), so whoever stops it stops them too.
 """
 
 from __future__ import annotations
@@ -23,9 +24,10 @@ UAV = [sys.executable, "-m", "uav_cli"]
 class ProcessGroup:
     """Named child processes: start, wait until ready, check, kill one, stop all."""
 
-    def __init__(self, log_dir: Path | None = None, cwd: Path | None = None):
+    def __init__(self, log_dir: Path | None = None, cwd: Path | None = None, new_session: bool = True):
         self.log_dir = Path(log_dir) if log_dir is not None else None
         self.cwd = cwd
+        self.new_session = new_session
         self.procs: dict[str, subprocess.Popen] = {}
         self.logs: dict[str, Path] = {}
         self._handles: list = []
@@ -41,7 +43,7 @@ class ProcessGroup:
             out = self.logs[name].open("a")
             self._handles.append(out)
         proc = subprocess.Popen(cmd, cwd=self.cwd, stdout=out, stderr=subprocess.STDOUT if out else None,
-                                start_new_session=True, env=env)
+                                start_new_session=self.new_session, env=env)
         if cpu is not None:
             os.sched_setaffinity(proc.pid, {cpu})
         self.procs[name] = proc
@@ -76,44 +78,49 @@ class ProcessGroup:
         raise TimeoutError(f"not {what} after {timeout_s:.0f} s")
 
     def child_pids(self) -> list[int]:
-        """PIDs of every live process in the children's process groups (grandchildren too)."""
-        pids = []
-        for p in self.procs.values():
-            try:
-                pgid = os.getpgid(p.pid)
-            except ProcessLookupError:
-                continue
-            for entry in os.listdir("/proc"):
-                if entry.isdigit():
-                    try:
-                        if os.getpgid(int(entry)) == pgid:
-                            pids.append(int(entry))
-                    except (ProcessLookupError, PermissionError):
-                        pass
-        return sorted(set(pids))
+        """PIDs of every live descendant of the children (grandchildren too), from /proc."""
+        parents: dict[int, int] = {}
+        for entry in os.listdir("/proc"):
+            if entry.isdigit():
+                try:
+                    with open(f"/proc/{entry}/stat", "rb") as fh:
+                        stat = fh.read()
+                    parents[int(entry)] = int(stat[stat.rindex(b")") + 2:].split()[1])
+                except (OSError, ValueError, IndexError):
+                    pass
+        found = {p.pid for p in self.procs.values() if p.poll() is None}
+        grew = True
+        while grew:
+            more = {pid for pid, ppid in parents.items() if ppid in found} - found
+            found |= more
+            grew = bool(more)
+        return sorted(found)
+
+    def _signal(self, p: subprocess.Popen, sig: int) -> None:
+        try:
+            if self.new_session:
+                os.killpg(p.pid, sig)
+            elif p.poll() is None:
+                p.send_signal(sig)
+        except ProcessLookupError:
+            pass
 
     def kill(self, name: str, sig: int = signal.SIGKILL, timeout_s: float = 10.0) -> None:
         """Signal one child's whole process group and wait for the child."""
         p = self.procs.get(name)
         if p is None:
             return
-        try:
-            os.killpg(p.pid, sig)
-        except ProcessLookupError:
-            pass
+        self._signal(p, sig)
         try:
             p.wait(timeout=timeout_s)
         except subprocess.TimeoutExpired:
-            os.killpg(p.pid, signal.SIGKILL)
+            self._signal(p, signal.SIGKILL)
             p.wait()
 
     def signal_all(self, sig: int = signal.SIGTERM) -> None:
         for p in self.procs.values():
-            if p.poll() is None:
-                try:
-                    os.killpg(p.pid, sig)
-                except ProcessLookupError:
-                    pass
+            if p.poll() is None or self.new_session:
+                self._signal(p, sig)
 
     def stop(self, timeout_s: float = 10.0) -> None:
         """SIGTERM every child's group, then SIGKILL what is left after ``timeout_s``."""
@@ -125,10 +132,7 @@ class ProcessGroup:
             except subprocess.TimeoutExpired:
                 pass
         for p in self.procs.values():  # a group may hold a grandchild after the child exited
-            try:
-                os.killpg(p.pid, signal.SIGKILL)
-            except (ProcessLookupError, PermissionError):
-                pass
+            self._signal(p, signal.SIGKILL)
             if p.poll() is None:
                 p.wait()
         for h in self._handles:

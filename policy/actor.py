@@ -99,11 +99,16 @@ def _load_checkpoint(path: Path) -> NumpyActor:
     import torch
 
     try:
-        ckpt = torch.load(path, map_location="cpu", weights_only=False)
-        state = ckpt["agent"]["actor"] if "agent" in ckpt else ckpt["actor"]
+        ckpt = torch.load(path, map_location="cpu", weights_only=True)  # a user's file: tensors only, no code
     except Exception as exc:  # torch raises many types for a bad file
-        raise ValueError(f"checkpoint {path} is corrupt or not a training checkpoint: {exc}") from exc
-    return actor_from_state_dict(state, {"source": str(path)})
+        first = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+        raise ValueError(f"checkpoint {path} is corrupt or not a training checkpoint: {first}") from exc
+    try:
+        state = ckpt["agent"]["actor"] if "agent" in ckpt else ckpt["actor"]
+        return actor_from_state_dict(state, {"source": str(path)})
+    except (KeyError, TypeError, IndexError, ValueError, AttributeError) as exc:
+        raise ValueError(f"checkpoint {path} has no SAC actor in the expected layout "
+                         f"(agent.actor or actor with net.*/mean layers): {exc!r}") from None
 
 
 def actor_from_state_dict(state: dict, metadata: dict | None = None) -> NumpyActor:

@@ -170,8 +170,11 @@ class Companion:
         self.link.close()
 
 
-def main(actor: NumpyActor, port: int, signing_key: bytes | None = None, report_every_s: float = 10.0) -> dict:
+def main(actor: NumpyActor, port: int, signing_key: bytes | None = None, report_every_s: float = 10.0,
+         on_ready=None) -> dict:
     comp = Companion(actor, port, signing_key)
+    if on_ready is not None:
+        on_ready()  # the port is bound: the vehicle's states will reach us
     signal.signal(signal.SIGTERM, comp.stop)
     signal.signal(signal.SIGINT, comp.stop)
     last = [time.monotonic()]

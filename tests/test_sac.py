@@ -105,6 +105,11 @@ def test_resume_continues_after_sigkill(tmp_path):
     p.wait()
     killed_at = load_checkpoint(run / "checkpoint.pt")["run_state"]["env_steps"]
     assert 0 < killed_at < 4000
+    # a resume that would change the run is refused, naming what differs; nothing is trained
+    r = subprocess.run(UAV + ["train", "--run-dir", str(run), "--resume", "--seed", "7", "--no-progress"],
+                       cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2 and "seed: 7 != 1" in r.stderr, r.stderr
+    assert load_checkpoint(run / "checkpoint.pt")["run_state"]["env_steps"] == killed_at
     r = subprocess.run(UAV + ["train", "--run-dir", str(run), "--config", str(tmp_path / "cfg.json"), "--resume",
                               "--no-progress"], cwd=ROOT, capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, r.stderr[-2000:]
@@ -116,7 +121,7 @@ def test_resume_continues_after_sigkill(tmp_path):
 def test_bad_checkpoints_and_policies_are_clear_errors(tmp_path):
     r = subprocess.run(UAV + ["train", "--run-dir", str(tmp_path / "none"), "--resume"], cwd=ROOT,
                        capture_output=True, text=True, timeout=120)
-    assert r.returncode == 2 and "checkpoint not found" in r.stderr
+    assert r.returncode == 2 and "no run to resume" in r.stderr
     bad = tmp_path / "bad.pt"
     bad.write_bytes(b"not a checkpoint")
     with pytest.raises(ValueError, match="corrupt"):

@@ -49,15 +49,93 @@ def test_parity_mavlink_flight_matches_the_environment_within_1mm(stack):
 
     c.arm()
     c.pump(60.0, until=take)
+    _companion_flew(stack, c)
     got = np.array([samples[k] for k in range(1, 251)])
     err = np.linalg.norm(got - ref, axis=1)
     assert err.max() < 1e-3, f"max deviation {err.max() * 1000:.3f} mm at step {int(err.argmax()) + 1}"
     assert np.linalg.norm(ref[-1] - TARGET) < 0.2  # and it flew to the target
 
 
+def test_parity_through_a_handover_from_the_baseline_to_the_companion(stack):
+    """The baseline flies first (POSCTL), then OFFBOARD hands over to the companion mid-flight: the
+    companion's previous-action input is the baseline's last action, as in an env rollout that
+    switches controller at the same step, so the flight matches it within 1 mm."""
+    from flightsim.model import state_at
+    from policy.actor import load_actor
+    from training.env import ArDroneGoToTargetEnv
+    from training.evaluate import PidAgent
+
+    actor = load_actor("default")
+    start = state_at(START[:3], euler=START[3:])
+
+    def rollout(handover: int | None, steps: int):
+        env = ArDroneGoToTargetEnv(max_steps=steps)
+        obs, _ = env.reset(options={"start_state": start, "target_ned": TARGET})
+        pid = PidAgent()
+        pid.reset(0, env)
+        pos, pwm = [], []
+        for k in range(steps):
+            a = actor.act(obs) if handover is not None and k >= handover else pid.act(obs[None], [env])[0]
+            obs, _, term, _, _ = env.step(a)
+            pos.append(env.model.raw_state()[0:3])
+            pwm.append(env.pwm.copy())
+            assert not term
+        return np.array(pos), np.array(pwm)
+
+    stack.start_sim("--start", ",".join(str(v) for v in START))
+    stack.start_companion()
+    c = VehicleClient(stack.gcs, timeout_s=20)
+    c.set_message_interval(mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED, 20.0)  # every control step
+    c.set_message_interval(mavlink.MAVLINK_MSG_ID_ACTUATOR_OUTPUT_STATUS, 20.0)
+    c.send_setpoint(TARGET)
+    c.pump(1.5)
+    assert c.mode() == "POSCTL"
+    positions: dict[int, np.ndarray] = {}
+    motors: dict[int, np.ndarray] = {}
+    steps = 600
+
+    def take(m):
+        if m.get_type() == "LOCAL_POSITION_NED" and m.time_boot_ms > 0:
+            positions[int(round(m.time_boot_ms / 50))] = np.array([m.x, m.y, m.z])
+        elif m.get_type() == "ACTUATOR_OUTPUT_STATUS":
+            motors[int(round(m.time_usec / 50_000))] = np.array(m.actuator[:4])
+        return bool(positions) and max(positions) >= steps
+
+    seen = c._take
+    c._take = lambda m: (seen(m), take(m))  # every message, also those read while a command waits for its ACK
+    c.arm()  # the baseline flies from the held start
+    c.pump(30.0, until=lambda m: bool(positions) and max(positions) >= 40)
+    c.set_mode("OFFBOARD")  # lockstep runs on while this travels: the handover step is read from the motors
+    c.pump(60.0, until=lambda m: bool(positions) and max(positions) >= steps)
+    _companion_flew(stack, c)
+    got_pos = np.array([positions[k] for k in range(1, steps + 1)])
+    got_pwm = np.array([motors[k] for k in range(steps)])
+    pid_pos, pid_pwm = rollout(None, steps)
+    # step 0's report may be the disarmed one (sent before arming, at the same sim time): from step 1
+    differs = np.abs(got_pwm[1:] - pid_pwm[1:]).max(axis=1) > 0.01
+    handover = 1 + int(np.argmax(differs))
+    assert differs.any() and 40 <= handover <= steps - 300, handover
+    assert np.abs(got_pos[:handover] - pid_pos[:handover]).max() < 1e-3  # the baseline flew as in the env
+    ref_pos, ref_pwm = rollout(handover, steps)
+    err = np.linalg.norm(got_pos - ref_pos, axis=1)
+    assert err.max() < 1e-3, f"max deviation {err.max() * 1000:.3f} mm at step {int(err.argmax()) + 1} " \
+                             f"(handover at step {handover})"
+    assert np.abs(got_pwm[1:] - ref_pwm[1:]).max() < 0.05
+    assert np.linalg.norm(ref_pos[-1] - TARGET) < 0.2
+
+
 def _takeoff(stack) -> None:
+    """Take off and check who flies next: the companion, alive, in AUTO.LOITER."""
     r = stack.gcs_cli("takeoff")
     assert r.returncode == 0, r.stderr + r.stdout
+    assert "mode AUTO.LOITER" in r.stdout, r.stdout
+    assert stack.alive("companion"), stack.log("companion")
+
+
+def _companion_flew(stack, c: VehicleClient) -> None:
+    assert stack.alive("companion"), stack.log("companion")
+    assert c.mode() in ("AUTO.LOITER", "OFFBOARD") and c.armed()
+    assert not any("failsafe" in t for t in c.snap.statustexts)
 
 
 def test_gcs_goto_brings_the_drone_within_10cm(stack):
@@ -69,6 +147,7 @@ def test_gcs_goto_brings_the_drone_within_10cm(stack):
     c = VehicleClient(stack.gcs)
     c.pump(0.5)
     assert np.linalg.norm(c.position() - [1.0, -0.5, -2.0]) < 0.1
+    _companion_flew(stack, c)
     # the z-up form goes to the same kind of place; a refused target exits non-zero with the reason
     r = stack.gcs_cli("goto", "--up", "0", "0", "1.7")
     assert r.returncode == 0, r.stderr
@@ -89,6 +168,9 @@ def test_gcs_track_square_matches_the_in_process_evaluation(stack, tmp_path):
     r = stack.gcs_cli("track", "square", "--speed", "0.2", "--json", str(out), timeout=300)
     assert r.returncode == 0, r.stderr + r.stdout
     res = json.loads(out.read_text())
+    c = VehicleClient(stack.gcs)
+    c.pump(0.3)
+    _companion_flew(stack, c)
     assert res["samples"] >= 0.95 * res["steps"]
     assert res["mean_distance_m"] == pytest.approx(expected, rel=0.10), (res, expected)
 
@@ -112,6 +194,8 @@ def test_demo_writes_a_recording_that_reads_back(tmp_path):
     assert r.returncode == 0, r.stderr[-3000:] + r.stdout[-3000:]
     result = json.loads(r.stdout.strip().splitlines()[-1])
     assert result["landed"] and result["goto_error_m"] < 0.1
+    assert result["controller"] == "sac" and result["mode_after_takeoff"] == "AUTO.LOITER"
+    assert result["companion_alive"] and not result["failsafe"]
     for name in ("flight.rrd", "flight.tlog", "flight.png"):
         assert (out / name).stat().st_size > 1000
     counts = rrd_row_counts(out / "flight.rrd")
@@ -136,6 +220,14 @@ def test_demo_writes_a_recording_that_reads_back(tmp_path):
                        capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stderr
     assert rrd_row_counts(rrd2)["/world/drone"] == n_pos
+
+
+def test_demo_with_a_missing_policy_fails_with_the_companions_message(tmp_path):
+    r = subprocess.run(UAV + ["demo", "--out", str(tmp_path / "demo"), "--policy", "/nonexistent/policy.npz"],
+                       cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert r.returncode == 1, r.stdout
+    assert "policy not found: /nonexistent/policy.npz" in r.stderr, r.stderr
+    assert "square" not in r.stdout  # nothing was flown and reported as SAC
 
 
 _ = sys

@@ -27,6 +27,7 @@ import math
 import os
 import signal
 import time
+import typing
 import warnings
 from dataclasses import dataclass, field, fields
 from pathlib import Path
@@ -112,24 +113,92 @@ class SACConfig:
 
     @classmethod
     def from_dict(cls, values: dict) -> SACConfig:
+        """A config from JSON-like values over the named recipe's: every field typed and checked,
+        unknown names refused (ValueError, one line)."""
+        if not isinstance(values, dict):
+            raise ValueError(f"a config must be a JSON object of field: value, got {type(values).__name__}")
         known = {f.name for f in fields(cls)}
         unknown = set(values) - known
         if unknown:
             raise ValueError(f"unknown config field(s) {sorted(unknown)}; valid: {sorted(known)}")
-        base = RECIPES.get(values.get("recipe", "fast"), RECIPES["fast"])
-        conv = {k: (tuple(v) if isinstance(v, list) else v) for k, v in values.items()}
-        cfg = dataclasses.replace(base, **conv)
+        recipe = values.get("recipe", "fast")
+        if recipe not in RECIPES:
+            raise ValueError(f"unknown recipe {recipe!r}; valid: {sorted(RECIPES)}")
+        hints = typing.get_type_hints(cls)
+        conv = {k: _typed(k, hints[k], v) for k, v in values.items()}
+        cfg = dataclasses.replace(RECIPES[recipe], **conv)
         cfg.validate()
         return cfg
 
     def validate(self) -> None:
-        if self.variant not in ("twin_q", "paper"):
-            raise ValueError(f"variant must be 'twin_q' or 'paper', got {self.variant!r}")
-        for name in ("total_env_steps", "num_envs", "batch_size", "buffer_size"):
+        """Ranges and choices; ValueError naming the field."""
+        choices = {"variant": VARIANTS, "reward": REWARDS}
+        for name, valid in choices.items():
+            if getattr(self, name) not in valid:
+                raise ValueError(f"{name} must be one of {list(valid)}, got {getattr(self, name)!r}")
+        for name in ("total_env_steps", "num_envs", "batch_size", "buffer_size", "eval_every_env_steps",
+                     "checkpoint_every_env_steps", "torch_threads", "policy_frequency"):
             if getattr(self, name) <= 0:
-                raise ValueError(f"{name} must be > 0")
+                raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
+        for name in ("actor_lr", "critic_lr", "alpha_lr", "alpha", "updates_per_env_step"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v > 0):
+                raise ValueError(f"{name} must be a finite number > 0, got {v}")
+        if self.learning_starts < 0 or self.max_wallclock_s < 0:
+            raise ValueError("learning_starts and max_wallclock_s must be >= 0")
         if not 0 < self.gamma < 1:
-            raise ValueError("gamma must be in (0, 1)")
+            raise ValueError(f"gamma must be in (0, 1), got {self.gamma}")
+        if not 0 < self.tau <= 1:
+            raise ValueError(f"tau must be in (0, 1], got {self.tau}")
+        for name in ("actor_hidden", "critic_hidden"):
+            sizes = getattr(self, name)
+            if not sizes or any(n <= 0 for n in sizes):
+                raise ValueError(f"{name} must be a non-empty list of layer sizes > 0, got {list(sizes)}")
+        for name in ("target_entropy", "final_target_entropy"):
+            v = getattr(self, name)
+            if v is not None and not math.isfinite(v):
+                raise ValueError(f"{name} must be finite")
+
+    def differences(self, other: SACConfig) -> list[str]:
+        """Fields whose values differ, as 'name: ours != theirs'."""
+        return [f"{f.name}: {getattr(self, f.name)!r} != {getattr(other, f.name)!r}" for f in fields(self)
+                if getattr(self, f.name) != getattr(other, f.name)]
+
+
+VARIANTS = ("twin_q", "paper")
+REWARDS = ("precision", "paper")
+
+
+def _typed(name: str, hint, value):
+    """``value`` as the field's declared type (JSON ints for floats are fine; bools are not numbers)."""
+    def bad(what: str):
+        return ValueError(f"config field {name!r} must be {what}, got {value!r}")
+
+    origin = typing.get_origin(hint)
+    args = typing.get_args(hint)
+    if hint is bool:
+        if not isinstance(value, bool):
+            raise bad("true or false")
+        return value
+    if hint is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise bad("an integer")
+        return value
+    if hint is float:
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            raise bad("a number")
+        return float(value)
+    if hint is str:
+        if not isinstance(value, str):
+            raise bad("a string")
+        return value
+    if origin is tuple:
+        if not isinstance(value, list | tuple) or any(isinstance(v, bool) or not isinstance(v, int) for v in value):
+            raise bad("a list of integers")
+        return tuple(value)
+    if type(None) in args:  # float | None
+        return None if value is None else _typed(name, next(a for a in args if a is not type(None)), value)
+    raise bad(str(hint))
 
 
 RECIPES: dict[str, SACConfig] = {
@@ -628,9 +697,10 @@ def load_checkpoint(path: Path) -> dict:
     if not path.exists():
         raise FileNotFoundError(f"checkpoint not found: {path}")
     try:
-        return torch.load(path, map_location="cpu", weights_only=False)
+        return torch.load(path, map_location="cpu", weights_only=True)
     except Exception as exc:
-        raise ValueError(f"checkpoint {path} is corrupt: {exc}") from exc
+        raise ValueError(f"checkpoint {path} is corrupt or not a training checkpoint: {str(exc).splitlines()[0]}") \
+            from exc
 
 
 def evaluate_actor(actor, pool=None) -> dict:
@@ -663,12 +733,11 @@ def train(cfg: SACConfig, run_dir: Path, resume: bool = False, progress: bool = 
     state = RunState()
     if resume:
         ckpt = load_checkpoint(ckpt_path)
-        saved_cfg = ckpt["config"]
-        if saved_cfg != dataclasses.asdict(cfg) | {"actor_hidden": list(cfg.actor_hidden),
-                                                     "critic_hidden": list(cfg.critic_hidden)}:
-            cfg = SACConfig.from_dict(saved_cfg)
-            agent = SAC(cfg)
-            buffer = ReplayBuffer(min(cfg.buffer_size, cfg.total_env_steps + cfg.num_envs))
+        saved = SACConfig.from_dict(ckpt["config"])
+        differing = cfg.differences(saved)
+        if differing:  # a resumed run is the same run: a changed config would be another experiment
+            raise ValueError(f"--resume: the config differs from the saved run's ({'; '.join(differing)}); "
+                             "drop those options or train into a new --run-dir")
         agent.load(ckpt["agent"])
         buffer.load(ckpt["buffer"])
         state = RunState(**ckpt["run_state"])
