@@ -15,7 +15,10 @@ Design notes:
 
 from __future__ import annotations
 
+import hashlib
 import math
+import os
+import shutil
 import tempfile
 from functools import lru_cache
 from pathlib import Path
@@ -163,11 +166,26 @@ def planet_xml() -> str:
 
 @lru_cache(maxsize=1)
 def model_root() -> Path:
-    """A per-process folder holding aircraft/<name>/<name>.xml and planet.xml."""
-    root = Path(tempfile.mkdtemp(prefix="ardrone-jsbsim-"))
-    (root / "aircraft" / AIRCRAFT_NAME).mkdir(parents=True)
-    (root / "aircraft" / AIRCRAFT_NAME / f"{AIRCRAFT_NAME}.xml").write_text(aircraft_xml())
-    (root / "planet.xml").write_text(planet_xml())
+    """The folder holding aircraft/<name>/<name>.xml and planet.xml for JSBSim.
+
+    One folder per model content (named by its hash) in the temp folder, shared by every process
+    and written once, atomically: processes that are killed leave nothing behind to pile up.
+    """
+    files = {Path("aircraft") / AIRCRAFT_NAME / f"{AIRCRAFT_NAME}.xml": aircraft_xml(),
+             Path("planet.xml"): planet_xml()}
+    digest = hashlib.sha256("\0".join(f"{k}\0{v}" for k, v in sorted((str(k), v) for k, v in files.items()))
+                            .encode()).hexdigest()[:16]
+    root = Path(tempfile.gettempdir()) / f"ardrone-jsbsim-{digest}"
+    if root.is_dir():
+        return root
+    staging = Path(tempfile.mkdtemp(prefix="ardrone-jsbsim-staging-"))
+    for rel, text in files.items():
+        (staging / rel).parent.mkdir(parents=True, exist_ok=True)
+        (staging / rel).write_text(text)
     for sub in ("engine", "systems"):
-        (root / sub).mkdir()
+        (staging / sub).mkdir()
+    try:
+        os.rename(staging, root)  # atomic; another process may have won the race
+    except OSError:
+        shutil.rmtree(staging, ignore_errors=True)
     return root

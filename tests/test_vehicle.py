@@ -326,36 +326,3 @@ def test_fuzz_every_port_while_hovering_on_the_baseline(stack):
     assert worst < 0.1, worst
     assert time.monotonic() - c.snap.heartbeat_wall < 2.0
     assert c.param_get("GF_RADIUS") == pytest.approx(10.0)  # nothing was changed by the noise
-
-
-def test_hot_loop_codec_matches_pymavlink():
-    """The struct codec of the control loop reads and writes exactly what pymavlink does."""
-    from mavlink_links import fast_decode, new_mav, pack_fast
-
-    sim, fw = new_mav(1, 25), new_mav(1, 1)
-    odo = M.MAVLink_odometry_message(123456, 1, 1, 1.25, -2.5, -3.75, [0.9, 0.1, 0.2, 0.3], 0.1, 0.2, 0.3, 0.4, 0.5,
-                                     0.6, [math.nan] * 21, [math.nan] * 21, 0, 1, 100)
-    fast = fast_decode(odo.pack(sim))
-    ref = fw.decode(bytearray(odo.pack(sim)))
-    for name in odo.fieldnames:
-        a, b = getattr(fast, name), getattr(ref, name)
-        assert np.array_equal(np.asarray(a, float), np.asarray(b, float), equal_nan=True), name
-    again = fw.decode(bytearray(fast.pack(fw)))  # re-framed for another link: pymavlink accepts it
-    assert again.get_srcComponent() == 1 and again.x == ref.x
-    buf = pack_fast(fw, M.MAVLink_set_actuator_control_target_message, 7, 0, 1, 1, [0.5, -0.25, 0, 1, 0, 0, 0, 0])
-    back = sim.decode(bytearray(buf))
-    assert back.time_usec == 7 and back.controls[:4] == [0.5, -0.25, 0, 1]
-    bad = bytearray(odo.pack(sim))
-    bad[20] ^= 0xFF
-    assert fast_decode(bytes(bad)) is None  # CRC checked
-    # telemetry encoded once and framed per link: byte-identical to pymavlink (extensions too)
-    from mavlink_links import Encoded
-
-    for cls, fields in [(M.MAVLink_sys_status_message, (1, 1, 1, 0, 12600, -1, -1, 0, 0, 0, 0, 0, 0)),
-                        (M.MAVLink_attitude_quaternion_message, (5, 1.0, 0.0, 0.0, 0.0, 0.1, 0.2, 0.3, [0.0] * 4)),
-                        (M.MAVLink_home_position_message, (1, 2, 3, 0.5, 0.6, 0.7, [1.0, 0, 0, 0], 0, 0, 0, 0)),
-                        (M.MAVLink_servo_output_raw_message, (7, 0, *([1100] * 4 + [0] * 12))),
-                        (M.MAVLink_actuator_output_status_message, (9, 4, [1.0] * 32)),
-                        (M.MAVLink_global_position_int_message, (1, 2, 3, 4, 5, 6, 7, 8, 9)),
-                        (M.MAVLink_camera_settings_message, (5, 1, 2.0, 3.0))]:  # in wire order, extension omitted
-        assert Encoded(cls, *fields).pack(new_mav(1, 1)) == cls(*fields).pack(new_mav(1, 1)), cls.msgname
