@@ -8,6 +8,12 @@
 - ``floor_pingpong_p50_ms`` / ``floor_pingpong_p99_ms``: the machine's own floor for that
   latency, measured in the same run: two bare Python processes bouncing one small UDP
   datagram at the same 20 Hz (no MAVLink, no work), round trip from send to receive;
+- ``processing_p99_ms``: our own code's time per step, apart from the host's scheduling: the
+  firmware's (state arrival -> sent to the companion, command arrival -> sent to the
+  simulator; its PROC_P99_MS report) plus the SAC companion's (state arrival -> command sent;
+  its loop_us_p99), real time; the sum of the two p99s, an upper bound of the step's p99;
+- ``bars``: processing_p99_ms <= 0.5, latency_p50_ms <= floor p50 + 0.2 ms, latency_p99_ms <=
+  floor p99 + 0.5 ms, each checked on this run's own floor;
 - ``inference_us_p50``: one observation through the shipped actor, in process.
 Medians over ``repeats`` timed windows (the latencies: percentiles over the firmware's window
 of recent samples).
@@ -17,19 +23,18 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import select
+import shutil
 import socket
 import statistics
-import subprocess
 import sys
 import time
+from pathlib import Path
 
 import numpy as np
 
 from mavlink_links import COMPANION_COMPID, VEHICLE_SYSID, UdpLink, free_udp_port, mavlink, new_mav
-
-UAV = [sys.executable, "-m", "uav_cli"]
+from mavlink_links.launch import UAV, ProcessGroup
 
 
 def echo_companion(port: int) -> None:
@@ -62,8 +67,8 @@ def udp_echo(port: int) -> None:
 def pingpong_floor(duration_s: float, period_s: float = 0.05) -> tuple[float, float]:
     """p50/p99 (ms) of a bare two-process UDP round trip at the control rate."""
     port = free_udp_port()
-    echo = subprocess.Popen([sys.executable, "-m", "benchmarks.bench_loop", "--udp-echo", str(port)],
-                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    group = ProcessGroup()
+    echo = group.start("udp-echo", [sys.executable, "-m", "benchmarks.bench_loop", "--udp-echo", str(port)])
     sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     sock.bind(("127.0.0.1", 0))
     try:
@@ -82,24 +87,23 @@ def pingpong_floor(duration_s: float, period_s: float = 0.05) -> tuple[float, fl
         sock.sendto(b"stop", ("127.0.0.1", port))
         echo.wait(timeout=5)
     finally:
-        if echo.poll() is None:
-            echo.kill()
+        group.stop()
         sock.close()
-    rtts.sort()
-    return rtts[len(rtts) // 2], rtts[min(len(rtts) - 1, int(0.99 * len(rtts)))]
+    return float(np.percentile(rtts, 50)), float(np.percentile(rtts, 99))
 
 
 def _fly(companion_cmd: list[str], lockstep: bool, window_s: float, repeats: int, cpu: int | None = None) -> dict:
+    import tempfile
+
     from gcs.client import VehicleClient
 
     hil, gcs, api = free_udp_port(), free_udp_port(), free_udp_port()
     pin = [] if cpu is None else ["--cpu", str(cpu)]
-    sim = subprocess.Popen(UAV + ["sim", "--lockstep" if lockstep else "--realtime", "--hil-port", str(hil),
-                                  "--gcs-port", str(gcs), "--api-port", str(api), "--start", "0,0,-1.7", *pin],
-                           stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    comp = subprocess.Popen(companion_cmd + [str(api)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    if cpu is not None:
-        os.sched_setaffinity(comp.pid, {cpu})
+    logs = Path(tempfile.mkdtemp(prefix="bench-loop-"))
+    group = ProcessGroup(log_dir=logs)
+    group.start("sim", UAV + ["sim", "--lockstep" if lockstep else "--realtime", "--hil-port", str(hil),
+                              "--gcs-port", str(gcs), "--api-port", str(api), "--start", "0,0,-1.7", *pin])
+    group.start("companion", companion_cmd + [str(api)], cpu=cpu)
     try:
         c = VehicleClient(gcs, timeout_s=30)
         c.pump(2.0)  # let the companion process come up
@@ -108,27 +112,29 @@ def _fly(companion_cmd: list[str], lockstep: bool, window_s: float, repeats: int
         c.pump(1.0)
         c.set_mode("OFFBOARD")
         c.arm()
-        rates, lat50, lat99 = [], [], []
+        rates, lat50, lat99, proc99 = [], [], [], []
         for _ in range(repeats):
             c.pump(0.2)
             t0w, t0s = time.monotonic(), c.sim_time_ms()
             c.pump(window_s)
             rates.append((c.sim_time_ms() - t0s) / 50.0 / (time.monotonic() - t0w))
-            for name, store in (("LAT_P50_MS", lat50), ("LAT_P99_MS", lat99)):
+            for name, store in (("LAT_P50_MS", lat50), ("LAT_P99_MS", lat99), ("PROC_P99_MS", proc99)):
                 m = c.pump(1.5, until=lambda m, n=name: m.get_type() == "NAMED_VALUE_FLOAT" and m.name == n)
                 if m is not None:
                     store.append(m.value)
         ok = c.armed() and abs(c.position()[2] + 1.7) < 1.0
         c.close()
-        return {"steps_per_s": statistics.median(rates), "lat50": statistics.median(lat50) if lat50 else None,
-                "lat99": statistics.median(lat99) if lat99 else None, "flying": ok}
     finally:
-        for p in (comp, sim):
-            p.terminate()
-            try:
-                p.wait(timeout=10)
-            except subprocess.TimeoutExpired:
-                p.kill()
+        group.stop()
+    companion_loop_p99_us = None
+    for line in group.log("companion").splitlines():
+        if line.startswith("companion stopped: "):
+            companion_loop_p99_us = json.loads(line.split(": ", 1)[1]).get("loop_us_p99")
+    shutil.rmtree(logs, ignore_errors=True)
+    return {"steps_per_s": statistics.median(rates), "lat50": statistics.median(lat50) if lat50 else None,
+            "lat99": statistics.median(lat99) if lat99 else None, "flying": ok,
+            "fw_proc99": statistics.median(proc99) if proc99 else None,
+            "companion_proc99": None if companion_loop_p99_us is None else companion_loop_p99_us / 1e3}
 
 
 def inference_us(repeats: int = 20000) -> float:
@@ -157,6 +163,14 @@ def run(window_s: float = 3.0, repeats: int = 3) -> dict:
     lock_sac_free = _fly(sac, True, window_s, repeats)
     rt_sac = _fly(sac, False, window_s * 3, repeats)
     floor50, floor99 = pingpong_floor(window_s * 3 * repeats)
+    proc99 = None
+    if rt_sac["fw_proc99"] is not None and rt_sac["companion_proc99"] is not None:
+        proc99 = rt_sac["fw_proc99"] + rt_sac["companion_proc99"]
+    bars = {
+        "processing_p99_ms<=0.5": proc99 is not None and proc99 <= 0.5,
+        "latency_p50_ms<=floor_p50+0.2": rt_sac["lat50"] is not None and rt_sac["lat50"] <= floor50 + 0.2,
+        "latency_p99_ms<=floor_p99+0.5": rt_sac["lat99"] is not None and rt_sac["lat99"] <= floor99 + 0.5,
+    }
     return {
         "benchmark": "loop",
         "layout": "simulator, firmware, companion pinned to CPU 0",
@@ -168,6 +182,10 @@ def run(window_s: float = 3.0, repeats: int = 3) -> dict:
         "latency_p99_ms": _r(rt_sac["lat99"]),
         "floor_pingpong_p50_ms": _r(floor50),
         "floor_pingpong_p99_ms": _r(floor99),
+        "processing_p99_ms": _r(proc99),
+        "processing_p99_ms_firmware": _r(rt_sac["fw_proc99"]),
+        "processing_p99_ms_companion": _r(rt_sac["companion_proc99"]),
+        "bars": bars,
         "lockstep_latency_p50_ms": _r(lock_sac["lat50"]),
         "lockstep_latency_p99_ms": _r(lock_sac["lat99"]),
         "realtime_steps_per_s": round(rt_sac["steps_per_s"], 1),

@@ -156,6 +156,12 @@ class Firmware(Commands, Setpoints, Telemetry):
         # state-out -> motor-command-in latency (wall clock), reported as NAMED_VALUE_FLOAT
         self._state_sent_wall: dict[int, float] = {}
         self.latency_s: deque[float] = deque(maxlen=5000)
+        # our own processing per step (arrival -> send: the state to the companion, its command to
+        # the simulator), apart from the host's scheduling; reported as PROC_P50_MS / PROC_P99_MS
+        self._rx_t = time.perf_counter()
+        self._state_proc_s = 0.0
+        self._cmd_sent_t = 0.0
+        self.processing_s: deque[float] = deque(maxlen=5000)
 
     # ------------------------------------------------------------------ helpers
     @property
@@ -197,6 +203,7 @@ class Firmware(Commands, Setpoints, Telemetry):
             readable, _, _ = select.select(socks, [], [], timeout)
             for sock in readable:
                 link = by_fd[sock.fileno()]
+                self._rx_t = time.perf_counter()  # arrival: decoding is part of the processing
                 for msg in link.receive(only=HIL_INPUT_IDS if link is self.hil else None):
                     if link is self.hil:
                         self.on_hil(msg)
@@ -231,11 +238,13 @@ class Firmware(Commands, Setpoints, Telemetry):
             self.statustext("simulator lost: no vehicle state", mavlink.MAV_SEVERITY_CRITICAL)
 
     def report_latency(self) -> None:
-        if self.latency_s:
-            lat = np.asarray(self.latency_s) * 1e3
-            for name, q in ((b"LAT_P50_MS", 50), (b"LAT_P99_MS", 99)):
-                v = float(np.percentile(lat, q))
-                self.broadcast(mavlink.MAVLink_named_value_float_message(self.time_boot_ms(), name, v))
+        for prefix, window in (("LAT", self.latency_s), ("PROC", self.processing_s)):
+            if window:
+                ms = np.asarray(window) * 1e3
+                for q in (50, 99):
+                    name = f"{prefix}_P{q}_MS".encode()
+                    v = float(np.percentile(ms, q))
+                    self.broadcast(mavlink.MAVLink_named_value_float_message(self.time_boot_ms(), name, v))
 
     def report_refusals(self, now: float) -> None:
         """Refused (non-finite) companion commands: a STATUSTEXT at most once a second, with the count."""
@@ -302,6 +311,7 @@ class Firmware(Commands, Setpoints, Telemetry):
                               b"".join(m.pack(link.mav) for m in batch))
             else:
                 link.send_batch(batch)
+        self._state_proc_s = time.perf_counter() - self._rx_t
         self._state_sent_wall[s.time_usec] = now
         if len(self._state_sent_wall) > 64:
             self._state_sent_wall.pop(next(iter(self._state_sent_wall)))
@@ -366,6 +376,7 @@ class Firmware(Commands, Setpoints, Telemetry):
         mode_flags = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | (HIL_ARMED_FLAG if self.armed else 0)
         fields = (max(s.time_usec, 0), controls, mode_flags, 0)
         self.hil.send_raw(pack_fast(self.hil.mav, mavlink.MAVLink_hil_actuator_controls_message, *fields))
+        self._cmd_sent_t = time.perf_counter()
         self.last_answer_companion = companion_controls is not None
         # the next state tells the companion what flew this step when it was not its own command;
         # a disarmed step flew nothing (the companion starts afresh, as an episode does)
@@ -390,6 +401,7 @@ class Firmware(Commands, Setpoints, Telemetry):
             self.latency_s.append(now - sent)
         if self.pending_time_usec is not None and msg.time_usec == self.pending_time_usec:
             self.answer_state(companion_controls=controls)
+            self.processing_s.append(self._state_proc_s + self._cmd_sent_t - self._rx_t)
 
 
 def main(cfg: FirmwareConfig) -> None:

@@ -27,6 +27,7 @@ restarted firmware does).
 
 from __future__ import annotations
 
+import json
 import math
 import select
 import signal
@@ -69,14 +70,11 @@ class CompanionStats:
 
     def summary(self) -> dict:
         def p(xs, q):
-            if not xs:
-                return None
-            s = sorted(xs)
-            return round(s[min(len(s) - 1, int(q * len(s)))], 1)
+            return round(float(np.percentile(xs, q)), 1) if xs else None
 
         return {"answered": self.answered, "repeated": self.repeated, "dropped": self.dropped,
-                "inference_us_p50": p(self.inference_us, 0.5), "inference_us_p99": p(self.inference_us, 0.99),
-                "loop_us_p50": p(self.loop_us, 0.5), "loop_us_p99": p(self.loop_us, 0.99)}
+                "inference_us_p50": p(self.inference_us, 50), "inference_us_p99": p(self.inference_us, 99),
+                "loop_us_p50": p(self.loop_us, 50), "loop_us_p99": p(self.loop_us, 99)}
 
 
 class Companion:
@@ -96,12 +94,13 @@ class Companion:
         self.stats = CompanionStats()
         self._stop = False
         self._last_hb = 0.0
+        self._rx_t = time.perf_counter()
 
     def stop(self, *_args) -> None:
         self._stop = True
 
     def on_odometry(self, msg) -> None:
-        t0 = time.perf_counter()
+        t0 = self._rx_t
         vals = (msg.x, msg.y, msg.z, msg.vx, msg.vy, msg.vz, msg.rollspeed, msg.pitchspeed, msg.yawspeed, *msg.q)
         if self.target is None or not math.isfinite(sum(vals)):  # NaN/inf (or absurd) anywhere
             self.stats.dropped += 1
@@ -159,6 +158,7 @@ class Companion:
         while not self._stop and (until is None or not until()):
             r, _, _ = select.select([sock], [], [], 0.2)
             if r:
+                self._rx_t = time.perf_counter()  # arrival: decoding is part of the processing
                 for msg in self.link.receive(only=COMPANION_INPUT_IDS):
                     self.on_message(msg)
             now = time.monotonic()
@@ -189,5 +189,5 @@ def main(actor: NumpyActor, port: int, signing_key: bytes | None = None, report_
 
     comp.run(until=report)
     summary = comp.stats.summary()
-    print(f"companion stopped: {summary}", file=sys.stderr, flush=True)
+    print(f"companion stopped: {json.dumps(summary)}", file=sys.stderr, flush=True)
     return summary

@@ -77,11 +77,11 @@ class Truth:
     """
 
     def __init__(self, port: int):
+        import socket
         import threading
 
-        from mavlink_links import FIRMWARE_COMPID, VEHICLE_SYSID, UdpLink, new_mav
-
-        self.link = UdpLink.listen("truth", port, new_mav(255, 190), trusted=(VEHICLE_SYSID, FIRMWARE_COMPID))
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.bind(("127.0.0.1", port))
         self.samples: list[tuple[float, float, float, float, float, float]] = []
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, daemon=True)
@@ -91,16 +91,20 @@ class Truth:
         import select
         import time
 
-        from mavlink_links import mavlink
+        from mavlink_links import fast_decode, split_frames
 
-        only = frozenset({mavlink.MAVLINK_MSG_ID_ODOMETRY})
         while not self._stop.is_set():
-            r, _, _ = select.select([self.link.sock], [], [], 0.1)
-            if r:
-                now = time.monotonic()
-                for m in self.link.receive(only=only):
-                    if not self.samples or m.time_usec != self.samples[-1][1] * 1e6:
-                        self.samples.append((now, m.time_usec / 1e6, m.x, m.y, m.z, m.vz))
+            r, _, _ = select.select([self.sock], [], [], 0.1)
+            if not r:
+                continue
+            data, _ = self.sock.recvfrom(65535)
+            now = time.monotonic()
+            for frame in split_frames(data) or []:
+                m = fast_decode(frame)
+                if m is None or m.get_type() != "ODOMETRY" or (m.get_srcSystem(), m.get_srcComponent()) != (1, 1):
+                    continue
+                if not self.samples or m.time_usec != round(self.samples[-1][1] * 1e6):
+                    self.samples.append((now, m.time_usec / 1e6, m.x, m.y, m.z, m.vz))
 
     def height(self, ground_z: float = -0.043) -> float:
         return ground_z - self.samples[-1][4] if self.samples else float("nan")
@@ -111,7 +115,7 @@ class Truth:
     def close(self) -> None:
         self._stop.set()
         self._thread.join(timeout=2)
-        self.link.close()
+        self.sock.close()
 
 
 class LossyRelay:

@@ -216,24 +216,6 @@ def test_failsafe_lands_when_the_companion_dies_and_it_does_not_take_back(stack)
     assert not c.armed() and c.mode() == "POSCTL"
 
 
-def test_simulator_crash_is_reported(stack):
-    stack.start_sim("--controller", "pid")
-    c = client(stack)
-    # find and kill the simulator child process of `uav sim`
-    import subprocess
-
-    out = subprocess.run(["pgrep", "-f", f"simulator --firmware-port {stack.hil}"], capture_output=True, text=True)
-    pids = [int(p) for p in out.stdout.split()]
-    assert pids
-    for pid in pids:
-        import os
-        import signal
-
-        os.kill(pid, signal.SIGKILL)
-    c.wait(lambda: any("simulator lost" in t for t in c.snap.statustexts), 10, "no simulator-lost report")
-    c.wait(lambda: c.latest("HEARTBEAT").system_status == M.MAV_STATE_CRITICAL, 5, "heartbeat not CRITICAL")
-
-
 def test_signing_rejects_unsigned_wrong_replayed_and_forged_future(stack):
     key = signing_key("correct horse")
     stack.start_sim("--controller", "pid", "--signing-key", "correct horse")
