@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import math
 
+import pytest
+
 from firmware_bridge.failsafe import CompanionWatchdog
 
 TIMEOUT = 0.25
@@ -113,3 +115,81 @@ def test_firmware_refuses_nan_commands_reports_them_and_lands_on_the_rule():
     finally:
         for link in [fw.hil, *fw.clients]:
             link.close()
+
+
+def test_a_mode_change_or_disarm_answers_the_pending_state_at_once():
+    """The companion holds the state; a ground station takes control back: the firmware answers
+    that state itself now, instead of leaving the simulator to re-publish it 0.2 s later."""
+    import select
+    import socket
+
+    from firmware_bridge.vehicle import Firmware, FirmwareConfig
+    from mavlink_links import free_udp_port, mavlink, new_mav
+
+    M = mavlink
+    fw = Firmware(FirmwareConfig(hil_port=free_udp_port(), gcs_ports=[free_udp_port()], api_ports=[free_udp_port()]))
+    sim_sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    sim_sock.bind(("127.0.0.1", 0))
+    try:
+        fw.hil.peer = sim_sock.getsockname()
+        sim, comp = new_mav(1, 25), new_mav(1, 191)
+
+        def state(t_usec: int):
+            odo = M.MAVLink_odometry_message(t_usec, 1, 1, 0, 0, -1.5, [1, 0, 0, 0], 0, 0, 0, 0, 0, 0,
+                                             [math.nan] * 21, [math.nan] * 21, 0, 0, 0)
+            fw.on_hil(sim.decode(bytearray(odo.pack(sim))))
+
+        def answers() -> list[int]:
+            out = []
+            while select.select([sim_sock], [], [], 0.05)[0]:
+                data = sim_sock.recv(65535)
+                out += [m.time_usec for m in new_mav(1, 25).parse_buffer(data) or []
+                        if m.get_type() == "HIL_ACTUATOR_CONTROLS"]
+            return out
+
+        state(50_000)
+        m = comp.decode(bytearray(M.MAVLink_set_actuator_control_target_message(50_000, 0, 1, 1, [0.0] * 8)
+                                  .pack(comp)))
+        m.src_addr = ("127.0.0.1", 9)
+        fw.msg_set_actuator_control_target(fw.api[0], m)
+        assert fw.arm()[0] and fw.set_mode("OFFBOARD", announce=True)
+        answers()
+        state(100_000)
+        assert fw.pending_time_usec == 100_000 and answers() == []  # the companion's to answer
+        fw.set_mode("POSCTL", announce=True)
+        assert fw.pending_time_usec is None and answers() == [100_000]  # answered by the baseline, now
+        fw.set_mode("OFFBOARD", announce=True)
+        state(150_000)
+        assert answers() == []
+        fw.disarm("by command")
+        assert answers() == [150_000]
+    finally:
+        sim_sock.close()
+        for link in [fw.hil, *fw.clients]:
+            link.close()
+
+
+def test_the_simulator_applies_only_the_answer_to_its_state():
+    from flightsim.sim_process import SimConfig, Simulator
+    from mavlink_links import HIL_ARMED_FLAG, free_udp_port, mavlink, new_mav
+
+    M = mavlink
+    fw = new_mav(1, 1)
+
+    def command(t_usec: int, pwm01: float):
+        msg = M.MAVLink_hil_actuator_controls_message(t_usec, [pwm01] * 4 + [0.0] * 12, HIL_ARMED_FLAG, 0)
+        return fw.decode(bytearray(msg.pack(fw)))
+
+    for lockstep in (True, False):
+        sim = Simulator(SimConfig(free_udp_port(), lockstep=lockstep))
+        try:
+            first = sim.time_usec()
+            assert sim._apply(command(first, 0.5)) and sim.pwm == pytest.approx([50.0] * 4)
+            sim.step()
+            assert sim._apply(command(sim.time_usec(), 0.6)) and sim.pwm == pytest.approx([60.0] * 4)
+            assert not sim._apply(command(first, 0.9))  # a late answer to the previous state
+            assert sim.pwm == pytest.approx([60.0] * 4) and sim.stale == 1
+            if lockstep:  # in lockstep nothing but the answer to the current state is applied
+                assert not sim._apply(command(sim.time_usec() + 50_000, 0.9)) and sim.stale == 2
+        finally:
+            sim.link.close()

@@ -189,6 +189,21 @@ def test_fuzz_the_companion_and_the_firmware_api_link_while_the_companion_flies(
             M.MAVLink_heartbeat_message(2, 12, 0, 0, 3, 3).pack(gen_vehicle),
         ]
         raw = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        raw.bind(("127.0.0.1", 0))
+        # a stranger posing as the vehicle gets no motor commands from the companion
+        forged_state = M.MAVLink_odometry_message(50_000, 1, 1, 1, 1, -1, [1, 0, 0, 0], 0, 0, 0, 0, 0, 0,
+                                                  [0] * 21, [0] * 21, 0, 0, 0)
+        for i in range(20):
+            forged_state.time_usec = 10**9 + i * 50_000
+            raw.sendto(forged_state.pack(gen_vehicle), ("127.0.0.1", stack.api))
+            time.sleep(0.01)
+        raw.settimeout(0.5)
+        try:
+            answered = raw.recvfrom(65535)[0]
+        except TimeoutError:
+            answered = b""
+        assert answered == b"", "the companion answered a stranger posing as the vehicle"
+        raw.setblocking(True)
         targets = [("127.0.0.1", stack.api), firmware_api]
         worst, sent = 0.0, 0
         deadline = time.monotonic() + 6.0
