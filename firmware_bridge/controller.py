@@ -123,14 +123,17 @@ class CascadedController:
         self.saturated = False
 
     def update(self, position_ned, velocity_ned, euler_rad, body_rates, target_ned,
-               target_velocity_ned=None, velocity_command_ned=None) -> np.ndarray:
-        """One control step.  ``velocity_command_ned`` bypasses the position loop (land mode)."""
+               target_velocity_ned=None, velocity_command_ned=None, target_yaw_rad: float | None = None) -> np.ndarray:
+        """One control step.  ``velocity_command_ned`` bypasses the position loop (land mode);
+        ``target_yaw_rad`` is the heading to fly (None: hold the heading of the first update)."""
         g = self.gains
         p = np.asarray(position_ned, dtype=np.float64)
         v = np.asarray(velocity_ned, dtype=np.float64)
         roll, pitch, yaw = (float(a) for a in euler_rad)
         w = np.asarray(body_rates, dtype=np.float64)
-        if self.yaw_hold_rad is None:
+        if target_yaw_rad is not None:
+            self.yaw_hold_rad = float(target_yaw_rad)
+        elif self.yaw_hold_rad is None:
             self.yaw_hold_rad = yaw
         # position -> velocity
         if velocity_command_ned is None:

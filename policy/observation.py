@@ -1,25 +1,56 @@
 """The ONE observation builder, called by the training environment and the flying companion.
 
-Layout (22 float32 values, the paper's reference code):
+Two named, versioned layouts; an actor file records the one it expects
+(``metadata["observation"]``) and loading it against another is an error.
+
+``paper`` (22 float32 values, the paper's reference code):
   [0:3]   drone position minus target position, NED metres
   [3:12]  body(FRD)->world(NED) rotation matrix, row-major
   [12:15] body rates p, q, r (FRD, rad/s)
   [15:18] velocity, NED m/s
   [18:22] previous action in [-1, 1] (motor order of flightsim.constants)
+
+``general`` (30 values): the paper's 22 first, then what a flying stack knows:
+  [22:25] target velocity, NED m/s (feed-forward of a moving target; 0 for a fixed one)
+  [25:27] heading error to the target yaw, (sin, cos) of (target yaw - yaw)
+  [27:30] integral of the position error (drone - target), m*s, clipped to
+          +-INTEGRAL_LIMIT_M_S per axis: what removes a steady offset under model error.
+          It accumulates while this controller flies and restarts from zero when it takes
+          over (a new episode; a handover from the baseline).
+
+:class:`ObservationBuilder` keeps the state both callers must keep alike (previous action,
+integral); :func:`build_observation` is the stateless core.
 """
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
-OBSERVATION_SIZE = 22
+CONTROL_DT_S = 0.05
+"""The integral's time step: one control period (flightsim.constants.CONTROL_DT_S)."""
+INTEGRAL_LIMIT_M_S = 1.0
+OBSERVATION_SIZES = {"paper": 22, "general": 30}
+"""Layout name -> size.  "paper" is the paper's reference-code observation."""
+OBSERVATION_SIZE = OBSERVATION_SIZES["paper"]
+"""Size of the paper's layout (kept for the paper-only callers)."""
 OBSERVATION_LAYOUT = {
     "relative_position_ned": slice(0, 3),
     "rotation_matrix": slice(3, 12),
     "body_rates": slice(12, 15),
     "velocity_ned": slice(15, 18),
     "previous_action": slice(18, 22),
+    "target_velocity_ned": slice(22, 25),
+    "heading_error_sin_cos": slice(25, 27),
+    "position_error_integral": slice(27, 30),
 }
+
+
+def observation_size(name: str) -> int:
+    if name not in OBSERVATION_SIZES:
+        raise ValueError(f"unknown observation layout {name!r}; valid: {sorted(OBSERVATION_SIZES)}")
+    return OBSERVATION_SIZES[name]
 
 
 def build_observation(
@@ -31,7 +62,8 @@ def build_observation(
     previous_action,
     out: np.ndarray | None = None,
 ) -> np.ndarray:
-    """Assemble the 22-value observation; ``rotation_matrix`` is 3x3 or 9 row-major values."""
+    """Assemble the paper's 22 values; ``rotation_matrix`` is 3x3 or 9 row-major values.
+    With a longer ``out`` only its first 22 values are written."""
     obs = np.empty(OBSERVATION_SIZE, dtype=np.float32) if out is None else out
     obs[0] = position_ned[0] - target_ned[0]
     obs[1] = position_ned[1] - target_ned[1]
@@ -41,3 +73,54 @@ def build_observation(
     obs[15:18] = velocity_ned
     obs[18:22] = previous_action
     return obs
+
+
+def heading_error(yaw_rad: float, target_yaw_rad: float) -> tuple[float, float]:
+    """(sin, cos) of the heading error (continuous across +-pi)."""
+    e = target_yaw_rad - yaw_rad
+    return math.sin(e), math.cos(e)
+
+
+class ObservationBuilder:
+    """One control step's observation, with the state a flying controller keeps.
+
+    Per step: :meth:`observe` (the state) -> act -> :meth:`applied` (the action flown).
+    Observing the same step again (a re-published state) before :meth:`applied` recomputes
+    it from the same committed state.
+    """
+
+    def __init__(self, name: str = "paper"):
+        self.name = name
+        self.size = observation_size(name)
+        self.previous_action = np.zeros(4, dtype=np.float32)
+        self.integral = np.zeros(3)
+        self._pending_integral = np.zeros(3)
+        self.obs = np.zeros(self.size, dtype=np.float32)
+
+    def reset(self) -> None:
+        """A new episode, or this controller takes over: no previous action, no integral."""
+        self.previous_action[:] = 0.0
+        self.restart_integral()
+
+    def restart_integral(self) -> None:
+        self.integral[:] = 0.0
+        self._pending_integral[:] = 0.0
+
+    def observe(self, position_ned, target_ned, rotation_matrix, body_rates, velocity_ned, yaw_rad: float = 0.0,
+                target_velocity_ned=None, target_yaw_rad: float | None = None) -> np.ndarray:
+        """The observation of this step (a view into a buffer the next call overwrites)."""
+        obs = build_observation(position_ned, target_ned, rotation_matrix, body_rates, velocity_ned,
+                                self.previous_action, self.obs)
+        if self.size > OBSERVATION_SIZE:
+            obs[22:25] = (0.0, 0.0, 0.0) if target_velocity_ned is None else target_velocity_ned
+            obs[25:27] = heading_error(yaw_rad, yaw_rad if target_yaw_rad is None else target_yaw_rad)
+            err = np.asarray(obs[0:3], dtype=np.float64)
+            np.clip(self.integral + CONTROL_DT_S * err, -INTEGRAL_LIMIT_M_S, INTEGRAL_LIMIT_M_S,
+                    out=self._pending_integral)
+            obs[27:30] = self._pending_integral
+        return obs
+
+    def applied(self, action) -> None:
+        """The action flown this step: it is the next observation's previous action."""
+        self.previous_action[:] = action
+        self.integral[:] = self._pending_integral

@@ -7,6 +7,14 @@ Reward (paper): 1.5 - |e| - 0.05|p| - 0.05|q| - 0.1|r|.
 ``info["eval_return"]``: the paper's evaluation return of the step, 4.0 - 1.25 |e|.
 Termination: distance > 6.5 m, or a ground strike after being airborne (our scene has a
 floor, the paper's had none).  Truncation: 250 steps (a time-out is not a terminal).
+``info["termination"]``: "distance", "crash" or "timeout" on the last step, else None.
+
+Beyond the paper (each a constructor argument or a reset option, all off by default):
+``observation="general"`` (the 30-value layout of policy.observation), ``perturbations``
+(training.perturbations.Perturbations: action delay, observation noise per group, wind and
+gusts, model error), ``domain_randomization`` (a DomainRandomization drawn per episode from
+the env's seed), ``target_yaw_rad`` (default: the start heading, held),
+``start_distribution="envelope"`` (see :func:`sample_envelope_start`).
 """
 
 from __future__ import annotations
@@ -20,7 +28,8 @@ import numpy as np
 from flightsim import constants as C
 from flightsim.frames import rotation_rows_from_euler
 from flightsim.model import ArDroneModel, ModelOptions, VehicleState, euler_to_quaternion
-from policy.observation import OBSERVATION_SIZE, build_observation
+from policy.observation import ObservationBuilder
+from training.perturbations import DomainRandomization, Gusts, Perturbations
 
 PAPER_TARGET_ZUP = (0.0, 0.0, 1.7)
 PAPER_TARGET_NED = tuple(C.zup_to_ned(PAPER_TARGET_ZUP))
@@ -68,13 +77,41 @@ def sample_paper_start(rng: np.random.Generator) -> VehicleState:
     return start_state_zup((x, y, z), rpy)
 
 
+def sample_envelope_start(rng: np.random.Generator, target_ned=PAPER_TARGET_NED, position_m: float = 2.0,
+                          tilt_rad: float = math.radians(60.0), speed_mps: float = 1.0,
+                          rate_radps: float = 1.0) -> VehicleState:
+    """A start anywhere in the envelope around the target: position within +-position_m per axis
+    (kept above the ground), any heading, tilt up to tilt_rad, velocity and body rates up to the
+    given magnitudes in random directions, motors at hover."""
+    t = np.asarray(target_ned, dtype=np.float64)
+    pos = t + rng.uniform(-position_m, position_m, 3)
+    pos[2] = min(pos[2], -0.5)
+    yaw = rng.uniform(-math.pi, math.pi)
+    tilt = tilt_rad * math.sqrt(rng.random())
+    axis = rng.uniform(-math.pi, math.pi)
+    roll, pitch = tilt * math.cos(axis), tilt * math.sin(axis)
+
+    def ball(r):
+        v = rng.normal(size=3)
+        return v / (np.linalg.norm(v) + 1e-12) * r * rng.random() ** (1 / 3)
+
+    return VehicleState(position_ned_m=pos, velocity_ned_mps=ball(speed_mps),
+                        quaternion_wxyz=euler_to_quaternion(roll, pitch, yaw), body_rates_radps=ball(rate_radps),
+                        motor_pwm=np.full(4, C.HOVER_PWM))
+
+
+START_DISTRIBUTIONS = {"paper": sample_paper_start, "envelope": sample_envelope_start}
+
+
 class ArDroneGoToTargetEnv(gym.Env):
     """Fly the AR.Drone to a target with per-motor PWM.  See module docstring.
 
     reset options (all optional): ``start_state`` (VehicleState), ``target_ned`` (3,),
     ``target_path_ned`` ((T, 3) target position per step; the episode then lasts T-1
-    steps unless ``max_steps`` says otherwise), ``model_options`` (dict or ModelOptions),
-    ``max_steps``, ``termination_distance_m``.
+    steps unless ``max_steps`` says otherwise), ``target_velocity_ned`` (its velocity),
+    ``target_yaw_rad``, ``model_options`` (dict or ModelOptions), ``perturbations`` (dict or
+    Perturbations; its model_options win over ``model_options``), ``max_steps``,
+    ``termination_distance_m``.
     """
 
     metadata = {"render_modes": []}
@@ -86,8 +123,18 @@ class ArDroneGoToTargetEnv(gym.Env):
         termination_distance_m: float = 6.5,
         model_options: dict | ModelOptions | None = None,
         reward_fn: str = "paper",
+        observation: str = "paper",
+        perturbations: dict | Perturbations | None = None,
+        domain_randomization: dict | DomainRandomization | None = None,
+        start_distribution: str = "paper",
     ):
-        self.observation_space = gym.spaces.Box(-np.inf, np.inf, (OBSERVATION_SIZE,), np.float32)
+        self.builder = ObservationBuilder(observation)
+        self.observation_space = gym.spaces.Box(-np.inf, np.inf, (self.builder.size,), np.float32)
+        self._default_perturbations = Perturbations.from_dict(perturbations)
+        self._dr = DomainRandomization.from_dict(domain_randomization)
+        if start_distribution not in START_DISTRIBUTIONS:
+            raise ValueError(f"unknown start_distribution {start_distribution!r}; valid: {sorted(START_DISTRIBUTIONS)}")
+        self._sample_start = START_DISTRIBUTIONS[start_distribution]
         self.action_space = gym.spaces.Box(-1.0, 1.0, (4,), np.float32)
         self._default_target = self._check_target(target_ned)
         self._default_max_steps = int(max_steps)
@@ -98,8 +145,11 @@ class ArDroneGoToTargetEnv(gym.Env):
             raise ValueError(f"unknown reward_fn {reward_fn!r}; valid: {sorted(REWARDS)}")
         self._reward = REWARDS[reward_fn]
         self.model = ArDroneModel()
-        self._obs = np.zeros(OBSERVATION_SIZE, dtype=np.float32)
-        self._prev_action = np.zeros(4, dtype=np.float32)
+        self._prev_action = self.builder.previous_action  # the action last flown (shared with the builder)
+        self.perturbations = self._default_perturbations
+        self._delayed: list[list[float]] = []
+        self._gusts: Gusts | None = None
+        self._target_yaw = 0.0
         self._target = np.array(self._default_target)
         self._path: np.ndarray | None = None
         self._path_vel: np.ndarray | None = None
@@ -120,8 +170,8 @@ class ArDroneGoToTargetEnv(gym.Env):
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
         super().reset(seed=seed)
         options = dict(options or {})
-        known = {"start_state", "target_ned", "target_path_ned", "target_velocity_ned", "model_options",
-                 "max_steps", "termination_distance_m"}
+        known = {"start_state", "target_ned", "target_path_ned", "target_velocity_ned", "target_yaw_rad",
+                 "model_options", "perturbations", "max_steps", "termination_distance_m"}
         unknown = set(options) - known
         if unknown:
             raise ValueError(f"unknown reset option(s) {sorted(unknown)}; valid: {sorted(known)}")
@@ -146,21 +196,60 @@ class ArDroneGoToTargetEnv(gym.Env):
         self._term = float(options.get("termination_distance_m", self._default_term))
         start = options.get("start_state")
         if start is None:
-            start = sample_paper_start(self.np_random)
+            start = self._sample_start(self.np_random) if self._sample_start is sample_paper_start else \
+                self._sample_start(self.np_random, self._target)
         elif not isinstance(start, VehicleState):
             raise ValueError("start_state must be a flightsim.model.VehicleState")
+        if "perturbations" in options:
+            pert = Perturbations.from_dict(options["perturbations"])
+        elif self._dr is not None:
+            pert = self._dr.sample(self.np_random)
+        else:
+            pert = self._default_perturbations
+        self.perturbations = pert
+        if not pert.model_options == ModelOptions():
+            model_opts = pert.model_options
         self.model.reset(start, model_opts)
         self._airborne = not self.model.on_ground()
         self._steps = 0
-        self._prev_action[:] = 0.0
+        self.builder.reset()
+        hover = [0.0] * 4
+        self._delayed = [hover] * pert.action_delay_steps
+        self._gusts = Gusts(pert.gust_std_n, pert.gust_time_constant_s, self.np_random) if pert.gust_std_n > 0 \
+            else None
+        self._apply_wind()
         self._raw = self.model.raw_state()
+        yaw0 = self._raw[8]
+        self._target_yaw = float(options.get("target_yaw_rad", yaw0))
+        if not math.isfinite(self._target_yaw):
+            raise ValueError("target_yaw_rad must be finite")
         obs = self._observe()
         return obs.copy(), {"distance_m": self._distance()}
 
+    def _apply_wind(self) -> None:
+        pert = self.perturbations
+        if self._gusts is None and pert.wind_force_ned_n == (0.0, 0.0, 0.0):
+            return
+        force = np.asarray(pert.wind_force_ned_n, dtype=np.float64)
+        if self._gusts is not None:
+            force = force + self._gusts.step()
+        self.model.set_external_force(force)
+
     def _observe(self) -> np.ndarray:
         s = self._raw
-        return build_observation(s[0:3], self._target, rotation_rows_from_euler(s[6], s[7], s[8]),
-                                 s[9:12], s[3:6], self._prev_action, self._obs)
+        noise = self.perturbations.observation_noise
+        pos, vel, rates = s[0:3], s[3:6], s[9:12]
+        roll, pitch, yaw = s[6], s[7], s[8]
+        if noise:
+            rng = self.np_random
+            pos = np.asarray(pos) + rng.normal(0.0, noise.get("position_m", 0.0), 3)
+            vel = np.asarray(vel) + rng.normal(0.0, noise.get("velocity_mps", 0.0), 3)
+            rates = np.asarray(rates) + rng.normal(0.0, noise.get("rates_radps", 0.0), 3)
+            att = noise.get("attitude_rad", 0.0)
+            if att > 0:
+                roll, pitch, yaw = (a + rng.normal(0.0, att) for a in (roll, pitch, yaw))
+        return self.builder.observe(pos, self._target, rotation_rows_from_euler(roll, pitch, yaw), rates, vel,
+                                    yaw, self.target_velocity_ned, self._target_yaw)
 
     def _distance(self) -> float:
         s = self._raw
@@ -175,9 +264,14 @@ class ArDroneGoToTargetEnv(gym.Env):
             if not math.isfinite(v):
                 raise ValueError(f"action contains NaN or infinity: {a}")
         a = [min(max(v, -1.0), 1.0) for v in a]
-        self.model.step_unchecked(C.action_to_pwm_values(a))
-        self._prev_action[:] = a
+        flown = a
+        if self._delayed:  # latency: this step's motors get the action of delay steps ago
+            self._delayed.append(a)
+            flown = self._delayed.pop(0)
+        self.model.step_unchecked(C.action_to_pwm_values(flown))
+        self.builder.applied(a)  # the controller's previous action: what it sent (it cannot see the delay)
         self._steps += 1
+        self._apply_wind()
         if self._path is not None:
             self._target = self._path[min(self._steps, len(self._path) - 1)]
         self._raw = s = self.model.raw_state()
@@ -189,13 +283,18 @@ class ArDroneGoToTargetEnv(gym.Env):
         terminated = d > self._term or crashed
         truncated = (not terminated) and self._steps >= self._max_steps
         reward = self._reward(d, s[9], s[10], s[11])
-        info = {"distance_m": d, "eval_return": eval_return_step(d), "crashed": crashed}
+        ending = ("crash" if crashed else "distance") if terminated else ("timeout" if truncated else None)
+        info = {"distance_m": d, "eval_return": eval_return_step(d), "crashed": crashed, "termination": ending}
         return self._observe().copy(), reward, terminated, truncated, info
 
     # convenience for evaluation/plots
     @property
     def target_ned(self) -> np.ndarray:
         return np.array(self._target)
+
+    @property
+    def target_yaw_rad(self) -> float:
+        return self._target_yaw
 
     @property
     def target_velocity_ned(self) -> np.ndarray | None:
@@ -206,4 +305,5 @@ class ArDroneGoToTargetEnv(gym.Env):
 
     @property
     def pwm(self) -> np.ndarray:
+        """The PWM of the action last given (with an action delay: not yet the motors')."""
         return C.action_to_pwm(self._prev_action.astype(np.float64))

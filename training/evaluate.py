@@ -7,6 +7,7 @@ distance to the target, and the evaluation return 4.0 - 1.25 d per step.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from typing import Protocol
 
@@ -28,7 +29,12 @@ class Agent(Protocol):
 
 
 class PidAgent:
-    """The firmware's cascaded controller as an agent (PWM -> action by the one inverse map)."""
+    """The firmware's cascaded controller as an agent (PWM -> action by the one inverse map).
+
+    It flies from what the observation says (position, attitude, rates, velocity: sensor noise
+    reaches it as it reaches the policy) and the setpoint (target, its velocity and yaw), read
+    from the unwrapped environment, so any Gymnasium wrapper may sit in between.
+    """
 
     name = "pid"
 
@@ -39,17 +45,23 @@ class PidAgent:
         self._make = lambda: CascadedController(gains=self._gains)
         self._ctl: dict[int, object] = {}
 
-    def reset(self, index: int, env: ArDroneGoToTargetEnv) -> None:
+    def reset(self, index: int, env) -> None:
         ctl = self._ctl.get(index) or self._make()
         ctl.reset()
         self._ctl[index] = ctl
 
-    def act(self, obs: np.ndarray, envs: list[ArDroneGoToTargetEnv], slots: list[int] | None = None) -> np.ndarray:
+    def act(self, obs: np.ndarray, envs: list, slots: list[int] | None = None) -> np.ndarray:
         out = np.zeros((len(envs), 4), dtype=np.float32)
         for i, env in enumerate(envs):
-            s = env.model.raw_state()
+            base = env.unwrapped
+            o = np.asarray(obs[i], dtype=np.float64)
+            target = base.target_ned
+            r = o[3:12].reshape(3, 3)
+            euler = (math.atan2(r[2, 1], r[2, 2]), -math.asin(max(-1.0, min(1.0, r[2, 0]))),
+                     math.atan2(r[1, 0], r[0, 0]))
             ctl = self._ctl[slots[i] if slots else i]
-            pwm = ctl.update(s[0:3], s[3:6], s[6:9], s[9:12], env.target_ned, env.target_velocity_ned)
+            pwm = ctl.update(o[0:3] + target, o[15:18], euler, o[12:15], target, base.target_velocity_ned,
+                             target_yaw_rad=base.target_yaw_rad)
             out[i] = C.pwm_to_action(pwm)
         return out
 

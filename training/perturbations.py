@@ -1,0 +1,184 @@
+"""What the real world does to a controller that the nominal model does not: sensor noise,
+action latency, wind and gusts, and model error, fixed per episode or drawn per episode from
+a seeded domain-randomisation config.
+
+:class:`Perturbations` is one episode's set (a reset option of the environment);
+:class:`DomainRandomization` draws one per episode from ranges (reproducible from the env's
+seed).  Model error (mass, inertia, per-motor thrust, motor lag) goes through
+:class:`flightsim.model.ModelOptions`, the model's own options.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field, fields, replace
+
+import numpy as np
+
+from flightsim import constants as C
+from flightsim.model import ModelOptions
+
+NOISE_GROUPS = ("position_m", "velocity_mps", "attitude_rad", "rates_radps")
+
+
+@dataclass(frozen=True)
+class Perturbations:
+    """One episode's perturbations; the defaults are none (the paper's nominal MDP)."""
+
+    action_delay_steps: int = 0
+    """The action given at step k reaches the motors at step k + this (the hold is the
+    previous action; before the first, the start's hover)."""
+    observation_noise: dict = field(default_factory=dict)
+    """Gaussian standard deviation per group (``NOISE_GROUPS``) added to what the controller
+    sees; the physics is unaffected."""
+    wind_force_ned_n: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    """Constant external force (a steady wind), NED newtons."""
+    gust_std_n: float = 0.0
+    """Gusts: a first-order (Ornstein-Uhlenbeck) random force per axis with this standard deviation..."""
+    gust_time_constant_s: float = 1.0
+    """...and this correlation time."""
+    model_options: ModelOptions = field(default_factory=ModelOptions)
+
+    @classmethod
+    def from_dict(cls, values: dict | Perturbations | None) -> Perturbations:
+        if values is None:
+            return cls()
+        if isinstance(values, Perturbations):
+            return values.validated()
+        known = {f.name for f in fields(cls)}
+        unknown = set(values) - known
+        if unknown:
+            raise ValueError(f"unknown perturbation(s) {sorted(unknown)}; valid: {sorted(known)}")
+        conv = dict(values)
+        if "model_options" in conv:
+            conv["model_options"] = ModelOptions.from_dict(conv["model_options"])
+        if "wind_force_ned_n" in conv:
+            conv["wind_force_ned_n"] = tuple(conv["wind_force_ned_n"])
+        return replace(cls(), **conv).validated()
+
+    def validated(self) -> Perturbations:
+        if not isinstance(self.action_delay_steps, int) or isinstance(self.action_delay_steps, bool) \
+                or not 0 <= self.action_delay_steps <= 20:
+            raise ValueError(f"action_delay_steps must be an integer in [0, 20], got {self.action_delay_steps!r}")
+        unknown = set(self.observation_noise) - set(NOISE_GROUPS)
+        if unknown:
+            raise ValueError(f"unknown observation noise group(s) {sorted(unknown)}; valid: {list(NOISE_GROUPS)}")
+        for k, v in self.observation_noise.items():
+            if not (math.isfinite(v) and v >= 0):
+                raise ValueError(f"observation noise {k} must be a finite number >= 0, got {v}")
+        if len(self.wind_force_ned_n) != 3 or not all(math.isfinite(v) for v in self.wind_force_ned_n):
+            raise ValueError(f"wind_force_ned_n must be 3 finite values, got {self.wind_force_ned_n}")
+        if not (math.isfinite(self.gust_std_n) and self.gust_std_n >= 0):
+            raise ValueError(f"gust_std_n must be >= 0, got {self.gust_std_n}")
+        if not (math.isfinite(self.gust_time_constant_s) and self.gust_time_constant_s > 0):
+            raise ValueError(f"gust_time_constant_s must be > 0, got {self.gust_time_constant_s}")
+        self.model_options.validated()
+        return self
+
+    @property
+    def nominal(self) -> bool:
+        return self == Perturbations()
+
+
+def _range(name: str, v) -> tuple[float, float]:
+    lo, hi = (float(x) for x in v)
+    if not (math.isfinite(lo) and math.isfinite(hi) and lo <= hi):
+        raise ValueError(f"domain randomisation {name} must be a [low, high] range, got {v}")
+    return lo, hi
+
+
+@dataclass(frozen=True)
+class DomainRandomization:
+    """Ranges to draw one episode's :class:`Perturbations` from (uniform; a draw per episode)."""
+
+    probability: float = 1.0
+    """Share of episodes perturbed at all (the rest are nominal)."""
+    mass_scale: tuple[float, float] = (1.0, 1.0)
+    inertia_scale: tuple[float, float] = (1.0, 1.0)
+    motor_thrust_scale: tuple[float, float] = (1.0, 1.0)
+    """Per motor, drawn independently."""
+    literature_fits_probability: float = 0.0
+    """Share of episodes whose four motors take the identification's four thrust fits (shuffled)."""
+    motor_time_constant_s: tuple[float, float] = (0.0, 0.0)
+    action_delay_steps: tuple[int, int] = (0, 0)
+    """Inclusive integer range."""
+    wind_force_n: tuple[float, float] = (0.0, 0.0)
+    """Magnitude of a horizontal steady wind force, random direction."""
+    gust_std_n: tuple[float, float] = (0.0, 0.0)
+    position_noise_m: tuple[float, float] = (0.0, 0.0)
+    velocity_noise_mps: tuple[float, float] = (0.0, 0.0)
+    attitude_noise_rad: tuple[float, float] = (0.0, 0.0)
+    rates_noise_radps: tuple[float, float] = (0.0, 0.0)
+
+    @classmethod
+    def from_dict(cls, values: dict | DomainRandomization | None) -> DomainRandomization | None:
+        if values is None or isinstance(values, DomainRandomization):
+            return values
+        known = {f.name for f in fields(cls)}
+        unknown = set(values) - known
+        if unknown:
+            raise ValueError(f"unknown domain randomisation field(s) {sorted(unknown)}; valid: {sorted(known)}")
+        conv = {}
+        for k, v in values.items():
+            if k in ("probability", "literature_fits_probability"):
+                if not (isinstance(v, int | float) and 0 <= v <= 1):
+                    raise ValueError(f"domain randomisation {k} must be in [0, 1], got {v!r}")
+                conv[k] = float(v)
+            elif k == "action_delay_steps":
+                lo, hi = _range(k, v)
+                if lo < 0 or lo != int(lo) or hi != int(hi):
+                    raise ValueError(f"action_delay_steps must be a [low, high] range of integers >= 0, got {v}")
+                conv[k] = (int(lo), int(hi))
+            else:
+                lo, hi = _range(k, v)
+                if lo < 0:
+                    raise ValueError(f"domain randomisation {k} must be >= 0, got {v}")
+                conv[k] = (lo, hi)
+        return replace(cls(), **conv)
+
+    def sample(self, rng: np.random.Generator) -> Perturbations:
+        if rng.random() >= self.probability:
+            return Perturbations()
+
+        def u(r):
+            return float(rng.uniform(r[0], r[1])) if r[1] > r[0] else float(r[0])
+
+        fits = None
+        if self.literature_fits_probability > 0 and rng.random() < self.literature_fits_probability:
+            fits = tuple(C.PER_MOTOR_THRUST_FITS[i] for i in rng.permutation(4))
+        model = ModelOptions(
+            motor_time_constant_s=u(self.motor_time_constant_s),
+            mass_scale=u(self.mass_scale),
+            inertia_scale=tuple(u(self.inertia_scale) for _ in range(3)),
+            thrust_scale=tuple(u(self.motor_thrust_scale) for _ in range(4)),
+            thrust_fits=fits,
+        )
+        wind = u(self.wind_force_n)
+        heading = float(rng.uniform(-math.pi, math.pi))
+        noise = {"position_m": u(self.position_noise_m), "velocity_mps": u(self.velocity_noise_mps),
+                 "attitude_rad": u(self.attitude_noise_rad), "rates_radps": u(self.rates_noise_radps)}
+        return Perturbations(
+            action_delay_steps=int(rng.integers(self.action_delay_steps[0], self.action_delay_steps[1] + 1)),
+            observation_noise={k: v for k, v in noise.items() if v > 0},
+            wind_force_ned_n=(wind * math.cos(heading), wind * math.sin(heading), 0.0),
+            gust_std_n=u(self.gust_std_n),
+            model_options=model,
+        )
+
+
+class Gusts:
+    """Ornstein-Uhlenbeck force, stepped once per control period."""
+
+    def __init__(self, std_n: float, time_constant_s: float, rng: np.random.Generator, dt: float = C.CONTROL_DT_S):
+        self.std = std_n
+        self.decay = math.exp(-dt / time_constant_s)
+        self.rng = rng
+        self.force = rng.normal(0.0, std_n, 3) if std_n > 0 else np.zeros(3)
+        self.force[2] *= 0.5  # vertical gusts are weaker
+
+    def step(self) -> np.ndarray:
+        if self.std > 0:
+            shock = self.rng.normal(0.0, self.std * math.sqrt(1 - self.decay ** 2), 3)
+            shock[2] *= 0.5
+            self.force = self.decay * self.force + shock
+        return self.force
