@@ -211,6 +211,7 @@ class Commands:
         self.setpoint_time = self.sim_time_s
         self.target = self.setpoint.copy()
         self.target_yaw = float(self.state.euler[2])
+        self.setpoint_has_yaw = False
         self.statustext("armed")
         self.broadcast(self.heartbeat())
         return True, ""
@@ -246,6 +247,8 @@ class Commands:
             if self.mode in ("AUTO.LAND", "AUTO.TAKEOFF"):
                 self.hold_at(self.target.copy() if self.mode == "AUTO.TAKEOFF" else self.state.position.copy())
                 self.target = self.setpoint.copy()
+        if (mode in COMPANION_MODES) != (self.mode in COMPANION_MODES) and not self.setpoint_has_yaw:
+            self.target_yaw = float(self.state.euler[2])  # PX4: hold the heading the new controller found
         self.mode = mode
         if announce:
             self.statustext(f"mode {mode}")

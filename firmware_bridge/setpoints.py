@@ -84,7 +84,8 @@ class Setpoints:
         if not self.armed:
             self.target = tgt.copy()
         if math.isfinite(yaw) and not type_mask & M.POSITION_TARGET_TYPEMASK_YAW_IGNORE:
-            self.target_yaw = float(yaw)
+            self.target_yaw = math.atan2(math.sin(yaw), math.cos(yaw))
+            self.setpoint_has_yaw = True
         return True
 
     def lander_target(self) -> np.ndarray:

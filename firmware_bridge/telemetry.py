@@ -177,15 +177,17 @@ class Telemetry:
                                                      float(self.home[2]), [1.0, 0, 0, 0], 0, 0, 0, 0)
 
     def position_target_msg(self):
+        """The target in force: position, velocity (a moving target's feed-forward) and yaw."""
         M = mavlink
-        mask = (M.POSITION_TARGET_TYPEMASK_VX_IGNORE | M.POSITION_TARGET_TYPEMASK_VY_IGNORE |
-                M.POSITION_TARGET_TYPEMASK_VZ_IGNORE | M.POSITION_TARGET_TYPEMASK_AX_IGNORE |
-                M.POSITION_TARGET_TYPEMASK_AY_IGNORE | M.POSITION_TARGET_TYPEMASK_AZ_IGNORE |
-                M.POSITION_TARGET_TYPEMASK_YAW_RATE_IGNORE)
-        t = self.lander_target() if self.mode == "AUTO.LAND" else self.target
+        mask = (M.POSITION_TARGET_TYPEMASK_AX_IGNORE | M.POSITION_TARGET_TYPEMASK_AY_IGNORE |
+                M.POSITION_TARGET_TYPEMASK_AZ_IGNORE | M.POSITION_TARGET_TYPEMASK_YAW_RATE_IGNORE)
+        if self.mode == "AUTO.LAND":
+            t, v = self.lander_target(), (0.0, 0.0, self.lander.descent_speed_mps)
+        else:
+            t, v = self.target, self.target_velocity()
         return Encoded(M.MAVLink_position_target_local_ned_message, self.time_boot_ms(), M.MAV_FRAME_LOCAL_NED, mask,
-                                                           float(t[0]), float(t[1]), float(t[2]), 0, 0, 0, 0, 0, 0,
-                                                           self.target_yaw, 0)
+                       float(t[0]), float(t[1]), float(t[2]), float(v[0]), float(v[1]), float(v[2]), 0, 0, 0,
+                       float(self.target_yaw), 0)
 
     def servo_output(self):
         us = [int(1000 + 10 * p) if self.armed else 0 for p in self.pwm] + [0] * 12

@@ -122,6 +122,7 @@ class Firmware(Commands, Setpoints, Telemetry):
         self.setpoint_time = 0.0
         self.setpoint_since_arm = False
         self.target_yaw = 0.0
+        self.setpoint_has_yaw = False  # else: hold the heading the controller in charge took over with
         self.home = np.array([0.0, 0.0, GROUND_REST_Z_NED])
         self.pid = CascadedController(gains=cfg.gains)
         self.lander = LandingController(controller=CascadedController(gains=cfg.gains))
@@ -345,6 +346,11 @@ class Firmware(Commands, Setpoints, Telemetry):
                 self.hold_at(self.target.copy())
                 self.set_mode(nxt, announce=True)
 
+    def target_velocity(self) -> np.ndarray:
+        """The velocity of the target in force: the setpoint's while the target is on it, else 0
+        (the target is still moving toward a new setpoint at the rate limit)."""
+        return self.setpoint_vel if bool(np.allclose(self.target, self.desired_target())) else np.zeros(3)
+
     def answer_pending(self) -> None:
         """A mode change or disarm took the pending state from the companion: answer it now
         (the simulator would otherwise wait for its re-publish)."""
@@ -370,7 +376,7 @@ class Firmware(Commands, Setpoints, Telemetry):
         else:
             on_track = bool(np.allclose(self.target, self.desired_target()))
             pwm = self.pid.update(s.position, s.velocity, s.euler, s.rates, self.target,
-                                  self.setpoint_vel if on_track else None)
+                                  self.setpoint_vel if on_track else None, target_yaw_rad=self.target_yaw)
         self.pwm = pwm
         controls = pwm_to_hil(pwm) + [0.0] * 12
         mode_flags = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | (HIL_ARMED_FLAG if self.armed else 0)

@@ -12,7 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
-from policy.observation import OBSERVATION_SIZE
+from policy.observation import observation_size
 
 DEFAULT_WEIGHTS = Path(__file__).parent / "weights" / "sac_ardrone.npz"
 ACTION_SIZE = 4
@@ -28,20 +28,24 @@ class NumpyActor:
                        for w, b in layers]
         in_size = self.layers[0][0].shape[0]
         out_size = self.layers[-1][0].shape[1]
-        if in_size != OBSERVATION_SIZE:
-            raise ValueError(f"policy expects {in_size} observation values, this build produces "
-                             f"{OBSERVATION_SIZE} (policy.observation): wrong or stale policy")
+        self.metadata = metadata or {}
+        self.observation = self.metadata.get("observation_layout", "paper")
+        """The observation layout this actor was trained on (policy.observation)."""
+        expected = observation_size(self.observation)
+        if in_size != expected:
+            raise ValueError(f"policy expects {in_size} observation values, its recorded layout "
+                             f"{self.observation!r} has {expected} (policy.observation): wrong or stale policy")
         if out_size != ACTION_SIZE:
             raise ValueError(f"policy outputs {out_size} values, expected {ACTION_SIZE} motor actions")
         for (w1, _), (w2, _b2) in zip(self.layers, self.layers[1:], strict=False):
             if w1.shape[1] != w2.shape[0]:
                 raise ValueError("actor layer shapes do not chain")
-        self.metadata = metadata or {}
+        self.obs_size = expected
 
     def act_batch(self, obs: np.ndarray) -> np.ndarray:
         x = np.asarray(obs, dtype=np.float32)
-        if x.ndim != 2 or x.shape[1] != OBSERVATION_SIZE:
-            raise ValueError(f"observation batch must be (N, {OBSERVATION_SIZE}), got {x.shape}")
+        if x.ndim != 2 or x.shape[1] != self.obs_size:
+            raise ValueError(f"observation batch must be (N, {self.obs_size}), got {x.shape}")
         for w, b in self.layers[:-1]:
             x = x @ w
             x += b
@@ -51,8 +55,8 @@ class NumpyActor:
 
     def act(self, obs: np.ndarray) -> np.ndarray:
         x = np.asarray(obs, dtype=np.float32)
-        if x.shape != (OBSERVATION_SIZE,):
-            raise ValueError(f"observation must have {OBSERVATION_SIZE} values, got shape {x.shape}")
+        if x.shape != (self.obs_size,):
+            raise ValueError(f"observation must have {self.obs_size} values, got shape {x.shape}")
         for w, b in self.layers[:-1]:
             x = np.maximum(x @ w + b, 0.0)
         w, b = self.layers[-1]
@@ -105,7 +109,8 @@ def _load_checkpoint(path: Path) -> NumpyActor:
         raise ValueError(f"checkpoint {path} is corrupt or not a training checkpoint: {first}") from exc
     try:
         state = ckpt["agent"]["actor"] if "agent" in ckpt else ckpt["actor"]
-        return actor_from_state_dict(state, {"source": str(path)})
+        layout = (ckpt.get("config") or {}).get("observation", "paper")
+        return actor_from_state_dict(state, {"source": str(path), "observation_layout": layout})
     except (KeyError, TypeError, IndexError, ValueError, AttributeError) as exc:
         raise ValueError(f"checkpoint {path} has no SAC actor in the expected layout "
                          f"(agent.actor or actor with net.*/mean layers): {exc!r}") from None

@@ -51,7 +51,9 @@ def precision_reward(distance: float, p: float, q: float, r: float) -> float:
     return paper_reward(distance, p, q, r) + PRECISION_BONUS * math.exp(-((distance / PRECISION_SCALE_M) ** 2))
 
 
-REWARDS = {"paper": paper_reward, "precision": precision_reward}
+REWARDS = {"paper": paper_reward, "precision": precision_reward, "general": precision_reward}
+"""Training rewards by name; "general" is "precision" plus HEADING_PENALTY * (1 - cos(heading error))."""
+HEADING_PENALTY = 0.2
 
 
 def eval_return_step(distance: float) -> float:
@@ -103,6 +105,43 @@ def sample_envelope_start(rng: np.random.Generator, target_ned=PAPER_TARGET_NED,
 START_DISTRIBUTIONS = {"paper": sample_paper_start, "envelope": sample_envelope_start}
 
 
+def sample_general_task(rng: np.random.Generator, steps: int, dt: float = C.CONTROL_DT_S) -> dict:
+    """One episode of the general training distribution (reset options): a target anywhere in
+    the fence, a start anywhere in the envelope around it (any heading, tilt to 90 deg, velocity
+    to 2 m/s, rates to 3 rad/s), half the time a moving target (a smooth random path at 0-2 m/s,
+    with its velocity), half the time a target yaw to turn to."""
+    target = np.array([rng.uniform(-3, 3), rng.uniform(-3, 3), -rng.uniform(1.0, 3.0)])
+    start = sample_envelope_start(rng, target, position_m=2.0, tilt_rad=math.radians(90.0), speed_mps=2.0,
+                                  rate_radps=3.0)
+    opts: dict[str, Any] = {"start_state": start}
+    if rng.random() < 0.5:
+        speed = rng.uniform(0.0, 2.0)
+        heading, climb = rng.uniform(-math.pi, math.pi), rng.uniform(-0.3, 0.3)
+        turn = rng.normal(0.0, 0.3)  # rad/s, slowly varying: a smooth path
+        pos, vel = [target], []
+        for _ in range(steps + 1):
+            turn = 0.95 * turn + rng.normal(0.0, 0.05)
+            heading += turn * dt
+            v = speed * np.array([math.cos(heading) * math.cos(climb), math.sin(heading) * math.cos(climb),
+                                  -math.sin(climb)])
+            if pos[-1][2] > -0.8 and v[2] > 0 or pos[-1][2] < -4.0 and v[2] < 0:
+                climb = -climb
+                v[2] = -v[2]
+            vel.append(v)
+            pos.append(pos[-1] + v * dt)
+        opts["target_path_ned"] = np.array(pos[:-1])
+        opts["target_velocity_ned"] = np.array(vel)
+        opts["max_steps"] = steps
+    else:
+        opts["target_ned"] = target
+    if rng.random() < 0.5:
+        opts["target_yaw_rad"] = float(rng.uniform(-math.pi, math.pi))
+    return opts
+
+
+TASKS = ("paper", "general")
+
+
 class ArDroneGoToTargetEnv(gym.Env):
     """Fly the AR.Drone to a target with per-motor PWM.  See module docstring.
 
@@ -127,6 +166,7 @@ class ArDroneGoToTargetEnv(gym.Env):
         perturbations: dict | Perturbations | None = None,
         domain_randomization: dict | DomainRandomization | None = None,
         start_distribution: str = "paper",
+        task: str = "paper",
     ):
         self.builder = ObservationBuilder(observation)
         self.observation_space = gym.spaces.Box(-np.inf, np.inf, (self.builder.size,), np.float32)
@@ -135,6 +175,9 @@ class ArDroneGoToTargetEnv(gym.Env):
         if start_distribution not in START_DISTRIBUTIONS:
             raise ValueError(f"unknown start_distribution {start_distribution!r}; valid: {sorted(START_DISTRIBUTIONS)}")
         self._sample_start = START_DISTRIBUTIONS[start_distribution]
+        if task not in TASKS:
+            raise ValueError(f"unknown task {task!r}; valid: {list(TASKS)}")
+        self._task = task
         self.action_space = gym.spaces.Box(-1.0, 1.0, (4,), np.float32)
         self._default_target = self._check_target(target_ned)
         self._default_max_steps = int(max_steps)
@@ -144,6 +187,7 @@ class ArDroneGoToTargetEnv(gym.Env):
         if reward_fn not in REWARDS:
             raise ValueError(f"unknown reward_fn {reward_fn!r}; valid: {sorted(REWARDS)}")
         self._reward = REWARDS[reward_fn]
+        self._heading_term = reward_fn == "general"
         self.model = ArDroneModel()
         self._prev_action = self.builder.previous_action  # the action last flown (shared with the builder)
         self.perturbations = self._default_perturbations
@@ -170,6 +214,8 @@ class ArDroneGoToTargetEnv(gym.Env):
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
         super().reset(seed=seed)
         options = dict(options or {})
+        if self._task == "general" and "start_state" not in options:
+            options = {**sample_general_task(self.np_random, self._default_max_steps), **options}
         known = {"start_state", "target_ned", "target_path_ned", "target_velocity_ned", "target_yaw_rad",
                  "model_options", "perturbations", "max_steps", "termination_distance_m"}
         unknown = set(options) - known
@@ -283,6 +329,8 @@ class ArDroneGoToTargetEnv(gym.Env):
         terminated = d > self._term or crashed
         truncated = (not terminated) and self._steps >= self._max_steps
         reward = self._reward(d, s[9], s[10], s[11])
+        if self._heading_term:
+            reward -= HEADING_PENALTY * (1.0 - math.cos(self._target_yaw - s[8]))
         ending = ("crash" if crashed else "distance") if terminated else ("timeout" if truncated else None)
         info = {"distance_m": d, "eval_return": eval_return_step(d), "crashed": crashed, "termination": ending}
         return self._observe().copy(), reward, terminated, truncated, info

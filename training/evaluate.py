@@ -14,9 +14,11 @@ from typing import Protocol
 import numpy as np
 
 from flightsim import constants as C
+from flightsim.frames import quaternion_to_euler
 from flightsim.model import VehicleState
 from training import protocols as P
 from training.env import ArDroneGoToTargetEnv
+from training.perturbations import Perturbations
 
 
 class Agent(Protocol):
@@ -73,6 +75,7 @@ class PolicyAgent:
 
     def __init__(self, actor):
         self.actor = actor
+        self.observation = getattr(actor, "observation", "paper")
 
     def reset(self, index: int, env: ArDroneGoToTargetEnv) -> None:
         pass
@@ -104,15 +107,26 @@ class EpisodeResult:
         return float(self.distances[-1]) if len(self.distances) else float("nan")
 
 
+def make_env(agent, **kwargs) -> ArDroneGoToTargetEnv:
+    """An environment whose observation is the agent's layout (the PID reads either)."""
+    return ArDroneGoToTargetEnv(observation=getattr(agent, "observation", "paper"), **kwargs)
+
+
 def run_episodes(agent, specs: list[EpisodeSpec], parallel: int = 24, record: bool = False,
-                 env_pool: list[ArDroneGoToTargetEnv] | None = None) -> list[EpisodeResult]:
-    """Run every spec to its end (termination or truncation), ``parallel`` at a time."""
+                 env_pool: list | None = None, make=None) -> list[EpisodeResult]:
+    """Run every spec to its end (termination or truncation), ``parallel`` at a time.
+
+    ``make``: a factory of (possibly wrapped) Gymnasium envs; default :func:`make_env`."""
     results: list[EpisodeResult | None] = [None] * len(specs)
     n = min(parallel, len(specs))
-    envs = env_pool[:n] if env_pool and len(env_pool) >= n else [ArDroneGoToTargetEnv() for _ in range(n)]
+    layout = getattr(agent, "observation", "paper")
+    if env_pool and len(env_pool) >= n and env_pool[0].unwrapped.builder.name == layout:
+        envs = env_pool[:n]
+    else:
+        envs = [(make or (lambda: make_env(agent)))() for _ in range(n)]
     queue = list(range(len(specs)))
     slot_spec: list[int | None] = [None] * n
-    obs = np.zeros((n, 22), dtype=np.float32)
+    obs = np.zeros((n, envs[0].observation_space.shape[0]), dtype=np.float32)
     dists: list[list[float]] = [[] for _ in range(n)]
     rets = [0.0] * n
     traces: list[dict | None] = [None] * n
@@ -215,3 +229,78 @@ def recovery(agent, record: bool = False) -> tuple[dict, list[EpisodeResult]]:
     r = res[0]
     return {"survived": r.survived, "final_distance_m": r.final_distance_m,
             "mean_distance_m": r.mean_distance_m, "steps": r.steps}, res
+
+
+# --- beyond the paper: model error and the envelope ------------------------------
+
+def model_errors() -> dict[str, Perturbations]:
+    """Each perturbation alone, as issue-measured: mass +-20 %, each motor -15 %, motor lag
+    50 ms, wind 0.3 N, observation noise (1 cm, 0.05 rad/s), action delay of 1 and 2 steps."""
+    from flightsim.model import ModelOptions
+
+    out = {"nominal": Perturbations(),
+           "mass +20%": Perturbations(model_options=ModelOptions(mass_scale=1.2)),
+           "mass -20%": Perturbations(model_options=ModelOptions(mass_scale=0.8))}
+    for i, name in enumerate(C.MOTOR_NAMES):
+        scale = tuple(0.85 if k == i else 1.0 for k in range(4))
+        out[f"{name} -15%"] = Perturbations(model_options=ModelOptions(thrust_scale=scale))
+    out["motor lag 50 ms"] = Perturbations(model_options=ModelOptions(motor_time_constant_s=0.05))
+    out["wind 0.3 N"] = Perturbations(wind_force_ned_n=(0.3, 0.0, 0.0))
+    out["noise 1 cm, 0.05 rad/s"] = Perturbations(observation_noise={"position_m": 0.01, "rates_radps": 0.05})
+    out["delay 1 step"] = Perturbations(action_delay_steps=1)
+    out["delay 2 steps"] = Perturbations(action_delay_steps=2)
+    return out
+
+
+def _summary(res: list[EpisodeResult]) -> dict:
+    return {"episodes": len(res), "survived": int(sum(r.survived for r in res)),
+            "mean_distance_m": float(np.mean([r.mean_distance_m for r in res])),
+            "median_final_distance_m": float(np.median([r.final_distance_m for r in res]))}
+
+
+def model_error(agent, parallel: int = 27, names: list[str] | None = None) -> dict[str, dict]:
+    """The 216 robustness starts under each perturbation alone."""
+    out = {}
+    for name, pert in model_errors().items():
+        if names is not None and name not in names:
+            continue
+        specs = [EpisodeSpec(s, {"max_steps": 250, "termination_distance_m": 6.5, "perturbations": pert})
+                 for s in P.robustness_start_states()]
+        out[name] = _summary(run_episodes(agent, specs, parallel=parallel))
+    return out
+
+
+def envelope_specs(n: int = 1000, seed: int = 0) -> list[EpisodeSpec]:
+    """Seeded random starts across the envelope around the paper's target: position +-2 m,
+    any heading, tilt <= 60 deg, velocity <= 1 m/s, rates <= 1 rad/s."""
+    from training.env import PAPER_TARGET_NED, sample_envelope_start
+
+    rng = np.random.default_rng(seed)
+    return [EpisodeSpec(sample_envelope_start(rng, PAPER_TARGET_NED),
+                        {"target_ned": PAPER_TARGET_NED, "max_steps": 250, "termination_distance_m": 6.5})
+            for _ in range(n)]
+
+
+def envelope(agent, n: int = 1000, seed: int = 0, parallel: int = 32) -> tuple[dict, list[dict]]:
+    """Survival over the envelope, binned by start |heading| and tilt."""
+    specs = envelope_specs(n, seed)
+    res = run_episodes(agent, specs, parallel=parallel)
+    rows = []
+    for spec, r in zip(specs, res, strict=True):
+        roll, pitch, yaw = (float(a) for a in quaternion_to_euler(spec.start.quaternion_wxyz))
+        tilt = math.degrees(math.acos(max(-1.0, min(1.0, math.cos(roll) * math.cos(pitch)))))
+        rows.append({"survived": r.survived, "heading_deg": abs(math.degrees(yaw)), "tilt_deg": tilt,
+                     "final_distance_m": r.final_distance_m, "mean_distance_m": r.mean_distance_m})
+    summary = _summary(res)
+    summary["survival_rate"] = summary["survived"] / summary["episodes"]
+
+    def binned(key: str, edges) -> list[dict]:
+        out = []
+        for lo, hi in zip(edges[:-1], edges[1:], strict=True):
+            sel = [x for x in rows if lo <= x[key] < hi or (hi == edges[-1] and x[key] == hi)]
+            out.append({"from": lo, "to": hi, "episodes": len(sel), "survived": sum(x["survived"] for x in sel)})
+        return out
+
+    summary["by_heading_deg"] = binned("heading_deg", [0, 30, 60, 90, 120, 150, 180])
+    summary["by_tilt_deg"] = binned("tilt_deg", [0, 15, 30, 45, 60])
+    return summary, rows

@@ -146,10 +146,13 @@ class DomainRandomization:
         fits = None
         if self.literature_fits_probability > 0 and rng.random() < self.literature_fits_probability:
             fits = tuple(C.PER_MOTOR_THRUST_FITS[i] for i in rng.permutation(4))
+        ix, iy, iz = (u(self.inertia_scale) for _ in range(3))
+        jx, jy, jz = (s * i for s, i in zip((ix, iy, iz), C.INERTIA_KGM2, strict=True))
+        iz = min(iz, 0.98 * (jx + jy) / C.INERTIA_KGM2[2])  # a physical body: Izz <= Ixx + Iyy
         model = ModelOptions(
             motor_time_constant_s=u(self.motor_time_constant_s),
             mass_scale=u(self.mass_scale),
-            inertia_scale=tuple(u(self.inertia_scale) for _ in range(3)),
+            inertia_scale=(ix, iy, iz),
             thrust_scale=tuple(u(self.motor_thrust_scale) for _ in range(4)),
             thrust_fits=fits,
         )
@@ -182,3 +185,18 @@ class Gusts:
             shock[2] *= 0.5
             self.force = self.decay * self.force + shock
         return self.force
+
+
+DR_PRESETS: dict[str, DomainRandomization | None] = {
+    "none": None,
+    # the model errors and latencies a controller must fly through, a little beyond the
+    # evaluation's (issue #11): mass and inertia +-25 %, motors -20..+5 %, the identification's
+    # other thrust fits, motor lag to 60 ms, action delay to 2 steps, wind to 0.4 N, gusts,
+    # sensor noise; 20 % of episodes nominal
+    "general": DomainRandomization(
+        probability=0.8, mass_scale=(0.75, 1.25), inertia_scale=(0.75, 1.25), motor_thrust_scale=(0.8, 1.05),
+        literature_fits_probability=0.15, motor_time_constant_s=(0.0, 0.06), action_delay_steps=(0, 2),
+        wind_force_n=(0.0, 0.4), gust_std_n=(0.0, 0.08), position_noise_m=(0.0, 0.012),
+        velocity_noise_mps=(0.0, 0.03), attitude_noise_rad=(0.0, 0.01), rates_noise_radps=(0.0, 0.06)),
+}
+"""Named domain-randomisation configs (SACConfig.domain_randomization)."""

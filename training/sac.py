@@ -38,7 +38,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 from policy.actor import actor_from_state_dict
-from policy.observation import OBSERVATION_SIZE
+from policy.observation import OBSERVATION_SIZES, observation_size
 
 ACTION_SIZE = 4
 LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0
@@ -110,6 +110,17 @@ class SACConfig:
     reward: str = "precision"
     """Training reward: 'paper' (1.5 - d - rate terms) or 'precision' (paper + a bonus peaking at
     the target).  Evaluation always uses the paper's metrics."""
+    observation: str = "paper"
+    """The actor's observation layout (policy.observation): 'paper' (22 values) or 'general' (30:
+    + target velocity, heading error, error integral)."""
+    task: str = "paper"
+    """Training episodes: 'paper' (the paper's starts, fixed target) or 'general' (the whole
+    envelope, targets anywhere, moving targets, target yaws: training.env.sample_general_task)."""
+    domain_randomization: str = "none"
+    """'none', or a preset of training.perturbations.DR_PRESETS drawn per episode."""
+    validation: str = "paper"
+    """Best-checkpoint selection: 'paper' (the 216 starts) or 'general' (the 216 nominal and the
+    216 under a cycle of model errors, delay included)."""
 
     @classmethod
     def from_dict(cls, values: dict) -> SACConfig:
@@ -132,7 +143,11 @@ class SACConfig:
 
     def validate(self) -> None:
         """Ranges and choices; ValueError naming the field."""
-        choices = {"variant": VARIANTS, "reward": REWARDS}
+        from training.env import TASKS
+        from training.perturbations import DR_PRESETS
+
+        choices = {"variant": VARIANTS, "reward": REWARDS, "observation": tuple(OBSERVATION_SIZES), "task": TASKS,
+                   "domain_randomization": tuple(DR_PRESETS), "validation": ("paper", "general")}
         for name, valid in choices.items():
             if getattr(self, name) not in valid:
                 raise ValueError(f"{name} must be one of {list(valid)}, got {getattr(self, name)!r}")
@@ -166,7 +181,7 @@ class SACConfig:
 
 
 VARIANTS = ("twin_q", "paper")
-REWARDS = ("precision", "paper")
+REWARDS = ("precision", "paper", "general")
 
 
 def _typed(name: str, hint, value):
@@ -212,6 +227,14 @@ RECIPES: dict[str, SACConfig] = {
         alpha=0.2, total_env_steps=1_000_000, critic_hidden=(256, 256), actor_hidden=(64, 64),
         eval_every_env_steps=50_000, final_target_entropy=None, reward="paper",
     ),
+    # the learned controller to fly instead of the PID: the whole envelope, moving targets, yaw,
+    # model error and latency in training, the 30-value observation
+    "general": SACConfig(
+        recipe="general", observation="general", task="general", domain_randomization="general", reward="general",
+        validation="general", critic_hidden=(128, 128, 128), actor_hidden=(128, 128), batch_size=256,
+        total_env_steps=2_000_000, learning_starts=20_000, eval_every_env_steps=100_000,
+        checkpoint_every_env_steps=100_000, final_target_entropy=-8.0, max_wallclock_s=1200.0,
+    ),
 }
 
 
@@ -219,10 +242,10 @@ RECIPES: dict[str, SACConfig] = {
 class Actor(nn.Module):
     """Gaussian policy squashed by tanh; ``net.*`` and ``mean`` export to policy.actor."""
 
-    def __init__(self, hidden: tuple[int, ...]):
+    def __init__(self, hidden: tuple[int, ...], obs_size: int = OBSERVATION_SIZES["paper"]):
         super().__init__()
         layers: list[nn.Module] = []
-        size = OBSERVATION_SIZE
+        size = obs_size
         for h in hidden:
             layers += [nn.Linear(size, h), nn.ReLU()]
             size = h
@@ -334,7 +357,7 @@ def twin_q_gradients(nets: tuple, obs, act, rew, next_obs, done, noise, log_alph
         if i > 0:
             g = torch.ops.aten.threshold_backward(g, inputs[i], 0)
     # actor through the critics' input gradient, the squash and the heads
-    d_a = g[:, b:, OBSERVATION_SIZE:].sum(0)
+    d_a = g[:, b:, -ACTION_SIZE:].sum(0)  # the critics' input is [obs | action]
     d_u = d_a * (1 - a_pi * a_pi) + (2.0 / b) * alpha * a_pi
     d_log_std = d_u * std[:b] * noise[:b] - alpha / b
     d_t = d_log_std * c * (1 - t[:b] * t[:b])
@@ -356,21 +379,22 @@ class ReplayBuffer:
     """Transitions as rows of one tensor ``[obs | act | rew | done | next_obs]``: sampling a
     minibatch is one gather, and the fields are column views of it."""
 
-    _ACT = slice(OBSERVATION_SIZE, OBSERVATION_SIZE + ACTION_SIZE)
-    _REW = OBSERVATION_SIZE + ACTION_SIZE
-    _DONE = _REW + 1
-    _NEXT = slice(_DONE + 1, _DONE + 1 + OBSERVATION_SIZE)
-
-    def __init__(self, capacity: int):
+    def __init__(self, capacity: int, obs_size: int = OBSERVATION_SIZES["paper"]):
         self.capacity = capacity
-        self.rows = torch.zeros(capacity, 2 * OBSERVATION_SIZE + ACTION_SIZE + 2)
+        self.obs_size = n = obs_size
+        self._OBS = slice(0, n)
+        self._ACT = slice(n, n + ACTION_SIZE)
+        self._REW = n + ACTION_SIZE
+        self._DONE = self._REW + 1
+        self._NEXT = slice(self._DONE + 1, self._DONE + 1 + n)
+        self.rows = torch.zeros(capacity, 2 * n + ACTION_SIZE + 2)
         self.pos = 0
         self.size = 0
 
     def add(self, obs, act, rew, next_obs, done) -> None:
         n = len(obs)
         block = torch.empty(n, self.rows.shape[1])
-        block[:, :OBSERVATION_SIZE] = torch.from_numpy(np.asarray(obs, np.float32))
+        block[:, self._OBS] = torch.from_numpy(np.asarray(obs, np.float32))
         block[:, self._ACT] = torch.from_numpy(np.asarray(act, np.float32))
         block[:, self._REW] = torch.from_numpy(np.asarray(rew, np.float32))
         block[:, self._DONE] = torch.from_numpy(np.asarray(done, np.float32))
@@ -383,12 +407,12 @@ class ReplayBuffer:
     def sample(self, batch: int, gen: torch.Generator):
         """(obs, act, rew, next_obs, done) of ``batch`` uniformly drawn transitions."""
         rows = self.rows.index_select(0, torch.randint(0, self.size, (batch,), generator=gen))
-        return (rows[:, :OBSERVATION_SIZE], rows[:, self._ACT], rows[:, self._REW], rows[:, self._NEXT],
+        return (rows[:, self._OBS], rows[:, self._ACT], rows[:, self._REW], rows[:, self._NEXT],
                 rows[:, self._DONE])
 
     def state(self) -> dict:
         rows = self.rows[:self.size]
-        return {"obs": rows[:, :OBSERVATION_SIZE].clone(), "act": rows[:, self._ACT].clone(),
+        return {"obs": rows[:, self._OBS].clone(), "act": rows[:, self._ACT].clone(),
                 "rew": rows[:, self._REW].clone(), "next_obs": rows[:, self._NEXT].clone(),
                 "done": rows[:, self._DONE].clone(), "pos": self.pos}
 
@@ -458,15 +482,16 @@ class SAC:
 
     def __init__(self, cfg: SACConfig):
         self.cfg = cfg
-        in_q = OBSERVATION_SIZE + ACTION_SIZE
-        self.actor = Actor(cfg.actor_hidden)
+        obs_size = observation_size(cfg.observation)
+        in_q = obs_size + ACTION_SIZE
+        self.actor = Actor(cfg.actor_hidden, obs_size)
         self.q = EnsembleMLP(2, in_q, cfg.critic_hidden)
         self.q_target = EnsembleMLP(2, in_q, cfg.critic_hidden)
         self.q_target.load_state_dict(self.q.state_dict())
         critic_params = list(self.q.parameters())
         if cfg.variant == "paper":
-            self.v = EnsembleMLP(1, OBSERVATION_SIZE, cfg.critic_hidden)
-            self.v_target = EnsembleMLP(1, OBSERVATION_SIZE, cfg.critic_hidden)
+            self.v = EnsembleMLP(1, obs_size, cfg.critic_hidden)
+            self.v_target = EnsembleMLP(1, obs_size, cfg.critic_hidden)
             self.v_target.load_state_dict(self.v.state_dict())
             critic_params += list(self.v.parameters())
             self._target_pairs = (list(self.v_target.parameters()), list(self.v.parameters()))
@@ -630,7 +655,8 @@ class SAC:
 
     def numpy_actor(self, metadata: dict | None = None):
         """A snapshot of the actor as policy.actor's numpy network."""
-        return actor_from_state_dict({k: v.clone() for k, v in self.actor.state_dict().items()}, metadata)
+        meta = {"observation_layout": self.cfg.observation, **(metadata or {})}
+        return actor_from_state_dict({k: v.clone() for k, v in self.actor.state_dict().items()}, meta)
 
     def state(self) -> dict:
         def copy(module: nn.Module) -> dict:  # detached from the live (flat) tensors
@@ -703,11 +729,36 @@ def load_checkpoint(path: Path) -> dict:
             from exc
 
 
-def evaluate_actor(actor, pool=None) -> dict:
-    from training.evaluate import PolicyAgent, robustness
+VALIDATION_ERRORS = ("mass +20%", "mass -20%", "front_right -15%", "rear_left -15%", "motor lag 50 ms",
+                     "wind 0.3 N", "noise 1 cm, 0.05 rad/s", "delay 1 step")
 
-    summary, _ = robustness(PolicyAgent(actor), parallel=27, env_pool=pool)
+
+def evaluate_actor(actor, pool=None, validation: str = "paper") -> dict:
+    """The periodic evaluation: the 216 robustness starts; with 'general' validation also the
+    216 starts each under one of VALIDATION_ERRORS in turn (``perturbed_*`` keys)."""
+    from training.evaluate import EpisodeSpec, PolicyAgent, model_errors, robustness, run_episodes
+    from training.protocols import robustness_start_states
+
+    agent = PolicyAgent(actor)
+    summary, _ = robustness(agent, parallel=27, env_pool=pool)
+    if validation == "general":
+        errors = model_errors()
+        specs = [EpisodeSpec(s, {"max_steps": 250, "termination_distance_m": 6.5,
+                                 "perturbations": errors[VALIDATION_ERRORS[i % len(VALIDATION_ERRORS)]]})
+                 for i, s in enumerate(robustness_start_states())]
+        res = run_episodes(agent, specs, parallel=27, env_pool=pool)
+        summary["perturbed_survived"] = int(sum(r.survived for r in res))
+        summary["perturbed_mean_distance_m"] = float(np.mean([r.mean_distance_m for r in res]))
+        summary["perturbed_median_final_distance_m"] = float(np.median([r.final_distance_m for r in res]))
     return summary
+
+
+def validation_score(ev: dict) -> tuple[float, float]:
+    """Higher is better: survivors first, then precision (nominal and perturbed alike)."""
+    if "perturbed_survived" not in ev:
+        return ev["survived"], -ev["mean_distance_m"]
+    return (ev["survived"] + ev["perturbed_survived"],
+            -(ev["mean_distance_m"] + ev["perturbed_mean_distance_m"]) / 2 - ev["perturbed_median_final_distance_m"])
 
 
 def train(cfg: SACConfig, run_dir: Path, resume: bool = False, progress: bool = True,
@@ -716,6 +767,7 @@ def train(cfg: SACConfig, run_dir: Path, resume: bool = False, progress: bool = 
     from tqdm import tqdm
 
     from training.env import ArDroneGoToTargetEnv
+    from training.perturbations import DR_PRESETS
     from training.vec_env import VecArDrone
 
     cfg.validate()
@@ -729,7 +781,7 @@ def train(cfg: SACConfig, run_dir: Path, resume: bool = False, progress: bool = 
     np_rng = np.random.default_rng(cfg.seed)
     gen = torch.Generator().manual_seed(cfg.seed + 1)
     agent = SAC(cfg)
-    buffer = ReplayBuffer(min(cfg.buffer_size, cfg.total_env_steps + cfg.num_envs))
+    buffer = ReplayBuffer(min(cfg.buffer_size, cfg.total_env_steps + cfg.num_envs), observation_size(cfg.observation))
     state = RunState()
     if resume:
         ckpt = load_checkpoint(ckpt_path)
@@ -752,9 +804,11 @@ def train(cfg: SACConfig, run_dir: Path, resume: bool = False, progress: bool = 
             csv.writer(fh).writerow(CSV_FIELDS)
     # in-flight episodes restart on resume (JSBSim state is not picklable); a seed offset by the
     # env-step count keeps the resumed start states fresh
-    vec = VecArDrone(cfg.num_envs, seed=cfg.seed * 1000 + state.env_steps, env_kwargs={"reward_fn": cfg.reward})
+    vec = VecArDrone(cfg.num_envs, seed=cfg.seed * 1000 + state.env_steps, env_kwargs={
+        "reward_fn": cfg.reward, "observation": cfg.observation, "task": cfg.task,
+        "domain_randomization": DR_PRESETS[cfg.domain_randomization]})
     obs = vec.reset()
-    eval_pool = [ArDroneGoToTargetEnv() for _ in range(27)]
+    eval_pool = [ArDroneGoToTargetEnv(observation=cfg.observation) for _ in range(27)]
     ep_ret = np.zeros(cfg.num_envs)
     recent_ret: list[float] = []
     recent_success: list[float] = []
@@ -814,8 +868,8 @@ def train(cfg: SACConfig, run_dir: Path, resume: bool = False, progress: bool = 
             if state.env_steps >= next_eval or state.env_steps >= cfg.total_env_steps:
                 next_eval += cfg.eval_every_env_steps
                 state.wallclock_s = time.perf_counter() - t0
-                ev = evaluate_actor(agent.numpy_actor(), eval_pool)
-                score = (ev["survived"], -ev["mean_distance_m"])
+                ev = evaluate_actor(agent.numpy_actor(), eval_pool, cfg.validation)
+                score = validation_score(ev)
                 best = score > tuple(state.best_score)
                 bar_met = ev["survived"] == ev["episodes"] and ev["mean_distance_m"] <= BAR_MEAN_DISTANCE_M
                 if bar_met and state.bar_env_steps is None:
@@ -835,7 +889,11 @@ def train(cfg: SACConfig, run_dir: Path, resume: bool = False, progress: bool = 
                     csv.writer(fh).writerow(row)
                 msg = (f"[{state.wallclock_s:7.1f}s {state.env_steps:>8d} steps] eval survived "
                        f"{ev['survived']}/216 mean dist {ev['mean_distance_m']:.3f} m median final "
-                       f"{ev['median_final_distance_m']:.3f} m{' *best*' if best else ''}")
+                       f"{ev['median_final_distance_m']:.3f} m")
+                if "perturbed_survived" in ev:
+                    msg += (f"; perturbed {ev['perturbed_survived']}/216 mean {ev['perturbed_mean_distance_m']:.3f} m "
+                            f"median final {ev['perturbed_median_final_distance_m']:.3f} m")
+                msg += " *best*" if best else ""
                 (log_fn or bar.write)(msg)
                 plot_learning_curve(metrics_path, run_dir / "learning_curve.png")
                 if bar_met and cfg.stop_at_bar:
@@ -871,7 +929,9 @@ def _jsonable(cfg: SACConfig) -> dict:
 
 def _provenance(cfg: SACConfig, state: RunState, ev: dict) -> dict:
     return {"config": _jsonable(cfg), "env_steps": state.env_steps, "wallclock_s": round(state.wallclock_s, 1),
-            "eval": ev, "observation": "policy.observation.build_observation (22 values)",
+            "eval": ev, "observation_layout": cfg.observation,
+            "observation": f"policy.observation.ObservationBuilder({cfg.observation!r}, "
+                           f"{observation_size(cfg.observation)} values)",
             "action_map": "flightsim.constants.action_to_pwm: pwm = (a + 1) * 50",
             "motor_order": "front_right, front_left, rear_left, rear_right"}
 

@@ -14,8 +14,6 @@ from typing import Any
 
 import numpy as np
 
-from policy.observation import OBSERVATION_SIZE
-
 
 class VecArDrone:
     def __init__(self, num_envs: int, seed: int = 0, env_kwargs: dict | None = None):
@@ -24,7 +22,8 @@ class VecArDrone:
         self.num_envs = num_envs
         self.envs = [ArDroneGoToTargetEnv(**(env_kwargs or {})) for _ in range(num_envs)]
         self._seed = seed
-        self.obs = np.zeros((num_envs, OBSERVATION_SIZE), dtype=np.float32)
+        self.obs_size = self.envs[0].observation_space.shape[0]
+        self.obs = np.zeros((num_envs, self.obs_size), dtype=np.float32)
 
     def reset(self) -> np.ndarray:
         for i, e in enumerate(self.envs):
@@ -36,7 +35,7 @@ class VecArDrone:
         rew = np.zeros(n, dtype=np.float32)
         term = np.zeros(n, dtype=bool)
         trunc = np.zeros(n, dtype=bool)
-        final_obs = np.zeros((n, OBSERVATION_SIZE), dtype=np.float32)
+        final_obs = np.zeros((n, self.obs_size), dtype=np.float32)
         dist = np.zeros(n, dtype=np.float32)
         for i, e in enumerate(self.envs):
             o, r, te, tr, info = e.step(actions[i])
