@@ -88,14 +88,18 @@ def gcs_takeoff(alt: float = typer.Argument(None, help="height above home in m (
 def gcs_goto(x: float, y: float, z: float,
              up: bool = typer.Option(False, "--up", help="x, y, z in the paper's z-up frame (z = height)"),
              tolerance: float = typer.Option(0.1, help="m: success radius"),
-             timeout: float = typer.Option(60.0, help="s (wall clock)")) -> None:
+             timeout: float = typer.Option(60.0, help="s (wall clock)"),
+             yaw: float = typer.Option(None, "--yaw", help="heading, degrees from north (default: hold)")) -> None:
     """Fly to a position (NED, or --up for the paper's z-up) and wait until there."""
     from flightsim.constants import zup_to_ned
 
+    if yaw is not None and not math.isfinite(yaw):
+        _fail(f"--yaw must be finite, got {yaw}")
     target = zup_to_ned((x, y, z)) if up else (x, y, z)
     def go(c):
-        d = c.goto(target, tolerance, timeout_s=timeout)
-        return f"reached {_fmt_ned(c.position())} NED ({d:.3f} m from the target)"
+        d = c.goto(target, tolerance, timeout_s=timeout, yaw_rad=None if yaw is None else math.radians(yaw))
+        heading = f", heading {math.degrees(c.heading()):.1f} deg" if yaw is not None else ""
+        return f"reached {_fmt_ned(c.position())} NED ({d:.3f} m from the target{heading})"
     _run(go)
 
 
@@ -168,6 +172,8 @@ class Protocol(str, Enum):
     robustness = "robustness"
     trajectories = "trajectories"
     recovery = "recovery"
+    envelope = "envelope"
+    model_error = "model-error"
 
 
 def _fail(msg: str) -> None:
@@ -217,9 +223,12 @@ def eval_cmd(
     controller: str = typer.Option(None, "--controller", help="'pid' for the classical baseline"),
     json_path: Path = typer.Option(None, "--json", help="write the results as JSON here"),
     plots: Path = typer.Option(Path("eval_plots"), "--plots", help="folder for the PNG figures"),
-    compare: bool = typer.Option(True, help="also run the PID baseline beside a policy"),
+    compare: bool = typer.Option(True, help="also run the PID baseline (and, beside another policy, the paper's "
+                                            "policy) beside a policy"),
+    episodes: int = typer.Option(1000, help="envelope: seeded random starts"),
 ) -> None:
-    """Run a paper protocol; print ours beside the paper's; write JSON and PNGs."""
+    """Run a protocol: the paper's three, or envelope / model-error; ours beside the PID and the
+    paper's numbers (or the paper's policy); write JSON and PNGs."""
     from training import evaluate as E
     from training import report as R
 
@@ -240,6 +249,8 @@ def eval_cmd(
         agents = {"sac": E.PolicyAgent(actor), **agents}
         if compare and "pid" not in agents:
             agents["pid"] = E.PidAgent()
+        if compare and protocol in (Protocol.envelope, Protocol.model_error) and policy != "paper":
+            agents["paper policy"] = E.PolicyAgent(load_actor("paper"))
     primary = next(iter(agents))
     results = {}
     for name, agent in agents.items():
@@ -254,12 +265,21 @@ def eval_cmd(
             for t, r in zip(summary, res, strict=True):
                 R.plot_episode(r.trace, f"{name}: {t['path']} at {t['speed_mps']} m/s",
                                plots / f"trajectory_{name}_{t['path']}_{t['speed_mps']}.png")
-        else:
+        elif protocol is Protocol.recovery:
             summary, res = E.recovery(agent, record=True)
             R.plot_episode(res[0].trace, f"{name}: recovery", plots / f"recovery_{name}.png")
+        elif protocol is Protocol.envelope:
+            summary, _ = E.envelope(agent, n=episodes)
+        else:
+            summary = E.model_error(agent)
         results[name] = summary
+    if protocol is Protocol.envelope:
+        R.plot_envelope(results, plots / "envelope.png")
+    elif protocol is Protocol.model_error:
+        R.plot_model_error(results, plots / "model_error.png")
     table = {Protocol.robustness: R.robustness_table, Protocol.trajectories: R.trajectories_table,
-             Protocol.recovery: R.recovery_table}[protocol](results)
+             Protocol.recovery: R.recovery_table, Protocol.envelope: R.envelope_table,
+             Protocol.model_error: R.model_error_table}[protocol](results)
     typer.echo(table)
     typer.echo(f"figures: {plots}/")
     if json_path is not None:

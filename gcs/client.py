@@ -159,29 +159,37 @@ class VehicleClient:
                 return
         raise GcsError(f"timeout after {timeout_s:.0f} s: {what}")
 
-    def send_setpoint(self, position_ned, velocity_ned=None, time_boot_ms: int = 0) -> None:
+    def send_setpoint(self, position_ned, velocity_ned=None, time_boot_ms: int = 0,
+                      yaw_rad: float | None = None) -> None:
+        """A LOCAL_NED setpoint; ``yaw_rad`` None means "hold the heading" (the yaw field ignored)."""
         p = [float(v) for v in position_ned]
-        if velocity_ned is None:
-            self.conn.mav.set_position_target_local_ned_send(time_boot_ms, 1, 1, mavlink.MAV_FRAME_LOCAL_NED,
-                                                             self.POSITION_MASK, *p, 0, 0, 0, 0, 0, 0, 0, 0)
-        else:
-            v = [float(x) for x in velocity_ned]
-            self.conn.mav.set_position_target_local_ned_send(time_boot_ms, 1, 1, mavlink.MAV_FRAME_LOCAL_NED,
-                                                             self.POSITION_VELOCITY_MASK, *p, *v, 0, 0, 0, 0, 0)
+        mask = self.POSITION_MASK if velocity_ned is None else self.POSITION_VELOCITY_MASK
+        v = [0.0, 0.0, 0.0] if velocity_ned is None else [float(x) for x in velocity_ned]
+        yaw = 0.0
+        if yaw_rad is not None:
+            mask &= ~mavlink.POSITION_TARGET_TYPEMASK_YAW_IGNORE
+            yaw = float(yaw_rad)
+        self.conn.mav.set_position_target_local_ned_send(time_boot_ms, 1, 1, mavlink.MAV_FRAME_LOCAL_NED,
+                                                         mask, *p, *v, 0, 0, 0, yaw, 0)
 
     def target_in_force(self) -> np.ndarray | None:
         t = self.latest("POSITION_TARGET_LOCAL_NED")
         return None if t is None else np.array([t.x, t.y, t.z])
 
-    def goto(self, position_ned, tolerance_m: float = 0.1, settle_s: float = 1.0, timeout_s: float = 60.0) -> float:
-        """Send a setpoint, check it was taken (echo), wait until within tolerance for ``settle_s`` sim s."""
+    def heading(self) -> float:
+        return float(self.latest("ATTITUDE").yaw)
+
+    def goto(self, position_ned, tolerance_m: float = 0.1, settle_s: float = 1.0, timeout_s: float = 60.0,
+             yaw_rad: float | None = None, yaw_tolerance_rad: float = math.radians(5.0)) -> float:
+        """Send a setpoint, check it was taken (echo), wait until within tolerance (and, with a yaw,
+        within ``yaw_tolerance_rad`` of it) for ``settle_s`` sim s."""
         target = np.asarray(position_ned, dtype=np.float64)
-        if not np.all(np.isfinite(target)):
+        if not np.all(np.isfinite(target)) or (yaw_rad is not None and not math.isfinite(yaw_rad)):
             raise GcsError("target must be finite")
         if not self.armed():
             raise GcsError("vehicle is disarmed: arm and take off first")
         n_text = len(self.snap.statustexts)
-        self.send_setpoint(target)
+        self.send_setpoint(target, yaw_rad=yaw_rad)
         deadline = time.monotonic() + timeout_s
         inside_since = None
         while time.monotonic() < deadline:
@@ -193,7 +201,8 @@ class VehicleClient:
                 raise GcsError("vehicle disarmed during goto: " + "; ".join(self.snap.statustexts[n_text:]))
             d = float(np.linalg.norm(self.position() - target))
             now = self.sim_time_ms()
-            if d <= tolerance_m:
+            yaw_ok = yaw_rad is None or abs(math.remainder(self.heading() - yaw_rad, 2 * math.pi)) <= yaw_tolerance_rad
+            if d <= tolerance_m and yaw_ok:
                 inside_since = now if inside_since is None else inside_since
                 if now - inside_since >= settle_s * 1000:
                     return d

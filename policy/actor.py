@@ -77,9 +77,14 @@ class NumpyActor:
         path.with_suffix(".json").write_text(json.dumps(meta, indent=2))
 
 
+SHIPPED = {"default": DEFAULT_WEIGHTS, "paper": DEFAULT_WEIGHTS,
+           "wide": DEFAULT_WEIGHTS.parent / "wide" / DEFAULT_WEIGHTS.name}
+"""Named shipped policies: 'paper' is the paper-observation policy (the reproduction)."""
+
+
 def load_actor(spec: str | Path) -> NumpyActor:
-    """'default' (the shipped policy), a weights ``.npz``, or a training checkpoint ``.pt``."""
-    path = DEFAULT_WEIGHTS if str(spec) == "default" else Path(spec)
+    """A shipped policy by name (``SHIPPED``), a weights ``.npz``, or a training checkpoint ``.pt``."""
+    path = SHIPPED.get(str(spec), Path(spec))
     if not path.exists():
         raise FileNotFoundError(f"policy not found: {path}")
     if path.suffix == ".pt":

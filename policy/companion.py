@@ -38,7 +38,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from flightsim.constants import pwm_to_action
-from flightsim.frames import rotation_rows_from_quaternion
+from flightsim.frames import quaternion_to_euler, rotation_rows_from_quaternion
 from mavlink_links import (
     COMPANION_COMPID,
     FIRMWARE_COMPID,
@@ -52,7 +52,7 @@ from mavlink_links import (
     quiet_gc,
 )
 from policy.actor import NumpyActor
-from policy.observation import build_observation
+from policy.observation import ObservationBuilder
 
 COMPANION_INPUT_IDS = frozenset({mavlink.MAVLINK_MSG_ID_ODOMETRY, mavlink.MAVLINK_MSG_ID_POSITION_TARGET_LOCAL_NED,
                                  mavlink.MAVLINK_MSG_ID_HIL_ACTUATOR_CONTROLS})
@@ -83,14 +83,13 @@ class Companion:
         self.link = UdpLink.listen("companion", port, new_mav(VEHICLE_SYSID, COMPANION_COMPID, signing_key), host,
                                    lock_peer=True, unlock_after_s=VEHICLE_SILENT_S,
                                    trusted=(VEHICLE_SYSID, FIRMWARE_COMPID))
-        self.target: tuple[float, float, float] | None = None
-        self.prev_action = np.zeros(4, dtype=np.float32)
-        self.prev_before = np.zeros(4, dtype=np.float32)
-        self.last_target: tuple[float, float, float] | None = None
+        self.target: tuple | None = None  # (position, velocity, yaw) of the target in force
+        self.builder = ObservationBuilder(actor.observation)  # the layout the actor was trained on
+        self._before: tuple[np.ndarray, np.ndarray] | None = None  # builder state before this step
+        self.last_target: tuple | None = None
         self.last_time_usec: int | None = None
         self.last_answer: list[float] | None = None
         self.flown: tuple[int, np.ndarray] | None = None  # (time_usec, action) the vehicle reported flying
-        self.obs = np.zeros(22, dtype=np.float32)
         self.stats = CompanionStats()
         self._stop = False
         self._last_hb = 0.0
@@ -110,24 +109,27 @@ class Companion:
             self.stats.repeated += 1
             self._send(msg.time_usec, self.last_answer)
             return
-        if same_step:
-            self.prev_action[:] = self.prev_before  # the same step again, with a new target: redo it
+        b = self.builder
+        if same_step and self._before is not None:  # the same step again, with a new target: redo it
+            b.previous_action[:], b.integral[:] = self._before
         elif self.last_time_usec is not None and msg.time_usec < self.last_time_usec:
-            self.prev_action[:] = 0.0  # the vehicle restarted: a new flight
+            b.reset()  # the vehicle restarted: a new flight
         if self.flown is not None and self.flown[0] < msg.time_usec:
-            self.prev_action[:] = self.flown[1]  # the baseline flew the previous step: that is the action
+            b.previous_action[:] = self.flown[1]  # the baseline flew the previous step: that is the action
+            b.restart_integral()  # and the integral is this controller's, from when it takes over
             self.flown = None
-        self.prev_before[:] = self.prev_action
+        self._before = (b.previous_action.copy(), b.integral.copy())
         self.last_target = self.target
-        build_observation((msg.x, msg.y, msg.z), self.target, rotation_rows_from_quaternion(msg.q),
-                          (msg.rollspeed, msg.pitchspeed, msg.yawspeed), (msg.vx, msg.vy, msg.vz),
-                          self.prev_action, self.obs)
+        position, velocity, yaw_target = self.target
+        obs = b.observe((msg.x, msg.y, msg.z), position, rotation_rows_from_quaternion(msg.q),
+                        (msg.rollspeed, msg.pitchspeed, msg.yawspeed), (msg.vx, msg.vy, msg.vz),
+                        quaternion_to_euler(msg.q)[2], velocity, yaw_target)
         t1 = time.perf_counter()
-        action = self.actor.act(self.obs)
+        action = self.actor.act(obs)
         t2 = time.perf_counter()
         answer = [float(a) for a in action]
         self._send(msg.time_usec, answer)
-        self.prev_action[:] = action
+        b.applied(action)
         self.last_time_usec = msg.time_usec
         self.last_answer = answer
         self.stats.answered += 1
@@ -147,8 +149,15 @@ class Companion:
                 self.flown = (msg.time_usec, pwm_to_action(np.array(hil_to_pwm(controls))).astype(np.float32))
         elif t == "POSITION_TARGET_LOCAL_NED":
             tgt = (msg.x, msg.y, msg.z)
-            if math.isfinite(sum(tgt)):
-                self.target = tgt
+            if not math.isfinite(sum(tgt)):
+                return
+            M = mavlink
+            vel_ignored = msg.type_mask & (M.POSITION_TARGET_TYPEMASK_VX_IGNORE | M.POSITION_TARGET_TYPEMASK_VY_IGNORE
+                                           | M.POSITION_TARGET_TYPEMASK_VZ_IGNORE)
+            vel = (msg.vx, msg.vy, msg.vz)
+            vel = None if vel_ignored or not math.isfinite(sum(vel)) else vel
+            yaw_ok = not msg.type_mask & M.POSITION_TARGET_TYPEMASK_YAW_IGNORE and math.isfinite(msg.yaw)
+            self.target = (tgt, vel, msg.yaw if yaw_ok else None)
         elif t == "ODOMETRY":
             self.on_odometry(msg)
 

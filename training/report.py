@@ -129,3 +129,90 @@ def plot_robustness(results, title: str, out: Path) -> Path:
     fig.savefig(out, dpi=90)
     plt.close(fig)
     return out
+
+
+def model_error_table(rows: dict[str, dict[str, dict]]) -> str:
+    """rows: agent -> perturbation -> summary (216 starts each)."""
+    names = list(rows)
+    perts = list(next(iter(rows.values())))
+    head = f"{'model error (216 starts)':<26}" + "".join(f"{n + ' surv / mean / med fin':>30}" for n in names)
+    lines = [head, "-" * len(head)]
+    for p in perts:
+        cells = ""
+        for n in names:
+            r = rows[n][p]
+            cells += f"{r['survived']:>10d} / {r['mean_distance_m']:6.3f} / {r['median_final_distance_m']:6.3f}"
+        lines.append(f"{p:<26}{cells}")
+    lines.append("(survived of 216; mean distance [m]; median final distance [m])")
+    return "\n".join(lines)
+
+
+def envelope_table(rows: dict[str, dict]) -> str:
+    """rows: agent -> envelope summary (with by_heading_deg / by_tilt_deg bins)."""
+    names = list(rows)
+    first = rows[names[0]]
+    head = f"{'envelope':<26}" + "".join(f"{n:>14}" for n in names)
+    lines = [head, "-" * len(head)]
+    lines.append(f"{'survived':<26}" + "".join(f"{r['survived']:>9d}/{r['episodes']:<4d}" for r in rows.values()))
+    lines.append(f"{'survival rate':<26}" + "".join(f"{100 * r['survival_rate']:>13.1f}%" for r in rows.values()))
+    lines.append(f"{'median final dist [m]':<26}" + "".join(f"{r['median_final_distance_m']:>14.3f}"
+                                                           for r in rows.values()))
+    for key, label in (("by_heading_deg", "|heading|"), ("by_tilt_deg", "tilt")):
+        for i, b in enumerate(first[key]):
+            cells = ""
+            for r in rows.values():
+                bb = r[key][i]
+                cells += f"{bb['survived']:>9d}/{bb['episodes']:<4d}"
+            lines.append(f"{label + ' ' + str(b['from']) + '-' + str(b['to']) + ' deg':<26}{cells}")
+    return "\n".join(lines)
+
+
+def plot_model_error(rows: dict[str, dict[str, dict]], out: Path) -> Path:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    perts = list(next(iter(rows.values())))
+    x = np.arange(len(perts))
+    w = 0.8 / len(rows)
+    fig, axes = plt.subplots(2, 1, figsize=(12, 7), sharex=True)
+    for k, (name, res) in enumerate(rows.items()):
+        axes[0].bar(x + k * w, [res[p]["median_final_distance_m"] for p in perts], w, label=name)
+        axes[1].bar(x + k * w, [res[p]["mean_distance_m"] for p in perts], w, label=name)
+    axes[0].set_ylabel("median final distance [m]")
+    axes[1].set_ylabel("mean distance [m]")
+    axes[0].legend()
+    axes[1].set_xticks(x + 0.4 - w / 2, perts, rotation=30, ha="right", fontsize=8)
+    axes[0].set_title("the 216 robustness starts under each model error alone")
+    fig.tight_layout()
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=90)
+    plt.close(fig)
+    return out
+
+
+def plot_envelope(rows: dict[str, dict], out: Path) -> Path:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 2, figsize=(12, 4.5), sharey=True)
+    for ax, key, label in ((axes[0], "by_heading_deg", "start |heading| [deg]"),
+                           (axes[1], "by_tilt_deg", "start tilt [deg]")):
+        for name, r in rows.items():
+            bins = r[key]
+            centres = [(b["from"] + b["to"]) / 2 for b in bins]
+            rate = [100 * b["survived"] / b["episodes"] if b["episodes"] else np.nan for b in bins]
+            ax.plot(centres, rate, "o-", label=name)
+        ax.set_xlabel(label)
+        ax.grid(alpha=0.3)
+    axes[0].set_ylabel("survived [%]")
+    axes[0].legend()
+    fig.suptitle("random starts across the envelope")
+    fig.tight_layout()
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=90)
+    plt.close(fig)
+    return out

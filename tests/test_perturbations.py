@@ -1,0 +1,174 @@
+"""The environment's options beyond the paper: each does what it says, and nothing when off."""
+
+from __future__ import annotations
+
+import math
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+from flightsim.model import state_at
+from policy.actor import NumpyActor
+from policy.observation import INTEGRAL_LIMIT_M_S, OBSERVATION_LAYOUT, ObservationBuilder
+from training.env import PAPER_TARGET_NED, ArDroneGoToTargetEnv
+from training.perturbations import DR_PRESETS, DomainRandomization, Perturbations
+
+START = state_at((0.5, -0.3, -1.4), euler=(0.1, -0.1, 0.4))
+
+
+def rollout(env, actions, options=None):
+    env.reset(seed=0, options={"start_state": START, **(options or {})})
+    states, obs, infos = [], [], []
+    for a in actions:
+        o, _, _, _, info = env.step(np.asarray(a, dtype=np.float32))
+        states.append(np.array(env.model.raw_state()))
+        obs.append(o)
+        infos.append(info)
+    return np.array(states), np.array(obs), infos
+
+
+ACTIONS = [np.full(4, 0.05 * math.sin(k / 3)) + np.array([0.02, -0.02, 0.02, -0.02]) * (k % 5) for k in range(40)]
+
+
+def test_action_delay_flies_each_action_that_many_steps_later():
+    env = ArDroneGoToTargetEnv()
+    delayed, _, _ = rollout(env, ACTIONS, {"perturbations": {"action_delay_steps": 2}})
+    shifted, _, _ = rollout(env, [np.zeros(4), np.zeros(4), *ACTIONS[:-2]])
+    assert np.allclose(delayed, shifted, atol=1e-12)
+    nominal, _, _ = rollout(env, ACTIONS)
+    assert not np.allclose(delayed, nominal, atol=1e-4)
+
+
+def test_observation_noise_reaches_the_observation_not_the_physics():
+    env = ArDroneGoToTargetEnv()
+    clean_s, clean_o, _ = rollout(env, ACTIONS)
+    noisy_s, noisy_o, _ = rollout(env, ACTIONS, {"perturbations": {
+        "observation_noise": {"position_m": 0.01, "rates_radps": 0.05}}})
+    assert np.allclose(clean_s, noisy_s, rtol=0, atol=1e-12)  # the same flight (JSBSim resets to 1e-16)
+    d_pos = (noisy_o - clean_o)[:, OBSERVATION_LAYOUT["relative_position_ned"]]
+    d_rates = (noisy_o - clean_o)[:, OBSERVATION_LAYOUT["body_rates"]]
+    assert 0.006 < d_pos.std() < 0.014 and 0.03 < d_rates.std() < 0.07
+    assert np.allclose((noisy_o - clean_o)[:, OBSERVATION_LAYOUT["velocity_ned"]], 0)  # only the groups asked for
+    with pytest.raises(ValueError, match="unknown observation noise group"):
+        env.reset(options={"perturbations": {"observation_noise": {"altitude": 1.0}}})
+
+
+@pytest.mark.parametrize("pert, moves", [
+    ({"wind_force_ned_n": (0.3, 0.0, 0.0)}, "north"),
+    ({"gust_std_n": 0.2, "gust_time_constant_s": 0.5}, "any"),
+    ({"model_options": {"mass_scale": 1.2}}, "down"),
+    ({"model_options": {"inertia_scale": (1.5, 1.5, 1.2)}}, "any"),
+    ({"model_options": {"thrust_scale": (0.85, 1.0, 1.0, 1.0)}}, "any"),
+    ({"model_options": {"motor_time_constant_s": 0.05}}, "any"),
+])
+def test_each_model_error_changes_the_flight_the_way_it_should(pert, moves):
+    env = ArDroneGoToTargetEnv()
+    nominal, _, _ = rollout(env, ACTIONS)
+    perturbed, _, _ = rollout(env, ACTIONS, {"perturbations": pert})
+    assert np.abs(perturbed - nominal).max() > 1e-3, pert  # position, attitude, velocity or rates
+    d = perturbed[-1, 0:3] - nominal[-1, 0:3]
+    if moves == "north":
+        assert d[0] > 0.05  # pushed along +north
+    elif moves == "down":
+        assert d[2] > 0.05  # heavier: sinks (NED z grows)
+
+
+def test_gusts_and_randomisation_are_reproducible_from_the_seed():
+    dr = DomainRandomization.from_dict({"mass_scale": [0.8, 1.2], "action_delay_steps": [0, 2],
+                                        "gust_std_n": [0.0, 0.1], "wind_force_n": [0, 0.4]})
+    a = ArDroneGoToTargetEnv(domain_randomization=dr)
+    b = ArDroneGoToTargetEnv(domain_randomization=dr)
+    drawn = []
+    for env in (a, b):
+        env.reset(seed=5)
+        seq = [env.perturbations]
+        for _ in range(4):
+            env.reset()
+            seq.append(env.perturbations)
+        drawn.append(seq)
+    assert drawn[0] == drawn[1]
+    assert len({p.model_options.mass_scale for p in drawn[0]}) == 5
+    assert all(0.8 <= p.model_options.mass_scale <= 1.2 and 0 <= p.action_delay_steps <= 2 for p in drawn[0])
+    s1, _, _ = rollout(a, ACTIONS, {"perturbations": {"gust_std_n": 0.2}})
+    s2, _, _ = rollout(b, ACTIONS, {"perturbations": {"gust_std_n": 0.2}})
+    assert np.array_equal(s1, s2)
+    with pytest.raises(ValueError, match="unknown domain randomisation"):
+        DomainRandomization.from_dict({"mass": [1, 2]})
+    with pytest.raises(ValueError, match="range"):
+        DomainRandomization.from_dict({"mass_scale": [1.2, 0.8]})
+
+
+def test_the_general_preset_draws_physical_models():
+    env = ArDroneGoToTargetEnv(domain_randomization=DR_PRESETS["general"])
+    env.reset(seed=0)
+    for _ in range(50):
+        env.reset()  # the model refuses unphysical inertia: every draw must pass
+    assert isinstance(env.perturbations, Perturbations)
+
+
+def test_info_says_how_an_episode_ended():
+    env = ArDroneGoToTargetEnv(max_steps=5)
+    _, _, infos = rollout(env, [np.zeros(4)] * 5)
+    assert [i["termination"] for i in infos] == [None] * 4 + ["timeout"]
+    env = ArDroneGoToTargetEnv(termination_distance_m=1.0)
+    env.reset(options={"start_state": START})
+    while True:
+        _, _, term, trunc, info = env.step(np.ones(4, dtype=np.float32))  # full throttle: away
+        if term or trunc:
+            break
+    assert info["termination"] == "distance"
+    env = ArDroneGoToTargetEnv()
+    env.reset(options={"start_state": START})
+    while True:
+        _, _, term, trunc, info = env.step(-np.ones(4, dtype=np.float32))  # motors idle: it falls
+        if term or trunc:
+            break
+    assert info["termination"] == "crash"
+
+
+def test_general_observation_carries_target_velocity_heading_error_and_the_error_integral():
+    env = ArDroneGoToTargetEnv(observation="general")
+    path = np.array([np.asarray(PAPER_TARGET_NED) + [0.02 * k, 0.0, 0.0] for k in range(60)])
+    vel = np.tile([0.4, 0.0, 0.0], (60, 1))
+    obs, _ = env.reset(options={"start_state": START, "target_path_ned": path, "target_velocity_ned": vel,
+                                "target_yaw_rad": 1.0})
+    assert obs.shape == (30,)
+    assert np.allclose(obs[22:25], [0.4, 0.0, 0.0])
+    yaw = env.model.raw_state()[8]
+    assert np.allclose(obs[25:27], [math.sin(1.0 - yaw), math.cos(1.0 - yaw)], atol=1e-6)
+    integral = obs[0:3] * 0.05
+    assert np.allclose(obs[27:30], integral, atol=1e-6)
+    for _ in range(10):
+        obs, *_ = env.step(np.zeros(4, dtype=np.float32))
+        integral = np.clip(integral + 0.05 * obs[0:3], -INTEGRAL_LIMIT_M_S, INTEGRAL_LIMIT_M_S)
+    assert np.allclose(obs[27:30], integral, atol=1e-5)
+    b = ObservationBuilder("general")
+    for _ in range(100):
+        o = b.observe((5, 5, 5), (0, 0, 0), np.eye(3), (0, 0, 0), (0, 0, 0))
+        b.applied(np.zeros(4))
+    assert np.allclose(o[27:30], INTEGRAL_LIMIT_M_S)  # clipped: no wind-up
+    paper = ArDroneGoToTargetEnv()
+    assert paper.reset(options={"start_state": START})[0].shape == (22,)
+
+
+def test_an_actor_records_its_observation_and_refuses_another():
+    w = [(np.zeros((30, 8)), np.zeros(8)), (np.zeros((8, 4)), np.zeros(4))]
+    assert NumpyActor(w, {"observation_layout": "general"}).observation == "general"
+    with pytest.raises(ValueError, match="recorded layout 'paper' has 22"):
+        NumpyActor(w)
+    with pytest.raises(ValueError, match="unknown observation layout"):
+        NumpyActor(w, {"observation_layout": "v9"})
+
+
+def test_evaluators_take_wrapped_envs_and_the_pid_sees_the_sensors():
+    from training.evaluate import EpisodeSpec, PidAgent, make_env, run_episodes
+
+    agent = PidAgent()
+    specs = [EpisodeSpec(START, {"max_steps": 60})]
+    plain = run_episodes(agent, specs)[0]
+    wrapped = run_episodes(agent, specs, make=lambda: gym.wrappers.RecordEpisodeStatistics(make_env(agent)))[0]
+    assert np.allclose(plain.distances, wrapped.distances)
+    noisy = run_episodes(agent, [EpisodeSpec(START, {"max_steps": 60, "perturbations": {
+        "observation_noise": {"position_m": 0.05}}})])[0]
+    assert not np.allclose(plain.distances, noisy.distances, atol=1e-4)  # noise reaches the PID
