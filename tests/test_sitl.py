@@ -231,3 +231,44 @@ def test_demo_with_a_missing_policy_fails_with_the_companions_message(tmp_path):
 
 
 _ = sys
+
+
+def _yaw_step(c: VehicleClient, hold, yaw_rad: float, seconds: float = 6.0) -> tuple[float | None, float]:
+    """Send the same position with a new yaw; (sim s until within 5 deg, worst position error)."""
+    import math
+
+    c.set_message_interval(mavlink.MAVLINK_MSG_ID_ATTITUDE, 20.0)
+    c.set_message_interval(mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED, 20.0)
+    c.pump(0.5)
+    t0 = c.sim_time_ms()
+    c.send_setpoint(hold, yaw_rad=yaw_rad)
+    reached, worst = None, 0.0
+    end = t0 + seconds * 1000
+
+    def take(m):
+        nonlocal reached, worst
+        if m.get_type() == "ATTITUDE" and m.time_boot_ms > t0 and reached is None:
+            if abs(math.remainder(m.yaw - yaw_rad, 2 * math.pi)) < math.radians(5.0):
+                reached = (m.time_boot_ms - t0) / 1000
+        elif m.get_type() == "LOCAL_POSITION_NED" and m.time_boot_ms > t0:
+            worst = max(worst, float(np.linalg.norm(np.array([m.x, m.y, m.z]) - hold)))
+        return m.get_type() == "LOCAL_POSITION_NED" and m.time_boot_ms >= end
+
+    c.pump(60.0, until=take)
+    return reached, worst
+
+
+def test_the_baseline_flies_a_yaw_setpoint_and_holds_its_position(stack):
+    import math
+
+    stack.start_sim("--controller", "pid")
+    c = VehicleClient(stack.gcs, timeout_s=20)
+    c.arm()
+    c.takeoff(1.5)
+    hold = np.array([0.0, 0.0, -1.543])
+    c.goto(hold, tolerance_m=0.05)
+    reached, worst = _yaw_step(c, hold, c.heading() + math.pi / 2)
+    assert reached is not None and reached <= 3.0, reached
+    assert worst < 0.1, worst
+    r = stack.gcs_cli("goto", "0", "0", "-1.543", "--yaw", "-45")
+    assert r.returncode == 0 and "heading -4" in r.stdout, r.stdout + r.stderr

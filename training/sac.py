@@ -231,7 +231,7 @@ RECIPES: dict[str, SACConfig] = {
     # model error and latency in training, the 30-value observation
     "general": SACConfig(
         recipe="general", observation="general", task="general", domain_randomization="general", reward="general",
-        validation="general", critic_hidden=(128, 128, 128), actor_hidden=(128, 128), batch_size=256,
+        validation="general", critic_hidden=(64, 64, 64), actor_hidden=(64, 64), batch_size=256,
         total_env_steps=2_000_000, learning_starts=20_000, eval_every_env_steps=100_000,
         checkpoint_every_env_steps=100_000, final_target_entropy=-8.0, max_wallclock_s=1200.0,
     ),
