@@ -66,6 +66,8 @@ def test_companion_sigkill_lands_on_the_baseline_and_telemetry_keeps_flowing(sta
         landed = truth.since(t_kill)
         assert GROUND_Z - landed[-1][4] < 0.05, "not on the ground (truth)"
         v_touch = _touchdown_speed(landed)
+        print(f"{timing} run {run}: disarmed {arrivals[-1] - t_kill:.2f} s after the kill, touchdown "
+              f"{v_touch:.2f} m/s, {len(arrivals)} GCS positions, largest gap {gaps.max():.3f} s")
         assert v_touch < 1.0, f"touchdown at {v_touch:.2f} m/s"
         assert np.linalg.norm(c.position()[:2] - np.array(landed[-1][2:4])) < 0.05  # the GCS sees the truth
     finally:

@@ -107,12 +107,19 @@ START_DISTRIBUTIONS = {"paper": sample_paper_start, "envelope": sample_envelope_
 
 def sample_general_task(rng: np.random.Generator, steps: int, dt: float = C.CONTROL_DT_S) -> dict:
     """One episode of the general training distribution (reset options): a target anywhere in
-    the fence, a start anywhere in the envelope around it (any heading, tilt to 90 deg, velocity
-    to 2 m/s, rates to 3 rad/s), half the time a moving target (a smooth random path at 0-2 m/s,
-    with its velocity), half the time a target yaw to turn to."""
-    target = np.array([rng.uniform(-3, 3), rng.uniform(-3, 3), -rng.uniform(1.0, 3.0)])
-    start = sample_envelope_start(rng, target, position_m=2.0, tilt_rad=math.radians(90.0), speed_mps=2.0,
-                                  rate_radps=3.0)
+    the fence; half the starts the paper's kind around it (+-1.5 m, tilt to 45 deg, any heading,
+    at rest), half anywhere in the envelope (+-2 m, any heading, tilt to 90 deg, velocity to
+    2 m/s, rates to 3 rad/s), at least 1 m up; half the time a moving target (a smooth random
+    path at 0-2 m/s, with its velocity), half the time a target yaw to turn to."""
+    target = np.array([rng.uniform(-3, 3), rng.uniform(-3, 3), -rng.uniform(1.5, 3.5)])
+    if rng.random() < 0.5:  # the paper's starts, around this target
+        offset = np.array([rng.uniform(-1.5, 1.5), rng.uniform(-1.5, 1.5), rng.uniform(-0.5, 0.5)])
+        start = sample_envelope_start(rng, target + offset, position_m=0.0, tilt_rad=math.radians(45.0),
+                                      speed_mps=0.0, rate_radps=0.0)
+    else:  # the whole envelope
+        start = sample_envelope_start(rng, target, position_m=2.0, tilt_rad=math.radians(90.0), speed_mps=2.0,
+                                      rate_radps=3.0)
+    start.position_ned_m[2] = min(start.position_ned_m[2], -1.0)  # room to recover above the ground
     opts: dict[str, Any] = {"start_state": start}
     if rng.random() < 0.5:
         speed = rng.uniform(0.0, 2.0)

@@ -224,11 +224,16 @@ def trajectories(agent, record: bool = False, speeds=P.SPEEDS, paths=P.PATHS) ->
 
 
 def recovery(agent, record: bool = False) -> tuple[dict, list[EpisodeResult]]:
-    specs = [EpisodeSpec(P.recovery_start_state(), {"max_steps": 250, "termination_distance_m": 6.5})]
-    res = run_episodes(agent, specs, parallel=1, record=record)
-    r = res[0]
-    return {"survived": r.survived, "final_distance_m": r.final_distance_m,
-            "mean_distance_m": r.mean_distance_m, "steps": r.steps}, res
+    """The paper's recovery start (pitch 90 deg), and beside it the upside-down one (roll 180 deg)."""
+    specs = [EpisodeSpec(P.recovery_start_state(upside_down), {"max_steps": 250, "termination_distance_m": 6.5})
+             for upside_down in (False, True)]
+    res = run_episodes(agent, specs, parallel=2, record=record)
+
+    def one(r):
+        return {"survived": r.survived, "final_distance_m": r.final_distance_m,
+                "mean_distance_m": r.mean_distance_m, "steps": r.steps}
+
+    return {**one(res[0]), "upside_down": one(res[1])}, res
 
 
 # --- beyond the paper: model error and the envelope ------------------------------
@@ -304,3 +309,28 @@ def envelope(agent, n: int = 1000, seed: int = 0, parallel: int = 32) -> tuple[d
     summary["by_heading_deg"] = binned("heading_deg", [0, 30, 60, 90, 120, 150, 180])
     summary["by_tilt_deg"] = binned("tilt_deg", [0, 15, 30, 45, 60])
     return summary, rows
+
+
+def yaw_step(agent, step_rad: float = math.pi / 2, seconds: float = 6.0) -> dict:
+    """Hovering on the target, the target yaw steps by ``step_rad``: the sim seconds until the
+    heading is within 5 deg of it (and stays), and the worst distance from the target meanwhile."""
+    from training.env import PAPER_TARGET_NED
+
+    env = make_env(agent)
+    obs, _ = env.reset(options={"start_state": VehicleState(position_ned_m=np.array(PAPER_TARGET_NED),
+                                                            motor_pwm=np.full(4, C.HOVER_PWM)),
+                                "target_ned": PAPER_TARGET_NED, "target_yaw_rad": step_rad,
+                                "max_steps": int(seconds / C.CONTROL_DT_S)})
+    agent.reset(0, env)
+    within_since, worst, steps = None, 0.0, 0
+    while True:
+        obs, _, term, trunc, info = env.step(agent.act(obs[None], [env], [0])[0])
+        steps += 1
+        s = env.unwrapped.model.raw_state()
+        worst = max(worst, info["distance_m"])
+        inside = abs(math.remainder(s[8] - step_rad, 2 * math.pi)) < math.radians(5.0)
+        within_since = (within_since if within_since is not None else steps * C.CONTROL_DT_S) if inside else None
+        if term or trunc:
+            break
+    return {"step_deg": math.degrees(step_rad), "reached_s": within_since, "max_distance_m": worst,
+            "survived": not term}

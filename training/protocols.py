@@ -50,9 +50,9 @@ def robustness_start_states() -> list[VehicleState]:
     ]
 
 
-def recovery_start_state() -> VehicleState:
-    """(0, 0, 6) m z-up with 90 deg pitch."""
-    return start_state_zup((0.0, 0.0, 6.0), (0.0, np.pi / 2, 0.0))
+def recovery_start_state(upside_down: bool = False) -> VehicleState:
+    """(0, 0, 6) m z-up with 90 deg pitch (the paper's), or upside down (roll 180 deg)."""
+    return start_state_zup((0.0, 0.0, 6.0), (np.pi, 0.0, 0.0) if upside_down else (0.0, np.pi / 2, 0.0))
 
 
 def _polyline_zup(name: str) -> np.ndarray:

@@ -43,10 +43,13 @@ def trajectories_table(rows: dict[str, list[dict]]) -> str:
 
 
 def recovery_table(rows: dict[str, dict]) -> str:
-    lines = [f"{'recovery (0,0,6) m, pitch 90 deg':<34}{'survived':>10}{'final dist [m]':>16}"]
+    lines = [f"{'recovery from (0,0,6) m z-up':<34}{'survived':>10}{'final dist [m]':>16}"]
     for n, r in rows.items():
-        lines.append(f"{n:<34}{str(r['survived']):>10}{r['final_distance_m']:>16.3f}")
-    lines.append(f"{'paper':<34}{'True':>10}{'n/a':>16}")
+        lines.append(f"{n + ', pitch 90 deg':<34}{str(r['survived']):>10}{r['final_distance_m']:>16.3f}")
+        if "upside_down" in r:
+            u = r["upside_down"]
+            lines.append(f"{n + ', upside down':<34}{str(u['survived']):>10}{u['final_distance_m']:>16.3f}")
+    lines.append(f"{'paper, pitch 90 deg':<34}{'True':>10}{'n/a':>16}")
     return "\n".join(lines)
 
 
