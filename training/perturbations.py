@@ -189,14 +189,15 @@ class Gusts:
 
 DR_PRESETS: dict[str, DomainRandomization | None] = {
     "none": None,
-    # the model errors and latencies a controller must fly through, a little beyond the
-    # evaluation's (issue #11): mass and inertia +-25 %, motors -20..+5 %, the identification's
-    # other thrust fits, motor lag to 60 ms, action delay to 2 steps, wind to 0.4 N, gusts,
-    # sensor noise; 20 % of episodes nominal
+    # the model errors and latencies a controller must fly through (issue #11's): mass and
+    # inertia +-20 %, motors -15..0 %, sometimes the identification's other thrust fits, motor lag
+    # to 50 ms, an action delay of up to one step, wind to 0.3 N, light gusts, sensor noise; half
+    # the episodes nominal.  (A harsher set -- delay to 2 steps, lag to 60 ms, motors to -20 %,
+    # 80 % perturbed -- crashed the PID in half its episodes and SAC learned nothing in 200k steps.)
     "general": DomainRandomization(
-        probability=0.8, mass_scale=(0.75, 1.25), inertia_scale=(0.75, 1.25), motor_thrust_scale=(0.8, 1.05),
-        literature_fits_probability=0.15, motor_time_constant_s=(0.0, 0.06), action_delay_steps=(0, 2),
-        wind_force_n=(0.0, 0.4), gust_std_n=(0.0, 0.08), position_noise_m=(0.0, 0.012),
-        velocity_noise_mps=(0.0, 0.03), attitude_noise_rad=(0.0, 0.01), rates_noise_radps=(0.0, 0.06)),
+        probability=0.5, mass_scale=(0.8, 1.2), inertia_scale=(0.8, 1.2), motor_thrust_scale=(0.85, 1.0),
+        literature_fits_probability=0.1, motor_time_constant_s=(0.0, 0.05), action_delay_steps=(0, 1),
+        wind_force_n=(0.0, 0.3), gust_std_n=(0.0, 0.05), position_noise_m=(0.0, 0.01),
+        velocity_noise_mps=(0.0, 0.03), attitude_noise_rad=(0.0, 0.01), rates_noise_radps=(0.0, 0.05)),
 }
 """Named domain-randomisation configs (SACConfig.domain_randomization)."""
