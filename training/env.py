@@ -51,8 +51,21 @@ def precision_reward(distance: float, p: float, q: float, r: float) -> float:
     return paper_reward(distance, p, q, r) + PRECISION_BONUS * math.exp(-((distance / PRECISION_SCALE_M) ** 2))
 
 
-REWARDS = {"paper": paper_reward, "precision": precision_reward, "general": precision_reward}
-"""Training rewards by name; "general" is "precision" plus HEADING_PENALTY * (1 - cos(heading error))."""
+def general_reward(distance: float, p: float, q: float, r: float) -> float:
+    """For starts and targets far apart: every step alive is worth more than it costs.
+
+    The paper's reward goes negative beyond ~1.5 m, so far from the target an agent learns that
+    crashing early pays (measured: no survivor after 200k steps on the general task).  Here the
+    distance and rate terms are capped, so a step alive is always positive; the precision bonus
+    still peaks at the target.  The env subtracts HEADING_PENALTY * (1 - cos(heading error)).
+    """
+    rates = min(0.05 * abs(p) + 0.05 * abs(q) + 0.1 * abs(r), 0.4)
+    return (2.5 - min(distance, 1.5) - rates
+            + PRECISION_BONUS * math.exp(-((distance / PRECISION_SCALE_M) ** 2)))
+
+
+REWARDS = {"paper": paper_reward, "precision": precision_reward, "general": general_reward}
+"""Training rewards by name; with "general" the env also subtracts HEADING_PENALTY * (1 - cos(heading error))."""
 HEADING_PENALTY = 0.2
 
 
