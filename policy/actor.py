@@ -78,8 +78,11 @@ class NumpyActor:
 
 
 SHIPPED = {"default": DEFAULT_WEIGHTS, "paper": DEFAULT_WEIGHTS,
-           "wide": DEFAULT_WEIGHTS.parent / "wide" / DEFAULT_WEIGHTS.name}
-"""Named shipped policies: 'paper' is the paper-observation policy (the reproduction)."""
+           "wide": DEFAULT_WEIGHTS.parent / "wide" / DEFAULT_WEIGHTS.name,
+           "general": DEFAULT_WEIGHTS.parent / "general" / DEFAULT_WEIGHTS.name}
+"""Named shipped policies: 'paper' is the paper-observation policy (the reproduction, and the
+default); 'general' the general-observation policy of the 'general' recipe (not yet the default:
+docs/results.md says where it stands)."""
 
 
 def load_actor(spec: str | Path) -> NumpyActor:

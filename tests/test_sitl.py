@@ -17,14 +17,17 @@ START = (0.6, -0.4, -1.2, 0.15, -0.1, 0.3)  # NED m, roll/pitch/yaw rad
 TARGET = (0.0, 0.0, -1.7)
 
 
-def test_parity_mavlink_flight_matches_the_environment_within_1mm(stack):
-    """Same policy, same start: the lockstep MAVLink flight and the in-process rollout agree."""
+@pytest.mark.parametrize("policy", ["default", "general"])
+def test_parity_mavlink_flight_matches_the_environment_within_1mm(stack, policy):
+    """Same policy, same start: the lockstep MAVLink flight and the in-process rollout agree, for
+    each observation layout (the general one adds target velocity, heading error and the error
+    integral, built by the companion from the vehicle's messages)."""
     from flightsim.model import state_at
     from policy.actor import load_actor
     from training.env import ArDroneGoToTargetEnv
 
-    actor = load_actor("default")
-    env = ArDroneGoToTargetEnv()
+    actor = load_actor(policy)
+    env = ArDroneGoToTargetEnv(observation=actor.observation)
     obs, _ = env.reset(options={"start_state": state_at(START[:3], euler=START[3:]), "target_ned": TARGET})
     ref = []
     for _ in range(250):
@@ -34,7 +37,7 @@ def test_parity_mavlink_flight_matches_the_environment_within_1mm(stack):
     ref = np.array(ref)
 
     stack.start_sim("--start", ",".join(str(v) for v in START))
-    stack.start_companion()
+    stack.start_companion(policy)
     c = VehicleClient(stack.gcs, timeout_s=20)
     c.set_message_interval(mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED, 20.0)  # every control step
     c.send_setpoint(TARGET)
