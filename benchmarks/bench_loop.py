@@ -8,10 +8,10 @@
 - ``floor_pingpong_p50_ms`` / ``floor_pingpong_p99_ms``: the machine's own floor for that
   latency, measured in the same run: two bare Python processes bouncing one small UDP
   datagram at the same 20 Hz (no MAVLink, no work), round trip from send to receive;
-- ``processing_p99_ms``: our own code's time per step, apart from the host's scheduling: the
-  firmware's (state arrival -> sent to the companion, command arrival -> sent to the
-  simulator; its PROC_P99_MS report) plus the SAC companion's (state arrival -> command sent;
-  its loop_us_p99), real time; the sum of the two p99s, an upper bound of the step's p99;
+- ``processing_p99_ms``: our own code's CPU time per step, apart from the host's scheduling:
+  the firmware's (state arrival -> sent to the companion, command arrival -> sent to the
+  simulator; its PRC_P99_MS report) plus the SAC companion's (state arrival -> command sent;
+  its cpu_us_p99), real time; the sum of the two p99s, an upper bound of the step's p99;
 - ``bars``: processing_p99_ms <= 0.5, latency_p50_ms <= floor p50 + 0.2 ms, latency_p99_ms <=
   floor p99 + 0.5 ms, each checked on this run's own floor;
 - ``inference_us_p50``: one observation through the shipped actor, in process.
@@ -118,7 +118,7 @@ def _fly(companion_cmd: list[str], lockstep: bool, window_s: float, repeats: int
             t0w, t0s = time.monotonic(), c.sim_time_ms()
             c.pump(window_s)
             rates.append((c.sim_time_ms() - t0s) / 50.0 / (time.monotonic() - t0w))
-            for name, store in (("LAT_P50_MS", lat50), ("LAT_P99_MS", lat99), ("PROC_P99_MS", proc99)):
+            for name, store in (("LAT_P50_MS", lat50), ("LAT_P99_MS", lat99), ("PRC_P99_MS", proc99)):
                 m = c.pump(1.5, until=lambda m, n=name: m.get_type() == "NAMED_VALUE_FLOAT" and m.name == n)
                 if m is not None:
                     store.append(m.value)
@@ -129,7 +129,7 @@ def _fly(companion_cmd: list[str], lockstep: bool, window_s: float, repeats: int
     companion_loop_p99_us = None
     for line in group.log("companion").splitlines():
         if line.startswith("companion stopped: "):
-            companion_loop_p99_us = json.loads(line.split(": ", 1)[1]).get("loop_us_p99")
+            companion_loop_p99_us = json.loads(line.split(": ", 1)[1]).get("cpu_us_p99")
     shutil.rmtree(logs, ignore_errors=True)
     return {"steps_per_s": statistics.median(rates), "lat50": statistics.median(lat50) if lat50 else None,
             "lat99": statistics.median(lat99) if lat99 else None, "flying": ok,

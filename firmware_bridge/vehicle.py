@@ -158,10 +158,11 @@ class Firmware(Commands, Setpoints, Telemetry):
         self._state_sent_wall: dict[int, float] = {}
         self.latency_s: deque[float] = deque(maxlen=5000)
         # our own processing per step (arrival -> send: the state to the companion, its command to
-        # the simulator), apart from the host's scheduling; reported as PROC_P50_MS / PROC_P99_MS
-        self._rx_t = time.perf_counter()
+        # the simulator) in CPU time, apart from the host's scheduling; reported as PRC_P50_MS /
+        # PRC_P99_MS
+        self._rx_cpu = time.thread_time()
         self._state_proc_s = 0.0
-        self._cmd_sent_t = 0.0
+        self._cmd_sent_cpu = 0.0
         self.processing_s: deque[float] = deque(maxlen=5000)
 
     # ------------------------------------------------------------------ helpers
@@ -204,7 +205,7 @@ class Firmware(Commands, Setpoints, Telemetry):
             readable, _, _ = select.select(socks, [], [], timeout)
             for sock in readable:
                 link = by_fd[sock.fileno()]
-                self._rx_t = time.perf_counter()  # arrival: decoding is part of the processing
+                self._rx_cpu = time.thread_time()  # arrival: decoding is part of the processing
                 for msg in link.receive(only=HIL_INPUT_IDS if link is self.hil else None):
                     if link is self.hil:
                         self.on_hil(msg)
@@ -239,7 +240,7 @@ class Firmware(Commands, Setpoints, Telemetry):
             self.statustext("simulator lost: no vehicle state", mavlink.MAV_SEVERITY_CRITICAL)
 
     def report_latency(self) -> None:
-        for prefix, window in (("LAT", self.latency_s), ("PROC", self.processing_s)):
+        for prefix, window in (("LAT", self.latency_s), ("PRC", self.processing_s)):  # names fit char[10]
             if window:
                 ms = np.asarray(window) * 1e3
                 for q in (50, 99):
@@ -312,7 +313,7 @@ class Firmware(Commands, Setpoints, Telemetry):
                               b"".join(m.pack(link.mav) for m in batch))
             else:
                 link.send_batch(batch)
-        self._state_proc_s = time.perf_counter() - self._rx_t
+        self._state_proc_s = time.thread_time() - self._rx_cpu
         self._state_sent_wall[s.time_usec] = now
         if len(self._state_sent_wall) > 64:
             self._state_sent_wall.pop(next(iter(self._state_sent_wall)))
@@ -382,7 +383,7 @@ class Firmware(Commands, Setpoints, Telemetry):
         mode_flags = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | (HIL_ARMED_FLAG if self.armed else 0)
         fields = (max(s.time_usec, 0), controls, mode_flags, 0)
         self.hil.send_raw(pack_fast(self.hil.mav, mavlink.MAVLink_hil_actuator_controls_message, *fields))
-        self._cmd_sent_t = time.perf_counter()
+        self._cmd_sent_cpu = time.thread_time()
         self.last_answer_companion = companion_controls is not None
         # the next state tells the companion what flew this step when it was not its own command;
         # a disarmed step flew nothing (the companion starts afresh, as an episode does)
@@ -407,7 +408,7 @@ class Firmware(Commands, Setpoints, Telemetry):
             self.latency_s.append(now - sent)
         if self.pending_time_usec is not None and msg.time_usec == self.pending_time_usec:
             self.answer_state(companion_controls=controls)
-            self.processing_s.append(self._state_proc_s + self._cmd_sent_t - self._rx_t)
+            self.processing_s.append(self._state_proc_s + self._cmd_sent_cpu - self._rx_cpu)
 
 
 def main(cfg: FirmwareConfig) -> None:

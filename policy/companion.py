@@ -67,6 +67,9 @@ class CompanionStats:
     dropped: int = 0
     inference_us: list[float] = field(default_factory=list)
     loop_us: list[float] = field(default_factory=list)
+    """Wall time from the state's arrival to the command's send."""
+    cpu_us: list[float] = field(default_factory=list)
+    """The same in CPU time (this process's own processing, not the host's scheduling)."""
 
     def summary(self) -> dict:
         def p(xs, q):
@@ -74,7 +77,8 @@ class CompanionStats:
 
         return {"answered": self.answered, "repeated": self.repeated, "dropped": self.dropped,
                 "inference_us_p50": p(self.inference_us, 50), "inference_us_p99": p(self.inference_us, 99),
-                "loop_us_p50": p(self.loop_us, 50), "loop_us_p99": p(self.loop_us, 99)}
+                "loop_us_p50": p(self.loop_us, 50), "loop_us_p99": p(self.loop_us, 99),
+                "cpu_us_p50": p(self.cpu_us, 50), "cpu_us_p99": p(self.cpu_us, 99)}
 
 
 class Companion:
@@ -94,6 +98,7 @@ class Companion:
         self._stop = False
         self._last_hb = 0.0
         self._rx_t = time.perf_counter()
+        self._rx_cpu = time.thread_time()
 
     def stop(self, *_args) -> None:
         self._stop = True
@@ -136,6 +141,7 @@ class Companion:
         if len(self.stats.inference_us) < 200_000:
             self.stats.inference_us.append((t2 - t1) * 1e6)
             self.stats.loop_us.append((time.perf_counter() - t0) * 1e6)
+            self.stats.cpu_us.append((time.thread_time() - self._rx_cpu) * 1e6)
 
     def _send(self, time_usec: int, answer: list[float]) -> None:
         self.link.send_raw(pack_fast(self.link.mav, mavlink.MAVLink_set_actuator_control_target_message,
@@ -168,6 +174,7 @@ class Companion:
             r, _, _ = select.select([sock], [], [], 0.2)
             if r:
                 self._rx_t = time.perf_counter()  # arrival: decoding is part of the processing
+                self._rx_cpu = time.thread_time()
                 for msg in self.link.receive(only=COMPANION_INPUT_IDS):
                     self.on_message(msg)
             now = time.monotonic()
