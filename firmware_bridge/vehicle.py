@@ -70,6 +70,9 @@ __all__ = ["Firmware", "FirmwareConfig", "MODES", "MODE_BY_CUSTOM", "COMPANION_M
 HIL_INPUT_IDS = frozenset({mavlink.MAVLINK_MSG_ID_ODOMETRY})  # HIL_STATE_QUATERNION is not decoded
 STALL_S = 0.1
 """Wall seconds without a new sim step before telemetry falls back to wall-clock rates."""
+COMMAND_WAIT_S = 0.02
+"""A state's command is expected within this (the companion answers in ~1 ms): until then only the
+failsafe check runs between them; after it, telemetry goes out without waiting."""
 PEER_SILENT_S = 1.0
 """A companion address silent this long may be replaced (the companion restarted)."""
 
@@ -219,12 +222,15 @@ class Firmware(Commands, Setpoints, Telemetry):
         now = time.monotonic() if now is None else now
         # a state is out and its command on the way: only the failsafe check runs, the rest
         # would sit between the two (the 1 Hz report sorts the latency window)
-        waiting = self.pending_time_usec is not None and now - self.pending_wall < 0.05
+        waiting = self.pending_time_usec is not None and now - self.pending_wall < COMMAND_WAIT_S
         self.watchdog.control(now, self.companion_in_control())
         if self.watchdog.expired(now, self.params["FS_TIMEOUT"]):
             self.enter_failsafe()
         if waiting:
             return
+        if self._telemetry_due:  # no command came in time: the step's telemetry goes without it
+            self._telemetry_due = False
+            self.send_telemetry()
         if self.sim_ever and now - self._last_step_wall > STALL_S:
             self.send_telemetry(wall=now)  # sim time stands still: ground stations stay fed
         if self._tel_queue and now - self._last_flush_wall >= TELEMETRY_FLUSH_S:
