@@ -32,6 +32,7 @@ ties them to the simulator's states.
 
 from __future__ import annotations
 
+import math
 import select
 import signal
 import time
@@ -275,7 +276,7 @@ class Firmware(Commands, Setpoints, Telemetry):
         if msg.get_type() != "ODOMETRY":
             return
         values = (msg.x, msg.y, msg.z, msg.vx, msg.vy, msg.vz, msg.rollspeed, msg.pitchspeed, msg.yawspeed, *msg.q)
-        if not np.isfinite(values).all():
+        if not math.isfinite(sum(values)):  # any NaN or inf (float32 values cannot overflow the sum)
             return
         s = self.state
         new_step = msg.time_usec != s.time_usec

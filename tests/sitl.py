@@ -179,3 +179,17 @@ class LossyRelay:
         self._thread.join(timeout=2)
         self.front.close()
         self.back.close()
+
+
+def fuzz_datagram(rng, frames: list[bytes], intact_share: float) -> bytes:
+    """Random bytes (30 %), an intact well-formed frame from a stranger (``intact_share``), or a
+    frame with a few bytes flipped, truncated half of the time."""
+    kind = rng.random()
+    if kind < 0.3:
+        return bytes(rng.getrandbits(8) for _ in range(rng.randint(1, 300)))
+    if kind > 1.0 - intact_share:
+        return rng.choice(frames)
+    frame = bytearray(rng.choice(frames))
+    for _ in range(rng.randint(1, 6)):
+        frame[rng.randrange(len(frame))] = rng.getrandbits(8)
+    return bytes(frame[: rng.randint(1, len(frame))]) if kind < 0.5 else bytes(frame)

@@ -16,7 +16,7 @@ import pytest
 
 from gcs.client import VehicleClient
 from mavlink_links import free_udp_port, mavlink
-from tests.sitl import UAV, LossyRelay, Truth
+from tests.sitl import UAV, LossyRelay, Truth, fuzz_datagram
 
 M = mavlink
 GROUND_Z = -0.043
@@ -211,16 +211,7 @@ def test_fuzz_the_companion_and_the_firmware_api_link_while_the_companion_flies(
         deadline = time.monotonic() + 6.0
         while time.monotonic() < deadline:
             for addr in targets:
-                kind = rng.random()
-                if kind < 0.3:
-                    data = bytes(rng.getrandbits(8) for _ in range(rng.randint(1, 300)))
-                elif kind > 0.7:
-                    data = rng.choice(valid)  # intact: well-formed MAVLink from a stranger
-                else:
-                    frame = bytearray(rng.choice(valid))
-                    for _ in range(rng.randint(1, 6)):
-                        frame[rng.randrange(len(frame))] = rng.getrandbits(8)
-                    data = bytes(frame[: rng.randint(1, len(frame))]) if kind < 0.5 else bytes(frame)
+                data = fuzz_datagram(rng, valid, intact_share=0.3)
                 raw.sendto(data, addr)
                 sent += 1
             time.sleep(0.002)

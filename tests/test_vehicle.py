@@ -12,6 +12,7 @@ import pytest
 
 from gcs.client import GcsError, VehicleClient
 from mavlink_links import connect, free_udp_port, mavlink, signing_key
+from tests.sitl import fuzz_datagram
 
 M = mavlink
 
@@ -286,16 +287,7 @@ def test_fuzz_every_port_while_hovering_on_the_baseline(stack):
     deadline = time.monotonic() + 6.0
     while time.monotonic() < deadline:
         for addr in targets:
-            kind = rng.random()
-            if kind < 0.3:
-                data = bytes(rng.getrandbits(8) for _ in range(rng.randint(1, 300)))
-            elif kind > 0.9:
-                data = rng.choice(frames)  # intact: valid MAVLink from a stranger
-            else:
-                frame = bytearray(rng.choice(frames))
-                for _ in range(rng.randint(1, 6)):
-                    frame[rng.randrange(len(frame))] = rng.getrandbits(8)
-                data = bytes(frame[: rng.randint(1, len(frame))]) if kind < 0.5 else bytes(frame)
+            data = fuzz_datagram(rng, frames, intact_share=0.1)
             raw.sendto(data, addr)
             sent += 1
         time.sleep(0.002)  # paced: an unpaced sender only fills socket buffers

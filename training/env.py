@@ -84,8 +84,8 @@ def start_state_zup(xyz_up, rpy_up) -> VehicleState:
     )
 
 
-def sample_paper_start(rng: np.random.Generator) -> VehicleState:
-    """The paper's training start distribution (SPEC §3)."""
+def sample_paper_start(rng: np.random.Generator, target_ned=None) -> VehicleState:
+    """The paper's training start distribution (SPEC §3); its target is fixed (``target_ned`` unused)."""
     x, y = rng.choice(START_XY_VALUES, size=2)
     z = rng.choice(START_Z_UP_VALUES)
     rpy = rng.choice(START_ANGLE_VALUES, size=3)
@@ -262,8 +262,7 @@ class ArDroneGoToTargetEnv(gym.Env):
         self._term = float(options.get("termination_distance_m", self._default_term))
         start = options.get("start_state")
         if start is None:
-            start = self._sample_start(self.np_random) if self._sample_start is sample_paper_start else \
-                self._sample_start(self.np_random, self._target)
+            start = self._sample_start(self.np_random, self._target)
         elif not isinstance(start, VehicleState):
             raise ValueError("start_state must be a flightsim.model.VehicleState")
         if "perturbations" in options:
