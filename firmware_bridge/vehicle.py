@@ -71,9 +71,9 @@ __all__ = ["Firmware", "FirmwareConfig", "MODES", "MODE_BY_CUSTOM", "COMPANION_M
 HIL_INPUT_IDS = frozenset({mavlink.MAVLINK_MSG_ID_ODOMETRY})  # HIL_STATE_QUATERNION is not decoded
 STALL_S = 0.1
 """Wall seconds without a new sim step before telemetry falls back to wall-clock rates."""
-COMMAND_WAIT_S = 0.02
-"""A state's command is expected within this (the companion answers in ~1 ms): until then only the
-failsafe check runs between them; after it, telemetry goes out without waiting."""
+COMMAND_WAIT_S = 0.05
+"""A state's command is expected within this: until then only the failsafe check runs between
+them; after it, telemetry goes out without waiting for the command."""
 PEER_SILENT_S = 1.0
 """A companion address silent this long may be replaced (the companion restarted)."""
 

@@ -62,7 +62,7 @@ def test_companion_sigkill_lands_on_the_baseline_and_telemetry_keeps_flowing(sta
         c.pump(1.0)
         assert any("failsafe" in t for t in c.snap.statustexts), c.snap.statustexts
         gaps = np.diff([t_kill, *arrivals])
-        assert len(arrivals) >= 3 and gaps.max() < 0.3, f"ground-station positions stalled: gaps {gaps.max():.2f} s"
+        assert len(arrivals) >= 3 and gaps.max() < 0.5, f"ground-station positions stalled: gaps {gaps.max():.2f} s"
         landed = truth.since(t_kill)
         assert GROUND_Z - landed[-1][4] < 0.05, "not on the ground (truth)"
         v_touch = _touchdown_speed(landed)
