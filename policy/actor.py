@@ -12,7 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
-from policy.observation import observation_size
+from policy.observation import OBSERVATION_VERSIONS, observation_size
 
 DEFAULT_WEIGHTS = Path(__file__).parent / "weights" / "sac_ardrone.npz"
 ACTION_SIZE = 4
@@ -35,6 +35,10 @@ class NumpyActor:
         if in_size != expected:
             raise ValueError(f"policy expects {in_size} observation values, its recorded layout "
                              f"{self.observation!r} has {expected} (policy.observation): wrong or stale policy")
+        version = int(self.metadata.get("observation_version", 1))
+        if version != OBSERVATION_VERSIONS[self.observation]:
+            raise ValueError(f"policy was trained on observation {self.observation!r} version {version}; this build "
+                             f"defines version {OBSERVATION_VERSIONS[self.observation]} (policy.observation): retrain")
         if out_size != ACTION_SIZE:
             raise ValueError(f"policy outputs {out_size} values, expected {ACTION_SIZE} motor actions")
         for (w1, _), (w2, _b2) in zip(self.layers, self.layers[1:], strict=False):
@@ -118,7 +122,9 @@ def _load_checkpoint(path: Path) -> NumpyActor:
     try:
         state = ckpt["agent"]["actor"] if "agent" in ckpt else ckpt["actor"]
         layout = (ckpt.get("config") or {}).get("observation", "paper")
-        return actor_from_state_dict(state, {"source": str(path), "observation_layout": layout})
+        version = (ckpt.get("config") or {}).get("observation_version", OBSERVATION_VERSIONS.get(layout, 1))
+        return actor_from_state_dict(state, {"source": str(path), "observation_layout": layout,
+                                             "observation_version": version})
     except (KeyError, TypeError, IndexError, ValueError, AttributeError) as exc:
         raise ValueError(f"checkpoint {path} has no SAC actor in the expected layout "
                          f"(agent.actor or actor with net.*/mean layers): {exc!r}") from None

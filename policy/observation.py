@@ -15,7 +15,9 @@ Two named, versioned layouts; an actor file records the one it expects
   [25:27] heading error to the target yaw, (sin, cos) of (target yaw - yaw)
   [27:30] integral of the position error (drone - target), m*s, clipped to
           +-INTEGRAL_LIMIT_M_S per axis: what removes a steady offset under model error.
-          It accumulates while this controller flies and restarts from zero when it takes
+          It accumulates only within INTEGRAL_ZONE_M of the target and decays by
+          INTEGRAL_DECAY per step outside it (version 2: version 1 integrated everywhere and
+          arrived at the target wound up), and restarts from zero when this controller takes
           over (a new episode; a handover from the baseline).
 
 :class:`ObservationBuilder` keeps the state both callers must keep alike (previous action,
@@ -30,9 +32,16 @@ import numpy as np
 
 CONTROL_DT_S = 0.05
 """The integral's time step: one control period (flightsim.constants.CONTROL_DT_S)."""
-INTEGRAL_LIMIT_M_S = 1.0
+INTEGRAL_LIMIT_M_S = 0.5
+INTEGRAL_ZONE_M = 0.5
+"""The integral accumulates only this close to the target (conditional integration, as a PID's
+anti-wind-up): the approach from far away leaves it at zero."""
+INTEGRAL_DECAY = 0.9
+"""Per control step outside the zone the integral shrinks by this factor (a 0.5 s time constant)."""
 OBSERVATION_SIZES = {"paper": 22, "general": 30}
 """Layout name -> size.  "paper" is the paper's reference-code observation."""
+OBSERVATION_VERSIONS = {"paper": 1, "general": 2}
+"""Layout name -> version of its definition; an actor records the version it was trained on."""
 OBSERVATION_SIZE = OBSERVATION_SIZES["paper"]
 """Size of the paper's layout (kept for the paper-only callers)."""
 OBSERVATION_LAYOUT = {
@@ -115,8 +124,11 @@ class ObservationBuilder:
             obs[22:25] = (0.0, 0.0, 0.0) if target_velocity_ned is None else target_velocity_ned
             obs[25:27] = heading_error(yaw_rad, yaw_rad if target_yaw_rad is None else target_yaw_rad)
             err = np.asarray(obs[0:3], dtype=np.float64)
-            np.clip(self.integral + CONTROL_DT_S * err, -INTEGRAL_LIMIT_M_S, INTEGRAL_LIMIT_M_S,
-                    out=self._pending_integral)
+            if float(err @ err) < INTEGRAL_ZONE_M * INTEGRAL_ZONE_M:
+                np.clip(self.integral + CONTROL_DT_S * err, -INTEGRAL_LIMIT_M_S, INTEGRAL_LIMIT_M_S,
+                        out=self._pending_integral)
+            else:
+                np.multiply(self.integral, INTEGRAL_DECAY, out=self._pending_integral)
             obs[27:30] = self._pending_integral
         return obs
 

@@ -10,7 +10,7 @@ import pytest
 
 from flightsim.model import state_at
 from policy.actor import NumpyActor
-from policy.observation import INTEGRAL_LIMIT_M_S, OBSERVATION_LAYOUT, ObservationBuilder
+from policy.observation import INTEGRAL_DECAY, INTEGRAL_LIMIT_M_S, OBSERVATION_LAYOUT, ObservationBuilder
 from training.env import PAPER_TARGET_NED, ArDroneGoToTargetEnv
 from training.perturbations import DR_PRESETS, DomainRandomization, Perturbations
 
@@ -137,28 +137,33 @@ def test_general_observation_carries_target_velocity_heading_error_and_the_error
     assert np.allclose(obs[22:25], [0.4, 0.0, 0.0])
     yaw = env.model.raw_state()[8]
     assert np.allclose(obs[25:27], [math.sin(1.0 - yaw), math.cos(1.0 - yaw)], atol=1e-6)
-    integral = obs[0:3] * 0.05
-    assert np.allclose(obs[27:30], integral, atol=1e-6)
-    for _ in range(10):
-        obs, *_ = env.step(np.zeros(4, dtype=np.float32))
-        integral = np.clip(integral + 0.05 * obs[0:3], -INTEGRAL_LIMIT_M_S, INTEGRAL_LIMIT_M_S)
-    assert np.allclose(obs[27:30], integral, atol=1e-5)
+    assert np.allclose(obs[27:30], 0.0)  # START is farther than INTEGRAL_ZONE_M: nothing accumulates
     b = ObservationBuilder("general")
-    for _ in range(100):
+    integral = np.zeros(3)
+    for k in range(100):  # inside the zone: the clipped integral of the error
+        err = np.array([0.3, -0.2, 0.1]) * (1 if k < 60 else -1)
+        o = b.observe(err, (0, 0, 0), np.eye(3), (0, 0, 0), (0, 0, 0))
+        b.applied(np.zeros(4))
+        integral = np.clip(integral + 0.05 * err, -INTEGRAL_LIMIT_M_S, INTEGRAL_LIMIT_M_S)
+        assert np.allclose(o[27:30], integral, atol=1e-6)
+    assert np.isclose(integral[0], INTEGRAL_LIMIT_M_S - 40 * 0.05 * 0.3)  # it hit the limit, then unwound
+    for _ in range(5):  # outside the zone: no wind-up, the integral decays
         o = b.observe((5, 5, 5), (0, 0, 0), np.eye(3), (0, 0, 0), (0, 0, 0))
         b.applied(np.zeros(4))
-    assert np.allclose(o[27:30], INTEGRAL_LIMIT_M_S)  # clipped: no wind-up
+    assert np.allclose(o[27:30], integral * INTEGRAL_DECAY ** 5, atol=1e-6)
     paper = ArDroneGoToTargetEnv()
     assert paper.reset(options={"start_state": START})[0].shape == (22,)
 
 
 def test_an_actor_records_its_observation_and_refuses_another():
     w = [(np.zeros((30, 8)), np.zeros(8)), (np.zeros((8, 4)), np.zeros(4))]
-    assert NumpyActor(w, {"observation_layout": "general"}).observation == "general"
+    assert NumpyActor(w, {"observation_layout": "general", "observation_version": 2}).observation == "general"
     with pytest.raises(ValueError, match="recorded layout 'paper' has 22"):
         NumpyActor(w)
     with pytest.raises(ValueError, match="unknown observation layout"):
         NumpyActor(w, {"observation_layout": "v9"})
+    with pytest.raises(ValueError, match="'general' version 1; this build defines version 2"):
+        NumpyActor(w, {"observation_layout": "general", "observation_version": 1})
 
 
 def test_evaluators_take_wrapped_envs_and_the_pid_sees_the_sensors():

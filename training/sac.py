@@ -38,7 +38,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 from policy.actor import actor_from_state_dict
-from policy.observation import OBSERVATION_SIZES, observation_size
+from policy.observation import OBSERVATION_SIZES, OBSERVATION_VERSIONS, observation_size
 
 ACTION_SIZE = 4
 LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0
@@ -233,7 +233,7 @@ RECIPES: dict[str, SACConfig] = {
         recipe="general", observation="general", task="general", domain_randomization="general", reward="general",
         validation="general", critic_hidden=(64, 64, 64), actor_hidden=(64, 64), batch_size=256,
         total_env_steps=2_000_000, learning_starts=20_000, eval_every_env_steps=100_000,
-        checkpoint_every_env_steps=100_000, final_target_entropy=-8.0, max_wallclock_s=1200.0,
+        checkpoint_every_env_steps=100_000, final_target_entropy=-12.0, max_wallclock_s=1200.0,
     ),
 }
 
@@ -655,7 +655,8 @@ class SAC:
 
     def numpy_actor(self, metadata: dict | None = None):
         """A snapshot of the actor as policy.actor's numpy network."""
-        meta = {"observation_layout": self.cfg.observation, **(metadata or {})}
+        meta = {"observation_layout": self.cfg.observation,
+                "observation_version": OBSERVATION_VERSIONS[self.cfg.observation], **(metadata or {})}
         return actor_from_state_dict({k: v.clone() for k, v in self.actor.state_dict().items()}, meta)
 
     def state(self) -> dict:
@@ -930,6 +931,7 @@ def _jsonable(cfg: SACConfig) -> dict:
 def _provenance(cfg: SACConfig, state: RunState, ev: dict) -> dict:
     return {"config": _jsonable(cfg), "env_steps": state.env_steps, "wallclock_s": round(state.wallclock_s, 1),
             "eval": ev, "observation_layout": cfg.observation,
+            "observation_version": OBSERVATION_VERSIONS[cfg.observation],
             "observation": f"policy.observation.ObservationBuilder({cfg.observation!r}, "
                            f"{observation_size(cfg.observation)} values)",
             "action_map": "flightsim.constants.action_to_pwm: pwm = (a + 1) * 50",
