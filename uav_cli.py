@@ -366,16 +366,34 @@ def _parse_model_options(text: str | None):
         _fail(f"bad --model-options: {exc}")
 
 
+SPEED_FACTOR_HELP = ("lockstep pace: N times real time (PX4's PX4_SIM_SPEED_FACTOR; 1 = real time, for flying "
+                     "by hand) or 'max' (as fast as the loop answers: the demo, tests and benchmarks)")
+
+
+def _parse_speed_factor(text: str) -> float | None:
+    if text.strip().lower() == "max":
+        return None
+    try:
+        value = float(text)
+    except ValueError:
+        value = math.nan
+    if not (math.isfinite(value) and value > 0):
+        _fail(f"--speed-factor must be a number > 0 or 'max', got {text!r}")
+    return value
+
+
 @app.command("simulator", hidden=True)
 def simulator_cmd(firmware_port: int = typer.Option(DEFAULT_HIL_PORT, help="the firmware's HIL port"),
                   lockstep: bool = typer.Option(True, "--lockstep/--realtime"),
+                  speed_factor: str = typer.Option("1", help=SPEED_FACTOR_HELP),
                   start: str = typer.Option(None, help="start state n,e,d[,roll,pitch,yaw] (NED, rad)"),
                   model_options: str = typer.Option(None, help="JSON model options")) -> None:
     """The simulator process alone (HIL link to the firmware)."""
     from flightsim.sim_process import main
 
+    factor = _parse_speed_factor(speed_factor)
     try:
-        main(firmware_port, lockstep, _parse_start(start), _parse_model_options(model_options))
+        main(firmware_port, lockstep, _parse_start(start), _parse_model_options(model_options), factor)
     except ValueError as exc:
         _fail(str(exc))
 
@@ -403,7 +421,10 @@ def firmware_cmd(hil_port: int = typer.Option(DEFAULT_HIL_PORT), gcs_port: list[
 
 @app.command("sim")
 def sim_cmd(
-    lockstep: bool = typer.Option(True, "--lockstep/--realtime", help="lockstep (as fast as the loop) or wall clock"),
+    lockstep: bool = typer.Option(True, "--lockstep/--realtime",
+                                  help="lockstep (simulator and firmware in step, paced by --speed-factor) or "
+                                       "free-running on the wall clock"),
+    speed_factor: str = typer.Option("1", help=SPEED_FACTOR_HELP),
     hil_port: int = typer.Option(DEFAULT_HIL_PORT, help="HIL port (simulator -> firmware)"),
     gcs_port: list[int] = typer.Option([DEFAULT_GCS_PORT], help="ground-station port(s) the vehicle sends to"),
     api_port: list[int] = typer.Option([DEFAULT_API_PORT], help="companion/API port(s) the vehicle sends to"),
@@ -438,7 +459,11 @@ def sim_cmd(
         fw += ["--signing-key", signing_key]
     for name, value in params.items():
         fw += ["--param", f"{name}={value!r}"]
-    sim = UAV + ["simulator", "--firmware-port", str(hil_port), "--lockstep" if lockstep else "--realtime"]
+    factor = _parse_speed_factor(speed_factor)
+    if not lockstep and factor != 1.0:
+        _fail("--speed-factor paces lockstep; --realtime runs at the wall clock")
+    sim = UAV + ["simulator", "--firmware-port", str(hil_port), "--lockstep" if lockstep else "--realtime",
+                 "--speed-factor", speed_factor]
     if start:
         sim += ["--start", start]
     if model_options:
@@ -452,8 +477,9 @@ def sim_cmd(
         group.start("firmware", fw, cpu=cpu)
         time.sleep(0.2)  # the firmware binds the HIL port before the simulator sends to it
         group.start("simulator", sim, cpu=cpu)
-        typer.echo(f"sim vehicle: {'lockstep' if lockstep else 'real time'}, HIL {hil_port}, GCS {list(gcs_port)}, "
-                   f"API {list(api_port)}", err=True)
+        pace = ("as fast as the loop" if factor is None else f"{factor:g}x real time") if lockstep else "wall clock"
+        typer.echo(f"sim vehicle: {'lockstep' if lockstep else 'real time'} ({pace}), HIL {hil_port}, "
+                   f"GCS {list(gcs_port)}, API {list(api_port)}", err=True)
         while not stopping:
             dead = group.dead()
             if dead:

@@ -101,7 +101,8 @@ def _fly(companion_cmd: list[str], lockstep: bool, window_s: float, repeats: int
     pin = [] if cpu is None else ["--cpu", str(cpu)]
     logs = Path(tempfile.mkdtemp(prefix="bench-loop-"))
     group = ProcessGroup(log_dir=logs)
-    group.start("sim", UAV + ["sim", "--lockstep" if lockstep else "--realtime", "--hil-port", str(hil),
+    pace = ["--lockstep", "--speed-factor", "max"] if lockstep else ["--realtime"]
+    group.start("sim", UAV + ["sim", *pace, "--hil-port", str(hil),
                               "--gcs-port", str(gcs), "--api-port", str(api), "--start", "0,0,-1.7", *pin])
     group.start("companion", companion_cmd + [str(api)], cpu=cpu)
     try:

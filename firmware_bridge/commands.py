@@ -8,7 +8,7 @@ import time
 
 import numpy as np
 
-from mavlink_links import HOME_ALT_M, PX4_MAIN_AUTO, VEHICLE_SYSID, UdpLink, mavlink, px4_custom_mode
+from mavlink_links import HOME_ALT_M, PX4_MAIN_AUTO, VEHICLE_SYSID, UdpLink, latlon_to_ned, mavlink, px4_custom_mode
 from mavlink_links.ids import PX4_MODES
 
 MODES = {name: px4_custom_mode(main, sub) for name, (main, sub) in PX4_MODES.items()}
@@ -85,10 +85,23 @@ class Commands:
         self.set_mode(mode, announce=True)
 
     def msg_set_position_target_local_ned(self, link, msg) -> None:
+        """An offboard setpoint (PX4's rule): flown in OFFBOARD (and by the baseline in POSCTL, our
+        setpoint-driven position mode); in other modes it is only the latest of the stream that
+        OFFBOARD needs to start, and flown once OFFBOARD begins."""
         if msg.target_system not in (0, VEHICLE_SYSID):
             return
-        self.accept_setpoint(msg.coordinate_frame, msg.type_mask, msg.x, msg.y, msg.z, msg.yaw,
-                             (msg.vx, msg.vy, msg.vz), msg.time_boot_ms)
+        args = (msg.coordinate_frame, msg.type_mask, msg.x, msg.y, msg.z, msg.yaw, (msg.vx, msg.vy, msg.vz),
+                msg.time_boot_ms)
+        if not self.armed or self.mode in ("OFFBOARD", "POSCTL"):
+            if self.accept_setpoint(*args):
+                self.last_setpoint_wall = time.monotonic()
+            return
+        if self.check_setpoint(*args[:6], velocity=args[6]) is not None:
+            self.last_setpoint_wall = time.monotonic()
+            self.offboard_pending = args
+            if not self._pending_told:
+                self._pending_told = True
+                self.statustext(f"setpoint kept for OFFBOARD (not flown in {self.mode})")
 
     def msg_command_long(self, link, msg) -> None:
         self.handle_command(link, msg, [msg.param1, msg.param2, msg.param3, msg.param4, msg.param5, msg.param6,
@@ -152,6 +165,11 @@ class Commands:
         elif cmd in (M.MAV_CMD_NAV_LAND, M.MAV_CMD_DO_LAND_START):  # MAVProxy's `land` sends DO_LAND_START
             ok = self.set_mode("AUTO.LAND", announce=True)
             self.ack(link, msg, M.MAV_RESULT_ACCEPTED if ok else M.MAV_RESULT_DENIED)
+        elif cmd == M.MAV_CMD_DO_REPOSITION:
+            self.do_reposition(link, msg, p)
+        elif cmd == M.MAV_CMD_NAV_RETURN_TO_LAUNCH:
+            ok = self.set_mode("AUTO.RTL", announce=True)
+            self.ack(link, msg, M.MAV_RESULT_ACCEPTED if ok else M.MAV_RESULT_DENIED)
         elif cmd == M.MAV_CMD_SET_MESSAGE_INTERVAL:
             mid, interval = int(_or(p[0], -1)), _or(p[1], 0.0)
             if mid < 0 or mid not in self._builders:
@@ -189,17 +207,42 @@ class Commands:
         else:
             self.ack(link, msg, M.MAV_RESULT_UNSUPPORTED)
 
+    def do_reposition(self, link, msg, p: list[float]) -> None:
+        """MAV_CMD_DO_REPOSITION (MAVSDK's goto_location): hold at a global position in AUTO.LOITER,
+        as PX4 does; lat/lon as COMMAND_INT's degE7 or COMMAND_LONG's degrees, altitude AMSL
+        (MAV_FRAME_GLOBAL) or above home (..._RELATIVE_ALT); a NaN yaw keeps the heading."""
+        M = mavlink
+        if not self.armed or self.landed:
+            self.ack(link, msg, M.MAV_RESULT_DENIED)
+            self.statustext("reposition refused: not flying", M.MAV_SEVERITY_WARNING)
+            return
+        lat, lon, alt = p[4], p[5], p[6]
+        if msg.get_type() == "COMMAND_INT":
+            lat, lon = lat / 1e7, lon / 1e7
+        frame = getattr(msg, "frame", M.MAV_FRAME_GLOBAL)
+        relative = frame in (M.MAV_FRAME_GLOBAL_RELATIVE_ALT, M.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT)
+        if not all(math.isfinite(v) for v in (lat, lon, alt)):
+            self.ack(link, msg, M.MAV_RESULT_DENIED)
+            self.statustext("reposition refused: NaN/inf position", M.MAV_SEVERITY_WARNING)
+            return
+        north, east = latlon_to_ned(lat, lon)
+        height = alt if relative else alt - HOME_ALT_M
+        yaw = math.radians(p[3]) if math.isfinite(p[3]) else float("nan")
+        mask = M.POSITION_TARGET_TYPEMASK_VX_IGNORE | M.POSITION_TARGET_TYPEMASK_VY_IGNORE | \
+            M.POSITION_TARGET_TYPEMASK_VZ_IGNORE | (0 if math.isfinite(yaw) else M.POSITION_TARGET_TYPEMASK_YAW_IGNORE)
+        if not self.set_mode("AUTO.LOITER", announce=True):
+            self.ack(link, msg, M.MAV_RESULT_DENIED)
+            return
+        ok = self.accept_setpoint(M.MAV_FRAME_LOCAL_NED, mask, north, east, self.home[2] - height, yaw)
+        self.ack(link, msg, M.MAV_RESULT_ACCEPTED if ok else M.MAV_RESULT_DENIED)
+
     def arm(self, force: bool = False) -> tuple[bool, str]:
         if self.armed:
             return True, ""
-        fresh = time.monotonic() - self.state.wall < 0.5 and self.sim_ever
-        if not fresh and not force:
-            return False, "no fresh vehicle state"
-        cos_tilt = math.cos(self.state.euler[0]) * math.cos(self.state.euler[1])
-        tilt = math.degrees(math.acos(max(-1.0, min(1.0, cos_tilt))))
+        why = self.prearm_failure()
+        if why and not force:
+            return False, why
         on_ground = self.height() < 0.15
-        if on_ground and tilt > self.params["COM_ARM_TILT"] and not force:
-            return False, f"tilted {tilt:.0f} deg"
         self.armed = True
         self.failsafe_active = False
         self.landed = on_ground
@@ -216,11 +259,25 @@ class Commands:
         self.broadcast(self.heartbeat())
         return True, ""
 
+    def prearm_failure(self) -> str:
+        """Why arming would be refused now ("" = armable): SYS_STATUS's PREARM_CHECK bit says the same."""
+        if not (self.sim_ever and time.monotonic() - self.state.wall < 0.5):
+            return "no fresh vehicle state"
+        cos_tilt = math.cos(self.state.euler[0]) * math.cos(self.state.euler[1])
+        tilt = math.degrees(math.acos(max(-1.0, min(1.0, cos_tilt))))
+        if self.height() < 0.15 and tilt > self.params["COM_ARM_TILT"]:
+            return f"tilted {tilt:.0f} deg > COM_ARM_TILT {self.params['COM_ARM_TILT']:g}"
+        return ""
+
     def disarm(self, why: str) -> None:
         if not self.armed:
             return
         self.armed = False
         self.setpoint_since_arm = False
+        self.offboard_pending = None
+        if self.landed:  # the target in force is where it landed, not the last airborne setpoint
+            self.hold_at(np.array([self.state.position[0], self.state.position[1], self.home[2]]))
+            self.target = self.setpoint.copy()
         if self.mode in ("AUTO.LAND", "AUTO.TAKEOFF"):
             self.mode = "POSCTL"
         self.statustext(f"disarmed ({why})")
@@ -236,6 +293,18 @@ class Commands:
             if not self.landed:
                 self.statustext(f"{mode} refused: no companion", mavlink.MAV_SEVERITY_WARNING)
                 return False
+        if mode == "OFFBOARD" and self.armed:
+            if time.monotonic() - self.last_setpoint_wall > self.params["COM_OF_LOSS_T"]:
+                self.statustext(f"OFFBOARD refused: no setpoint stream (none in COM_OF_LOSS_T "
+                                f"{self.params['COM_OF_LOSS_T']:g} s)", mavlink.MAV_SEVERITY_WARNING)
+                return False
+        if mode == "AUTO.RTL":
+            if not self.armed or self.landed:
+                self.statustext("AUTO.RTL refused: not flying", mavlink.MAV_SEVERITY_WARNING)
+                return False
+            self.rtl_phase = "climb"
+            height = max(self.height(), self.params["RTL_RETURN_ALT"])
+            self.hold_at(np.array([self.state.position[0], self.state.position[1], self.home[2] - height]))
         if mode == "AUTO.LAND":
             self.lander.reset()
             self.lander.ground_z_ned = self.home[2]
@@ -244,12 +313,16 @@ class Commands:
             self.pid.reset()
         if mode in COMPANION_MODES or mode == "POSCTL":
             self.failsafe_active = False  # a ground station took control back
-            if self.mode in ("AUTO.LAND", "AUTO.TAKEOFF"):
+            if self.mode in ("AUTO.LAND", "AUTO.TAKEOFF", "AUTO.RTL"):
                 self.hold_at(self.target.copy() if self.mode == "AUTO.TAKEOFF" else self.state.position.copy())
                 self.target = self.setpoint.copy()
         if (mode in COMPANION_MODES) != (self.mode in COMPANION_MODES) and not self.setpoint_has_yaw:
             self.target_yaw = float(self.state.euler[2])  # PX4: hold the heading the new controller found
         self.mode = mode
+        self._pending_told = False
+        if mode == "OFFBOARD" and self.offboard_pending is not None:  # the stream's latest: flown from now
+            pending, self.offboard_pending = self.offboard_pending, None
+            self.accept_setpoint(*pending)
         if announce:
             self.statustext(f"mode {mode}")
         self.broadcast(self.heartbeat())  # clients see the change now, not at the next 1 Hz beat

@@ -12,26 +12,36 @@ class ParamSpec:
     default: float
     minimum: float
     maximum: float
+    unit: str
+    """SI unit ('' for a choice or a flag)."""
     description: str
 
 
 PARAM_SPECS: tuple[ParamSpec, ...] = (
-    ParamSpec("FS_TIMEOUT", 0.25, 0.05, 5.0,
-              "s without a companion motor command (armed, companion in control) before the failsafe lands"),
-    ParamSpec("GF_RADIUS", 10.0, 0.5, 1000.0, "m: horizontal geofence radius around home for targets"),
-    ParamSpec("GF_FLOOR", 0.3, 0.0, 10.0, "m: lowest accepted target height above home (below = refused)"),
-    ParamSpec("GF_MAX_ALT", 10.0, 0.5, 200.0, "m: highest accepted target height above home"),
-    ParamSpec("MIS_TAKEOFF_ALT", 1.7, 0.3, 20.0, "m: default takeoff height above home (the paper's 1.7 m)"),
-    ParamSpec("TGT_SPEED_MAX", 2.0, 0.05, 20.0,
-              "m/s: the target in force moves toward a new setpoint at most this fast"),
-    ParamSpec("COM_ARM_TILT", 30.0, 1.0, 90.0, "deg: arming on the ground is refused beyond this tilt"),
-    ParamSpec("CTRL_SRC", 0.0, 0.0, 1.0, "who flies OFFBOARD/LOITER: 0 = companion (SAC), 1 = firmware baseline"),
-    ParamSpec("LND_SPEED", 0.5, 0.1, 2.0, "m/s: land-mode descent speed"),
-    ParamSpec("TEL_RATE_ATT", 10.0, 0.0, 200.0, "Hz (sim time): ATTITUDE and ATTITUDE_QUATERNION"),
-    ParamSpec("TEL_RATE_POS", 10.0, 0.0, 200.0, "Hz (sim time): LOCAL_POSITION_NED and GLOBAL_POSITION_INT"),
-    ParamSpec("TEL_RATE_ACT", 5.0, 0.0, 200.0, "Hz (sim time): SERVO_OUTPUT_RAW and ACTUATOR_OUTPUT_STATUS"),
-    ParamSpec("TEL_RATE_TGT", 2.0, 0.0, 200.0, "Hz (sim time): POSITION_TARGET_LOCAL_NED to ground stations"),
-    ParamSpec("TEL_RATE_SYS", 1.0, 0.0, 50.0, "Hz (sim time): SYS_STATUS, EXTENDED_SYS_STATE, HOME_POSITION"),
+    ParamSpec("FS_TIMEOUT", 0.25, 0.05, 5.0, "s",
+              "without a companion motor command (armed, companion in control) before the failsafe"),
+    ParamSpec("FS_ACTION", 0.0, 0.0, 1.0, "",
+              "companion-loss failsafe: 0 = land where it is, 1 = return to home (AUTO.RTL)"),
+    ParamSpec("COM_OF_LOSS_T", 1.0, 0.1, 60.0, "s",
+              "wall clock: OFFBOARD needs a setpoint this recent to start, and holds (AUTO.LOITER) when none comes"),
+    ParamSpec("RTL_RETURN_ALT", 2.0, 0.5, 50.0, "m",
+              "AUTO.RTL climbs to at least this height above home, returns, lands"),
+    ParamSpec("GF_RADIUS", 10.0, 0.5, 1000.0, "m", "horizontal geofence radius around home for targets"),
+    ParamSpec("GF_FLOOR", 0.3, 0.0, 10.0, "m", "lowest accepted target height above home (below = refused)"),
+    ParamSpec("GF_MAX_ALT", 10.0, 0.5, 200.0, "m", "highest accepted target height above home"),
+    ParamSpec("MIS_TAKEOFF_ALT", 1.7, 0.3, 20.0, "m", "default takeoff height above home (the paper's 1.7 m)"),
+    ParamSpec("TGT_SPEED_MAX", 2.0, 0.05, 20.0, "m/s",
+              "the target in force moves toward a new setpoint at most this fast"),
+    ParamSpec("COM_ARM_TILT", 30.0, 1.0, 90.0, "deg", "arming on the ground is refused beyond this tilt"),
+    ParamSpec("CTRL_SRC", 0.0, 0.0, 1.0, "", "who flies OFFBOARD/LOITER: 0 = companion (SAC), 1 = firmware baseline"),
+    ParamSpec("LND_SPEED", 0.5, 0.1, 2.0, "m/s", "land-mode descent speed"),
+    ParamSpec("TEL_RATE_ATT", 10.0, 0.0, 200.0, "Hz", "sim time: ATTITUDE and ATTITUDE_QUATERNION"),
+    ParamSpec("TEL_RATE_POS", 10.0, 0.0, 200.0, "Hz", "sim time: LOCAL_POSITION_NED and GLOBAL_POSITION_INT"),
+    ParamSpec("TEL_RATE_ACT", 5.0, 0.0, 200.0, "Hz", "sim time: SERVO_OUTPUT_RAW and ACTUATOR_OUTPUT_STATUS"),
+    ParamSpec("TEL_RATE_TGT", 2.0, 0.0, 200.0, "Hz", "sim time: POSITION_TARGET_LOCAL_NED to ground stations"),
+    ParamSpec("TEL_RATE_SYS", 1.0, 0.0, 50.0, "Hz",
+              "sim time: SYS_STATUS, EXTENDED_SYS_STATE, HOME_POSITION, BATTERY_STATUS"),
+    ParamSpec("TEL_RATE_HUD", 4.0, 0.0, 50.0, "Hz", "sim time: GPS_RAW_INT and VFR_HUD"),
 )
 
 

@@ -19,10 +19,28 @@ DEFAULT_INTERVAL_PARAM = {
     MSG.MAVLINK_MSG_ID_SERVO_OUTPUT_RAW: "TEL_RATE_ACT",
     MSG.MAVLINK_MSG_ID_ACTUATOR_OUTPUT_STATUS: "TEL_RATE_ACT",
     MSG.MAVLINK_MSG_ID_POSITION_TARGET_LOCAL_NED: "TEL_RATE_TGT",
+    MSG.MAVLINK_MSG_ID_HEARTBEAT: None,  # 1 Hz of vehicle time, as PX4
+    MSG.MAVLINK_MSG_ID_GPS_RAW_INT: "TEL_RATE_HUD",
+    MSG.MAVLINK_MSG_ID_VFR_HUD: "TEL_RATE_HUD",
+    MSG.MAVLINK_MSG_ID_BATTERY_STATUS: "TEL_RATE_SYS",
     MSG.MAVLINK_MSG_ID_SYS_STATUS: "TEL_RATE_SYS",
     MSG.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: "TEL_RATE_SYS",
     MSG.MAVLINK_MSG_ID_HOME_POSITION: "TEL_RATE_SYS",
 }
+"""Message id -> the parameter holding its rate (None: a fixed rate, :data:`FIXED_INTERVAL_S`)."""
+FIXED_INTERVAL_S = {MSG.MAVLINK_MSG_ID_HEARTBEAT: 1.0}
+HEALTH_BITS = (MSG.MAV_SYS_STATUS_SENSOR_3D_GYRO | MSG.MAV_SYS_STATUS_SENSOR_3D_ACCEL |
+               MSG.MAV_SYS_STATUS_SENSOR_3D_MAG | MSG.MAV_SYS_STATUS_SENSOR_GPS |
+               MSG.MAV_SYS_STATUS_SENSOR_ANGULAR_RATE_CONTROL | MSG.MAV_SYS_STATUS_SENSOR_ATTITUDE_STABILIZATION |
+               MSG.MAV_SYS_STATUS_SENSOR_XY_POSITION_CONTROL | MSG.MAV_SYS_STATUS_SENSOR_Z_ALTITUDE_CONTROL |
+               MSG.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS | MSG.MAV_SYS_STATUS_SENSOR_BATTERY)
+"""The simulated sensors and controllers: present, enabled, healthy while the simulator is heard
+(the magnetometer is the model's heading; ground stations' health checks expect it)."""
+BATTERY_VOLTAGE_V = 12.6
+"""An honest constant: the simulation models no battery, so a full 3S pack (the AR.Drone 2.0's
+11.1 V, 1000 mAh) at a fixed voltage, current and charge unknown (-1), as MAVLink allows."""
+GPS_FIX_3D, GPS_SATELLITES, GPS_HDOP = 3, 12, 0.8
+"""The fixed-home GPS's fix: 3D, from the simulator's position (no GPS error is modelled)."""
 
 
 class RateSchedule:
@@ -75,6 +93,8 @@ class Telemetry:
     def interval_s(self, mid: int) -> float | None:
         if mid in self.intervals:
             return self.intervals[mid]
+        if mid in FIXED_INTERVAL_S:
+            return FIXED_INTERVAL_S[mid]
         pname = DEFAULT_INTERVAL_PARAM.get(mid)
         if pname is None:
             return None
@@ -107,14 +127,8 @@ class Telemetry:
             return
         msgs, self._tel_queue = self._tel_queue, []
         self._last_flush_wall = time.monotonic()
-        gcs = self.gcs_links
-        if self.cfg.signing_key is None and gcs:
-            buf = b"".join(m.pack(gcs[0].mav) for m in msgs)
-            for link in gcs:
-                link.send_raw(buf)
-        else:
-            for link in gcs:
-                link.send_batch(msgs)
+        for link in self.gcs_links:  # framed per link: each counts its own sequence
+            link.send_batch(msgs)
         self._api_tel_queue.extend(msgs)
 
     def telemetry_builders(self) -> dict:
@@ -132,6 +146,9 @@ class Telemetry:
             M.MAVLINK_MSG_ID_ACTUATOR_OUTPUT_STATUS: self.actuator_output,
             M.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: self.extended_sys_state,
             M.MAVLINK_MSG_ID_AUTOPILOT_VERSION: self.autopilot_version,
+            M.MAVLINK_MSG_ID_GPS_RAW_INT: self.gps_raw,
+            M.MAVLINK_MSG_ID_VFR_HUD: self.vfr_hud,
+            M.MAVLINK_MSG_ID_BATTERY_STATUS: self.battery_status,
         }
 
     def build_message(self, mid: int):
@@ -139,11 +156,46 @@ class Telemetry:
         return None if b is None else b()
 
     def sys_status(self):
-        sensors = (mavlink.MAV_SYS_STATUS_SENSOR_3D_GYRO | mavlink.MAV_SYS_STATUS_SENSOR_3D_ACCEL |
-                   mavlink.MAV_SYS_STATUS_SENSOR_GPS | mavlink.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS)
-        healthy = 0 if self.sim_lost else sensors
-        return Encoded(mavlink.MAVLink_sys_status_message, sensors, sensors, healthy, 0, 12600, -1, -1,
-                       0, 0, 0, 0, 0, 0)
+        """Sensor health, the geofence (healthy: inside it) and the pre-arm check (healthy: armable),
+        each present, enabled and healthy as PX4 reports them (MAVSDK's health and is_armable,
+        MAVProxy's fence status read these bits)."""
+        M = mavlink
+        present = HEALTH_BITS | M.MAV_SYS_STATUS_GEOFENCE | M.MAV_SYS_STATUS_PREARM_CHECK
+        healthy = 0 if self.sim_lost or not self.sim_ever else HEALTH_BITS
+        if self.inside_geofence():
+            healthy |= M.MAV_SYS_STATUS_GEOFENCE
+        if self.armed or not self.prearm_failure():
+            healthy |= M.MAV_SYS_STATUS_PREARM_CHECK
+        return Encoded(M.MAVLink_sys_status_message, present, present, healthy, 0, int(BATTERY_VOLTAGE_V * 1000),
+                       -1, -1, 0, 0, 0, 0, 0, 0)
+
+    def inside_geofence(self) -> bool:
+        p = self.state.position
+        return (math.hypot(p[0] - self.home[0], p[1] - self.home[1]) <= self.params["GF_RADIUS"]
+                and self.height() <= self.params["GF_MAX_ALT"])
+
+    def gps_raw(self):
+        s = self.state
+        lat, lon = ned_to_latlon(s.position[0], s.position[1])
+        speed = math.hypot(s.velocity[0], s.velocity[1])
+        cog = int((math.degrees(math.atan2(s.velocity[1], s.velocity[0])) % 360) * 100) if speed > 0.05 else 65535
+        alt = HOME_ALT_M + self.height()
+        return Encoded(mavlink.MAVLink_gps_raw_int_message, max(s.time_usec, 0), GPS_FIX_3D, int(round(lat * 1e7)),
+                       int(round(lon * 1e7)), int(round(alt * 1000)), int(GPS_HDOP * 100), int(GPS_HDOP * 100),
+                       int(round(speed * 100)), cog, GPS_SATELLITES)
+
+    def vfr_hud(self):
+        s = self.state
+        speed = math.hypot(s.velocity[0], s.velocity[1])
+        heading = int(math.degrees(s.euler[2]) % 360)
+        throttle = int(round(float(sum(self.pwm)) / 4)) if self.armed else 0  # PWM % is throttle %
+        return Encoded(mavlink.MAVLink_vfr_hud_message, speed, speed, heading, throttle,
+                       HOME_ALT_M + self.height(), -float(s.velocity[2]))
+
+    def battery_status(self):
+        cells = [int(BATTERY_VOLTAGE_V * 1000 / 3)] * 3 + [65535] * 7
+        return Encoded(mavlink.MAVLink_battery_status_message, 0, mavlink.MAV_BATTERY_FUNCTION_ALL,
+                       mavlink.MAV_BATTERY_TYPE_LIPO, 32767, cells, -1, -1, -1, -1)
 
     def attitude(self):
         s = self.state

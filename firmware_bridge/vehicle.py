@@ -4,16 +4,21 @@ Identity: sysid 1, compid 1, MAV_TYPE_QUADROTOR, MAV_AUTOPILOT_PX4 (MAVProxy and
 flight modes only for PX4 and ArduPilot; PX4's custom-mode encoding is the one MAVSDK's
 offboard/takeoff/land need).  Modes (PX4 main/sub mode, see ``MODES``):
 
-=========== ================================ ==========================================
-mode        who flies                        what
-=========== ================================ ==========================================
-POSCTL      firmware baseline (cascaded PID)  hold / fly to the target in force
-OFFBOARD    companion (SAC) [CTRL_SRC=0]      fly to the target in force
-AUTO.LOITER companion (SAC) [CTRL_SRC=0]      hold the target in force
+============ ================================ ==========================================
+mode         who flies                        what
+============ ================================ ==========================================
+POSCTL       firmware baseline (cascaded PID) hold / fly to the setpoint in force (our
+                                              setpoint-driven position mode: no sticks)
+OFFBOARD     companion (SAC) [CTRL_SRC=0]     fly the setpoint stream; needs a setpoint
+                                              within COM_OF_LOSS_T to start, holds
+                                              (AUTO.LOITER) when the stream stops
+AUTO.LOITER  companion (SAC) [CTRL_SRC=0]     hold; MAV_CMD_DO_REPOSITION moves the hold
+                                              point (setpoints are not flown here, as PX4)
 AUTO.TAKEOFF firmware baseline                climb to MIS_TAKEOFF_ALT (or the command's),
                                               then AUTO.LOITER
-AUTO.LAND   firmware baseline                descend at LND_SPEED, touchdown, disarm
-=========== ================================ ==========================================
+AUTO.RTL     firmware baseline                climb to RTL_RETURN_ALT, fly home, land
+AUTO.LAND    firmware baseline                descend at LND_SPEED, touchdown, disarm
+============ ================================ ==========================================
 
 Links: the HIL link to the simulator (bound on the HIL port, only the simulator's identity
 heard), and client links that send to ground stations (14550) and to the companion / API
@@ -59,6 +64,7 @@ from mavlink_links import (
     SIM_COMPID,
     VEHICLE_SYSID,
     UdpLink,
+    frame_message,
     mavlink,
     new_mav,
     pack_fast,
@@ -127,6 +133,10 @@ class Firmware(Commands, Setpoints, Telemetry):
         self.setpoint_since_arm = False
         self.target_yaw = 0.0
         self.setpoint_has_yaw = False  # else: hold the heading the controller in charge took over with
+        self.last_setpoint_wall = -1e9  # the offboard setpoint stream's last arrival (wall clock)
+        self.offboard_pending: tuple | None = None  # its latest, outside OFFBOARD: flown when OFFBOARD starts
+        self._pending_told = False
+        self.rtl_phase = "climb"
         self.home = np.array([0.0, 0.0, GROUND_REST_Z_NED])
         self.pid = CascadedController(gains=cfg.gains)
         self.lander = LandingController(controller=CascadedController(gains=cfg.gains))
@@ -179,11 +189,12 @@ class Firmware(Commands, Setpoints, Telemetry):
 
     def statustext(self, text: str, severity: int = mavlink.MAV_SEVERITY_INFO) -> None:
         self.events.append(text)
-        msg = mavlink.MAVLink_statustext_message(severity, text[:50].encode(), 0, 0)
-        for link in self.clients:
-            link.send(msg)
+        self.broadcast(mavlink.MAVLink_statustext_message(severity, text[:50].encode(), 0, 0))
 
     def broadcast(self, msg) -> None:
+        """Send now to every client, after the telemetry queued before it (a queued heartbeat
+        must not arrive after the one that announces a change)."""
+        self.flush_telemetry()
         for link in self.clients:
             link.send(msg)
 
@@ -227,6 +238,9 @@ class Firmware(Commands, Setpoints, Telemetry):
         self.watchdog.control(now, self.companion_in_control())
         if self.watchdog.expired(now, self.params["FS_TIMEOUT"]):
             self.enter_failsafe()
+        if self.mode == "OFFBOARD" and self.armed and now - self.last_setpoint_wall > self.params["COM_OF_LOSS_T"]:
+            self.statustext("offboard setpoints lost: holding (AUTO.LOITER)", mavlink.MAV_SEVERITY_WARNING)
+            self.set_mode("AUTO.LOITER", announce=True)
         if waiting:
             return
         if self._telemetry_due:  # no command came in time: the step's telemetry goes without it
@@ -238,7 +252,8 @@ class Firmware(Commands, Setpoints, Telemetry):
             self.flush_telemetry()
         if now - self.last_hb_wall >= 1.0:
             self.last_hb_wall = now
-            self.broadcast(self.heartbeat())
+            if not self.sim_ever:  # no vehicle time yet; then heartbeats come with the telemetry, 1 Hz of it
+                self.broadcast(self.heartbeat())
             self.report_latency()
             self.report_refusals(now)
         if self.sim_ever and not self.sim_lost and now - self.state.wall > self.cfg.sim_lost_s:
@@ -268,8 +283,9 @@ class Firmware(Commands, Setpoints, Telemetry):
         if self.failsafe_active or not self.armed:
             return
         self.failsafe_active = True
-        self.statustext("failsafe: companion lost, landing", mavlink.MAV_SEVERITY_CRITICAL)
-        self.set_mode("AUTO.LAND", announce=False)
+        rtl = self.params["FS_ACTION"] == 1 and not self.landed
+        self.statustext(f"failsafe: companion lost, {'returning' if rtl else 'landing'}", mavlink.MAV_SEVERITY_CRITICAL)
+        self.set_mode("AUTO.RTL" if rtl else "AUTO.LAND", announce=False)
 
     # ------------------------------------------------------------------ HIL side
     def on_hil(self, msg) -> None:
@@ -317,7 +333,7 @@ class Firmware(Commands, Setpoints, Telemetry):
         for link in self.api:
             if report is not None:  # before the state: the action last flown, for its observation
                 link.send_raw(pack_fast(link.mav, mavlink.MAVLink_hil_actuator_controls_message, *report) +
-                              b"".join(m.pack(link.mav) for m in batch))
+                              b"".join(frame_message(link.mav, m) for m in batch))
             else:
                 link.send_batch(batch)
         self._state_proc_s = time.thread_time() - self._rx_cpu
@@ -353,6 +369,20 @@ class Firmware(Commands, Setpoints, Telemetry):
                 nxt = "AUTO.LOITER" if (self.params["CTRL_SRC"] == 1 or self.companion_alive()) else "POSCTL"
                 self.hold_at(self.target.copy())
                 self.set_mode(nxt, announce=True)
+        if self.mode == "AUTO.RTL" and self.armed:
+            self.return_to_launch_step()
+
+    def return_to_launch_step(self) -> None:
+        """AUTO.RTL, flown by the baseline as PX4's navigator does: climb to RTL_RETURN_ALT (or
+        stay higher), fly home at that height, then land."""
+        s = self.state
+        if self.rtl_phase == "climb" and abs(s.position[2] - self.setpoint[2]) < 0.1:
+            self.rtl_phase = "return"
+            self.hold_at(np.array([self.home[0], self.home[1], self.setpoint[2]]))
+        elif self.rtl_phase == "return" and np.linalg.norm(s.position[:2] - self.home[:2]) < 0.15 \
+                and np.linalg.norm(s.velocity) < 0.3:
+            self.statustext("home reached: landing")
+            self.set_mode("AUTO.LAND", announce=True)
 
     def target_velocity(self) -> np.ndarray:
         """The velocity of the target in force: the setpoint's while the target is on it, else 0

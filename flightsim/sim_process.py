@@ -1,21 +1,21 @@
 """The simulator process: serves the JSBSim model over the HIL MAVLink link.
 
-Every control step it publishes the vehicle state (HIL_STATE_QUATERNION, integer-quantised
-as the standard message is, plus ODOMETRY with float32 position/quaternion/velocity/rates)
-to the firmware, and applies the motor commands that come back in HIL_ACTUATOR_CONTROLS
-(controls[0:4] = PWM / 100; the armed flag in ``mode``; disarmed = motors stopped).
+Every control step it publishes the vehicle state as ODOMETRY (float32 position, quaternion,
+velocity and rates, NED/FRD; ``quality`` 100 = on the ground) to the firmware, and applies the
+motor commands that come back in HIL_ACTUATOR_CONTROLS (controls[0:4] = PWM / 100; the armed
+flag in ``mode``; disarmed = motors stopped).
 
 - Lockstep: the model advances only when the answer to the latest state (same time_usec)
-  has arrived (an answer to another state is not applied), so a flight runs as fast as the
-  loop allows and reproduces exactly.  While
-  disarmed, the loop is paced at real time (an idle vehicle on the ground does not burn the
+  has arrived (an answer to another state is not applied), so a flight reproduces exactly;
+  airborne it is paced to ``speed_factor`` times real time (PX4's PX4_SIM_SPEED_FACTOR), or
+  runs as fast as the loop answers (``None``: the demo, tests, benchmarks).  While disarmed,
+  the loop is paced at real time at most (an idle vehicle on the ground does not burn the
   CPU); an airborne start is held (not integrated) until the first armed command.
 - Real time: it advances with the wall clock and holds the last command.
 """
 
 from __future__ import annotations
 
-import math
 import select
 import signal
 import time
@@ -28,13 +28,11 @@ from flightsim.model import ArDroneModel, ModelOptions, VehicleState, euler_to_q
 from mavlink_links import (
     FIRMWARE_COMPID,
     HIL_ARMED_FLAG,
-    HOME_ALT_M,
     SIM_COMPID,
     VEHICLE_SYSID,
     UdpLink,
     hil_to_pwm,
     mavlink,
-    ned_to_latlon,
     new_mav,
     pack_fast,
     quiet_gc,
@@ -53,19 +51,18 @@ class SimConfig:
     model_options: ModelOptions | None = None
     resend_s: float = 0.2
     """Lockstep: re-publish the state if no answer came for this long (firmware starting)."""
+    speed_factor: float | None = None
+    """Lockstep: pace flight to this many times real time (PX4's PX4_SIM_SPEED_FACTOR); None is
+    as fast as the loop answers.  On the ground, disarmed, it paces at real time at most."""
 
 
-def state_fields(raw: tuple, on_ground: bool, time_usec: int) -> tuple[tuple, tuple]:
-    """Field values (pymavlink order) of the two HIL state messages for one state."""
+def state_fields(raw: tuple, on_ground: bool, time_usec: int) -> tuple:
+    """Field values (pymavlink order) of the ODOMETRY that carries one state (float32, NED/FRD);
+    ``quality`` 100 says "on the ground" (the firmware's landed detection), 0 airborne."""
     n, e, d, vn, ve, vd, roll, pitch, yaw, p, q, r = raw
     quat = [float(v) for v in euler_to_quaternion(roll, pitch, yaw)]
-    lat, lon = ned_to_latlon(n, e)
-    speed = int(math.sqrt(vn * vn + ve * ve + vd * vd) * 100)
-    hil = (time_usec, quat, p, q, r, int(round(lat * 1e7)), int(round(lon * 1e7)), int(round((HOME_ALT_M - d) * 1000)),
-           int(vn * 100), int(ve * 100), int(vd * 100), speed, speed, 0, 0, 0)
-    odo = (time_usec, mavlink.MAV_FRAME_LOCAL_NED, mavlink.MAV_FRAME_LOCAL_NED, n, e, d, quat, vn, ve, vd, p, q, r,
-           _NAN21, _NAN21, 0, mavlink.MAV_ESTIMATOR_TYPE_NAIVE, 100 if on_ground else 0)
-    return hil, odo
+    return (time_usec, mavlink.MAV_FRAME_LOCAL_NED, mavlink.MAV_FRAME_LOCAL_NED, n, e, d, quat, vn, ve, vd, p, q, r,
+            _NAN21, _NAN21, 0, mavlink.MAV_ESTIMATOR_TYPE_NAIVE, 100 if on_ground else 0)
 
 
 _NAN21 = [float("nan")] * 21
@@ -95,10 +92,8 @@ class Simulator:
         return int(round(self.model.time_s * 1e6))
 
     def publish(self) -> None:
-        hil, odo = state_fields(self.raw, self.model.on_ground(self.raw), self.time_usec())
-        mav = self.link.mav
-        self.link.send_raw(pack_fast(mav, mavlink.MAVLink_odometry_message, *odo) +
-                           pack_fast(mav, mavlink.MAVLink_hil_state_quaternion_message, *hil))
+        odo = state_fields(self.raw, self.model.on_ground(self.raw), self.time_usec())
+        self.link.send_raw(pack_fast(self.link.mav, mavlink.MAVLink_odometry_message, *odo))
 
     def _apply(self, msg) -> bool:
         """Take the command if it answers the current state (lockstep), or is not older than the
@@ -142,12 +137,15 @@ class Simulator:
                     if m.get_type() == "HIL_ACTUATOR_CONTROLS" and self._apply(m):
                         answered = True
                 if answered:
-                    if not self.armed or self.hold:
-                        # idle or held: pace at real time
+                    paced = not self.armed or self.hold or self.cfg.speed_factor is not None
+                    if paced:  # idle or held: real time (or faster); flying: the speed factor's pace
+                        factor = self.cfg.speed_factor or 1.0
+                        if not self.armed or self.hold:
+                            factor = max(factor, 1.0)
                         delay = next_tick - time.monotonic()
                         if delay > 0:
                             time.sleep(delay)
-                        next_tick = max(next_tick + dt, time.monotonic())
+                        next_tick = max(next_tick + dt / factor, time.monotonic())
                     else:
                         next_tick = time.monotonic() + dt
                     self.step()
@@ -173,8 +171,8 @@ class Simulator:
 
 
 def main(firmware_port: int, lockstep: bool = True, start: VehicleState | None = None,
-         model_options: ModelOptions | None = None) -> None:
-    sim = Simulator(SimConfig(firmware_port, lockstep, start, model_options))
+         model_options: ModelOptions | None = None, speed_factor: float | None = None) -> None:
+    sim = Simulator(SimConfig(firmware_port, lockstep, start, model_options, speed_factor=speed_factor))
     signal.signal(signal.SIGTERM, sim.stop)
     signal.signal(signal.SIGINT, sim.stop)
     sim.run()

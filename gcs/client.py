@@ -12,7 +12,10 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from mavlink_links import DEFAULT_GCS_PORT, PX4_MODES, connect, mavlink, mode_name
+from mavlink_links import DEFAULT_GCS_PORT, HOME_ALT_M, PX4_MODES, connect, mavlink, mode_name, ned_to_latlon
+
+SETPOINT_STREAM_S = 0.1
+"""A held OFFBOARD setpoint is re-sent this often (wall clock): well inside COM_OF_LOSS_T."""
 
 RESULT_NAMES = {v: k.replace("MAV_RESULT_", "") for k, v in vars(mavlink).items() if k.startswith("MAV_RESULT_")
                 and isinstance(v, int)}
@@ -105,12 +108,18 @@ class VehicleClient:
         return mode_name(hb.custom_mode) if hb else "unknown"
 
     # ------------------------------------------------------------------ commands
-    def command(self, command: int, *params: float, timeout_s: float = 3.0, retries: int = 2) -> None:
+    def command(self, command: int, *params: float, timeout_s: float = 3.0, retries: int = 2,
+                frame: int | None = None) -> None:
+        """COMMAND_LONG (or, with a ``frame``, COMMAND_INT: params 5 and 6 as int32, e.g. degE7)
+        and its COMMAND_ACK; a refusal raises with the vehicle's reason."""
         p = list(params) + [0.0] * (7 - len(params))
         name = mavlink.enums["MAV_CMD"][command].name if command in mavlink.enums["MAV_CMD"] else str(command)
         for attempt in range(retries + 1):
             n_text = len(self.snap.statustexts)
-            self.conn.mav.command_long_send(1, 1, command, attempt, *p)
+            if frame is None:
+                self.conn.mav.command_long_send(1, 1, command, attempt, *p)
+            else:
+                self.conn.mav.command_int_send(1, 1, frame, command, 0, 0, *p[:4], int(p[4]), int(p[5]), p[6])
             ack = self.pump(timeout_s / (retries + 1),
                             until=lambda m: m.get_type() == "COMMAND_ACK" and m.command == command)
             if ack is not None:
@@ -179,22 +188,44 @@ class VehicleClient:
     def heading(self) -> float:
         return float(self.latest("ATTITUDE").yaw)
 
+    def reposition(self, position_ned, yaw_rad: float | None = None) -> None:
+        """MAV_CMD_DO_REPOSITION (COMMAND_INT, lat/lon degE7, altitude AMSL), as MAVSDK's
+        goto_location: the vehicle holds there in AUTO.LOITER (degE7 rounds to ~1 cm)."""
+        lat, lon = ned_to_latlon(float(position_ned[0]), float(position_ned[1]))
+        home = self.latest("HOME_POSITION")
+        home_alt = home.altitude / 1000.0 if home is not None else HOME_ALT_M
+        alt = home_alt - float(position_ned[2]) + (home.z if home is not None else 0.0)
+        yaw = math.degrees(yaw_rad) if yaw_rad is not None else float("nan")
+        self.command(mavlink.MAV_CMD_DO_REPOSITION, -1, mavlink.MAV_DO_REPOSITION_FLAGS_CHANGE_MODE, 0, yaw,
+                     round(lat * 1e7), round(lon * 1e7), alt, frame=mavlink.MAV_FRAME_GLOBAL)
+
     def goto(self, position_ned, tolerance_m: float = 0.1, settle_s: float = 1.0, timeout_s: float = 60.0,
              yaw_rad: float | None = None, yaw_tolerance_rad: float = math.radians(5.0)) -> float:
-        """Send a setpoint, check it was taken (echo), wait until within tolerance (and, with a yaw,
-        within ``yaw_tolerance_rad`` of it) for ``settle_s`` sim s."""
+        """Fly to a position the way the mode in force takes one (PX4's rules): DO_REPOSITION in
+        AUTO.LOITER, a setpoint stream in OFFBOARD (10 Hz of wall clock), one setpoint in POSCTL;
+        wait until within tolerance (and, with a yaw, within ``yaw_tolerance_rad``) for
+        ``settle_s`` sim s."""
         target = np.asarray(position_ned, dtype=np.float64)
         if not np.all(np.isfinite(target)) or (yaw_rad is not None and not math.isfinite(yaw_rad)):
             raise GcsError("target must be finite")
         if not self.armed():
             raise GcsError("vehicle is disarmed: arm and take off first")
         n_text = len(self.snap.statustexts)
-        self.send_setpoint(target, yaw_rad=yaw_rad)
+        mode = self.mode()
+        streaming = mode == "OFFBOARD"
+        if mode == "AUTO.LOITER":
+            self.reposition(target, yaw_rad)
+        else:
+            self.send_setpoint(target, yaw_rad=yaw_rad)
+        last_sent = time.monotonic()
         deadline = time.monotonic() + timeout_s
         inside_since = None
         while time.monotonic() < deadline:
             self.pump(0.01)
-            refused = [t for t in self.snap.statustexts[n_text:] if "refused" in t]
+            if streaming and time.monotonic() - last_sent >= SETPOINT_STREAM_S:
+                self.send_setpoint(target, yaw_rad=yaw_rad)
+                last_sent = time.monotonic()
+            refused = [t for t in self.snap.statustexts[n_text:] if "refused" in t or "geofence" in t]
             if refused:
                 raise GcsError(refused[0])
             if not self.armed():
@@ -210,6 +241,12 @@ class VehicleClient:
                 inside_since = None
         raise GcsError(f"timeout: still {np.linalg.norm(self.position() - target):.2f} m from the target")
 
+    def return_to_launch(self, timeout_s: float = 120.0) -> None:
+        """AUTO.RTL: climb to RTL_RETURN_ALT, fly home, land; waits for the disarm."""
+        self.command(mavlink.MAV_CMD_NAV_RETURN_TO_LAUNCH)
+        self.wait(lambda: not self.armed(), timeout_s, "did not return, land and disarm")
+        self.pump(0.3)
+
     def set_message_interval(self, msg_id: int, hz: float) -> None:
         self.command(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, msg_id, 1e6 / hz if hz > 0 else -1)
 
@@ -222,6 +259,10 @@ class VehicleClient:
         """
         self.set_message_interval(mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED, 1.0 / dt)
         self.goto(positions[0], tolerance_m=tolerance_m, settle_s=1.0)
+        before = self.mode()
+        if before not in ("OFFBOARD", "POSCTL"):  # a setpoint stream is OFFBOARD's (PX4), begun with one
+            self.send_setpoint(positions[0])
+            self.set_mode("OFFBOARD")
         self.pump(0.05)
         t0 = self.sim_time_ms()
         steps = len(positions) - 1
@@ -247,6 +288,8 @@ class VehicleClient:
         else:
             raise GcsError("timeout while tracking")
         self.send_setpoint(positions[-1])
+        if before == "AUTO.LOITER":  # back to holding (where the stream ended), as it was
+            self.set_mode(before)
         vals = np.array(list(dists.values()))
         return {"steps": steps, "samples": len(vals), "mean_distance_m": float(vals.mean()) if len(vals) else math.nan,
                 "max_distance_m": float(vals.max()) if len(vals) else math.nan}

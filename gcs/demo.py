@@ -43,7 +43,8 @@ def run_demo(out: Path, policy: str = "default", spawn: bool = False, lockstep: 
     try:
         group.start("companion", UAV + ["companion", "--policy", policy, "--port", str(api), "--report-every", "0"])
         group.wait_ready(lambda: "listening" in group.log("companion"), 60, "the companion listened")
-        group.start("sim", UAV + ["sim", "--lockstep" if lockstep else "--realtime", "--hil-port", str(hil),
+        pace = ["--lockstep", "--speed-factor", "max"] if lockstep else ["--realtime"]
+        group.start("sim", UAV + ["sim", *pace, "--hil-port", str(hil),
                                   "--gcs-port", str(gcs), "--gcs-port", str(view), "--api-port", str(api)])
         rec = new_recording(spawn=spawn, save=rrd)
         recorder = LiveRecorder(view, rec, tlog).start()

@@ -125,6 +125,30 @@ def new_recording(spawn: bool = False, save: Path | None = None, web: bool = Fal
     return rec
 
 
+class VehicleClock:
+    """tlog timestamps in vehicle time: the wall clock at the first message plus the vehicle's
+    own clock (time_boot_ms / time_usec of the messages that carry one), so a lockstep flight
+    of 52 s reads as 52 s in the log tools however fast it ran.  Messages without a time field
+    take the latest; a vehicle whose clock starts again is anchored anew."""
+
+    def __init__(self) -> None:
+        self.anchor_usec: int | None = None
+        self.vehicle_usec = 0
+        self.last_usec = 0
+
+    def stamp_usec(self, msg) -> int:
+        t = getattr(msg, "time_boot_ms", None)
+        t = t * 1000 if t is not None else getattr(msg, "time_usec", None)
+        if t is not None and t > 0:
+            if self.anchor_usec is None or t + 5_000_000 < self.vehicle_usec:  # first, or a restarted vehicle
+                self.anchor_usec = int(time.time() * 1e6) - int(t)
+            self.vehicle_usec = int(t)
+        if self.anchor_usec is None:
+            self.anchor_usec = int(time.time() * 1e6)
+        self.last_usec = max(self.last_usec, self.anchor_usec + self.vehicle_usec)
+        return self.last_usec
+
+
 class LiveRecorder:
     """Listens where the vehicle sends ground-station telemetry, records it (and a tlog)."""
 
@@ -133,7 +157,7 @@ class LiveRecorder:
 
         self.conn = connect(f"udpin:127.0.0.1:{port}", key=signing_key)
         self.tlog = None
-        if tlog is not None:  # pymavlink's tlog: 8-byte big-endian wall-clock usec, then the frame
+        if tlog is not None:  # pymavlink's tlog: 8-byte big-endian usec (here vehicle time), then the frame
             Path(tlog).parent.mkdir(parents=True, exist_ok=True)
             self.tlog = open(tlog, "wb")  # noqa: SIM115
         self.recorder = FlightRecorder(recording)
@@ -142,11 +166,12 @@ class LiveRecorder:
 
     def run(self, duration_s: float | None = None) -> None:
         deadline = None if duration_s is None else time.monotonic() + duration_s
+        clock = VehicleClock()
         while not self._stop.is_set() and (deadline is None or time.monotonic() < deadline):
             m = self.conn.recv_match(blocking=True, timeout=0.2)
             if m is not None and m.get_type() != "BAD_DATA" and m.get_srcSystem() == 1:
                 if self.tlog is not None:
-                    self.tlog.write(struct.pack(">Q", int(time.time() * 1e6) & ~3) + m.get_msgbuf())
+                    self.tlog.write(struct.pack(">Q", clock.stamp_usec(m) & ~3) + m.get_msgbuf())
                 self.recorder.on_message(m)
 
     def start(self) -> LiveRecorder:

@@ -24,6 +24,7 @@ from mavlink_links.codec import (  # noqa: E402
     Encoded,
     FastMessage,
     fast_decode,
+    frame_message,
     frame_msgid,
     mavlink_crc,
     pack_fast,
@@ -47,6 +48,7 @@ from mavlink_links.ids import (  # noqa: E402
     SIM_COMPID,
     VEHICLE_SYSID,
     hil_to_pwm,
+    latlon_to_ned,
     mode_name,
     ned_to_latlon,
     pwm_to_hil,
@@ -57,10 +59,11 @@ from mavlink_links.udp import PortInUseError, UdpLink, connect, free_udp_port, q
 
 __all__ = [
     "mavlink", "mavutil", "PX4_MODES", "PX4_MAIN_AUTO", "px4_custom_mode", "mode_name", "pwm_to_hil",
-    "hil_to_pwm", "HOME_LAT_DEG", "HOME_LON_DEG", "HOME_ALT_M", "EARTH_RADIUS_M", "ned_to_latlon",
+    "hil_to_pwm", "HOME_LAT_DEG", "HOME_LON_DEG", "HOME_ALT_M", "EARTH_RADIUS_M", "ned_to_latlon", "latlon_to_ned",
     "DEFAULT_HIL_PORT", "DEFAULT_GCS_PORT", "DEFAULT_API_PORT", "VEHICLE_SYSID",
     "FIRMWARE_COMPID", "SIM_COMPID", "COMPANION_COMPID", "GCS_SYSID", "GCS_COMPID", "HIL_ARMED_FLAG",
-    "free_udp_port", "quiet_gc", "Encoded", "FastMessage", "FAST_TYPES", "pack_fast", "fast_decode", "frame_msgid",
+    "free_udp_port", "quiet_gc", "Encoded", "FastMessage", "FAST_TYPES", "pack_fast", "fast_decode", "frame_message",
+    "frame_msgid",
     "split_frames", "mavlink_crc", "signing_key", "enable_signing", "new_mav", "UdpLink", "PortInUseError",
     "connect",
 ]

@@ -123,10 +123,24 @@ def _encoding_plan(cls) -> tuple[bool, tuple]:
     return cached
 
 
+def frame_message(mav: mavlink.MAVLink, msg) -> bytes:
+    """``msg`` framed for ``mav``'s link with that link's next sequence number.
+
+    pymavlink's ``msg.pack(mav)`` leaves the sequence to ``mav.send``, so packing its messages
+    by hand repeats a number (ground stations count each repeat as lost frames); every frame
+    of ours goes through here, whatever its kind, so each link counts its own sequence.
+    """
+    seq = mav.seq
+    buf = msg.pack(mav)
+    if mav.seq == seq:
+        mav.seq = (seq + 1) % 256
+    return buf
+
+
 def pack_fast(mav: mavlink.MAVLink, cls, *fields) -> bytes:
     """Encode a message straight from its field values (pymavlink's ``fieldnames`` order),
     skipping the message object; signed links go through pymavlink."""
-    return Encoded(cls, *fields).pack(mav)
+    return frame_message(mav, Encoded(cls, *fields))
 
 
 def _frame(mav: mavlink.MAVLink, cls, payload: bytes) -> bytes:

@@ -28,10 +28,19 @@ def ned_to_latlon(north: float, east: float) -> tuple[float, float]:
     lon = HOME_LON_DEG + math.degrees(east / (EARTH_RADIUS_M * math.cos(math.radians(HOME_LAT_DEG))))
     return lat, lon
 
+
+def latlon_to_ned(lat_deg: float, lon_deg: float) -> tuple[float, float]:
+    """Latitude, longitude (deg) -> local north, east (m from home): the inverse of ned_to_latlon."""
+    north = math.radians(lat_deg - HOME_LAT_DEG) * EARTH_RADIUS_M
+    east = math.radians(lon_deg - HOME_LON_DEG) * EARTH_RADIUS_M * math.cos(math.radians(HOME_LAT_DEG))
+    return north, east
+
+
 # Flight modes, PX4's encoding (MAVProxy and MAVSDK decode modes only for PX4 and ArduPilot):
 # custom_mode = main mode << 16 | sub mode << 24.  The one table for firmware and clients.
 PX4_MODES = {
-    "POSCTL": (3, 0), "OFFBOARD": (6, 0), "AUTO.TAKEOFF": (4, 2), "AUTO.LOITER": (4, 3), "AUTO.LAND": (4, 6),
+    "POSCTL": (3, 0), "OFFBOARD": (6, 0), "AUTO.TAKEOFF": (4, 2), "AUTO.LOITER": (4, 3), "AUTO.RTL": (4, 5),
+    "AUTO.LAND": (4, 6),
 }
 PX4_MAIN_AUTO = 4
 

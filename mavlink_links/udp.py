@@ -10,7 +10,7 @@ from dataclasses import dataclass
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as mavlink
 
-from mavlink_links.codec import fast_decode, frame_msgid, split_frames
+from mavlink_links.codec import fast_decode, frame_message, frame_msgid, split_frames
 from mavlink_links.ids import GCS_COMPID, GCS_SYSID
 from mavlink_links.signing import enable_signing
 
@@ -104,7 +104,7 @@ class UdpLink:
     def send(self, msg) -> None:
         if self.peer is None:
             return
-        buf = msg.pack(self.mav)
+        buf = frame_message(self.mav, msg)
         try:
             self.sock.sendto(buf, self.peer)
             self.sent += 1
@@ -116,7 +116,7 @@ class UdpLink:
         are stream parsers, so pymavlink, MAVProxy and MAVSDK all read them."""
         if self.peer is None or not msgs:
             return
-        buf = b"".join(m.pack(self.mav) for m in msgs)
+        buf = b"".join(frame_message(self.mav, m) for m in msgs)
         try:
             self.sock.sendto(buf, self.peer)
             self.sent += len(msgs)

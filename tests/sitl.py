@@ -36,7 +36,8 @@ class Stack:
         return args
 
     def start_sim(self, *args: str, extra_api: list[int] | None = None) -> subprocess.Popen:
-        return self._start("sim", UAV + ["sim", "--hil-port", str(self.hil), *self.vehicle_args(extra_api), *args])
+        return self._start("sim", UAV + ["sim", "--hil-port", str(self.hil), *self.vehicle_args(extra_api),
+                                         *_as_fast_as_it_answers(args)])
 
     def start_firmware(self, *args: str, extra_api: list[int] | None = None) -> subprocess.Popen:
         """The firmware alone (with :meth:`start_simulator`: each can be killed and restarted)."""
@@ -44,7 +45,8 @@ class Stack:
                                               *self.vehicle_args(extra_api), *args])
 
     def start_simulator(self, *args: str) -> subprocess.Popen:
-        return self._start("simulator", UAV + ["simulator", "--firmware-port", str(self.hil), *args])
+        return self._start("simulator", UAV + ["simulator", "--firmware-port", str(self.hil),
+                                               *_as_fast_as_it_answers(args)])
 
     def start_companion(self, policy: str = "default", *args: str, port: int | None = None) -> subprocess.Popen:
         return self._start("companion", UAV + ["companion", "--policy", policy, "--port", str(port or self.api),
@@ -193,3 +195,12 @@ def fuzz_datagram(rng, frames: list[bytes], intact_share: float) -> bytes:
     for _ in range(rng.randint(1, 6)):
         frame[rng.randrange(len(frame))] = rng.getrandbits(8)
     return bytes(frame[: rng.randint(1, len(frame))]) if kind < 0.5 else bytes(frame)
+
+
+def _as_fast_as_it_answers(args) -> list[str]:
+    """Lockstep tests fly at --speed-factor max unless they say otherwise (the CLI's default is
+    real time, for flying by hand)."""
+    args = list(args)
+    if "--realtime" not in args and "--speed-factor" not in args:
+        args += ["--speed-factor", "max"]
+    return args

@@ -93,6 +93,7 @@ def test_firmware_refuses_nan_commands_reports_them_and_lands_on_the_rule():
 
         command([0.0, 0.0, 0.0, 0.0])  # alive: it may be given control
         ok, _ = fw.arm()
+        offboard_setpoint(fw, (0.0, 0.0, -1.5))
         assert ok and fw.set_mode("OFFBOARD", announce=True)
         now = time.monotonic()
         fw.housekeeping(now)
@@ -152,13 +153,16 @@ def test_a_mode_change_or_disarm_answers_the_pending_state_at_once():
                                   .pack(comp)))
         m.src_addr = ("127.0.0.1", 9)
         fw.msg_set_actuator_control_target(fw.api[0], m)
-        assert fw.arm()[0] and fw.set_mode("OFFBOARD", announce=True)
+        assert fw.arm()[0]
+        offboard_setpoint(fw, (0.0, 0.0, -1.5))
+        assert fw.set_mode("OFFBOARD", announce=True)
         answers()
         state(100_000)
         assert fw.pending_time_usec == 100_000 and answers() == []  # the companion's to answer
         fw.set_mode("POSCTL", announce=True)
         assert fw.pending_time_usec is None and answers() == [100_000]  # answered by the baseline, now
-        fw.set_mode("OFFBOARD", announce=True)
+        offboard_setpoint(fw, (0.0, 0.0, -1.5))
+        assert fw.set_mode("OFFBOARD", announce=True)
         state(150_000)
         assert answers() == []
         fw.disarm("by command")
@@ -193,3 +197,14 @@ def test_the_simulator_applies_only_the_answer_to_its_state():
                 assert not sim._apply(command(sim.time_usec() + 50_000, 0.9)) and sim.stale == 2
         finally:
             sim.link.close()
+
+
+def offboard_setpoint(fw, position_ned) -> None:
+    """One SET_POSITION_TARGET_LOCAL_NED through the firmware's handler (OFFBOARD needs a stream)."""
+    from mavlink_links import mavlink as M
+    from mavlink_links import new_mav
+
+    gcs = new_mav(255, 190)
+    msg = gcs.decode(bytearray(M.MAVLink_set_position_target_local_ned_message(
+        0, 1, 1, M.MAV_FRAME_LOCAL_NED, 0b110111111000, *position_ned, 0, 0, 0, 0, 0, 0, 0, 0).pack(gcs)))
+    fw.msg_set_position_target_local_ned(fw.gcs_links[0], msg)

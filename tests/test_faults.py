@@ -167,7 +167,7 @@ def test_lossy_links_in_real_time(stack, loss):
 def test_fuzz_the_companion_and_the_firmware_api_link_while_the_companion_flies(stack):
     relay = LossyRelay(stack.api, 0.0)  # loss-free: it shows us where the firmware's API link speaks from
     stack.group.start("sim", UAV + ["sim", "--hil-port", str(stack.hil), "--gcs-port", str(stack.gcs),
-                                    "--api-port", str(relay.port)])
+                                    "--api-port", str(relay.port), "--speed-factor", "max"])
     stack.start_companion()
     try:
         c = VehicleClient(stack.gcs, timeout_s=20)
@@ -215,6 +215,8 @@ def test_fuzz_the_companion_and_the_firmware_api_link_while_the_companion_flies(
                 raw.sendto(data, addr)
                 sent += 1
             time.sleep(0.002)
+            if sent % 50 == 0:
+                c.send_setpoint(hold)  # OFFBOARD's setpoint stream (PX4: it holds when the stream stops)
             c.pump(0.0)
             worst = max(worst, float(np.linalg.norm(c.position() - hold)))
         raw.close()

@@ -3,14 +3,17 @@
 from __future__ import annotations
 
 import importlib.util
+import math
 import os
 import queue
+import re
 import shutil
 import subprocess
 import sys
 import threading
 import time
 
+import numpy as np
 import pytest
 
 
@@ -75,34 +78,46 @@ def _require(available: bool, what: str) -> None:
     pytest.skip(f"{what} (dev extra) not installed")
 
 
-def test_mavproxy_detects_arms_changes_mode_takes_off_and_lands(stack, tmp_path):
+def test_mavproxy_flies_30_s_with_no_link_loss_modes_by_number_and_rtl(stack, tmp_path):
     _require(_mavproxy_exe() is not None, "MAVProxy")
-    stack.start_sim("--realtime", "--controller", "pid")
+    stack.start_sim("--speed-factor", "3", "--controller", "pid")  # lockstep at 3x real time: 30 s in 10 s
     mp = MavProxy(stack.gcs, tmp_path)
     try:
         mp.expect("Detected vehicle 1:1", 30)
         mp.expect("online system 1", 10)
         time.sleep(1.0)
+        assert not any("fence breach" in line.lower() for line in mp.lines)  # SYS_STATUS: inside the fence
         mp.send("arm throttle")
         mp.expect("COMPONENT_ARM_DISARM: ACCEPTED")
         mp.expect("ARMED")
-        mp.send("long DO_SET_MODE 1 3 0")  # PX4 POSCTL (MAVProxy's `mode NAME` is broken for PX4)
+        mp.send("long DO_SET_MODE 1 3 0")  # PX4 POSCTL by number (MAVProxy's `mode NAME` is broken for PX4)
         mp.expect("DO_SET_MODE: ACCEPTED")
         mp.send("takeoff 1.2")
         mp.expect("NAV_TAKEOFF: ACCEPTED")
         mp.expect("takeoff complete", 30)  # the vehicle's STATUSTEXT, as MAVProxy prints it
         mp.send("long DO_SET_MODE 1 4 3")  # AUTO.LOITER
         mp.expect("DO_SET_MODE: ACCEPTED")
-        mp.send("position 0.5 0 0")  # BODY_NED offset: 0.5 m forward
-        mp.send("land")  # DO_LAND_START
-        mp.expect("DO_LAND_START: ACCEPTED")
+        mp.send("position 0.5 0 0")  # a setpoint in LOITER: kept for OFFBOARD, not flown (PX4's rule)
+        mp.expect("setpoint kept for OFFBOARD", 10)
+        time.sleep(10.0)  # ~30 s of vehicle time in all
+        mp.send("link")
+        line = mp.expect("% loss", 10)
+        assert "0 lost" in line and " 0.0% loss" in line, line
+        mp.send("rtl")  # MAV_CMD_NAV_RETURN_TO_LAUNCH
+        mp.expect("RETURN_TO_LAUNCH: ACCEPTED")
+        mp.expect("home reached: landing", 40)
         mp.expect("disarmed (landed)", 40)
         mp.expect("DISARMED", 10)
     finally:
         mp.close()
+    # MAVProxy's own tlog, read by pymavlink's mavloss: no frame lost, none repeated
+    out = subprocess.run([sys.executable, os.path.join(os.path.dirname(sys.executable), "mavloss.py"),
+                          str(tmp_path / "mav.tlog")], capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0, out.stderr
+    assert re.search(r"\d+ packets, 0 lost 0\.0%", out.stdout), out.stdout
 
 
-def test_mavsdk_connects_reads_arms_takes_off_offboard_and_lands(stack):
+def test_mavsdk_health_in_air_goto_location_offboard_and_return_to_launch(stack):
     _require(importlib.util.find_spec("mavsdk") is not None, "MAVSDK")
     from mavsdk import ComponentType, Configuration, Mavsdk
     from mavsdk.plugins.action import Action
@@ -110,7 +125,7 @@ def test_mavsdk_connects_reads_arms_takes_off_offboard_and_lands(stack):
     from mavsdk.plugins.telemetry import Telemetry
 
     stack.start_sim("--realtime")
-    stack.start_companion()  # OFFBOARD is flown by the SAC companion
+    stack.start_companion()  # OFFBOARD and HOLD are flown by the SAC companion
     m = Mavsdk(Configuration.create_with_component_type(ComponentType.GROUND_STATION))
     try:
         m.add_any_connection(f"udpin://127.0.0.1:{stack.gcs}")
@@ -127,27 +142,65 @@ def test_mavsdk_connects_reads_arms_takes_off_offboard_and_lands(stack):
             raise AssertionError(f"timeout: {what}")
 
         wait(lambda: abs(tel.position_velocity_ned().position.down_m) < 0.2, 10, "no position")
+        wait(lambda: tel.health_all_ok(), 10, f"health not ok before arming: {tel.health()}")
+        assert tel.health().is_armable and not tel.in_air()
         q = tel.attitude_quaternion()
         assert abs(q.w) == pytest.approx(1.0, abs=1e-3)
         assert abs(tel.attitude_euler().roll_deg) < 1.0
+        home = tel.position()
+        home_down = tel.position_velocity_ned().position.down_m  # the airframe at rest, NED
         act.set_takeoff_altitude(1.5)
         act.arm()
         wait(lambda: tel.armed(), 5, "not armed")
         act.takeoff()
         wait(lambda: tel.in_air() and tel.position_velocity_ned().position.down_m < -1.4, 30, "no takeoff")
         wait(lambda: tel.flight_mode().name == "HOLD", 10, "not holding after takeoff")
-        off.set_position_ned(PositionNedYaw(1.0, 0.5, -1.8, 0.0))
+
+        def dist_ned(n, e, d):
+            p = tel.position_velocity_ned().position
+            return ((p.north_m - n) ** 2 + (p.east_m - e) ** 2 + (p.down_m - d) ** 2) ** 0.5
+
+        # goto_location: DO_REPOSITION, flown in HOLD; 0.8 m north of home, 1.6 m up
+        lat = home.latitude_deg + math.degrees(0.8 / 6_378_137.0)
+        act.goto_location(lat, home.longitude_deg, home.absolute_altitude_m + 1.6, float("nan"))
+        wait(lambda: dist_ned(0.8, 0.0, home_down - 1.6) < 0.15, 30,
+             f"goto_location not reached ({dist_ned(0.8, 0.0, home_down - 1.6):.2f} m)")
+        assert tel.flight_mode().name == "HOLD"
+        off.set_position_ned(PositionNedYaw(1.0, 0.5, -1.8, 0.0))  # MAVSDK streams it from here on
         off.start()
         wait(lambda: tel.flight_mode().name == "OFFBOARD", 5, "not in offboard")
-
-        def dist():
-            p = tel.position_velocity_ned().position
-            return ((p.north_m - 1.0) ** 2 + (p.east_m - 0.5) ** 2 + (p.down_m + 1.8) ** 2) ** 0.5
-
-        wait(lambda: dist() < 0.15, 30, f"offboard setpoint not reached ({dist():.2f} m)")
+        wait(lambda: dist_ned(1.0, 0.5, -1.8) < 0.15, 30,
+             f"offboard setpoint not reached ({dist_ned(1.0, 0.5, -1.8):.2f} m)")
         off.stop()
-        act.land()
-        wait(lambda: not tel.armed(), 60, "did not land and disarm")
-        assert tel.position_velocity_ned().position.down_m > -0.1
+        act.return_to_launch()
+        wait(lambda: tel.flight_mode().name == "RETURN_TO_LAUNCH", 5, "not returning")
+        wait(lambda: not tel.armed(), 60, "did not return, land and disarm")
+        p = tel.position_velocity_ned().position
+        assert math.hypot(p.north_m, p.east_m) < 0.2 and p.down_m > -0.1  # landed at home
+        wait(lambda: not tel.in_air(), 5, "in_air still true after landing")
     finally:
         m.destroy()
+
+
+def test_offboard_is_refused_without_a_setpoint_stream_and_holds_when_it_stops(stack):
+    from gcs.client import GcsError, VehicleClient
+
+    stack.start_sim("--controller", "pid")
+    c = VehicleClient(stack.gcs)
+    c.arm()
+    c.takeoff(1.5)
+    with pytest.raises(GcsError, match="OFFBOARD refused: no setpoint stream"):
+        c.set_mode("OFFBOARD")
+    c.send_setpoint((0.3, 0.0, -1.6))  # in LOITER: kept, not flown
+    c.pump(0.3)
+    assert any("setpoint kept for OFFBOARD" in t for t in c.snap.statustexts)
+    assert abs(c.target_in_force()[0]) < 0.05
+    c.set_mode("OFFBOARD")  # the stream's latest is flown from now
+    c.pump(0.3)
+    assert c.target_in_force()[0] > 0.05
+    c.wait(lambda: c.mode() == "AUTO.LOITER", 5.0, "OFFBOARD did not hold when the stream stopped")
+    assert any("offboard setpoints lost" in t for t in c.snap.statustexts)
+    c.land()
+    c.pump(0.5)
+    landed_at = c.position()
+    assert np.linalg.norm(c.target_in_force()[:2] - landed_at[:2]) < 0.05  # the target is where it landed

@@ -3,8 +3,10 @@
 from __future__ import annotations
 
 import json
+import re
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -207,10 +209,23 @@ def test_demo_writes_a_recording_that_reads_back(tmp_path):
 
     log = mavutil.mavlink_connection(str(out / "flight.tlog"), dialect="common")
     n_pos = n_act = 0
-    while (m := log.recv_match(type=["LOCAL_POSITION_NED", "ACTUATOR_OUTPUT_STATUS"])) is not None:
-        n_pos += m.get_type() == "LOCAL_POSITION_NED"
+    first = last = target = position = None
+    while (m := log.recv_match(type=["LOCAL_POSITION_NED", "ACTUATOR_OUTPUT_STATUS", "POSITION_TARGET_LOCAL_NED"])):
+        if m.get_type() == "LOCAL_POSITION_NED":
+            n_pos += 1
+            first = first or (m._timestamp, m.time_boot_ms)
+            last = (m._timestamp, m.time_boot_ms)
+            position = np.array([m.x, m.y, m.z])
+        elif m.get_type() == "POSITION_TARGET_LOCAL_NED":
+            target = np.array([m.x, m.y, m.z])
         n_act += m.get_type() == "ACTUATOR_OUTPUT_STATUS"
     assert n_pos > 500
+    # the tlog is stamped in vehicle time: its span is the flight's, not the lockstep run's
+    assert (last[0] - first[0]) == pytest.approx((last[1] - first[1]) / 1000.0, abs=0.05)
+    assert np.linalg.norm(target[:2] - position[:2]) < 0.05  # after landing the target is where it landed
+    loss = subprocess.run([sys.executable, str(Path(sys.executable).parent / "mavloss.py"), str(out / "flight.tlog")],
+                          capture_output=True, text=True, timeout=120)
+    assert re.search(r"\d+ packets, 0 lost 0\.0%", loss.stdout), loss.stdout[-2000:]  # each frame counted once
     assert counts["/world/drone"] == n_pos
     assert counts["/distance"] >= n_pos - 20
     for name in ("front_right", "front_left", "rear_left", "rear_right"):

@@ -187,13 +187,14 @@ def test_bad_setpoints_are_refused_and_the_target_kept(stack):
     c.set_mode("POSCTL")
     c.goto((0.3, 0.3, -1.5))
     before = c.target_in_force()
-    for bad, why in (((math.nan, 0, -1.5), "NaN"), ((0, math.inf, -1.5), "NaN/inf"), ((0, 0, 0.5), "floor"),
-                     ((50, 0, -1.5), "geofence"), ((0, 0, -500), "geofence")):
+    for bad, why in (((math.nan, 0, -1.5), "setpoint refused: NaN/inf"), ((0, math.inf, -1.5), "refused: NaN/inf"),
+                     ((0, 0, 0.5), "below GF_FLOOR 0.3 m"),
+                     ((50, 0, -1.5), "outside geofence: 50.0 m > GF_RADIUS 10 m"), ((0, 0, -500), "> GF_MAX_ALT 10 m")):
         n = len(c.snap.statustexts)
         c.send_setpoint(bad)
         c.pump(0.5)
         texts = " ".join(c.snap.statustexts[n:])
-        assert "refused" in texts and why.split("/")[0] in texts, (bad, texts)
+        assert why in texts, (bad, texts)  # the reason names the limit
         assert np.allclose(c.target_in_force(), before, atol=1e-6)
     assert np.linalg.norm(c.position() - before) < 0.1
 
