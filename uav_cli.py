@@ -561,41 +561,81 @@ def companion_cmd(
 def view_cmd(
     port: int = typer.Option(DEFAULT_GCS_PORT, help="UDP port the vehicle sends ground-station telemetry to"),
     spawn: bool = typer.Option(False, "--spawn", help="open the native Rerun viewer"),
-    web: bool = typer.Option(False, "--web", help="serve the Rerun web viewer on localhost"),
-    web_port: int = typer.Option(9090, help="web viewer port"),
-    save: Path = typer.Option(None, "--save", help="write the recording to FILE.rrd"),
+    web: bool = typer.Option(False, "--web", help="serve the Rerun web viewer on 127.0.0.1 and print its address"),
+    web_port: int = typer.Option(9090, help="--web: the web viewer's HTTP port"),
+    grpc_port: int = typer.Option(9876, help="--web: the gRPC port the viewer reads the recording from"),
+    save: Path = typer.Option(None, "--save", help="write the recording to FILE.rrd (also with --web/--spawn)"),
     tlog: Path = typer.Option(None, "--tlog", help="convert this recorded tlog instead of listening"),
     tlog_out: Path = typer.Option(None, "--tlog-out", help="also record the raw telemetry as a tlog"),
-    duration: float = typer.Option(None, help="stop after N seconds (default: until Ctrl-C)"),
-    signing_key: str = typer.Option(None, "--signing-key"),
+    duration: float = typer.Option(None, help="stop after N seconds (default: until Ctrl-C); with --tlog --web, "
+                                             "how long to keep serving"),
+    signing_key: str = typer.Option(None, "--signing-key", help="MAVLink 2 signing passphrase of the vehicle's "
+                                                                 "links (as given to `uav sim`)"),
 ) -> None:
-    """Rerun telemetry: the drone, target, trail, motor PWM, rates, distance, events on sim time."""
+    """Rerun telemetry: the drone, target, trail, motor PWM, rates, position, distance, events on sim time."""
     import signal
+    import time
 
     from gcs import viewer
     from mavlink_links import signing_key as derive
+    from mavlink_links.launch import ProcessGroup
 
     if not (spawn or web or save):
         _fail("choose at least one of --spawn, --web, --save FILE.rrd")
-    rec = viewer.new_recording(spawn=spawn, save=save, web=web, web_port=web_port)
-    if tlog is not None:
-        try:
-            n = viewer.tlog_to_recording(tlog, rec)
-        except FileNotFoundError as exc:
-            _fail(str(exc))
-        rec.flush()
-        typer.echo(f"{n} messages from {tlog}" + (f" -> {save}" if save else ""))
-        return
-    live = viewer.LiveRecorder(port, rec, tlog_out, derive(signing_key) if signing_key else None)
-    signal.signal(signal.SIGTERM, lambda *_: live._stop.set())
+    if tlog is not None and not tlog.is_file():
+        _fail(f"tlog not found: {tlog}")  # before any .rrd is created
+    if web:
+        _check_tcp_ports_free([web_port, grpc_port])
+    group = ProcessGroup()
+    stop = []
+    signal.signal(signal.SIGTERM, lambda *_: stop.append(1))
     try:
-        live.run(duration)
+        server = viewer.WebViewer(web_port, grpc_port, group) if web else None
+        rec = viewer.new_recording(spawn=spawn, save=save, grpc_url=server.grpc_url if server else None)
+        if server is not None:
+            typer.echo(f"Rerun web viewer: {server.url}", err=True)
+        if tlog is not None:
+            try:
+                n = viewer.tlog_to_recording(tlog, rec)
+            except Exception as exc:
+                if save is not None:
+                    save.unlink(missing_ok=True)
+                _fail(f"cannot read tlog {tlog}: {exc}")
+            rec.flush()
+            typer.echo(f"{n} messages from {tlog}" + (f" -> {save}" if save else ""))
+            if server is not None:  # keep serving what was converted
+                deadline = None if duration is None else time.monotonic() + duration
+                while not stop and (deadline is None or time.monotonic() < deadline) and group.alive("rerun-web"):
+                    time.sleep(0.2)
+            return
+        live = viewer.LiveRecorder(port, rec, tlog_out, derive(signing_key) if signing_key else None)
+        signal.signal(signal.SIGTERM, lambda *_: live._stop.set())
+        try:
+            live.run(duration)
+        finally:
+            live.stop()
+            rec.flush()
+        typer.echo(f"recorded {live.recorder.rows} positions" + (f" -> {save}" if save else ""))
     except KeyboardInterrupt:
         pass
+    except RuntimeError as exc:
+        typer.secho(f"error: {exc}", err=True, fg=typer.colors.RED)
+        raise typer.Exit(1) from None
     finally:
-        live.stop()
-        rec.flush()
-    typer.echo(f"recorded {live.recorder.rows} positions" + (f" -> {save}" if save else ""))
+        group.stop()
+
+
+def _check_tcp_ports_free(ports: list[int]) -> None:
+    import socket
+
+    for p in ports:
+        with socket.socket() as s:
+            try:
+                s.bind(("127.0.0.1", p))
+            except OSError:
+                typer.secho(f"error: TCP port {p} is in use (choose another with --web-port/--grpc-port)", err=True,
+                            fg=typer.colors.RED)
+                raise typer.Exit(1) from None
 
 
 @app.command("demo")

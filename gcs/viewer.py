@@ -1,11 +1,18 @@
 """Rerun telemetry viewer/recorder: the vehicle's MAVLink telemetry on a sim-time timeline.
 
 Entities (NED world, ``world`` has RIGHT_HAND_Z_DOWN view coordinates):
-  world/drone            Transform3D (position, attitude; Rerun quaternions are xyzw, MAVLink's wxyz)
-  world/drone/arms       the X frame;  world/drone/rotors  the four rotors (motor order colours)
-  world/target           the target in force;  world/trail  the path flown
-  motors/<name>          per-motor PWM;  rates/p|q|r  body rates;  distance  to the target
-  events                 STATUSTEXT, mode and arming changes
+  world/drone              Transform3D (position, attitude; Rerun quaternions are xyzw, MAVLink's wxyz)
+  world/drone/arms|nose    the X frame and the nose (static, body FRD)
+  world/drone/rotors       the four rotor discs, coloured by their PWM (blue 0 % -> red 100 %)
+  world/velocity           the velocity arrow (m/s drawn as m x VELOCITY_ARROW_S)
+  world/trail/NNNN         the path flown, in segments of TRAIL_SEGMENT points (each logged
+                           while it grows, then left: the data grows linearly with the flight)
+  world/target, world/target_path/NNNN   the target in force and the targets it has been
+  motors/<name>            per-motor PWM %;  rates/p|q|r  body rates, rad/s
+  position/<axis>/flown|target  NED position against the target per axis, m
+  distance                 to the target, m;  events  STATUSTEXT, mode and arming changes
+
+:func:`blueprint` lays them out (sent with every recording, so each load looks the same).
 """
 
 from __future__ import annotations
@@ -13,14 +20,58 @@ from __future__ import annotations
 import struct
 import threading
 import time
+from datetime import timedelta
 from pathlib import Path
 
 import numpy as np
 
 from flightsim import constants as C
+from mavlink_links import FIRMWARE_COMPID, VEHICLE_SYSID, mavlink
 
 MOTOR_COLOURS = [(230, 60, 60), (60, 200, 60), (60, 120, 230), (230, 180, 40)]
 TRAIL_EVERY = 5
+"""Positions between re-logs of the growing trail segment."""
+TRAIL_SEGMENT = 100
+"""Positions per trail segment entity."""
+ROTOR_RADIUS_M = 0.1
+"""The AR.Drone 2.0's propellers are ~20 cm across."""
+VELOCITY_ARROW_S = 0.5
+AXES = ("north", "east", "down")
+VIEW_NAMES = ("3D: drone, trail, target (NED, m)", "motors [PWM %]", "body rates [rad/s]", "north [m]", "east [m]",
+              "down [m]", "distance to target [m]", "events")
+"""The blueprint's view names (a browser test looks for each)."""
+LIVE_BATCHING = {"flush_tick": timedelta(milliseconds=250), "flush_num_bytes": 1 << 20, "flush_num_rows": 10_000}
+"""Rerun's micro-batching: at most 4 chunks per entity per second, so a live viewer keeps up."""
+
+
+def blueprint():
+    """The layout: a large 3D view beside the plots and the event log, units in the names."""
+    import rerun.blueprint as rrb
+
+    names = dict(zip(("3d", "motors", "rates", "north", "east", "down", "distance", "events"), VIEW_NAMES,
+                     strict=True))
+    axes = [rrb.TimeSeriesView(origin=f"/position/{a}", name=names[a]) for a in AXES]
+    plots = rrb.Vertical(
+        rrb.TimeSeriesView(origin="/motors", name=names["motors"], axis_y=rrb.ScalarAxis(range=(0.0, 100.0))),
+        rrb.TimeSeriesView(origin="/rates", name=names["rates"]),
+        rrb.Horizontal(*axes),
+        rrb.TimeSeriesView(origin="/distance", name=names["distance"]),
+        rrb.TextLogView(origin="/events", name=names["events"]),
+        row_shares=[2, 2, 2, 2, 1.5],
+    )
+    return rrb.Blueprint(
+        rrb.Horizontal(rrb.Spatial3DView(origin="/world", name=names["3d"]), plots, column_shares=[3, 2]),
+        rrb.BlueprintPanel(state="collapsed"), rrb.SelectionPanel(state="collapsed"), rrb.TimePanel(state="collapsed"),
+        auto_views=False,
+    )
+
+
+def _pwm_colours(pwm) -> list[tuple[int, int, int]]:
+    out = []
+    for v in pwm:
+        f = min(max(float(v) / 100.0, 0.0), 1.0)
+        out.append((int(40 + 200 * f), int(90 * (1 - abs(2 * f - 1))), int(230 * (1 - f) + 20)))
+    return out
 
 
 class FlightRecorder:
@@ -35,9 +86,11 @@ class FlightRecorder:
         self.quat_xyzw = [0.0, 0.0, 0.0, 1.0]
         self.target: np.ndarray | None = None
         self.trail: list[list[float]] = []
+        self.targets: list[list[float]] = []
         self.rows = 0
         self._mode = None
         self._armed = None
+        rr.send_blueprint(blueprint(), recording=recording)
         self._log_static()
 
     def _log_static(self) -> None:
@@ -46,17 +99,41 @@ class FlightRecorder:
         rr.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_DOWN, static=True, recording=rec)
         p = C.MOTOR_POSITIONS_FRD_M
         rr.log("world/drone/arms", rr.LineStrips3D([[p[0], p[2]], [p[1], p[3]]], colors=[(40, 40, 40)],
-                                                   radii=0.008), static=True, recording=rec)
-        rr.log("world/drone/rotors", rr.Points3D(p, colors=MOTOR_COLOURS, radii=0.05,
-                                                 labels=list(C.MOTOR_NAMES)), static=True, recording=rec)
-        rr.log("world/ground", rr.Boxes3D(centers=[[0, 0, 0.005]], half_sizes=[[4, 4, 0.005]],
+                                                   radii=0.012), static=True, recording=rec)
+        rr.log("world/drone/nose", rr.Arrows3D(origins=[[0, 0, 0]], vectors=[[0.25, 0, 0]], colors=[(20, 20, 20)],
+                                               radii=0.01), static=True, recording=rec)
+        self._log_rotors(np.zeros(4))
+        rr.log("world/ground", rr.Boxes3D(centers=[[0, 0, 0.005]], half_sizes=[[2.5, 2.5, 0.005]],
                                           colors=[(200, 200, 200)]), static=True, recording=rec)
         for i, name in enumerate(C.MOTOR_NAMES):
-            rr.log(f"motors/{name}", rr.SeriesLines(colors=[MOTOR_COLOURS[i]], names=[name]), static=True,
+            rr.log(f"motors/{name}", rr.SeriesLines(colors=[MOTOR_COLOURS[i]], names=[f"{name} [%]"]), static=True,
                    recording=rec)
+        for name, colour in zip(("p", "q", "r"), MOTOR_COLOURS, strict=False):
+            rr.log(f"rates/{name}", rr.SeriesLines(colors=[colour], names=[f"{name} [rad/s]"]), static=True,
+                   recording=rec)
+        for axis in AXES:
+            rr.log(f"position/{axis}/flown", rr.SeriesLines(colors=[(30, 110, 220)], names=[f"{axis} flown [m]"]),
+                   static=True, recording=rec)
+            rr.log(f"position/{axis}/target", rr.SeriesLines(colors=[(220, 0, 220)], names=[f"{axis} target [m]"]),
+                   static=True, recording=rec)
+        rr.log("distance", rr.SeriesLines(colors=[(255, 140, 0)], names=["distance [m]"]), static=True, recording=rec)
+
+    def _log_rotors(self, pwm) -> None:
+        rr = self.rr
+        n = len(C.MOTOR_POSITIONS_FRD_M)
+        self.rr.log("world/drone/rotors", rr.Ellipsoids3D(
+            centers=C.MOTOR_POSITIONS_FRD_M, half_sizes=[[ROTOR_RADIUS_M, ROTOR_RADIUS_M, 0.008]] * n,
+            colors=_pwm_colours(pwm), fill_mode="solid"), recording=self.rec)
 
     def _time(self, seconds: float) -> None:
         self.rr.set_time("sim_time", duration=float(seconds), recording=self.rec)
+
+    def _segmented(self, prefix: str, points: list[list[float]], colour, radius: float) -> None:
+        """Log the segment that ``points``' last point belongs to (with the previous point, so the
+        segments join)."""
+        k = (len(points) - 1) // TRAIL_SEGMENT
+        seg = points[max(0, k * TRAIL_SEGMENT - 1):]
+        self.rr.log(f"{prefix}/{k:04d}", self.rr.LineStrips3D([seg], colors=[colour], radii=radius), recording=self.rec)
 
     def on_message(self, msg) -> None:
         rr = self.rr
@@ -67,12 +144,18 @@ class FlightRecorder:
             self.position = np.array([msg.x, msg.y, msg.z])
             rr.log("world/drone", rr.Transform3D(translation=self.position,
                                                  quaternion=rr.Quaternion(xyzw=self.quat_xyzw)), recording=rec)
+            velocity = np.array([msg.vx, msg.vy, msg.vz])
+            rr.log("world/velocity", rr.Arrows3D(origins=[self.position], vectors=[velocity * VELOCITY_ARROW_S],
+                                                 colors=[(0, 160, 90)], radii=0.012), recording=rec)
             self.trail.append(self.position.tolist())
-            if len(self.trail) % TRAIL_EVERY == 0:
-                rr.log("world/trail", rr.LineStrips3D([self.trail], colors=[(255, 140, 0)], radii=0.01),
-                       recording=rec)
+            if len(self.trail) % TRAIL_EVERY == 0 or len(self.trail) % TRAIL_SEGMENT == 1:
+                self._segmented("world/trail", self.trail, (255, 140, 0), 0.01)
+            for axis, v in zip(AXES, self.position, strict=True):
+                rr.log(f"position/{axis}/flown", rr.Scalars(float(v)), recording=rec)
             if self.target is not None:
                 rr.log("distance", rr.Scalars(float(np.linalg.norm(self.position - self.target))), recording=rec)
+                for axis, v in zip(AXES, self.target, strict=True):
+                    rr.log(f"position/{axis}/target", rr.Scalars(float(v)), recording=rec)
             self.rows += 1
         elif t == "ATTITUDE_QUATERNION":
             self._time(msg.time_boot_ms / 1000.0)
@@ -83,19 +166,25 @@ class FlightRecorder:
                 rr.log(f"rates/{name}", rr.Scalars(float(v)), recording=rec)
         elif t == "POSITION_TARGET_LOCAL_NED":
             self._time(msg.time_boot_ms / 1000.0)
-            self.target = np.array([msg.x, msg.y, msg.z])
+            target = np.array([msg.x, msg.y, msg.z])
+            moved = self.target is None or float(np.linalg.norm(target - self.target)) > 0.005
+            self.target = target
             rr.log("world/target", rr.Points3D([self.target], colors=[(220, 0, 220)], radii=0.04), recording=rec)
+            if moved:
+                self.targets.append(target.tolist())
+                self._segmented("world/target_path", self.targets, (220, 0, 220), 0.006)
         elif t == "ACTUATOR_OUTPUT_STATUS":
             self._time(msg.time_usec / 1e6)
             for i, name in enumerate(C.MOTOR_NAMES):
                 rr.log(f"motors/{name}", rr.Scalars(float(msg.actuator[i])), recording=rec)
+            self._log_rotors(msg.actuator[:4])
         elif t == "STATUSTEXT":
             rr.log("events", rr.TextLog(msg.text, level=_level(msg.severity)), recording=rec)
-        elif t == "HEARTBEAT" and msg.get_srcComponent() == 1:
+        elif t == "HEARTBEAT" and msg.get_srcComponent() == FIRMWARE_COMPID:
             from mavlink_links import mode_name
 
             mode = mode_name(msg.custom_mode)
-            armed = bool(msg.base_mode & 128)
+            armed = bool(msg.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED)
             if (mode, armed) != (self._mode, self._armed):
                 self._mode, self._armed = mode, armed
                 rr.log("events", rr.TextLog(f"{mode} {'ARMED' if armed else 'disarmed'}", level="INFO"),
@@ -106,23 +195,59 @@ def _level(severity: int) -> str:
     return "ERROR" if severity <= 3 else "WARN" if severity == 4 else "INFO"
 
 
-def new_recording(spawn: bool = False, save: Path | None = None, web: bool = False, web_port: int = 9090):
+def rerun_executable() -> str:
+    """The rerun viewer binary beside this interpreter (a venv's bin/ need not be on PATH)."""
+    import shutil
+    import sys
+
+    beside = Path(sys.executable).parent / "rerun"
+    return str(beside) if beside.exists() else (shutil.which("rerun") or "rerun")
+
+
+def new_recording(spawn: bool = False, save: Path | None = None, grpc_url: str | None = None):
+    """A recording that tees to a file, a spawned native viewer and/or a gRPC server (the web
+    viewer's, see :class:`WebViewer`), with live micro-batching."""
     import rerun as rr
 
-    rec = rr.RecordingStream("uav_sac_flight")
+    rec = rr.RecordingStream("uav_sac_flight", batcher_config=rr.ChunkBatcherConfig(**LIVE_BATCHING))
     sinks = []
     if save is not None:
         Path(save).parent.mkdir(parents=True, exist_ok=True)
         sinks.append(rr.FileSink(str(save)))
     if spawn:
-        rr.spawn(recording=rec, connect=False)
+        rr.spawn(recording=rec, connect=False, executable_path=rerun_executable())
         sinks.append(rr.GrpcSink())
+    if grpc_url is not None:
+        sinks.append(rr.GrpcSink(grpc_url))
     if sinks:
         rec.set_sinks(*sinks)
-    if web:
-        uri = rr.serve_grpc(recording=rec)
-        rr.serve_web_viewer(web_port=web_port, open_browser=False, connect_to=uri)
     return rec
+
+
+class WebViewer:
+    """The Rerun web viewer and its gRPC proxy as one child process bound to 127.0.0.1
+    (``rerun --serve-web``), so a recording can tee to it and to a file at once."""
+
+    def __init__(self, web_port: int, grpc_port: int, group) -> None:
+        self.web_port, self.grpc_port = web_port, grpc_port
+        self.grpc_url = f"rerun+http://127.0.0.1:{grpc_port}/proxy"
+        self.url = f"http://127.0.0.1:{web_port}/?url={self.grpc_url.replace('+', '%2B')}"
+        group.start("rerun-web", [rerun_executable(), "--serve-web", "--bind", "127.0.0.1", "--port", str(grpc_port),
+                                  "--web-viewer-port", str(web_port), "--hide-welcome-screen"])
+        _wait_tcp(web_port, 30.0)
+        _wait_tcp(grpc_port, 30.0)
+
+
+def _wait_tcp(port: int, timeout_s: float) -> None:
+    import socket
+
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        with socket.socket() as s:
+            if s.connect_ex(("127.0.0.1", port)) == 0:
+                return
+        time.sleep(0.1)
+    raise RuntimeError(f"the Rerun web viewer did not listen on 127.0.0.1:{port} within {timeout_s:.0f} s")
 
 
 class VehicleClock:
@@ -169,7 +294,7 @@ class LiveRecorder:
         clock = VehicleClock()
         while not self._stop.is_set() and (deadline is None or time.monotonic() < deadline):
             m = self.conn.recv_match(blocking=True, timeout=0.2)
-            if m is not None and m.get_type() != "BAD_DATA" and m.get_srcSystem() == 1:
+            if m is not None and m.get_type() != "BAD_DATA" and m.get_srcSystem() == VEHICLE_SYSID:
                 if self.tlog is not None:
                     self.tlog.write(struct.pack(">Q", clock.stamp_usec(m) & ~3) + m.get_msgbuf())
                 self.recorder.on_message(m)
@@ -201,7 +326,7 @@ def tlog_to_recording(tlog: Path, recording) -> int:
         m = log.recv_match()
         if m is None:
             break
-        if m.get_type() != "BAD_DATA" and m.get_srcSystem() == 1:
+        if m.get_type() != "BAD_DATA" and m.get_srcSystem() == VEHICLE_SYSID:
             rec.on_message(m)
             n += 1
     return n

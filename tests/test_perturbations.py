@@ -177,3 +177,19 @@ def test_evaluators_take_wrapped_envs_and_the_pid_sees_the_sensors():
     noisy = run_episodes(agent, [EpisodeSpec(START, {"max_steps": 60, "perturbations": {
         "observation_noise": {"position_m": 0.05}}})])[0]
     assert not np.allclose(plain.distances, noisy.distances, atol=1e-4)  # noise reaches the PID
+
+
+def test_the_curriculum_share_picks_the_paper_task_or_the_general_one():
+    env = ArDroneGoToTargetEnv(observation="general", task="general")
+    env.general_task_share = 0.0  # the curriculum's start: the paper's starts around its target
+    targets = []
+    for seed in range(20):
+        env.reset(seed=seed)
+        targets.append(env.target_ned.copy())
+    assert all(np.allclose(t, PAPER_TARGET_NED) for t in targets)
+    env.general_task_share = 0.5
+    moved = 0
+    for seed in range(40):
+        env.reset(seed=seed)
+        moved += not np.allclose(env.target_ned, PAPER_TARGET_NED)
+    assert 10 <= moved <= 30  # about half drawn from the general task

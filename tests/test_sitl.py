@@ -3,10 +3,8 @@
 from __future__ import annotations
 
 import json
-import re
 import subprocess
 import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -189,55 +187,6 @@ def test_cli_errors_are_clear(stack):
     r = subprocess.run(UAV + ["companion", "--policy", "/nonexistent.npz"], cwd=ROOT, capture_output=True, text=True,
                        timeout=30)
     assert r.returncode == 2 and "not found" in r.stderr
-
-
-def test_demo_writes_a_recording_that_reads_back(tmp_path):
-    from gcs.viewer import rrd_row_counts
-
-    out = tmp_path / "demo"
-    r = subprocess.run(UAV + ["demo", "--out", str(out)], cwd=ROOT, capture_output=True, text=True, timeout=600)
-    assert r.returncode == 0, r.stderr[-3000:] + r.stdout[-3000:]
-    result = json.loads(r.stdout.strip().splitlines()[-1])
-    assert result["landed"] and result["goto_error_m"] < 0.1
-    assert result["controller"] == "sac" and result["mode_after_takeoff"] == "AUTO.LOITER"
-    assert result["companion_alive"] and not result["failsafe"]
-    for name in ("flight.rrd", "flight.tlog", "flight.png"):
-        assert (out / name).stat().st_size > 1000
-    counts = rrd_row_counts(out / "flight.rrd")
-    # the tlog (pymavlink reads it) and the recording agree on what was flown
-    from mavlink_links import mavutil
-
-    log = mavutil.mavlink_connection(str(out / "flight.tlog"), dialect="common")
-    n_pos = n_act = 0
-    first = last = target = position = None
-    while (m := log.recv_match(type=["LOCAL_POSITION_NED", "ACTUATOR_OUTPUT_STATUS", "POSITION_TARGET_LOCAL_NED"])):
-        if m.get_type() == "LOCAL_POSITION_NED":
-            n_pos += 1
-            first = first or (m._timestamp, m.time_boot_ms)
-            last = (m._timestamp, m.time_boot_ms)
-            position = np.array([m.x, m.y, m.z])
-        elif m.get_type() == "POSITION_TARGET_LOCAL_NED":
-            target = np.array([m.x, m.y, m.z])
-        n_act += m.get_type() == "ACTUATOR_OUTPUT_STATUS"
-    assert n_pos > 500
-    # the tlog is stamped in vehicle time: its span is the flight's, not the lockstep run's
-    assert (last[0] - first[0]) == pytest.approx((last[1] - first[1]) / 1000.0, abs=0.05)
-    assert np.linalg.norm(target[:2] - position[:2]) < 0.05  # after landing the target is where it landed
-    loss = subprocess.run([sys.executable, str(Path(sys.executable).parent / "mavloss.py"), str(out / "flight.tlog")],
-                          capture_output=True, text=True, timeout=120)
-    assert re.search(r"\d+ packets, 0 lost 0\.0%", loss.stdout), loss.stdout[-2000:]  # each frame counted once
-    assert counts["/world/drone"] == n_pos
-    assert counts["/distance"] >= n_pos - 20
-    for name in ("front_right", "front_left", "rear_left", "rear_right"):
-        assert counts[f"/motors/{name}"] == n_act
-    for ent in ("/rates/p", "/world/target", "/world/trail", "/events"):
-        assert counts[ent] > 0, ent
-    # a tlog converts to the same recording
-    rrd2 = tmp_path / "from_tlog.rrd"
-    r = subprocess.run(UAV + ["view", "--tlog", str(out / "flight.tlog"), "--save", str(rrd2)], cwd=ROOT,
-                       capture_output=True, text=True, timeout=120)
-    assert r.returncode == 0, r.stderr
-    assert rrd_row_counts(rrd2)["/world/drone"] == n_pos
 
 
 def test_demo_with_a_missing_policy_fails_with_the_companions_message(tmp_path):

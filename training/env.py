@@ -198,6 +198,9 @@ class ArDroneGoToTargetEnv(gym.Env):
         if task not in TASKS:
             raise ValueError(f"unknown task {task!r}; valid: {list(TASKS)}")
         self._task = task
+        self.general_task_share = 1.0
+        """task 'general': the probability that a reset draws the general task rather than the
+        paper's (its starts around its target): a training curriculum sets it."""
         self.action_space = gym.spaces.Box(-1.0, 1.0, (4,), np.float32)
         self._default_target = self._check_target(target_ned)
         self._default_max_steps = int(max_steps)
@@ -234,7 +237,8 @@ class ArDroneGoToTargetEnv(gym.Env):
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
         super().reset(seed=seed)
         options = dict(options or {})
-        if self._task == "general" and "start_state" not in options:
+        if self._task == "general" and "start_state" not in options and (
+                self.general_task_share >= 1.0 or self.np_random.random() < self.general_task_share):
             options = {**sample_general_task(self.np_random, self._default_max_steps), **options}
         known = {"start_state", "target_ned", "target_path_ned", "target_velocity_ned", "target_yaw_rad",
                  "model_options", "perturbations", "max_steps", "termination_distance_m"}

@@ -116,6 +116,10 @@ class SACConfig:
     task: str = "paper"
     """Training episodes: 'paper' (the paper's starts, fixed target) or 'general' (the whole
     envelope, targets anywhere, moving targets, target yaws: training.env.sample_general_task)."""
+    curriculum_env_steps: int = 0
+    """task 'general': the share of general-task episodes grows linearly from 0 (the paper's
+    starts around its target, which the fast recipe learns in ~350k steps) to 1 over this many
+    env steps; 0 = the general task from the start."""
     domain_randomization: str = "none"
     """'none', or a preset of training.perturbations.DR_PRESETS drawn per episode."""
     validation: str = "paper"
@@ -159,8 +163,8 @@ class SACConfig:
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
                 raise ValueError(f"{name} must be a finite number > 0, got {v}")
-        if self.learning_starts < 0 or self.max_wallclock_s < 0:
-            raise ValueError("learning_starts and max_wallclock_s must be >= 0")
+        if self.learning_starts < 0 or self.max_wallclock_s < 0 or self.curriculum_env_steps < 0:
+            raise ValueError("learning_starts, max_wallclock_s and curriculum_env_steps must be >= 0")
         if not 0 < self.gamma < 1:
             raise ValueError(f"gamma must be in (0, 1), got {self.gamma}")
         if not 0 < self.tau <= 1:
@@ -233,7 +237,8 @@ RECIPES: dict[str, SACConfig] = {
         recipe="general", observation="general", task="general", domain_randomization="general", reward="general",
         validation="general", critic_hidden=(64, 64, 64), actor_hidden=(64, 64), batch_size=256,
         total_env_steps=2_000_000, learning_starts=20_000, eval_every_env_steps=100_000,
-        checkpoint_every_env_steps=100_000, final_target_entropy=-12.0, max_wallclock_s=1200.0,
+        checkpoint_every_env_steps=100_000, final_target_entropy=-8.0, max_wallclock_s=1200.0,
+        curriculum_env_steps=300_000,
     ),
 }
 
@@ -858,6 +863,10 @@ def train(cfg: SACConfig, run_dir: Path, resume: bool = False, progress: bool = 
             recent_success = recent_success[-50:]
             state.env_steps += cfg.num_envs
             bar.update(cfg.num_envs)
+            if cfg.curriculum_env_steps:
+                share = min(1.0, state.env_steps / cfg.curriculum_env_steps)
+                for env in vec.envs:
+                    env.general_task_share = share
             if state.env_steps >= cfg.learning_starts:
                 if cfg.final_target_entropy is not None and cfg.autotune_alpha:
                     frac = min(1.0, state.env_steps / cfg.total_env_steps)
