@@ -17,6 +17,7 @@ Entities (NED world, ``world`` has RIGHT_HAND_Z_DOWN view coordinates):
 
 from __future__ import annotations
 
+import socket
 import struct
 import threading
 import time
@@ -250,6 +251,12 @@ def _wait_tcp(port: int, timeout_s: float) -> None:
     raise RuntimeError(f"the Rerun web viewer did not listen on 127.0.0.1:{port} within {timeout_s:.0f} s")
 
 
+DRAIN_QUIET_S = 0.3
+"""A stopping recorder stops after this long with nothing more to read."""
+RECEIVE_BUFFER_BYTES = 8 << 20
+"""The recorder's socket buffer: room for a lockstep flight's telemetry while it catches up."""
+
+
 class VehicleClock:
     """tlog timestamps in vehicle time: the wall clock at the first message plus the vehicle's
     own clock (time_boot_ms / time_usec of the messages that carry one), so a lockstep flight
@@ -281,6 +288,7 @@ class LiveRecorder:
         from mavlink_links import connect
 
         self.conn = connect(f"udpin:127.0.0.1:{port}", key=signing_key)
+        self.conn.port.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, RECEIVE_BUFFER_BYTES)
         self.tlog = None
         if tlog is not None:  # pymavlink's tlog: 8-byte big-endian usec (here vehicle time), then the frame
             Path(tlog).parent.mkdir(parents=True, exist_ok=True)
@@ -292,9 +300,17 @@ class LiveRecorder:
     def run(self, duration_s: float | None = None) -> None:
         deadline = None if duration_s is None else time.monotonic() + duration_s
         clock = VehicleClock()
-        while not self._stop.is_set() and (deadline is None or time.monotonic() < deadline):
-            m = self.conn.recv_match(blocking=True, timeout=0.2)
-            if m is not None and m.get_type() != "BAD_DATA" and m.get_srcSystem() == VEHICLE_SYSID:
+        quiet_since = None
+        while deadline is None or time.monotonic() < deadline:
+            m = self.conn.recv_match(blocking=True, timeout=0.05)
+            if m is None:
+                if self._stop.is_set():  # stopping: done once nothing more is waiting
+                    quiet_since = quiet_since or time.monotonic()
+                    if time.monotonic() - quiet_since >= DRAIN_QUIET_S:
+                        return
+                continue
+            quiet_since = None
+            if m.get_type() != "BAD_DATA" and m.get_srcSystem() == VEHICLE_SYSID:
                 if self.tlog is not None:
                     self.tlog.write(struct.pack(">Q", clock.stamp_usec(m) & ~3) + m.get_msgbuf())
                 self.recorder.on_message(m)
@@ -304,10 +320,12 @@ class LiveRecorder:
         self.thread.start()
         return self
 
-    def stop(self) -> None:
+    def stop(self, timeout_s: float = 60.0) -> None:
+        """Stop after recording what has arrived: a lockstep flight outruns the recorder, and the
+        end of the flight waits in the socket buffer."""
         self._stop.set()
         if self.thread is not None:
-            self.thread.join(timeout=5)
+            self.thread.join(timeout=timeout_s)
         if self.tlog is not None:
             self.tlog.close()
         self.conn.close()

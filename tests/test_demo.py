@@ -56,7 +56,11 @@ def test_demo_flies_with_the_companion_and_writes_a_recording_that_reads_back(de
         assert counts[ent] > 0, ent
     trail = sorted(k for k in counts if k.startswith("/world/trail/"))
     assert len(trail) == -(-n_pos // 100)  # one segment entity per 100 positions: linear in the flight
-    assert any(k.startswith("/container/") for k in counts)  # the blueprint travels in the file
+    from gcs.viewer import VIEW_NAMES, rerun_executable
+
+    printed = subprocess.run([rerun_executable(), "rrd", "print", "--verbose", str(out / "flight.rrd")],
+                             capture_output=True, text=True, timeout=120).stdout
+    assert printed.count("ViewBlueprint:display_name") == len(VIEW_NAMES)  # the blueprint travels in the file
     # a tlog converts to the same recording
     rrd2 = tmp_path / "from_tlog.rrd"
     r = subprocess.run(UAV + ["view", "--tlog", str(out / "flight.tlog"), "--save", str(rrd2)], cwd=ROOT,
@@ -87,7 +91,7 @@ def test_the_demo_tlog_reads_right_in_pymavlinks_log_tools(demo):
     assert re.search(r"\d+ packets, 0 lost 0\.0%", loss.stdout), loss.stdout[-2000:]  # each frame counted once
     summary = subprocess.run([sys.executable, str(tools / "mavsummarize.py"), str(out / "flight.tlog")],
                              capture_output=True, text=True, timeout=120)
-    travelled = re.search(r"Total distance travelled: ([\d.]+) meters", summary.stdout)
+    travelled = re.search(r"Total distance : ([\d.]+)m", summary.stdout)
     assert travelled and float(travelled.group(1)) > 2.0, summary.stdout[-2000:]  # GPS_RAW_INT: the square
 
 
