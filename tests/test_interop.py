@@ -28,8 +28,8 @@ class MavProxy:
     def __init__(self, port: int, home):
         env = dict(os.environ, HOME=str(home), PYTHONUNBUFFERED="1")
         self.p = subprocess.Popen(
-            [sys.executable, _mavproxy_exe(), f"--master=udpin:127.0.0.1:{port}", "--no-state",
-             "--default-modules=arm,mode,cmdlong,misc"],
+            [sys.executable, _mavproxy_exe(), f"--master=udpin:127.0.0.1:{port}", "--logfile", str(home / "mav.tlog"),
+             "--default-modules=link,arm,mode,cmdlong,misc"],
             stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env, cwd=home)
         self.lines: list[str] = []
         self.q: queue.Queue[str] = queue.Queue()
@@ -103,7 +103,7 @@ def test_mavproxy_flies_30_s_with_no_link_loss_modes_by_number_and_rtl(stack, tm
         mp.send("link")
         line = mp.expect("% loss", 10)
         assert "0 lost" in line and " 0.0% loss" in line, line
-        mp.send("rtl")  # MAV_CMD_NAV_RETURN_TO_LAUNCH
+        mp.send("long NAV_RETURN_TO_LAUNCH")  # what MAVSDK's return_to_launch sends
         mp.expect("RETURN_TO_LAUNCH: ACCEPTED")
         mp.expect("home reached: landing", 40)
         mp.expect("disarmed (landed)", 40)
