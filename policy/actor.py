@@ -105,7 +105,10 @@ def load_actor(spec: str | Path) -> NumpyActor:
                 raise ValueError("no layers")
             layers = [(data[f"w{i}"], data[f"b{i}"]) for i in range(n)]
     except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile) as exc:
-        raise ValueError(f"policy file {path} is corrupt or not a weights file: {exc}") from exc
+        why = str(exc).split(". If you trust")[0]  # numpy's advice to load it unsafely is not ours to pass on
+        if "pickled" in why or "Object arrays" in why:
+            why = "it holds pickled objects, not weight arrays (a weights file is an .npz of w0, b0, ...)"
+        raise ValueError(f"policy file {path} is corrupt or not a weights file: {why}") from None
     meta_path = path.with_suffix(".json")
     meta = json.loads(meta_path.read_text()) if meta_path.exists() else {}
     return NumpyActor(layers, meta)

@@ -124,3 +124,51 @@ def test_a_port_in_use_is_an_error_not_a_shared_socket(stack):
             holder2.close()
     finally:
         holder.close()
+
+
+def test_the_cli_speaks_one_way_everywhere(tmp_path, stack):
+    """--version; usage errors exit 2, refusals 1; the ground station's link options after the
+    subcommand too; a negative value reaches the vehicle (which names its range); no empty .rrd."""
+    r = _uav("--version")
+    assert r.returncode == 0 and r.stdout.startswith("uav ")
+    _one_line_error(_uav("sim", "--speed-factor", "fast"), 2, "--speed-factor must be a number > 0 or 'max'")
+    _one_line_error(_uav("sim", "--realtime", "--speed-factor", "4"), 2, "--speed-factor paces lockstep")
+    missing = tmp_path / "none.tlog"
+    rrd = tmp_path / "out.rrd"
+    _one_line_error(_uav("view", "--tlog", str(missing), "--save", str(rrd)), 2, f"tlog not found: {missing}")
+    assert not rrd.exists()
+    not_a_tlog = tmp_path / "bad.tlog"
+    not_a_tlog.write_bytes(b"\x00" * 10)
+    r = _uav("view", "--tlog", str(not_a_tlog), "--save", str(rrd))
+    assert r.returncode == 0 and "0 messages" in r.stdout, r.stderr  # nothing in it is a frame: an empty flight
+    for args in (["gcs", "params", "list", "--help"], ["gcs", "params", "set", "--help"], ["gcs", "land", "--help"],
+                 ["view", "--help"], ["demo", "--help"]):
+        r = _uav(*args)
+        assert r.returncode == 0 and len(r.stdout.split()) > 20, args
+    assert "s (wall clock) to wait for touchdown" in " ".join(_uav("gcs", "land", "--help").stdout.split())
+    stack.start_sim("--controller", "pid")
+    r = stack.gcs_cli("params", "set", "GF_RADIUS", "-5")
+    _one_line_error(r, 1, "GF_RADIUS")
+    assert "-5 outside [0.5, 1000]" in r.stderr, r.stderr
+    r = subprocess.run(UAV + ["gcs", "params", "list", "--port", str(stack.gcs)], cwd=ROOT, capture_output=True,
+                       text=True, timeout=60)
+    assert r.returncode == 0, r.stderr
+    line = next(ln for ln in r.stdout.splitlines() if ln.startswith("GF_RADIUS"))
+    assert line.split()[1:3] == ["10", "m"] and "geofence radius" in line  # value, unit, meaning
+    r = subprocess.run(UAV + ["gcs", "status", "--port", str(stack.gcs)], cwd=ROOT, capture_output=True, text=True,
+                       timeout=60)
+    assert r.returncode == 0 and "POSCTL" in r.stdout, r.stderr
+
+
+def test_a_policy_file_of_pickled_objects_is_refused_without_numpys_unsafe_advice(tmp_path):
+    import numpy as np
+
+    obj = tmp_path / "obj.npz"
+    with obj.open("wb") as fh:
+        np.save(fh, np.array([{"a": 1}], dtype=object), allow_pickle=True)
+    text = tmp_path / "text.npz"
+    text.write_text("hello")
+    for f in (obj, text):
+        r = _uav("companion", "--policy", str(f))
+        _one_line_error(r, 2, "is corrupt or not a weights file")
+        assert "unsafely" not in r.stderr and "allow_pickle" not in r.stderr, r.stderr

@@ -179,7 +179,7 @@ def test_gcs_track_square_matches_the_in_process_evaluation(stack, tmp_path):
 
 
 def test_cli_errors_are_clear(stack):
-    r = subprocess.run(UAV + ["gcs", "--port", "1", "--timeout", "1", "status"], cwd=ROOT, capture_output=True,
+    r = subprocess.run(UAV + ["gcs", "--port", "1", "--connect-timeout", "1", "status"], cwd=ROOT, capture_output=True,
                        text=True, timeout=30)
     assert r.returncode == 1 and "no vehicle heard" in r.stderr
     r = subprocess.run(UAV + ["gcs", "track", "circle"], cwd=ROOT, capture_output=True, text=True, timeout=30)

@@ -1,0 +1,54 @@
+"""``uav bench``: the benchmarks, each printing one JSON line on stdout (``--json PATH`` also
+writes it to a file)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import typer
+
+from uav_cli.common import write_json
+
+app = typer.Typer(help="Benchmarks (each prints one JSON line on stdout).", no_args_is_help=True)
+JSON_HELP = "also write the result to this JSON file"
+
+
+@app.command("env")
+def bench_env(json_path: Path = typer.Option(None, "--json", help=JSON_HELP),
+              steps: int = typer.Option(20000, help="steps per timed repeat"),
+              repeats: int = typer.Option(3, help="timed repeats (median reported)")) -> None:
+    """Environment steps/s: one env, the best vectorised layout, the bare JSBSim FDM."""
+    from benchmarks.bench_env import run
+
+    result = run(steps=steps, repeats=repeats)
+    typer.echo(json.dumps(result))
+    write_json(json_path, result)
+    typer.echo(f"single env {result['env_steps_per_s']:.0f} steps/s, vectorised "
+               f"{result['vector_env_steps_per_s']:.0f} ({result['vector_env_layout']}), raw JSBSim "
+               f"{result['raw_jsbsim_steps_per_s']:.0f} control periods/s", err=True)
+
+
+@app.command("train")
+def bench_train(json_path: Path = typer.Option(None, "--json", help=JSON_HELP),
+                updates: int = typer.Option(100, help="updates per timed block"),
+                repeats: int = typer.Option(5, help="timed blocks (median reported)")) -> None:
+    """Gradient updates/s of our SAC vs SB3's (same sizes, batch, run); the shipped recipe's
+    time to the bar as its training log recorded it (labelled so: not measured here)."""
+    from benchmarks.bench_train import run
+
+    result = run(updates, repeats)
+    typer.echo(json.dumps(result))
+    write_json(json_path, result)
+
+
+@app.command("loop")
+def bench_loop(json_path: Path = typer.Option(None, "--json", help=JSON_HELP),
+               window: float = typer.Option(3.0, help="seconds per timed window"),
+               repeats: int = typer.Option(3, help="timed windows (median reported)")) -> None:
+    """The MAVLink loop: lockstep steps/s (minimal and SAC companion), real-time latency, inference."""
+    from benchmarks.bench_loop import run
+
+    result = run(window, repeats)
+    typer.echo(json.dumps(result))
+    write_json(json_path, result)

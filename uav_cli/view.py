@@ -1,0 +1,79 @@
+"""``uav view``: Rerun recordings of the vehicle's telemetry (live, from a tlog, in a browser)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import typer
+
+from mavlink_links.ids import DEFAULT_GCS_PORT
+from uav_cli.common import check_tcp_ports_free, refuse, usage_error
+
+app = typer.Typer()
+
+
+@app.command("view")
+def view_cmd(
+    port: int = typer.Option(DEFAULT_GCS_PORT, help="UDP port the vehicle sends ground-station telemetry to"),
+    spawn: bool = typer.Option(False, "--spawn", help="open the native Rerun viewer"),
+    web: bool = typer.Option(False, "--web", help="serve the Rerun web viewer on 127.0.0.1 and print its address"),
+    web_port: int = typer.Option(9090, help="--web: the web viewer's HTTP port"),
+    grpc_port: int = typer.Option(9876, help="--web: the gRPC port the viewer reads the recording from"),
+    save: Path = typer.Option(None, "--save", help="write the recording to FILE.rrd (also with --web/--spawn)"),
+    tlog: Path = typer.Option(None, "--tlog", help="convert this recorded tlog instead of listening"),
+    tlog_out: Path = typer.Option(None, "--tlog-out", help="also record the raw telemetry as a tlog"),
+    duration: float = typer.Option(None, help="stop after N seconds (default: until Ctrl-C); with --tlog --web, "
+                                             "how long to keep serving"),
+    signing_key: str = typer.Option(None, "--signing-key", help="MAVLink 2 signing passphrase of the vehicle's "
+                                                                 "links (as given to `uav sim`)"),
+) -> None:
+    """Rerun telemetry: the drone, target, trail, motor PWM, rates, position, distance, events on sim time."""
+    import signal
+    import time
+
+    from gcs import viewer
+    from mavlink_links import signing_key as derive
+    from mavlink_links.launch import ProcessGroup
+
+    if not (spawn or web or save):
+        usage_error("choose at least one of --spawn, --web, --save FILE.rrd")
+    if tlog is not None and not tlog.is_file():
+        usage_error(f"tlog not found: {tlog}")  # before any .rrd is created
+    if web:
+        check_tcp_ports_free([web_port, grpc_port])
+    group = ProcessGroup()
+    stop = []
+    signal.signal(signal.SIGTERM, lambda *_: stop.append(1))
+    try:
+        server = viewer.WebViewer(web_port, grpc_port, group) if web else None
+        rec = viewer.new_recording(spawn=spawn, save=save, grpc_url=server.grpc_url if server else None)
+        if server is not None:
+            typer.echo(f"Rerun web viewer: {server.url}", err=True)
+        if tlog is not None:
+            try:
+                n = viewer.tlog_to_recording(tlog, rec)
+            except Exception as exc:
+                if save is not None:
+                    save.unlink(missing_ok=True)
+                usage_error(f"cannot read tlog {tlog}: {exc}")
+            rec.flush()
+            typer.echo(f"{n} messages from {tlog}" + (f" -> {save}" if save else ""))
+            if server is not None:  # keep serving what was converted
+                deadline = None if duration is None else time.monotonic() + duration
+                while not stop and (deadline is None or time.monotonic() < deadline) and group.alive("rerun-web"):
+                    time.sleep(0.2)
+            return
+        live = viewer.LiveRecorder(port, rec, tlog_out, derive(signing_key) if signing_key else None)
+        signal.signal(signal.SIGTERM, lambda *_: live._stop.set())
+        try:
+            live.run(duration)
+        finally:
+            live.stop()
+            rec.flush()
+        typer.echo(f"recorded {live.recorder.rows} positions" + (f" -> {save}" if save else ""))
+    except KeyboardInterrupt:
+        pass
+    except RuntimeError as exc:
+        refuse(str(exc))
+    finally:
+        group.stop()
