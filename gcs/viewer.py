@@ -8,8 +8,9 @@ Entities (NED world, ``world`` has RIGHT_HAND_Z_DOWN view coordinates):
   world/trail/NNNN         the path flown, in segments of TRAIL_SEGMENT points (each logged
                            while it grows, then left: the data grows linearly with the flight)
   world/target, world/target_path/NNNN   the target in force and the targets it has been
-  motors/<name>            per-motor PWM %;  rates/p|q|r  body rates, rad/s
-  position/<axis>/flown|target  NED position against the target per axis, m
+  motors                   the four motors' PWM % (one entity, a series per motor: few chunks)
+  rates                    body rates p, q, r, rad/s
+  position/<axis>          NED position flown and the target's, per axis, m
   distance                 to the target, m;  events  STATUSTEXT, mode and arming changes
 
 :func:`blueprint` lays them out (sent with every recording, so each load looks the same).
@@ -106,16 +107,13 @@ class FlightRecorder:
         self._log_rotors(np.zeros(4))
         rr.log("world/ground", rr.Boxes3D(centers=[[0, 0, 0.005]], half_sizes=[[2.5, 2.5, 0.005]],
                                           colors=[(200, 200, 200)]), static=True, recording=rec)
-        for i, name in enumerate(C.MOTOR_NAMES):
-            rr.log(f"motors/{name}", rr.SeriesLines(colors=[MOTOR_COLOURS[i]], names=[f"{name} [%]"]), static=True,
-                   recording=rec)
-        for name, colour in zip(("p", "q", "r"), MOTOR_COLOURS, strict=False):
-            rr.log(f"rates/{name}", rr.SeriesLines(colors=[colour], names=[f"{name} [rad/s]"]), static=True,
-                   recording=rec)
+        rr.log("motors", rr.SeriesLines(colors=MOTOR_COLOURS, names=[f"{n} [%]" for n in C.MOTOR_NAMES]),
+               static=True, recording=rec)
+        rr.log("rates", rr.SeriesLines(colors=MOTOR_COLOURS[:3], names=["p [rad/s]", "q [rad/s]", "r [rad/s]"]),
+               static=True, recording=rec)
         for axis in AXES:
-            rr.log(f"position/{axis}/flown", rr.SeriesLines(colors=[(30, 110, 220)], names=[f"{axis} flown [m]"]),
-                   static=True, recording=rec)
-            rr.log(f"position/{axis}/target", rr.SeriesLines(colors=[(220, 0, 220)], names=[f"{axis} target [m]"]),
+            rr.log(f"position/{axis}", rr.SeriesLines(colors=[(30, 110, 220), (220, 0, 220)],
+                                                      names=[f"{axis} flown [m]", f"{axis} target [m]"]),
                    static=True, recording=rec)
         rr.log("distance", rr.SeriesLines(colors=[(255, 140, 0)], names=["distance [m]"]), static=True, recording=rec)
 
@@ -151,20 +149,18 @@ class FlightRecorder:
             self.trail.append(self.position.tolist())
             if len(self.trail) % TRAIL_EVERY == 0 or len(self.trail) % TRAIL_SEGMENT == 1:
                 self._segmented("world/trail", self.trail, (255, 140, 0), 0.01)
-            for axis, v in zip(AXES, self.position, strict=True):
-                rr.log(f"position/{axis}/flown", rr.Scalars(float(v)), recording=rec)
             if self.target is not None:
                 rr.log("distance", rr.Scalars(float(np.linalg.norm(self.position - self.target))), recording=rec)
-                for axis, v in zip(AXES, self.target, strict=True):
-                    rr.log(f"position/{axis}/target", rr.Scalars(float(v)), recording=rec)
+                for axis, flown, target in zip(AXES, self.position, self.target, strict=True):
+                    rr.log(f"position/{axis}", rr.Scalars([float(flown), float(target)]), recording=rec)
             self.rows += 1
         elif t == "ATTITUDE_QUATERNION":
             self._time(msg.time_boot_ms / 1000.0)
             self.quat_xyzw = [msg.q2, msg.q3, msg.q4, msg.q1]  # MAVLink w, x, y, z -> Rerun x, y, z, w
         elif t == "ATTITUDE":
             self._time(msg.time_boot_ms / 1000.0)
-            for name, v in (("p", msg.rollspeed), ("q", msg.pitchspeed), ("r", msg.yawspeed)):
-                rr.log(f"rates/{name}", rr.Scalars(float(v)), recording=rec)
+            rr.log("rates", rr.Scalars([float(msg.rollspeed), float(msg.pitchspeed), float(msg.yawspeed)]),
+                   recording=rec)
         elif t == "POSITION_TARGET_LOCAL_NED":
             self._time(msg.time_boot_ms / 1000.0)
             target = np.array([msg.x, msg.y, msg.z])
@@ -176,8 +172,7 @@ class FlightRecorder:
                 self._segmented("world/target_path", self.targets, (220, 0, 220), 0.006)
         elif t == "ACTUATOR_OUTPUT_STATUS":
             self._time(msg.time_usec / 1e6)
-            for i, name in enumerate(C.MOTOR_NAMES):
-                rr.log(f"motors/{name}", rr.Scalars(float(msg.actuator[i])), recording=rec)
+            rr.log("motors", rr.Scalars([float(v) for v in msg.actuator[:4]]), recording=rec)
             self._log_rotors(msg.actuator[:4])
         elif t == "STATUSTEXT":
             rr.log("events", rr.TextLog(msg.text, level=_level(msg.severity)), recording=rec)

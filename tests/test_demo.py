@@ -3,11 +3,8 @@ tools read, and what a person sees in the Rerun web viewer is the blueprint's la
 
 from __future__ import annotations
 
-import difflib
 import json
-import os
 import re
-import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -16,8 +13,6 @@ import numpy as np
 import pytest
 
 from tests.sitl import ROOT, UAV
-
-BROWSER_DIR = ROOT / "tests" / "browser"
 
 
 @pytest.fixture(scope="module")
@@ -48,11 +43,9 @@ def test_demo_flies_with_the_companion_and_writes_a_recording_that_reads_back(de
     # the tlog (pymavlink reads it) and the recording agree on what was flown
     assert counts["/world/drone"] == n_pos
     assert counts["/distance"] >= n_pos - 20
-    for name in ("front_right", "front_left", "rear_left", "rear_right"):
-        assert counts[f"/motors/{name}"] == n_act
+    assert counts["/motors"] == n_act  # the four motors, one row per report
     assert counts["/world/drone/rotors"] == n_act + 1  # coloured by PWM at each report (+ the initial one)
-    for ent in ("/rates/p", "/world/target", "/world/velocity", "/position/north/flown", "/position/down/target",
-                "/events"):
+    for ent in ("/rates", "/world/target", "/world/velocity", "/position/north", "/position/down", "/events"):
         assert counts[ent] > 0, ent
     trail = sorted(k for k in counts if k.startswith("/world/trail/"))
     assert len(trail) == -(-n_pos // 100)  # one segment entity per 100 positions: linear in the flight
@@ -95,70 +88,25 @@ def test_the_demo_tlog_reads_right_in_pymavlinks_log_tools(demo):
     assert travelled and float(travelled.group(1)) > 2.0, summary.stdout[-2000:]  # GPS_RAW_INT: the square
 
 
-def _browser_tools() -> dict[str, str | None]:
-    return {"chromium": shutil.which("chromium"), "node": shutil.which("node"), "tesseract": shutil.which("tesseract"),
-            "playwright-core": str(BROWSER_DIR / "node_modules" / "playwright-core")
-            if (BROWSER_DIR / "node_modules" / "playwright-core").exists() else None}
-
-
 def test_the_demo_recording_shows_the_blueprint_in_a_real_browser(demo):
     """Open the demo's .rrd in the Rerun web viewer in headless chromium, screenshot it beside the
     demo's outputs (viewer.png), and read the view names off the pixels (OCR): the viewer draws
     on a canvas, so the names a person reads are only in the picture."""
     from gcs.viewer import VIEW_NAMES, rerun_executable
     from mavlink_links.launch import ProcessGroup
-    from tests.test_interop import _require
+    from tests import rerun_browser as B
 
-    missing = [k for k, v in _browser_tools().items() if v is None]
-    _require(not missing, f"browser test tools {missing} (scripts/setup.sh --dev installs them)")
+    B.require_tools()
     out, _ = demo
-    web, grpc = _free_tcp_port(), _free_tcp_port()
+    web, grpc = B.free_tcp_port(), B.free_tcp_port()
     group = ProcessGroup(log_dir=out)
     try:
         group.start("rerun-web", [rerun_executable(), "--web-viewer", "--bind", "127.0.0.1", "--web-viewer-port",
                                   str(web), "--port", str(grpc), str(out / "flight.rrd")])
-        url = f"http://127.0.0.1:{web}/?url=rerun%2Bhttp%3A%2F%2F127.0.0.1%3A{grpc}%2Fproxy"
         shot = out / "viewer.png"
-        r = subprocess.run(["node", "look.mjs", url, str(shot), "25"], cwd=BROWSER_DIR, capture_output=True,
-                           text=True, timeout=240, env=dict(os.environ, CHROMIUM=shutil.which("chromium")))
-        assert r.returncode == 0, r.stderr[-2000:]
+        B.screenshot(B.viewer_url(web, grpc), shot, wait_s=25)
     finally:
         group.stop()
-    text = ocr(shot)
-    lines = [ln.strip() for ln in text.splitlines() if ln.strip()]
-    missing = [name for name in VIEW_NAMES if not _seen(name, lines)]
+    lines = B.ocr_lines(shot)
+    missing = [name for name in VIEW_NAMES if not B.seen(name, lines)]
     assert not missing, f"views not seen in {shot}: {missing}; OCR read:\n" + "\n".join(lines[:80])
-
-
-def ocr(png: Path) -> str:
-    """Tesseract on the screenshot scaled 3x in grey (UI text is small)."""
-    from PIL import Image
-
-    up = png.with_name(png.stem + "_ocr.png")
-    im = Image.open(png).convert("L")
-    im.resize((im.width * 3, im.height * 3), Image.LANCZOS).save(up)
-    r = subprocess.run(["tesseract", str(up), "-", "--psm", "11"], capture_output=True, text=True, timeout=120)
-    up.unlink(missing_ok=True)
-    assert r.returncode == 0, r.stderr
-    return r.stdout
-
-
-def _seen(name: str, lines: list[str]) -> bool:
-    """``name`` on one OCR line, allowing a misread character or two (a bracket, a 'g' for 'q')."""
-    want = name.lower()
-    for line in lines:
-        line = line.lower()
-        if want in line:
-            return True
-        for i in range(max(1, len(line) - len(want) + 1)):
-            if difflib.SequenceMatcher(None, want, line[i:i + len(want)]).ratio() >= 0.85:
-                return True
-    return False
-
-
-def _free_tcp_port() -> int:
-    import socket
-
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]

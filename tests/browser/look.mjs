@@ -15,8 +15,9 @@ try {
   const t0 = Date.now();
   await page.goto(url, { waitUntil: "load", timeout: 60000 });
   await page.waitForTimeout(Number(waitS) * 1000);
+  const shotWall = Date.now();
   await page.screenshot({ path: shot, timeout: 120000 });
-  console.log(JSON.stringify({ url, screenshot: shot, seconds: (Date.now() - t0) / 1000 }));
+  console.log(JSON.stringify({ url, screenshot: shot, seconds: (Date.now() - t0) / 1000, shot_wall_ms: shotWall }));
 } finally {
   await browser.close();
 }

@@ -1,0 +1,77 @@
+"""Looking at the Rerun web viewer as a person does: Debian's chromium driven by playwright-core
+(tests/browser/look.mjs) takes a screenshot; tesseract reads it (the viewer draws on a canvas,
+so what it shows is only in the pixels)."""
+
+from __future__ import annotations
+
+import difflib
+import json
+import os
+import re
+import shutil
+import socket
+import subprocess
+from pathlib import Path
+
+BROWSER_DIR = Path(__file__).resolve().parent / "browser"
+
+
+def require_tools() -> None:
+    """Skip on a developer's machine without them; fail in CI (scripts/setup.sh --dev installs them)."""
+    from tests.test_interop import _require
+
+    tools = {"chromium": shutil.which("chromium"), "node": shutil.which("node"), "tesseract": shutil.which("tesseract"),
+             "playwright-core": (BROWSER_DIR / "node_modules" / "playwright-core").exists() or None}
+    missing = [k for k, v in tools.items() if v is None]
+    _require(not missing, f"browser test tools {missing} (scripts/setup.sh --dev installs them)")
+
+
+def viewer_url(web_port: int, grpc_port: int) -> str:
+    return f"http://127.0.0.1:{web_port}/?url=rerun%2Bhttp%3A%2F%2F127.0.0.1%3A{grpc_port}%2Fproxy"
+
+
+def screenshot(url: str, png: Path, wait_s: float) -> dict:
+    """Open ``url``, let it draw ``wait_s``, screenshot to ``png``; returns look.mjs's JSON
+    (``shot_wall_ms``: the wall clock, ms since the epoch, when the screenshot began)."""
+    r = subprocess.run(["node", "look.mjs", url, str(png), str(wait_s)], cwd=BROWSER_DIR, capture_output=True,
+                       text=True, timeout=wait_s + 240, env=dict(os.environ, CHROMIUM=shutil.which("chromium") or ""))
+    assert r.returncode == 0, r.stderr[-2000:]
+    return json.loads(r.stdout.strip().splitlines()[-1])
+
+
+def ocr_lines(png: Path) -> list[str]:
+    """Tesseract on the screenshot scaled 3x in grey (UI text is small); non-empty lines."""
+    from PIL import Image
+
+    up = png.with_name(png.stem + "_ocr.png")
+    im = Image.open(png).convert("L")
+    im.resize((im.width * 3, im.height * 3), Image.LANCZOS).save(up)
+    r = subprocess.run(["tesseract", str(up), "-", "--psm", "11"], capture_output=True, text=True, timeout=180)
+    up.unlink(missing_ok=True)
+    assert r.returncode == 0, r.stderr
+    return [ln.strip() for ln in r.stdout.splitlines() if ln.strip()]
+
+
+def seen(name: str, lines: list[str]) -> bool:
+    """``name`` on one OCR line, allowing a misread character or two (a bracket, a 'g' for 'q')."""
+    want = name.lower()
+    for line in lines:
+        line = line.lower()
+        if want in line:
+            return True
+        for i in range(max(1, len(line) - len(want) + 1)):
+            if difflib.SequenceMatcher(None, want, line[i:i + len(want)]).ratio() >= 0.85:
+                return True
+    return False
+
+
+def cursor_time_s(lines: list[str]) -> float | None:
+    """The time panel's cursor ("+51.600s"): the only time the viewer prints with milliseconds."""
+    times = [float(m.group(1)) for ln in lines for m in re.finditer(r"\+(\d+\.\d{3})\s?s", ln)]
+    return max(times) if times else None
+
+
+def free_tcp_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]

@@ -1,0 +1,64 @@
+"""A live `uav view --web` keeps up with a real-time flight: the web viewer's time cursor, read off
+a screenshot in a real browser, is under a second behind the vehicle's clock at that moment."""
+
+from __future__ import annotations
+
+import subprocess
+import threading
+import time
+
+import numpy as np
+
+from tests import rerun_browser as B
+from tests.sitl import ROOT, UAV
+
+LAG_BAR_S = 1.0
+
+
+def test_a_live_web_view_stays_under_a_second_behind(stack, tmp_path):
+    from gcs.client import VehicleClient
+    from mavlink_links import free_udp_port
+
+    B.require_tools()
+    view_port, web, grpc = free_udp_port(), B.free_tcp_port(), B.free_tcp_port()
+    stack.start_sim("--realtime", "--controller", "pid", "--gcs-port", str(view_port))
+    viewer = subprocess.Popen(UAV + ["view", "--web", "--port", str(view_port), "--web-port", str(web),
+                                     "--grpc-port", str(grpc), "--save", str(tmp_path / "live.rrd")],
+                              cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                              start_new_session=True)
+    try:
+        c = VehicleClient(stack.gcs, timeout_s=20)
+        c.arm()
+        c.takeoff(1.5)
+        clock: list[tuple[float, float]] = []  # (wall s since the epoch, vehicle s) as the vehicle speaks
+        done = threading.Event()
+
+        def follow() -> None:
+            while not done.is_set():
+                m = c.pump(0.05, until=lambda m: m.get_type() == "LOCAL_POSITION_NED")
+                if m is not None:
+                    clock.append((time.time(), m.time_boot_ms / 1000.0))
+
+        thread = threading.Thread(target=follow, daemon=True)
+        thread.start()
+        shot = tmp_path / "live.png"
+        info = B.screenshot(B.viewer_url(web, grpc), shot, wait_s=20)
+        done.set()
+        thread.join(5)
+        walls, vehicle = np.array(clock).T
+        vehicle_at_shot = float(np.interp(info["shot_wall_ms"] / 1000.0, walls, vehicle))
+        shown = B.cursor_time_s(B.ocr_lines(shot))
+        assert shown is not None, f"no time cursor read in {shot}"
+        lag = vehicle_at_shot - shown
+        print(f"live view lag {lag:.3f} s (vehicle {vehicle_at_shot:.3f} s, viewer {shown:.3f} s)")
+        assert -0.5 < lag < LAG_BAR_S, (lag, vehicle_at_shot, shown)
+    finally:
+        import os
+        import signal
+
+        os.killpg(viewer.pid, signal.SIGTERM)
+        try:
+            viewer.wait(15)
+        except subprocess.TimeoutExpired:
+            os.killpg(viewer.pid, signal.SIGKILL)
+            viewer.wait()
