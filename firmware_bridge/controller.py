@@ -220,7 +220,7 @@ class LandingController:
         self.landed = False
 
     def update(self, position_ned, velocity_ned, euler_rad, body_rates) -> tuple[np.ndarray, bool]:
-        """Returns (pwm, motors_stopped)."""
+        """Returns (pwm, cut): cut once touchdown is detected (the firmware then disarms)."""
         if self.landed:
             return np.zeros(4), True
         p = np.asarray(position_ned, dtype=np.float64)

@@ -11,8 +11,6 @@ z down), everywhere. The paper's world is z-up; convert only with
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import numpy as np
 
 GRAVITY_MPS2 = 9.80665
@@ -24,7 +22,6 @@ FT_TO_M = 0.3048
 N_TO_LBF = 0.2248089431
 NM_TO_LBFFT = 0.7375621493
 KG_TO_LB = 2.2046226218
-KGM2_TO_SLUGFT2 = 0.7375621493
 
 MASS_KG = 0.430
 """Paper's simulated drone (decoded from its scene)."""
@@ -52,11 +49,6 @@ CONTROL_DT_S = 0.05
 """The policy's control period (paper)."""
 PHYSICS_DT_S = 1.0 / 200.0
 """JSBSim integration step; the paper's simulator used 5 ms."""
-
-# Literature alternatives, documented, not used by default.
-LITERATURE_MASS_KG = 0.429
-LITERATURE_INERTIA_KGM2 = (2.24e-3, 2.99e-3, 4.80e-3)
-LITERATURE_ARM_LENGTH_M = 0.1785
 
 # ---------------------------------------------------------------------------
 # Motor order: X layout, counter-clockwise numbering seen from above, starting
@@ -106,16 +98,23 @@ HOVER_PWM = float(pwm_for_thrust(MASS_KG * GRAVITY_MPS2 / 4.0))
 
 
 PWM_PER_ACTION = 0.5 * (PWM_MAX - PWM_MIN)
+ACTION_SIZE = 4
+"""One action per motor, in MOTOR_NAMES order."""
+
+
+def _affine_pwm(a):
+    """The one action->PWM formula: [-1, 1] -> [0, 100] (the reference clipped 100*a instead)."""
+    return (a + 1.0) * PWM_PER_ACTION + PWM_MIN
 
 
 def action_to_pwm(action: np.ndarray) -> np.ndarray:
-    """The one action->PWM map: affine [-1, 1] -> [0, 100] (the reference clipped 100*a instead)."""
-    return (np.clip(action, -1.0, 1.0) + 1.0) * PWM_PER_ACTION + PWM_MIN
+    """The one action->PWM map (out-of-range actions clipped)."""
+    return _affine_pwm(np.clip(action, -1.0, 1.0))
 
 
 def action_to_pwm_values(action: list[float]) -> list[float]:
     """:func:`action_to_pwm` on plain floats already in [-1, 1] (the environment's hot path)."""
-    return [(a + 1.0) * PWM_PER_ACTION + PWM_MIN for a in action]
+    return [_affine_pwm(a) for a in action]
 
 
 def pwm_to_action(pwm: np.ndarray) -> np.ndarray:
@@ -144,12 +143,3 @@ def zup_euler_to_ned(roll: float, pitch: float, yaw: float) -> tuple[float, floa
     Rotating the frames by 180 deg about x flips the sign of pitch and yaw and keeps roll.
     """
     return roll, -pitch, -yaw
-
-
-@dataclass(frozen=True)
-class MotorLayout:
-    """Documented per-motor geometry, kept together for consumers (viewer, mixer)."""
-
-    names: tuple[str, ...] = MOTOR_NAMES
-    positions_frd_m: tuple[tuple[float, float, float], ...] = tuple(map(tuple, MOTOR_POSITIONS_FRD_M))
-    yaw_sign: tuple[float, ...] = tuple(MOTOR_YAW_SIGN)

@@ -12,7 +12,21 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from mavlink_links import DEFAULT_GCS_PORT, HOME_ALT_M, PX4_MODES, connect, mavlink, mode_name, ned_to_latlon
+from flightsim.constants import MOTOR_NAMES
+from mavlink_links import (
+    DEFAULT_GCS_PORT,
+    FIRMWARE_COMPID,
+    HOME_ALT_M,
+    PX4_MODES,
+    VEHICLE_SYSID,
+    connect,
+    mavlink,
+    mode_name,
+    ned_to_latlon,
+)
+
+VEHICLE = (VEHICLE_SYSID, FIRMWARE_COMPID)
+"""The (target_system, target_component) every command addresses."""
 
 SETPOINT_STREAM_S = 0.1
 """A held OFFBOARD setpoint is re-sent this often (wall clock): well inside COM_OF_LOSS_T."""
@@ -62,11 +76,11 @@ class VehicleClient:
         t = m.get_type()
         if t == "BAD_DATA":
             return
-        if m.get_srcSystem() != 1 and t != "COMMAND_ACK":
+        if m.get_srcSystem() != VEHICLE_SYSID and t != "COMMAND_ACK":
             return
         self.snap.latest[t] = m
         self.snap.counts[t] = self.snap.counts.get(t, 0) + 1
-        if t == "HEARTBEAT" and m.get_srcComponent() == 1:
+        if t == "HEARTBEAT" and m.get_srcComponent() == FIRMWARE_COMPID:
             self.snap.heartbeat_wall = time.monotonic()
         elif t == "STATUSTEXT":
             self.snap.statustexts.append(m.text)
@@ -117,9 +131,9 @@ class VehicleClient:
         for attempt in range(retries + 1):
             n_text = len(self.snap.statustexts)
             if frame is None:
-                self.conn.mav.command_long_send(1, 1, command, attempt, *p)
+                self.conn.mav.command_long_send(*VEHICLE, command, attempt, *p)
             else:
-                self.conn.mav.command_int_send(1, 1, frame, command, 0, 0, *p[:4], int(p[4]), int(p[5]), p[6])
+                self.conn.mav.command_int_send(*VEHICLE, frame, command, 0, 0, *p[:4], int(p[4]), int(p[5]), p[6])
             ack = self.pump(timeout_s / (retries + 1),
                             until=lambda m: m.get_type() == "COMMAND_ACK" and m.command == command)
             if ack is not None:
@@ -178,7 +192,7 @@ class VehicleClient:
         if yaw_rad is not None:
             mask &= ~mavlink.POSITION_TARGET_TYPEMASK_YAW_IGNORE
             yaw = float(yaw_rad)
-        self.conn.mav.set_position_target_local_ned_send(time_boot_ms, 1, 1, mavlink.MAV_FRAME_LOCAL_NED,
+        self.conn.mav.set_position_target_local_ned_send(time_boot_ms, *VEHICLE, mavlink.MAV_FRAME_LOCAL_NED,
                                                          mask, *p, *v, 0, 0, 0, yaw, 0)
 
     def target_in_force(self) -> np.ndarray | None:
@@ -306,7 +320,7 @@ class VehicleClient:
                 return total[0] is not None and len(got) >= total[0]
             return False
 
-        self.conn.mav.param_request_list_send(1, 1)
+        self.conn.mav.param_request_list_send(*VEHICLE)
         if self.pump(timeout_s, until=take) is None and (total[0] is None or len(got) < total[0]):
             raise GcsError(f"parameter list incomplete: {len(got)} of {total[0]}")
         return got
@@ -314,7 +328,7 @@ class VehicleClient:
     def param_get(self, name: str, timeout_s: float = 3.0, retries: int = 2) -> float:
         m = None
         for _ in range(retries + 1):  # UDP: a request or its answer can be lost; ask again
-            self.conn.mav.param_request_read_send(1, 1, name.encode(), -1)
+            self.conn.mav.param_request_read_send(*VEHICLE, name.encode(), -1)
             m = self.pump(timeout_s / (retries + 1),
                           until=lambda m: m.get_type() == "PARAM_VALUE" and m.param_id == name)
             if m is not None:
@@ -326,7 +340,7 @@ class VehicleClient:
 
     def param_set(self, name: str, value: float, timeout_s: float = 3.0) -> float:
         n_text = len(self.snap.statustexts)
-        self.conn.mav.param_set_send(1, 1, name.encode(), float(value), mavlink.MAV_PARAM_TYPE_REAL32)
+        self.conn.mav.param_set_send(*VEHICLE, name.encode(), float(value), mavlink.MAV_PARAM_TYPE_REAL32)
         m = self.pump(timeout_s, until=lambda m: (m.get_type() == "PARAM_VALUE" and m.param_id == name) or
                       (m.get_type() == "STATUSTEXT" and name in m.text))
         if m is None:
@@ -355,7 +369,7 @@ class VehicleClient:
                          f"distance {np.linalg.norm(pos - tgt):.3f} m")
         if act is not None:
             lines.append("motor PWM " + "  ".join(f"{v:5.1f}" for v in act.actuator[:4]) +
-                         "   (front-right, front-left, rear-left, rear-right)")
+                         f"   ({', '.join(MOTOR_NAMES)})")
         age = time.monotonic() - self.snap.heartbeat_wall
         lines.append(f"link      heartbeat {age:.1f} s ago, {sum(self.snap.counts.values())} messages")
         if self.snap.statustexts:

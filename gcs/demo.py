@@ -14,6 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
+from flightsim import constants as C
 from mavlink_links import free_udp_port
 from mavlink_links.launch import UAV, ProcessGroup
 
@@ -21,9 +22,9 @@ from mavlink_links.launch import UAV, ProcessGroup
 def run_demo(out: Path, policy: str = "default", spawn: bool = False, lockstep: bool = True, echo=print) -> dict:
     """Fly the demo; raises RuntimeError (with the companion's own message) if the SAC companion
     is not the one flying: a demo that the baseline flew is no SAC result."""
+    from flightsim.paper import trajectory
     from gcs.client import GcsError, VehicleClient
     from gcs.viewer import LiveRecorder, new_recording
-    from training.protocols import trajectory
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -149,7 +150,7 @@ def summarise_tlog(tlog: Path, png: Path) -> None:
     ax.set_ylabel("distance to target [m]")
     ax = axes[1, 1]
     if len(pwm_a):
-        for i, name in enumerate(("front-right", "front-left", "rear-left", "rear-right")):
+        for i, name in enumerate(C.MOTOR_NAMES):
             ax.plot(pwm_a[:, 0], pwm_a[:, 1 + i], lw=0.7, label=name)
     ax.set_xlabel("sim time [s]")
     ax.set_ylabel("PWM")

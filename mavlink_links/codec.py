@@ -47,9 +47,7 @@ class FastMessage:
         return self._cls(*(getattr(self, f) for f in self._cls.fieldnames))
 
     def pack(self, mav) -> bytes:
-        if mav.signing.sign_outgoing:
-            return self.to_pymavlink().pack(mav)
-        return _frame(mav, self._cls, self._payload)
+        return _signed_or_framed(mav, self._cls, self._payload, self.to_pymavlink)
 
 
 _DECODING_PLANS: dict[type, tuple] = {}
@@ -102,9 +100,7 @@ class Encoded:
         return self.cls.msgname
 
     def pack(self, mav: mavlink.MAVLink) -> bytes:
-        if mav.signing.sign_outgoing:
-            return self.cls(*self.fields).pack(mav)
-        return _frame(mav, self.cls, self.payload)
+        return _signed_or_framed(mav, self.cls, self.payload, lambda: self.cls(*self.fields))
 
 
 _ENCODING_PLANS: dict[type, tuple[bool, tuple]] = {}
@@ -141,6 +137,11 @@ def pack_fast(mav: mavlink.MAVLink, cls, *fields) -> bytes:
     """Encode a message straight from its field values (pymavlink's ``fieldnames`` order),
     skipping the message object; signed links go through pymavlink."""
     return frame_message(mav, Encoded(cls, *fields))
+
+
+def _signed_or_framed(mav: mavlink.MAVLink, cls, payload: bytes, as_pymavlink) -> bytes:
+    """Signed links go through pymavlink (it signs); unsigned ones get our frame of the payload."""
+    return as_pymavlink().pack(mav) if mav.signing.sign_outgoing else _frame(mav, cls, payload)
 
 
 def _frame(mav: mavlink.MAVLink, cls, payload: bytes) -> bytes:

@@ -55,18 +55,14 @@ def _now_signing_timestamp() -> int:
     return int((time.time() - 1420070400) * 100_000)
 
 
-def enable_signing(mav: mavlink.MAVLink, key: bytes, link_id: int = 0, sign_outgoing: bool = True,
-                   allow_unsigned: tuple[int, ...] = ()) -> None:
-    """Sign outgoing packets and reject unsigned / wrongly signed / replayed incoming ones.
-
-    ``allow_unsigned``: message ids accepted unsigned (e.g. RADIO_STATUS); empty by default.
-    """
+def enable_signing(mav: mavlink.MAVLink, key: bytes, link_id: int = 0, sign_outgoing: bool = True) -> None:
+    """Sign outgoing packets and reject unsigned / wrongly signed / replayed incoming ones (no
+    message is accepted unsigned)."""
     mav.signing.secret_key = key
     mav.signing.link_id = link_id
     mav.signing.sign_outgoing = sign_outgoing
     mav.signing.timestamp = _now_signing_timestamp()
-    allowed = frozenset(allow_unsigned)
-    mav.signing.allow_unsigned_callback = (lambda _mav, msgid: msgid in allowed) if allowed else None
+    mav.signing.allow_unsigned_callback = None
     mav.check_signature = types.MethodType(_safe_check_signature, mav)
 
 

@@ -12,10 +12,10 @@ from pathlib import Path
 
 import numpy as np
 
+from flightsim.constants import ACTION_SIZE
 from policy.observation import OBSERVATION_VERSIONS, observation_size
 
 DEFAULT_WEIGHTS = Path(__file__).parent / "weights" / "sac_ardrone.npz"
-ACTION_SIZE = 4
 
 
 class NumpyActor:

@@ -48,7 +48,7 @@ def test_reaches_target_and_settles():
 
 def test_recovers_from_45_degree_tilt():
     m = ArDroneModel()
-    m.reset(state_at((0, 0, -2.0), euler=(np.radians(45), np.radians(-45) * 0, 0.3)))
+    m.reset(state_at((0, 0, -2.0), euler=(np.radians(45), 0.0, 0.3)))
     tr = fly(m, CascadedController(), np.array([0, 0, -2.0]), 100)
     assert np.abs(tr[-1, 6:8]).max() < np.radians(2)
     assert np.linalg.norm(tr[-1, 0:3] - [0, 0, -2.0]) < 0.05

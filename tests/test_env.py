@@ -7,7 +7,7 @@ from gymnasium.utils.env_checker import check_env
 
 from flightsim import constants as C
 from flightsim.model import state_at
-from policy.observation import OBSERVATION_LAYOUT, OBSERVATION_SIZE, build_observation
+from policy.observation import OBSERVATION_LAYOUT, OBSERVATION_SIZE
 from training.env import START_ANGLE_VALUES, ArDroneGoToTargetEnv
 
 
@@ -26,15 +26,15 @@ def test_observation_layout_pinned():
     st = state_at((1.0, 2.0, -3.0), euler=(0.1, 0.2, 0.3), velocity_ned=(0.4, 0.5, 0.6), body_rates=(0.7, 0.8, 0.9))
     obs, _ = env.reset(options={"start_state": st, "target_ned": (0.5, 0.5, -1.0)})
     assert np.allclose(obs[0:3], [0.5, 1.5, -2.0], atol=1e-6)
-    s = env.model.state()
-    assert np.allclose(obs[3:12], s.rotation_matrix.ravel(), atol=1e-6)
+    # body(FRD) -> world(NED) = Rz(yaw) Ry(pitch) Rx(roll), written out here, not taken from the model
+    roll, pitch, yaw = 0.1, 0.2, 0.3
+    rx = np.array([[1, 0, 0], [0, np.cos(roll), -np.sin(roll)], [0, np.sin(roll), np.cos(roll)]])
+    ry = np.array([[np.cos(pitch), 0, np.sin(pitch)], [0, 1, 0], [-np.sin(pitch), 0, np.cos(pitch)]])
+    rz = np.array([[np.cos(yaw), -np.sin(yaw), 0], [np.sin(yaw), np.cos(yaw), 0], [0, 0, 1]])
+    assert np.allclose(obs[3:12], (rz @ ry @ rx).ravel(), atol=1e-6)
     assert np.allclose(obs[12:15], [0.7, 0.8, 0.9], atol=1e-6)
     assert np.allclose(obs[15:18], [0.4, 0.5, 0.6], atol=1e-6)
     assert np.allclose(obs[18:22], 0)
-    # the env's observation is exactly the shared builder's
-    ref = build_observation(s.position_ned_m, (0.5, 0.5, -1.0), s.rotation_matrix, s.body_rates_radps,
-                            s.velocity_ned_mps, np.zeros(4))
-    assert np.array_equal(obs, ref)
 
 
 def test_action_maps_affinely_to_pwm():
@@ -104,7 +104,7 @@ def test_start_distribution_is_the_papers():
         assert np.allclose(s[3:6], 0) and np.allclose(s[9:12], 0)
     assert xs == {-1.5, -1.0, -0.5, 0.0, 0.5, 1.0, 1.5}
     assert zs <= {round(1.2 + 0.1 * k, 6) for k in range(11)} and len(zs) == 11
-    assert angles <= {round(a, 6) for a in START_ANGLE_VALUES} | {round(-a, 6) for a in START_ANGLE_VALUES}
+    assert angles == {round(a, 6) for a in START_ANGLE_VALUES}  # every listed angle is drawn, nothing else
 
 
 def test_seed_reproduces():
@@ -155,9 +155,17 @@ def test_random_actions_never_produce_nonfinite_states():
     env = ArDroneGoToTargetEnv()
     env.reset(seed=1)
     rng = np.random.default_rng(1)
+    # the most angular acceleration the motors can give (full differential thrust; reaction torque)
+    dt = C.thrust_newtons(C.PWM_MAX) - C.thrust_newtons(C.PWM_MIN)
+    alpha_max = np.array([2 * dt * C.ROTOR_OFFSET_M / C.INERTIA_KGM2[0], 2 * dt * C.ROTOR_OFFSET_M / C.INERTIA_KGM2[1],
+                          4 * C.REACTION_TORQUE_NM_PER_PWM * C.PWM_MAX / C.INERTIA_KGM2[2]])
+    steps = 0
     for _ in range(3000):
         obs, r, term, trunc, _ = env.step(rng.uniform(-1, 1, 4).astype(np.float32))
+        steps += 1
         assert np.isfinite(obs).all() and np.isfinite(r)
-        assert np.abs(obs[12:15]).max() < 100  # no contact explosion
+        # from rest, no faster than the motors alone could spin it: ground contact adds no energy
+        assert np.all(np.abs(obs[12:15]) <= alpha_max * steps * C.CONTROL_DT_S + 1.0), (steps, obs[12:15])
         if term or trunc:
             env.reset()
+            steps = 0

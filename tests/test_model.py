@@ -159,7 +159,15 @@ def test_model_options_change_the_physics(model):
     assert climb({"mass_scale": 1.2}).position_ned_m[2] > -1.9  # heavier sinks
     assert climb({"thrust_scale": (1.1, 1.1, 1.1, 1.1)}).position_ned_m[2] < -2.1
     assert climb({"external_force_ned_n": (1.0, 0, 0)}).position_ned_m[0] > 0.1
-    assert climb({"thrust_fits": C.PER_MOTOR_THRUST_FITS}).euler_rad.any()
+    # the identification's four fits differ: at hover PWM the left and front pairs push harder or
+    # softer, and the drone rolls and pitches the way that imbalance says (FRD: left thrust rolls
+    # right-wing-down, front thrust pitches nose up)
+    t = [C.thrust_newtons(C.HOVER_PWM, fit) for fit in C.PER_MOTOR_THRUST_FITS]
+    fr, fl, rl, rr = t
+    model.reset(state_at((0, 0, -2.0)), {"thrust_fits": C.PER_MOTOR_THRUST_FITS})
+    rates = model.step(np.full(4, C.HOVER_PWM)).body_rates_radps  # one step: the torque's first effect
+    assert np.sign(rates[0]) == np.sign((fl + rl) - (fr + rr)) and abs(rates[0]) > 1e-2
+    assert np.sign(rates[1]) == np.sign((fr + fl) - (rl + rr)) and abs(rates[1]) > 1e-2
     # drag slows a moving drone
     model.reset(state_at((0, 0, -2), velocity_ned=(2, 0, 0)), {"linear_drag_n_per_mps": 0.2})
     for _ in range(20):

@@ -242,3 +242,28 @@ def test_flat_adam_matches_torch_adam():
         ref.step()
     assert torch.allclose(a[0], b[0].detach(), atol=1e-6) and torch.allclose(a[1], b[1].detach(), atol=1e-6)
     assert a[0].data_ptr() == flat.data_ptr()  # the tensors live in the flat one
+
+
+def test_the_paper_variant_fits_its_value_and_moves_its_target_by_tau():
+    """V1 SAC: on a one-state problem (reward 1, never done) V learns toward the soft value and
+    the target V follows by exactly tau per update (Haarnoja et al. 2018, v1)."""
+    cfg = SACConfig.from_dict({**TINY, "variant": "paper", "gamma": 0.5, "tau": 0.01, "critic_lr": 3e-3,
+                               "autotune_alpha": False, "alpha": 0.01})
+    agent = SAC(cfg)
+    n = 256
+    obs = np.zeros((n, 22), dtype=np.float32)
+    buf = ReplayBuffer(n)
+    buf.add(obs, np.zeros((n, 4), np.float32), np.ones(n, np.float32), obs, np.zeros(n, bool))
+    gen = torch.Generator().manual_seed(0)
+    losses = []
+    for k in range(400):
+        before_v = [p.detach().clone() for p in agent.v.parameters()]
+        before_t = [p.detach().clone() for p in agent.v_target.parameters()]
+        losses.append(float(agent.update(buf.sample(64, gen))["critic_loss"]))
+        if k == 0:  # polyak: target <- tau * online(after the step) + (1 - tau) * target
+            for t0, t1, v1 in zip(before_t, agent.v_target.parameters(), agent.v.parameters(), strict=True):
+                assert torch.allclose(t1, (1 - cfg.tau) * t0 + cfg.tau * v1.detach(), atol=1e-7)
+            assert any(not torch.equal(a, b) for a, b in zip(before_v, agent.v.parameters(), strict=True))
+    assert np.mean(losses[-20:]) < 0.2 * np.mean(losses[:20])
+    v = float(agent.v(torch.zeros(1, 22))[0, 0])
+    assert 0.3 < v < 2.5  # on its way to r / (1 - gamma) = 2 (the entropy term is small at alpha 0.01)

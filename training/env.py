@@ -28,11 +28,11 @@ import numpy as np
 from flightsim import constants as C
 from flightsim.frames import rotation_rows_from_euler
 from flightsim.model import ArDroneModel, ModelOptions, VehicleState, euler_to_quaternion
+from flightsim.paper import EPISODE_STEPS, TERMINATION_DISTANCE_M
+from flightsim.paper import TARGET_NED as PAPER_TARGET_NED
 from policy.observation import ObservationBuilder
 from training.perturbations import DomainRandomization, Gusts, Perturbations
 
-PAPER_TARGET_ZUP = (0.0, 0.0, 1.7)
-PAPER_TARGET_NED = tuple(C.zup_to_ned(PAPER_TARGET_ZUP))
 START_XY_VALUES = tuple(np.round(np.arange(-1.5, 1.5001, 0.5), 6))
 START_Z_UP_VALUES = tuple(np.round(np.arange(1.2, 2.2001, 0.1), 6))
 START_ANGLE_VALUES = (0.0, 0.16, -0.16, 0.31, -0.31, 0.47, -0.47, 0.63, -0.63, 0.78, -0.78)
@@ -178,8 +178,8 @@ class ArDroneGoToTargetEnv(gym.Env):
     def __init__(
         self,
         target_ned=PAPER_TARGET_NED,
-        max_steps: int = 250,
-        termination_distance_m: float = 6.5,
+        max_steps: int = EPISODE_STEPS,
+        termination_distance_m: float = TERMINATION_DISTANCE_M,
         model_options: dict | ModelOptions | None = None,
         reward_fn: str = "paper",
         observation: str = "paper",

@@ -16,9 +16,13 @@ import numpy as np
 from flightsim import constants as C
 from flightsim.frames import quaternion_to_euler
 from flightsim.model import VehicleState
+from flightsim.paper import EPISODE_STEPS, PATHS, SPEEDS, TARGET_NED, TERMINATION_DISTANCE_M, trajectory
 from training import protocols as P
 from training.env import ArDroneGoToTargetEnv
 from training.perturbations import Perturbations
+
+PAPER_EPISODE = {"max_steps": EPISODE_STEPS, "termination_distance_m": TERMINATION_DISTANCE_M}
+"""The reset options of one of the paper's evaluation episodes."""
 
 
 class Agent(Protocol):
@@ -189,7 +193,7 @@ def _finish_trace(t: dict) -> dict:
 # --- protocols ---------------------------------------------------------------------
 
 def robustness(agent, record: bool = False, parallel: int = 24, env_pool=None) -> tuple[dict, list[EpisodeResult]]:
-    specs = [EpisodeSpec(s, {"max_steps": 250, "termination_distance_m": 6.5}) for s in P.robustness_start_states()]
+    specs = [EpisodeSpec(s, dict(PAPER_EPISODE)) for s in P.robustness_start_states()]
     res = run_episodes(agent, specs, parallel=parallel, record=record, env_pool=env_pool)
     rets = np.array([r.eval_return for r in res])
     summary = {
@@ -205,8 +209,8 @@ def robustness(agent, record: bool = False, parallel: int = 24, env_pool=None) -
     return summary, res
 
 
-def trajectories(agent, record: bool = False, speeds=P.SPEEDS, paths=P.PATHS) -> tuple[list[dict], list[EpisodeResult]]:
-    trajs = [P.trajectory(p, v) for p in paths for v in speeds]
+def trajectories(agent, record: bool = False, speeds=SPEEDS, paths=PATHS) -> tuple[list[dict], list[EpisodeResult]]:
+    trajs = [trajectory(p, v) for p in paths for v in speeds]
     specs = [
         EpisodeSpec(P.trajectory_start_state(t), {
             "target_path_ned": t.positions_ned, "target_velocity_ned": t.velocities_ned,
@@ -225,7 +229,7 @@ def trajectories(agent, record: bool = False, speeds=P.SPEEDS, paths=P.PATHS) ->
 
 def recovery(agent, record: bool = False) -> tuple[dict, list[EpisodeResult]]:
     """The paper's recovery start (pitch 90 deg), and beside it the upside-down one (roll 180 deg)."""
-    specs = [EpisodeSpec(P.recovery_start_state(upside_down), {"max_steps": 250, "termination_distance_m": 6.5})
+    specs = [EpisodeSpec(P.recovery_start_state(upside_down), dict(PAPER_EPISODE))
              for upside_down in (False, True)]
     res = run_episodes(agent, specs, parallel=2, record=record)
 
@@ -269,7 +273,7 @@ def model_error(agent, parallel: int = 27, names: list[str] | None = None) -> di
     for name, pert in model_errors().items():
         if names is not None and name not in names:
             continue
-        specs = [EpisodeSpec(s, {"max_steps": 250, "termination_distance_m": 6.5, "perturbations": pert})
+        specs = [EpisodeSpec(s, {**PAPER_EPISODE, "perturbations": pert})
                  for s in P.robustness_start_states()]
         out[name] = _summary(run_episodes(agent, specs, parallel=parallel))
     return out
@@ -278,11 +282,11 @@ def model_error(agent, parallel: int = 27, names: list[str] | None = None) -> di
 def envelope_specs(n: int = 1000, seed: int = 0) -> list[EpisodeSpec]:
     """Seeded random starts across the envelope around the paper's target: position +-2 m,
     any heading, tilt <= 60 deg, velocity <= 1 m/s, rates <= 1 rad/s."""
-    from training.env import PAPER_TARGET_NED, sample_envelope_start
+    from training.env import sample_envelope_start
 
     rng = np.random.default_rng(seed)
-    return [EpisodeSpec(sample_envelope_start(rng, PAPER_TARGET_NED),
-                        {"target_ned": PAPER_TARGET_NED, "max_steps": 250, "termination_distance_m": 6.5})
+    return [EpisodeSpec(sample_envelope_start(rng, TARGET_NED),
+                        {"target_ned": TARGET_NED, "max_steps": 250, "termination_distance_m": 6.5})
             for _ in range(n)]
 
 
@@ -314,12 +318,11 @@ def envelope(agent, n: int = 1000, seed: int = 0, parallel: int = 32) -> tuple[d
 def yaw_step(agent, step_rad: float = math.pi / 2, seconds: float = 6.0) -> dict:
     """Hovering on the target, the target yaw steps by ``step_rad``: the sim seconds until the
     heading is within 5 deg of it (and stays), and the worst distance from the target meanwhile."""
-    from training.env import PAPER_TARGET_NED
 
     env = make_env(agent)
-    obs, _ = env.reset(options={"start_state": VehicleState(position_ned_m=np.array(PAPER_TARGET_NED),
+    obs, _ = env.reset(options={"start_state": VehicleState(position_ned_m=np.array(TARGET_NED),
                                                             motor_pwm=np.full(4, C.HOVER_PWM)),
-                                "target_ned": PAPER_TARGET_NED, "target_yaw_rad": step_rad,
+                                "target_ned": TARGET_NED, "target_yaw_rad": step_rad,
                                 "max_steps": int(seconds / C.CONTROL_DT_S)})
     agent.reset(0, env)
     within_since, worst, steps = None, 0.0, 0

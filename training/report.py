@@ -7,6 +7,7 @@ from pathlib import Path
 import numpy as np
 
 from flightsim import constants as C
+from flightsim.paper import EPISODE_STEPS
 from training import protocols as P
 
 
@@ -21,7 +22,7 @@ def robustness_table(rows: dict[str, dict]) -> str:
                        ("min_eval_return", "min eval return")):
         vals = "".join(f"{_fmt(r.get(key)):>12}" for r in rows.values())
         pv = paper.get(key, None)
-        pv_s = "~0.36" if key == "mean_distance_m" else ("n/a" if pv is None else _fmt(pv))
+        pv_s = f"~{pv:.2f}" if key == "mean_distance_m" else ("n/a" if pv is None else _fmt(pv))  # read off its plot
         lines.append(f"{label:<26}{vals}{pv_s:>12}")
     return "\n".join(lines)
 
@@ -120,9 +121,9 @@ def plot_robustness(results, title: str, out: Path) -> Path:
     fig, ax = plt.subplots(figsize=(8, 4.5))
     for r in results:
         ax.plot(np.arange(len(r.distances)) * C.CONTROL_DT_S, r.distances, color="tab:blue", alpha=0.08, lw=0.8)
-    full = [r.distances for r in results if len(r.distances) == 250]
+    full = [r.distances for r in results if len(r.distances) == EPISODE_STEPS]
     if full:
-        ax.plot(np.arange(250) * C.CONTROL_DT_S, np.median(np.stack(full), axis=0), color="k", label="median")
+        ax.plot(np.arange(EPISODE_STEPS) * C.CONTROL_DT_S, np.median(np.stack(full), axis=0), color="k", label="median")
     ax.set_xlabel("time [s]")
     ax.set_ylabel("distance to target [m]")
     ax.set_title(title)

@@ -37,10 +37,10 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
+from flightsim.constants import ACTION_SIZE, MOTOR_NAMES
 from policy.actor import actor_from_state_dict
 from policy.observation import OBSERVATION_SIZES, OBSERVATION_VERSIONS, observation_size
 
-ACTION_SIZE = 4
 LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0
 
 
@@ -491,8 +491,10 @@ class SAC:
         in_q = obs_size + ACTION_SIZE
         self.actor = Actor(cfg.actor_hidden, obs_size)
         self.q = EnsembleMLP(2, in_q, cfg.critic_hidden)
-        self.q_target = EnsembleMLP(2, in_q, cfg.critic_hidden)
-        self.q_target.load_state_dict(self.q.state_dict())
+        self.q_target = None  # twin_q bootstraps from target Qs; the paper's variant from a target V
+        if cfg.variant == "twin_q":
+            self.q_target = EnsembleMLP(2, in_q, cfg.critic_hidden)
+            self.q_target.load_state_dict(self.q.state_dict())
         critic_params = list(self.q.parameters())
         if cfg.variant == "paper":
             self.v = EnsembleMLP(1, obs_size, cfg.critic_hidden)
@@ -668,7 +670,7 @@ class SAC:
         def copy(module: nn.Module) -> dict:  # detached from the live (flat) tensors
             return {k: v.clone() for k, v in module.state_dict().items()}
 
-        st = {"actor": copy(self.actor), "q": copy(self.q), "q_target": copy(self.q_target),
+        st = {"actor": copy(self.actor), "q": copy(self.q),
               "log_alpha": self.log_alpha.detach().clone(), "updates": self.updates,
               "target_entropy": self.target_entropy}
         if self.cfg.variant == "paper":
@@ -679,13 +681,15 @@ class SAC:
             if self.alpha_opt is not None:
                 st["alpha_opt"] = self.alpha_opt.state_dict()
         else:
+            st["q_target"] = copy(self.q_target)
             st["opt"] = self.opt.state_dict()
         return st
 
     def load(self, st: dict) -> None:
         self.actor.load_state_dict(st["actor"])
         self.q.load_state_dict(st["q"])
-        self.q_target.load_state_dict(st["q_target"])
+        if self.q_target is not None:
+            self.q_target.load_state_dict(st["q_target"])
         with torch.no_grad():
             self.log_alpha.copy_(st["log_alpha"])
         self.updates = int(st["updates"])
@@ -735,6 +739,8 @@ def load_checkpoint(path: Path) -> dict:
             from exc
 
 
+EVAL_ENVS = 27
+"""Environments stepped together in the periodic evaluation (216 = 8 batches of 27)."""
 VALIDATION_ERRORS = ("mass +20%", "mass -20%", "front_right -15%", "rear_left -15%", "motor lag 50 ms",
                      "wind 0.3 N", "noise 1 cm, 0.05 rad/s", "delay 1 step")
 
@@ -742,17 +748,17 @@ VALIDATION_ERRORS = ("mass +20%", "mass -20%", "front_right -15%", "rear_left -1
 def evaluate_actor(actor, pool=None, validation: str = "paper") -> dict:
     """The periodic evaluation: the 216 robustness starts; with 'general' validation also the
     216 starts each under one of VALIDATION_ERRORS in turn (``perturbed_*`` keys)."""
-    from training.evaluate import EpisodeSpec, PolicyAgent, model_errors, robustness, run_episodes
+    from training.evaluate import PAPER_EPISODE, EpisodeSpec, PolicyAgent, model_errors, robustness, run_episodes
     from training.protocols import robustness_start_states
 
     agent = PolicyAgent(actor)
-    summary, _ = robustness(agent, parallel=27, env_pool=pool)
+    summary, _ = robustness(agent, parallel=EVAL_ENVS, env_pool=pool)
     if validation == "general":
         errors = model_errors()
-        specs = [EpisodeSpec(s, {"max_steps": 250, "termination_distance_m": 6.5,
+        specs = [EpisodeSpec(s, {**PAPER_EPISODE,
                                  "perturbations": errors[VALIDATION_ERRORS[i % len(VALIDATION_ERRORS)]]})
                  for i, s in enumerate(robustness_start_states())]
-        res = run_episodes(agent, specs, parallel=27, env_pool=pool)
+        res = run_episodes(agent, specs, parallel=EVAL_ENVS, env_pool=pool)
         summary["perturbed_survived"] = int(sum(r.survived for r in res))
         summary["perturbed_mean_distance_m"] = float(np.mean([r.mean_distance_m for r in res]))
         summary["perturbed_median_final_distance_m"] = float(np.median([r.final_distance_m for r in res]))
@@ -814,7 +820,7 @@ def train(cfg: SACConfig, run_dir: Path, resume: bool = False, progress: bool = 
         "reward_fn": cfg.reward, "observation": cfg.observation, "task": cfg.task,
         "domain_randomization": DR_PRESETS[cfg.domain_randomization]})
     obs = vec.reset()
-    eval_pool = [ArDroneGoToTargetEnv(observation=cfg.observation) for _ in range(27)]
+    eval_pool = [ArDroneGoToTargetEnv(observation=cfg.observation) for _ in range(EVAL_ENVS)]
     ep_ret = np.zeros(cfg.num_envs)
     recent_ret: list[float] = []
     recent_success: list[float] = []
@@ -898,11 +904,12 @@ def train(cfg: SACConfig, run_dir: Path, resume: bool = False, progress: bool = 
                 with metrics_path.open("a", newline="") as fh:
                     csv.writer(fh).writerow(row)
                 msg = (f"[{state.wallclock_s:7.1f}s {state.env_steps:>8d} steps] eval survived "
-                       f"{ev['survived']}/216 mean dist {ev['mean_distance_m']:.3f} m median final "
+                       f"{ev['survived']}/{ev['episodes']} mean dist {ev['mean_distance_m']:.3f} m median final "
                        f"{ev['median_final_distance_m']:.3f} m")
                 if "perturbed_survived" in ev:
-                    msg += (f"; perturbed {ev['perturbed_survived']}/216 mean {ev['perturbed_mean_distance_m']:.3f} m "
-                            f"median final {ev['perturbed_median_final_distance_m']:.3f} m")
+                    msg += (f"; perturbed {ev['perturbed_survived']}/{ev['episodes']} mean "
+                            f"{ev['perturbed_mean_distance_m']:.3f} m median final "
+                            f"{ev['perturbed_median_final_distance_m']:.3f} m")
                 msg += " *best*" if best else ""
                 (log_fn or bar.write)(msg)
                 plot_learning_curve(metrics_path, run_dir / "learning_curve.png")
@@ -944,7 +951,7 @@ def _provenance(cfg: SACConfig, state: RunState, ev: dict) -> dict:
             "observation": f"policy.observation.ObservationBuilder({cfg.observation!r}, "
                            f"{observation_size(cfg.observation)} values)",
             "action_map": "flightsim.constants.action_to_pwm: pwm = (a + 1) * 50",
-            "motor_order": "front_right, front_left, rear_left, rear_right"}
+            "motor_order": ", ".join(MOTOR_NAMES)}
 
 
 def plot_learning_curve(metrics_csv: Path, out: Path) -> None:

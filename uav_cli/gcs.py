@@ -124,7 +124,7 @@ def gcs_track(path: str = typer.Argument(..., help="line | square | sine (the pa
               speed: float = typer.Option(0.2, help="m/s"),
               json_path: Path = typer.Option(None, "--json", help="write the tracking figures here")) -> None:
     """Stream a paper path as a moving target in the vehicle's time; print the tracking error."""
-    from training.protocols import PATHS, TRAJECTORY_STEPS, path_length_m, trajectory
+    from flightsim.paper import PATHS, TRAJECTORY_STEPS, path_length_m, trajectory
 
     if path not in PATHS:
         usage_error(f"unknown path {path!r}; valid: {list(PATHS)}")
