@@ -18,6 +18,12 @@ from flightsim import constants as C
 from mavlink_links import free_udp_port
 from mavlink_links.launch import UAV, ProcessGroup
 
+DEMO_SPEED_FACTOR = 20
+"""Lockstep at 20x real time, not 'max': the ground station streams the square in the vehicle's
+time, and a Python client reading every telemetry message fell up to a second behind a vehicle
+running as fast as the loop answers (tracking error 0.13-0.25 m from run to run); at 20x it
+keeps up and the flight takes a few seconds."""
+
 
 def run_demo(out: Path, policy: str = "default", spawn: bool = False, lockstep: bool = True, echo=print) -> dict:
     """Fly the demo; raises RuntimeError (with the companion's own message) if the SAC companion
@@ -44,7 +50,7 @@ def run_demo(out: Path, policy: str = "default", spawn: bool = False, lockstep: 
     try:
         group.start("companion", UAV + ["companion", "--policy", policy, "--port", str(api), "--report-every", "0"])
         group.wait_ready(lambda: "listening" in group.log("companion"), 60, "the companion listened")
-        pace = ["--lockstep", "--speed-factor", "max"] if lockstep else ["--realtime"]
+        pace = ["--lockstep", "--speed-factor", str(DEMO_SPEED_FACTOR)] if lockstep else ["--realtime"]
         group.start("sim", UAV + ["sim", *pace, "--hil-port", str(hil),
                                   "--gcs-port", str(gcs), "--gcs-port", str(view), "--api-port", str(api)])
         rec = new_recording(spawn=spawn, save=rrd)
@@ -81,10 +87,10 @@ def run_demo(out: Path, policy: str = "default", spawn: bool = False, lockstep: 
         raise RuntimeError(f"demo flight failed: {exc} (logs in {out})") from exc
     finally:
         time.sleep(0.3)
+        group.stop()  # the vehicle first: then the recorder drains what it sent, to the last frame
         if recorder is not None:
             recorder.stop()
             rec.flush()
-        group.stop()
     result["wall_s"] = round(time.monotonic() - t0, 1)
     png = out / "flight.png"
     summarise_tlog(tlog, png)

@@ -290,6 +290,7 @@ class LiveRecorder:
             self.tlog = open(tlog, "wb")  # noqa: SIM115
         self.recorder = FlightRecorder(recording)
         self._stop = threading.Event()
+        self._drain_deadline = 0.0
         self.thread: threading.Thread | None = None
 
     def run(self, duration_s: float | None = None) -> None:
@@ -298,6 +299,8 @@ class LiveRecorder:
         quiet_since = None
         while deadline is None or time.monotonic() < deadline:
             m = self.conn.recv_match(blocking=True, timeout=0.05)
+            if self._stop.is_set() and time.monotonic() > self._drain_deadline:
+                return  # the sender is still talking: a live view stops here
             if m is None:
                 if self._stop.is_set():  # stopping: done once nothing more is waiting
                     quiet_since = quiet_since or time.monotonic()
@@ -315,12 +318,14 @@ class LiveRecorder:
         self.thread.start()
         return self
 
-    def stop(self, timeout_s: float = 60.0) -> None:
-        """Stop after recording what has arrived: a lockstep flight outruns the recorder, and the
-        end of the flight waits in the socket buffer."""
+    def stop(self, drain_s: float = 30.0) -> None:
+        """Stop after recording what has arrived (at most ``drain_s`` more): a lockstep flight
+        outruns the recorder, and the end of the flight waits in the socket buffer.  Stop the
+        sender first, or the recorder reads on until ``drain_s``."""
+        self._drain_deadline = time.monotonic() + drain_s
         self._stop.set()
         if self.thread is not None:
-            self.thread.join(timeout=timeout_s)
+            self.thread.join()
         if self.tlog is not None:
             self.tlog.close()
         self.conn.close()

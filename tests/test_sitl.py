@@ -108,6 +108,7 @@ def test_parity_through_a_handover_from_the_baseline_to_the_companion(stack):
     c._take = lambda m: (seen(m), take(m))  # every message, also those read while a command waits for its ACK
     c.arm()  # the baseline flies from the held start
     c.pump(30.0, until=lambda m: bool(positions) and max(positions) >= 40)
+    c.send_setpoint(TARGET)  # OFFBOARD needs a setpoint stream (PX4): the same target, nothing changes
     c.set_mode("OFFBOARD")  # lockstep runs on while this travels: the handover step is read from the motors
     c.pump(60.0, until=lambda m: bool(positions) and max(positions) >= steps)
     _companion_flew(stack, c)
@@ -164,7 +165,10 @@ def test_gcs_track_square_matches_the_in_process_evaluation(stack, tmp_path):
 
     inproc, _ = trajectories(PolicyAgent(load_actor("default")), paths=("square",), speeds=(0.2,))
     expected = inproc[0]["mean_distance_m"]
-    stack.start_sim()
+    # a ground station streaming a path must keep up with the vehicle's clock: at --speed-factor
+    # max this Python client fell behind by up to a second of sim time now and then (mean 0.25 m
+    # against 0.11 m), so the vehicle is paced at 20x real time (the square still takes ~1.5 s)
+    stack.start_sim("--speed-factor", "20")
     stack.start_companion()
     _takeoff(stack)
     out = tmp_path / "track.json"

@@ -774,8 +774,11 @@ def validation_score(ev: dict) -> tuple[float, float]:
 
 
 def train(cfg: SACConfig, run_dir: Path, resume: bool = False, progress: bool = True,
-          log_fn=None) -> RunState:
-    """Train; writes config.json, metrics.csv, learning_curve.png, checkpoint.pt, best_actor.npz."""
+          log_fn=None, on_eval=None) -> RunState:
+    """Train; writes config.json, metrics.csv, learning_curve.png, checkpoint.pt, best_actor.npz.
+
+    ``on_eval(metrics)`` is called after each periodic evaluation with that evaluation's figures
+    (env steps, wall clock, survived, distances, best, bar) — how a sweep reports a trial."""
     from tqdm import tqdm
 
     from training.env import ArDroneGoToTargetEnv
@@ -913,6 +916,13 @@ def train(cfg: SACConfig, run_dir: Path, resume: bool = False, progress: bool = 
                 msg += " *best*" if best else ""
                 (log_fn or bar.write)(msg)
                 plot_learning_curve(metrics_path, run_dir / "learning_curve.png")
+                if on_eval is not None:
+                    on_eval({"env_steps": state.env_steps, "wallclock_s": round(state.wallclock_s, 1),
+                             "survived": ev["survived"], "episodes": ev["episodes"],
+                             "mean_distance_m": ev["mean_distance_m"],
+                             "median_final_distance_m": ev["median_final_distance_m"],
+                             "best": bool(best), "bar_met": bool(bar_met),
+                             **{k: v for k, v in ev.items() if k.startswith("perturbed_")}})
                 if bar_met and cfg.stop_at_bar:
                     break
             if state.env_steps >= next_ckpt:
