@@ -236,6 +236,7 @@ def test_the_baseline_flies_a_yaw_setpoint_and_holds_its_position(stack):
     c = VehicleClient(stack.gcs, timeout_s=20)
     c.arm()
     c.takeoff(1.5)
+    c.set_mode("POSCTL")  # the baseline's setpoint mode (in LOITER a setpoint is kept for OFFBOARD, as PX4)
     hold = np.array([0.0, 0.0, -1.543])
     c.goto(hold, tolerance_m=0.05)
     reached, worst = _yaw_step(c, hold, c.heading() + math.pi / 2)

@@ -26,6 +26,7 @@ import json
 import math
 import os
 import signal
+import threading
 import time
 import typing
 import warnings
@@ -837,7 +838,8 @@ def train(cfg: SACConfig, run_dir: Path, resume: bool = False, progress: bool = 
     def on_term(signum, frame):
         stop["flag"] = True
 
-    old = signal.signal(signal.SIGTERM, on_term)
+    in_main = threading.current_thread() is threading.main_thread()  # a Tune trial runs in a thread
+    old = signal.signal(signal.SIGTERM, on_term) if in_main else None
 
     def save_checkpoint() -> None:
         state.wallclock_s = time.perf_counter() - t0
@@ -934,7 +936,8 @@ def train(cfg: SACConfig, run_dir: Path, resume: bool = False, progress: bool = 
                             alpha=f"{agent.alpha:.3f}", refresh=False)
     finally:
         bar.close()
-        signal.signal(signal.SIGTERM, old)
+        if in_main:
+            signal.signal(signal.SIGTERM, old)
     save_checkpoint()
     return state
 

@@ -307,7 +307,8 @@ def write_results(spec: SweepSpec, grid, exp: Path) -> dict:
         w.writerows(rows)
     table = _markdown(rows, columns)
     (exp / "results.md").write_text(table + "\n")
-    out = {"experiment": str(exp), "trials": len(rows), "table": table, "results_csv": str(exp / "results.csv")}
+    out = {"experiment": str(exp), "trials": len(rows), "table": table, "results_csv": str(exp / "results.csv"),
+           "errored": [r["trial"] for r in rows if r.get("status") == "no report"]}
     if scored:
         best = SACConfig.from_dict(scored[0]["config"])
         (exp / "best_recipe.json").write_text(json.dumps(_jsonable(best), indent=2) + "\n")

@@ -38,3 +38,6 @@ def sweep_cmd(
         if key in summary:
             typer.echo(f"{key.replace('_', ' ')}: {summary[key]}")
     write_json(json_path, summary)
+    if summary["errored"]:
+        refuse(f"{len(summary['errored'])} of {summary['trials']} trials reported nothing (errors under "
+               f"{summary['experiment']})")
