@@ -63,7 +63,8 @@ def blueprint():
     )
     return rrb.Blueprint(
         rrb.Horizontal(rrb.Spatial3DView(origin="/world", name=names["3d"]), plots, column_shares=[3, 2]),
-        rrb.BlueprintPanel(state="collapsed"), rrb.SelectionPanel(state="collapsed"), rrb.TimePanel(state="collapsed"),
+        rrb.BlueprintPanel(state="collapsed"), rrb.SelectionPanel(state="collapsed"),
+        rrb.TimePanel(state="collapsed", timeline="sim_time"),
         auto_views=False,
     )
 
