@@ -1,5 +1,7 @@
 """SAC gradient updates/s: ours vs stable-baselines3's SAC at the same network sizes and batch,
-in the same run; and the shipped recipe's time to the bar, read from its training log.
+in the same run; the same beside one busy core, per torch thread count and OpenMP wait policy
+(``contention``); and the shipped recipe's time to the bar as its training log recorded it
+(``logged_*``: read, not measured).
 
 Both agents train on buffers filled with the same environment's transitions; each figure is
 the median of ``repeats`` timed blocks of ``updates`` updates (after a warm-up).
@@ -82,16 +84,60 @@ def _transitions(n: int, seed: int = 0):
 
 
 def bar_from_log(path: Path = SHIPPED_LOG) -> dict:
+    """The shipped recipe's time to the bar as its training log recorded it (read, not measured here)."""
+    out = {"logged_wallclock_to_bar_s": None, "logged_env_steps_to_bar": None,
+           "logged_bar_source": str(path.relative_to(path.parents[2])) if path.exists() else None}
     if not path.exists():
-        return {"wallclock_to_bar_s": None, "env_steps_to_bar": None}
+        return out
     with path.open() as fh:
         for row in csv.DictReader(fh):
             if row.get("bar_met") == "1":
-                return {"wallclock_to_bar_s": float(row["wallclock_s"]), "env_steps_to_bar": int(row["env_steps"])}
-    return {"wallclock_to_bar_s": None, "env_steps_to_bar": None}
+                out.update(logged_wallclock_to_bar_s=float(row["wallclock_s"]),
+                           logged_env_steps_to_bar=int(row["env_steps"]))
+                break
+    return out
 
 
-def run(updates: int = 100, repeats: int = 5, threads: int = 2) -> dict:
+def updates_per_s(threads: int, updates: int, repeats: int) -> float:
+    """Our updates/s at the shipped sizes (a fresh process: OMP_WAIT_POLICY is read at start)."""
+    from training.sac import SACConfig
+
+    torch.set_num_threads(threads)
+    return _ours(SACConfig(), *_transitions(4_000), updates, repeats)
+
+
+def contention(updates: int, repeats: int) -> list[dict]:
+    """Updates/s alone and beside one busy core, per torch thread count and OpenMP wait policy:
+    the case a sweep (or any other work) puts the trainer in."""
+    import subprocess
+    import sys
+
+    code = ("import sys; from benchmarks.bench_train import updates_per_s; "
+            "print(updates_per_s(int(sys.argv[1]), int(sys.argv[2]), int(sys.argv[3])))")
+    root = Path(__file__).resolve().parents[1]
+    rows = []
+    for threads in (1, 2):
+        for policy in ("ACTIVE", "PASSIVE"):
+            env = {**__import__("os").environ, "OMP_WAIT_POLICY": policy}
+            rates = {}
+            for busy in (False, True):
+                burner = subprocess.Popen([sys.executable, "-c", "while True: pass"]) if busy else None
+                try:
+                    r = subprocess.run([sys.executable, "-c", code, str(threads), str(updates), str(repeats)],
+                                       cwd=root, env=env, capture_output=True, text=True, timeout=600)
+                finally:
+                    if burner is not None:
+                        burner.kill()
+                        burner.wait()
+                rates["busy" if busy else "alone"] = float(r.stdout.strip().splitlines()[-1])
+            rows.append({"torch_threads": threads, "omp_wait_policy": policy,
+                         "updates_per_s_alone": round(rates["alone"], 1),
+                         "updates_per_s_beside_a_busy_core": round(rates["busy"], 1),
+                         "slowdown": round(rates["alone"] / rates["busy"], 2)})
+    return rows
+
+
+def run(updates: int = 100, repeats: int = 5, threads: int = 2, with_contention: bool = True) -> dict:
     from training.sac import SACConfig
 
     torch.set_num_threads(threads)
@@ -115,6 +161,8 @@ def run(updates: int = 100, repeats: int = 5, threads: int = 2) -> dict:
         "other_sizes": sizes,
     }
     out.update(bar_from_log())
+    if with_contention:
+        out["contention"] = contention(updates, repeats)
     return out
 
 
