@@ -5,6 +5,7 @@ import itertools
 import numpy as np
 import pytest
 
+from flightsim import paper
 from flightsim.model import quaternion_to_euler
 from training import protocols as P
 
@@ -26,7 +27,7 @@ def test_robustness_set_is_every_combination_once():
 @pytest.mark.parametrize(("path", "speed", "steps"), [("line", 0.2, 525), ("line", 1.5, 70), ("square", 0.2, 565),
                                                       ("square", 1.5, 225), ("sine", 0.2, 900), ("sine", 1.5, 120)])
 def test_trajectories_geometry_and_horizons(path, speed, steps):
-    t = P.trajectory(path, speed)
+    t = paper.trajectory(path, speed)
     assert t.steps == steps and t.positions_ned.shape == (steps + 1, 3)
     step_len = np.linalg.norm(np.diff(t.positions_ned, axis=0), axis=1)
     if path != "sine":
@@ -42,7 +43,7 @@ def test_trajectories_geometry_and_horizons(path, speed, steps):
         assert up[5, 1] > up[0, 1]
     if path == "sine":
         assert up[:, 2].min() == pytest.approx(0.81, abs=0.01) and up[:, 2].max() == pytest.approx(2.99, abs=0.01)
-        assert P.path_length_m("sine") == pytest.approx(9.07, abs=0.01)
+        assert paper.path_length_m("sine") == pytest.approx(9.07, abs=0.01)
         assert up[-1, 0] <= 2.0
 
 
