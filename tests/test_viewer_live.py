@@ -46,7 +46,7 @@ def test_a_live_web_view_stays_under_a_second_behind(stack, tmp_path):
         thread = threading.Thread(target=follow, daemon=True)
         thread.start()
         shot = tmp_path / "live.png"
-        info = B.screenshot(B.viewer_url(web, grpc), shot, wait_s=20)
+        info = B.screenshot(B.viewer_url(web, grpc), shot, wait_s=15)
         done.set()
         thread.join(5)
         walls, vehicle = np.array(clock).T
