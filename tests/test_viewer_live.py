@@ -16,9 +16,10 @@ from tests.sitl import ROOT, UAV
 LAG_BAR_S = 1.0
 
 
-@pytest.mark.xfail(strict=True, reason="not reached on this 2-core machine: in headless chromium (software "
-                   "rendering) the web viewer's cursor ran 10-19 s behind a real-time flight and fell further "
-                   "behind (issue #14's bar; see docs/results.md)")
+@pytest.mark.xfail(strict=True, raises=AssertionError,
+                   reason="not reached on this 2-core machine: in headless chromium (software rendering) the web "
+                          "viewer's cursor ran 10-19 s behind a real-time flight and fell further behind (issue "
+                          "#14's bar; see docs/results.md)")
 def test_a_live_web_view_stays_under_a_second_behind(stack, tmp_path):
     from gcs.client import VehicleClient
     from mavlink_links import free_udp_port

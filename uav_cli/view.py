@@ -41,7 +41,7 @@ def view_cmd(
         usage_error(f"tlog not found: {tlog}")  # before any .rrd is created
     if web:
         check_tcp_ports_free([web_port, grpc_port])
-    group = ProcessGroup()
+    group = ProcessGroup(new_session=False)  # in our process group: whoever kills `uav view` kills the viewer too
     stop = []
     signal.signal(signal.SIGTERM, lambda *_: stop.append(1))
     try:
