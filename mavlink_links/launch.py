@@ -123,8 +123,14 @@ class ProcessGroup:
                 self._signal(p, sig)
 
     def stop(self, timeout_s: float = 10.0) -> None:
-        """SIGTERM every child's group, then SIGKILL what is left after ``timeout_s``."""
+        """SIGTERM every child's group, then SIGKILL what is left after ``timeout_s``.  Children
+        in our own process group (``new_session=False``) have their descendants signalled too: a
+        venv entry point is a wrapper whose real process would outlive it."""
+        descendants = [] if self.new_session else [pid for pid in self.child_pids()
+                                                   if pid not in {p.pid for p in self.procs.values()}]
         self.signal_all(signal.SIGTERM)
+        for pid in descendants:
+            _signal_pid(pid, signal.SIGTERM)
         deadline = time.monotonic() + timeout_s
         for p in self.procs.values():
             try:
@@ -135,6 +141,8 @@ class ProcessGroup:
             self._signal(p, signal.SIGKILL)
             if p.poll() is None:
                 p.wait()
+        for pid in descendants:
+            _signal_pid(pid, signal.SIGKILL)
         for h in self._handles:
             h.close()
         self._handles.clear()
@@ -144,3 +152,10 @@ class ProcessGroup:
 
     def __exit__(self, *exc) -> None:
         self.stop()
+
+
+def _signal_pid(pid: int, sig: int) -> None:
+    try:
+        os.kill(pid, sig)
+    except (ProcessLookupError, PermissionError):
+        pass
