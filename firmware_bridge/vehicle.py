@@ -25,7 +25,9 @@ heard), and client links that send to ground stations (14550) and to the compani
 (14540).  API links also get the state at the control rate (ODOMETRY) and the target in force
 (POSITION_TARGET_LOCAL_NED), and are where SET_ACTUATOR_CONTROL_TARGET is accepted from: only
 from the companion's identity (sysid 1, compid 191), from one address at a time, and only
-finite.  When the motors of the previous step were not the companion's (a handover), the
+finite; the plan in its controls[4:8] (the companion's action for the next step) is passed
+to the simulator in HIL_ACTUATOR_CONTROLS.controls[4:8] (NaN: none), which flies it when the
+next command is lost or late.  When the motors of the previous step were not the companion's (a handover), the
 state datagram also carries that step's HIL_ACTUATOR_CONTROLS, so the companion's
 previous-action input is the action last flown, as in training.
 
@@ -61,6 +63,7 @@ from mavlink_links import (
     DEFAULT_GCS_PORT,
     FIRMWARE_COMPID,
     HIL_ARMED_FLAG,
+    NO_PLAN_HIL,
     SIM_COMPID,
     VEHICLE_SYSID,
     UdpLink,
@@ -395,8 +398,10 @@ class Firmware(Commands, Setpoints, Telemetry):
         if self.pending_time_usec is not None and not self.companion_in_control():
             self.answer_state()
 
-    def answer_state(self, companion_controls=None) -> None:
-        """Send HIL_ACTUATOR_CONTROLS for the current state, then do the deferred work."""
+    def answer_state(self, companion_controls=None, plan=None) -> None:
+        """Send HIL_ACTUATOR_CONTROLS for the current state, then do the deferred work.  ``plan``:
+        the companion's action for the next step (controls[4:8]), flown by the simulator if the
+        next command is lost or late; the baseline's commands carry none (NaN)."""
         s = self.state
         self.pending_time_usec = None
         if not self.armed:
@@ -416,7 +421,9 @@ class Firmware(Commands, Setpoints, Telemetry):
             pwm = self.pid.update(s.position, s.velocity, s.euler, s.rates, self.target,
                                   self.setpoint_vel if on_track else None, target_yaw_rad=self.target_yaw)
         self.pwm = pwm
-        controls = pwm_to_hil(pwm) + [0.0] * 12
+        planned = plan is not None and companion_controls is not None and self.armed
+        controls = pwm_to_hil(pwm) + (pwm_to_hil(C.action_to_pwm(np.asarray(plan, dtype=np.float64))) if planned
+                                      else NO_PLAN_HIL) + [0.0] * 8
         mode_flags = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | (HIL_ARMED_FLAG if self.armed else 0)
         fields = (max(s.time_usec, 0), controls, mode_flags, 0)
         self.hil.send_raw(pack_fast(self.hil.mav, mavlink.MAVLink_hil_actuator_controls_message, *fields))
@@ -444,7 +451,8 @@ class Firmware(Commands, Setpoints, Telemetry):
         if sent is not None:
             self.latency_s.append(now - sent)
         if self.pending_time_usec is not None and msg.time_usec == self.pending_time_usec:
-            self.answer_state(companion_controls=controls)
+            plan = list(msg.controls[4:8])
+            self.answer_state(companion_controls=controls, plan=plan if all(map(math.isfinite, plan)) else None)
             self.processing_s.append(self._state_proc_s + self._cmd_sent_cpu - self._rx_cpu)
 
 

@@ -3,7 +3,8 @@
 Every control step it publishes the vehicle state as ODOMETRY (float32 position, quaternion,
 velocity and rates, NED/FRD; ``quality`` 100 = on the ground) to the firmware, and applies the
 motor commands that come back in HIL_ACTUATOR_CONTROLS (controls[0:4] = PWM / 100; the armed
-flag in ``mode``; disarmed = motors stopped).
+flag in ``mode``; disarmed = motors stopped; controls[4:8] = the plan, the next step's PWM / 100
+or NaN).
 
 - Lockstep: the model advances only when the answer to the latest state (same time_usec)
   has arrived (an answer to another state is not applied), so a flight reproduces exactly;
@@ -11,13 +12,17 @@ flag in ``mode``; disarmed = motors stopped).
   runs as fast as the loop answers (``None``: the demo, tests, benchmarks).  While disarmed,
   the loop is paced at real time at most (an idle vehicle on the ground does not burn the
   CPU); an airborne start is held (not integrated) until the first armed command.
-- Real time: it advances with the wall clock and holds the last command.
+- Real time: it advances with the wall clock.  A step whose command has not arrived (lost or
+  late) flies the plan that came with the previous step's command, else holds the last command
+  (as an ESC does).
 """
 
 from __future__ import annotations
 
+import json
 import select
 import signal
+import sys
 import time
 from dataclasses import dataclass
 
@@ -31,6 +36,7 @@ from mavlink_links import (
     SIM_COMPID,
     VEHICLE_SYSID,
     UdpLink,
+    hil_plan_to_pwm,
     hil_to_pwm,
     mavlink,
     new_mav,
@@ -84,6 +90,10 @@ class Simulator:
         self.armed = False
         self.steps = 0
         self.stale = 0  # commands not applied: they answered another state
+        self.held = 0  # real time: armed steps whose command was lost or late: the last one held...
+        self.planned = 0  # ... or the plan that came with the previous step's command flown
+        self.plan: list[float] | None = None  # the plan of the command in force (PWM), for its next step
+        self.step_usec = int(round(self.model.control_dt_s * 1e6))
         self.applied_usec = -1
         self._stop = False
         self.last_cmd_wall = 0.0
@@ -107,6 +117,7 @@ class Simulator:
             return False
         self.applied_usec = msg.time_usec
         self.pwm = hil_to_pwm(msg.controls)
+        self.plan = hil_plan_to_pwm(msg.controls)
         self.armed = bool(msg.mode & HIL_ARMED_FLAG)
         self.last_cmd_wall = time.monotonic()
         return answers
@@ -115,6 +126,13 @@ class Simulator:
         if self.hold and self.armed:
             self.hold = False
         if not self.hold:
+            now_usec = self.time_usec()
+            if self.armed and self.applied_usec != now_usec:  # this step's command is lost or late
+                if self.plan is not None and self.applied_usec == now_usec - self.step_usec:
+                    self.pwm, self.plan = self.plan, None  # fly the plan (a repeat loss holds it)
+                    self.planned += 1
+                else:
+                    self.held += 1
             self.model.step_unchecked(self.pwm, stopped=not self.armed)
             self.raw = self.model.raw_state()
             self.steps += 1
@@ -169,6 +187,9 @@ class Simulator:
                     self.publish()
         self.link.close()
 
+    def summary(self) -> dict:
+        return {"steps": self.steps, "planned": self.planned, "held": self.held, "stale": self.stale}
+
 
 def main(firmware_port: int, lockstep: bool = True, start: VehicleState | None = None,
          model_options: ModelOptions | None = None, speed_factor: float | None = None) -> None:
@@ -176,3 +197,4 @@ def main(firmware_port: int, lockstep: bool = True, start: VehicleState | None =
     signal.signal(signal.SIGTERM, sim.stop)
     signal.signal(signal.SIGINT, sim.stop)
     sim.run()
+    print(f"simulator stopped: {json.dumps(sim.summary())}", file=sys.stderr, flush=True)

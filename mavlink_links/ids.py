@@ -68,6 +68,19 @@ def hil_to_pwm(controls) -> list[float]:
     return [min(max(float(c), 0.0), 1.0) * 100.0 if math.isfinite(c) else 0.0 for c in controls[:4]]
 
 
+NO_PLAN_HIL = [math.nan] * 4
+"""HIL_ACTUATOR_CONTROLS.controls[4:8] when the command carries no plan (the motors hold it)."""
+
+
+def hil_plan_to_pwm(controls) -> list[float] | None:
+    """The plan in HIL_ACTUATOR_CONTROLS.controls[4:8] (the next step's PWM / 100, flown if the
+    next command is lost or late) as PWM, clipped; None when absent or not all finite."""
+    plan = controls[4:8]
+    if len(plan) < 4 or not all(math.isfinite(c) for c in plan):
+        return None
+    return [min(max(float(c), 0.0), 1.0) * 100.0 for c in plan]
+
+
 # Identities
 VEHICLE_SYSID = 1
 FIRMWARE_COMPID = mavlink.MAV_COMP_ID_AUTOPILOT1  # 1
@@ -78,5 +91,7 @@ GCS_COMPID = mavlink.MAV_COMP_ID_MISSIONPLANNER  # 190
 
 # Normalised actuator range on the wire: SET_ACTUATOR_CONTROL_TARGET.controls[0:4] carry the
 # policy's action a in [-1, 1] (PWM = (a + 1) * 50, flightsim.constants.action_to_pwm);
-# HIL_ACTUATOR_CONTROLS.controls[0:4] carry PWM / 100 in [0, 1].
+# HIL_ACTUATOR_CONTROLS.controls[0:4] carry PWM / 100 in [0, 1].  controls[4:8] of each carry
+# the plan in the same units: the next step's command, flown if that step's command is lost or
+# late (NaN: no plan).
 HIL_ARMED_FLAG = mavlink.MAV_MODE_FLAG_SAFETY_ARMED

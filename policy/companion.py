@@ -8,6 +8,13 @@ controls[0:4] = the policy's action in [-1, 1] (PWM = (a + 1) * 50, motor order 
 flightsim.constants) and time_usec = the state's.  The observation is built by
 policy.observation.build_observation, the function the training environment uses.
 
+controls[4:8] = the plan: the action the policy would give one step later, from the state
+that :func:`flightsim.rigid_body.predict` expects after this command (NaN: no plan).  On a
+lossy link the vehicle flies it when the next step's command does not arrive in time, instead
+of holding this one (packetized predictive control); the paper's policy held for a lost step
+can fall into a period-2 oscillation, and 5 % loss on each leg of the loop loses ~19 % of the
+steps.
+
 A state seen again (same time_usec: the simulator re-publishing a held or unanswered state)
 gets the same answer and does not advance the previous action (with a new target it is
 recomputed from the same previous action), so a MAVLink flight steps exactly like the
@@ -37,8 +44,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from flightsim.constants import pwm_to_action
+from flightsim.constants import CONTROL_DT_S, action_to_pwm_values, pwm_to_action
 from flightsim.frames import quaternion_to_euler, rotation_rows_from_quaternion
+from flightsim.rigid_body import predict
 from mavlink_links import (
     COMPANION_COMPID,
     FIRMWARE_COMPID,
@@ -56,6 +64,7 @@ from policy.observation import ObservationBuilder
 
 COMPANION_INPUT_IDS = frozenset({mavlink.MAVLINK_MSG_ID_ODOMETRY, mavlink.MAVLINK_MSG_ID_POSITION_TARGET_LOCAL_NED,
                                  mavlink.MAVLINK_MSG_ID_HIL_ACTUATOR_CONTROLS})
+NO_PLAN = [math.nan] * 4
 VEHICLE_SILENT_S = 1.0
 """A vehicle address silent this long may be replaced by another (the firmware restarted)."""
 
@@ -82,13 +91,17 @@ class CompanionStats:
 
 
 class Companion:
-    def __init__(self, actor: NumpyActor, port: int, signing_key: bytes | None = None, host: str = "127.0.0.1"):
+    def __init__(self, actor: NumpyActor, port: int, signing_key: bytes | None = None, host: str = "127.0.0.1",
+                 plan: bool = True):
         self.actor = actor
+        self.plan = plan
+        """Send the next step's action with each command (controls[4:8]), for lossy links."""
         self.link = UdpLink.listen("companion", port, new_mav(VEHICLE_SYSID, COMPANION_COMPID, signing_key), host,
                                    lock_peer=True, unlock_after_s=VEHICLE_SILENT_S,
                                    trusted=(VEHICLE_SYSID, FIRMWARE_COMPID))
         self.target: tuple | None = None  # (position, velocity, yaw) of the target in force
         self.builder = ObservationBuilder(actor.observation)  # the layout the actor was trained on
+        self.plan_builder = ObservationBuilder(actor.observation)  # the predicted next step's
         self._before: tuple[np.ndarray, np.ndarray] | None = None  # builder state before this step
         self.last_target: tuple | None = None
         self.last_time_usec: int | None = None
@@ -133,6 +146,7 @@ class Companion:
         action = self.actor.act(obs)
         t2 = time.perf_counter()
         answer = [float(a) for a in action]
+        answer += self.next_action(msg, answer) if self.plan else NO_PLAN
         self._send(msg.time_usec, answer)
         b.applied(action)
         self.last_time_usec = msg.time_usec
@@ -143,9 +157,24 @@ class Companion:
             self.stats.loop_us.append((time.perf_counter() - t0) * 1e6)
             self.stats.cpu_us.append((time.thread_time() - self._rx_cpu) * 1e6)
 
+    def next_action(self, msg, action: list[float]) -> list[float]:
+        """The plan: the action for the state predicted one step after ``msg`` with ``action``
+        flown (the target moved on by its velocity); the builder is left as it is."""
+        position, velocity, yaw_target = self.target
+        pos, vel, quat, rates = predict((msg.x, msg.y, msg.z), (msg.vx, msg.vy, msg.vz), msg.q,
+                                        (msg.rollspeed, msg.pitchspeed, msg.yawspeed), action_to_pwm_values(action))
+        if velocity is not None:
+            position = tuple(p + CONTROL_DT_S * v for p, v in zip(position, velocity, strict=True))
+        b = self.plan_builder
+        b.continue_from(self.builder, action)
+        obs = b.observe(pos, position, rotation_rows_from_quaternion(quat), rates, vel, quaternion_to_euler(quat)[2],
+                        velocity, yaw_target)
+        return [float(a) for a in self.actor.act(obs)]
+
     def _send(self, time_usec: int, answer: list[float]) -> None:
+        """``answer``: this step's four actions, then the plan's four."""
         self.link.send_raw(pack_fast(self.link.mav, mavlink.MAVLink_set_actuator_control_target_message,
-                                     time_usec, 0, VEHICLE_SYSID, 1, answer + [0.0] * 4))
+                                     time_usec, 0, VEHICLE_SYSID, 1, answer))
 
     def on_message(self, msg) -> None:
         t = msg.get_type()
@@ -187,8 +216,8 @@ class Companion:
 
 
 def main(actor: NumpyActor, port: int, signing_key: bytes | None = None, report_every_s: float = 10.0,
-         on_ready=None) -> dict:
-    comp = Companion(actor, port, signing_key)
+         on_ready=None, plan: bool = True) -> dict:
+    comp = Companion(actor, port, signing_key, plan=plan)
     if on_ready is not None:
         on_ready()  # the port is bound: the vehicle's states will reach us
     signal.signal(signal.SIGTERM, comp.stop)

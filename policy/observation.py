@@ -136,3 +136,9 @@ class ObservationBuilder:
         """The action flown this step: it is the next observation's previous action."""
         self.previous_action[:] = action
         self.integral[:] = self._pending_integral
+
+    def continue_from(self, other: ObservationBuilder, action) -> None:
+        """Take the state ``other`` will have once ``action`` is applied (the next step of a
+        one-step prediction), leaving ``other`` as it is."""
+        self.previous_action[:] = action
+        self.integral[:] = other._pending_integral

@@ -40,6 +40,41 @@ def test_action_delay_flies_each_action_that_many_steps_later():
     assert not np.allclose(delayed, nominal, atol=1e-4)
 
 
+def test_command_loss_holds_the_last_command_flown_and_the_controller_does_not_see_it():
+    env = ArDroneGoToTargetEnv()
+    flown = []
+    step = env.model.step_unchecked
+    env.model.step_unchecked = lambda pwm, **kw: (flown.append(np.array(pwm, dtype=np.float64)), step(pwm, **kw))[1]
+    from flightsim.constants import action_to_pwm
+
+    actions = ACTIONS * 5
+    _, obs, _ = rollout(env, actions, {"perturbations": {"command_loss_probability": 0.3}})
+    sent = [action_to_pwm(np.asarray(a, dtype=np.float64)) for a in actions]
+    held = 0
+    for k, f in enumerate(flown):
+        if np.allclose(f, sent[k]):
+            continue
+        assert k > 0 and np.allclose(f, flown[k - 1]), f"step {k} flew neither its command nor the last one"
+        held += 1
+    assert 0.2 < held / len(actions) < 0.4, held
+    prev = obs[:, OBSERVATION_LAYOUT["previous_action"]]
+    assert np.allclose(prev, np.asarray(actions, dtype=np.float32))  # what it sent, not what flew
+    flown.clear()
+    rollout(env, actions, {"perturbations": {"command_loss_probability": 0.0}})
+    assert all(np.allclose(f, s) for f, s in zip(flown, sent, strict=True))
+    with pytest.raises(ValueError, match="command_loss_probability"):
+        env.reset(options={"perturbations": {"command_loss_probability": 1.0}})
+    with pytest.raises(ValueError, match="command_loss_probability"):
+        DomainRandomization.from_dict({"command_loss_probability": [0.0, 1.5]})
+    drawn = ArDroneGoToTargetEnv(domain_randomization=DR_PRESETS["lossy_link"])
+    drawn.reset(seed=3)
+    losses = []
+    for _ in range(40):
+        drawn.reset()
+        losses.append(drawn.perturbations.command_loss_probability)
+    assert all(0 <= x <= 0.3 for x in losses) and 5 <= losses.count(0.0) <= 20 and max(losses) > 0.2
+
+
 def test_observation_noise_reaches_the_observation_not_the_physics():
     env = ArDroneGoToTargetEnv()
     clean_s, clean_o, _ = rollout(env, ACTIONS)

@@ -215,6 +215,7 @@ class ArDroneGoToTargetEnv(gym.Env):
         self._prev_action = self.builder.previous_action  # the action last flown (shared with the builder)
         self.perturbations = self._default_perturbations
         self._delayed: list[list[float]] = []
+        self._last_flown: list[float] = [0.0] * 4
         self._gusts: Gusts | None = None
         self._target_yaw = 0.0
         self._target = np.array(self._default_target)
@@ -284,6 +285,7 @@ class ArDroneGoToTargetEnv(gym.Env):
         self.builder.reset()
         hover = [0.0] * 4
         self._delayed = [hover] * pert.action_delay_steps
+        self._last_flown = hover
         self._gusts = Gusts(pert.gust_std_n, pert.gust_time_constant_s, self.np_random) if pert.gust_std_n > 0 \
             else None
         self._apply_wind()
@@ -337,6 +339,10 @@ class ArDroneGoToTargetEnv(gym.Env):
         if self._delayed:  # latency: this step's motors get the action of delay steps ago
             self._delayed.append(a)
             flown = self._delayed.pop(0)
+        loss = self.perturbations.command_loss_probability
+        if loss > 0 and self.np_random.random() < loss:  # lost on the way: the motors hold the last command
+            flown = self._last_flown
+        self._last_flown = flown
         self.model.step_unchecked(C.action_to_pwm_values(flown))
         self.builder.applied(a)  # the controller's previous action: what it sent (it cannot see the delay)
         self._steps += 1

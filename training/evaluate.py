@@ -244,7 +244,8 @@ def recovery(agent, record: bool = False) -> tuple[dict, list[EpisodeResult]]:
 
 def model_errors() -> dict[str, Perturbations]:
     """Each perturbation alone, as issue-measured: mass +-20 %, each motor -15 %, motor lag
-    50 ms, wind 0.3 N, observation noise (1 cm, 0.05 rad/s), action delay of 1 and 2 steps."""
+    50 ms, wind 0.3 N, observation noise (1 cm, 0.05 rad/s), action delay of 1 and 2 steps, a
+    lossy link (20 % of the commands lost: 5 % on each leg of the MAVLink loop)."""
     from flightsim.model import ModelOptions
 
     out = {"nominal": Perturbations(),
@@ -258,6 +259,7 @@ def model_errors() -> dict[str, Perturbations]:
     out["noise 1 cm, 0.05 rad/s"] = Perturbations(observation_noise={"position_m": 0.01, "rates_radps": 0.05})
     out["delay 1 step"] = Perturbations(action_delay_steps=1)
     out["delay 2 steps"] = Perturbations(action_delay_steps=2)
+    out["command loss 20%"] = Perturbations(command_loss_probability=0.2)
     return out
 
 

@@ -28,6 +28,10 @@ class Perturbations:
     action_delay_steps: int = 0
     """The action given at step k reaches the motors at step k + this (the hold is the
     previous action; before the first, the start's hover)."""
+    command_loss_probability: float = 0.0
+    """Each step, the chance that the step's command is lost or late (a dropped datagram on a
+    real link): the motors keep the previous step's command; the controller's previous action is
+    still the one it sent (it cannot see the loss)."""
     observation_noise: dict = field(default_factory=dict)
     """Gaussian standard deviation per group (``NOISE_GROUPS``) added to what the controller
     sees; the physics is unaffected."""
@@ -60,6 +64,9 @@ class Perturbations:
         if not isinstance(self.action_delay_steps, int) or isinstance(self.action_delay_steps, bool) \
                 or not 0 <= self.action_delay_steps <= 20:
             raise ValueError(f"action_delay_steps must be an integer in [0, 20], got {self.action_delay_steps!r}")
+        p = self.command_loss_probability
+        if isinstance(p, bool) or not isinstance(p, int | float) or not 0 <= p < 1:
+            raise ValueError(f"command_loss_probability must be in [0, 1), got {p!r}")
         unknown = set(self.observation_noise) - set(NOISE_GROUPS)
         if unknown:
             raise ValueError(f"unknown observation noise group(s) {sorted(unknown)}; valid: {list(NOISE_GROUPS)}")
@@ -102,6 +109,7 @@ class DomainRandomization:
     motor_time_constant_s: tuple[float, float] = (0.0, 0.0)
     action_delay_steps: tuple[int, int] = (0, 0)
     """Inclusive integer range."""
+    command_loss_probability: tuple[float, float] = (0.0, 0.0)
     wind_force_n: tuple[float, float] = (0.0, 0.0)
     """Magnitude of a horizontal steady wind force, random direction."""
     gust_std_n: tuple[float, float] = (0.0, 0.0)
@@ -131,6 +139,8 @@ class DomainRandomization:
                 conv[k] = (int(lo), int(hi))
             else:
                 lo, hi = _range(k, v)
+                if k == "command_loss_probability" and hi >= 1:
+                    raise ValueError(f"command_loss_probability must be a range in [0, 1), got {v}")
                 if lo < 0:
                     raise ValueError(f"domain randomisation {k} must be >= 0, got {v}")
                 conv[k] = (lo, hi)
@@ -162,6 +172,7 @@ class DomainRandomization:
                  "attitude_rad": u(self.attitude_noise_rad), "rates_radps": u(self.rates_noise_radps)}
         return Perturbations(
             action_delay_steps=int(rng.integers(self.action_delay_steps[0], self.action_delay_steps[1] + 1)),
+            command_loss_probability=u(self.command_loss_probability),
             observation_noise={k: v for k, v in noise.items() if v > 0},
             wind_force_ned_n=(wind * math.cos(heading), wind * math.sin(heading), 0.0),
             gust_std_n=u(self.gust_std_n),
@@ -199,5 +210,10 @@ DR_PRESETS: dict[str, DomainRandomization | None] = {
         literature_fits_probability=0.1, motor_time_constant_s=(0.0, 0.05), action_delay_steps=(0, 1),
         wind_force_n=(0.0, 0.3), gust_std_n=(0.0, 0.05), position_noise_m=(0.0, 0.01),
         velocity_noise_mps=(0.0, 0.03), attitude_noise_rad=(0.0, 0.01), rates_noise_radps=(0.0, 0.05)),
+    # a lossy control link: each step's command lost (the motors hold the last one) with a
+    # chance drawn per episode up to 30 % -- 5 % loss on each of the four legs of the MAVLink
+    # loop (simulator -> firmware -> companion -> firmware -> simulator) is ~19 % of the steps;
+    # a quarter of the episodes loss-free
+    "lossy_link": DomainRandomization(probability=0.75, command_loss_probability=(0.0, 0.3)),
 }
 """Named domain-randomisation configs (SACConfig.domain_randomization)."""

@@ -137,6 +137,9 @@ def companion_cmd(
     signing_key: str = typer.Option(None, "--signing-key", help="MAVLink 2 signing passphrase"),
     report_every: float = typer.Option(10.0, help="print latency stats every N s (0 = only at exit)"),
     cpu: int = typer.Option(None, help="pin the companion to this CPU"),
+    plan: bool = typer.Option(True, "--plan/--no-plan",
+                              help="send the next step's action with each command: the vehicle flies it when a "
+                                   "command is lost or late (real time), instead of holding the last one"),
 ) -> None:
     """Run the SAC policy onboard: answer every vehicle state with four motor commands."""
     if cpu is not None:
@@ -154,6 +157,6 @@ def companion_cmd(
         usage_error(str(exc))
     try:
         main(actor, port, derive(signing_key) if signing_key else None, report_every,
-             on_ready=lambda: typer.echo(f"companion: policy {policy}, listening on UDP {port}", err=True))
+             on_ready=lambda: typer.echo(f"companion: policy {policy}, listening on UDP {port}", err=True), plan=plan)
     except PortInUseError as exc:
         refuse(exc.strerror)
