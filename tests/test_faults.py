@@ -8,6 +8,7 @@ The failsafe tests run three times each (they were flaky before the one-rule wat
 from __future__ import annotations
 
 import random
+import signal
 import socket
 import time
 
@@ -122,12 +123,23 @@ def _hover_error(truth: Truth, target, seconds: float) -> float:
     return float(np.linalg.norm(pts - np.asarray(target), axis=1).max())
 
 
-@pytest.mark.parametrize("loss", [0.05, 0.20])
-def test_lossy_links_in_real_time(stack, loss):
-    """5 % / 20 % of datagrams dropped on the HIL and API links, both ways."""
+def _simulator_summary(stack) -> dict:
+    """Stop the simulator and read what it flew: {"steps", "planned", "held", "stale"}."""
+    import json
+
+    stack.kill("simulator", signal.SIGTERM)
+    line = [s for s in stack.group.log("simulator").splitlines() if s.startswith("simulator stopped:")][-1]
+    return json.loads(line.split(":", 1)[1])
+
+
+@pytest.mark.parametrize("loss, seeds", [(0.05, (1, 2)), (0.05, (3, 4)), (0.05, (5, 6)), (0.20, (1, 2))])
+def test_lossy_links_in_real_time(stack, loss, seeds):
+    """5 % / 20 % of datagrams dropped on the HIL and API links, both ways: three drop patterns
+    at 5 % (~19 % of the steps lose their command; the companion's plan flies most of them).
+    Seeds (1, 2) are the pattern that failed CI when lost steps held the last command."""
     truth_port = free_udp_port()
-    hil_relay = LossyRelay(stack.hil, loss, seed=1)
-    api_relay = LossyRelay(stack.api, loss, seed=2)
+    hil_relay = LossyRelay(stack.hil, loss, seed=seeds[0])
+    api_relay = LossyRelay(stack.api, loss, seed=seeds[1])
     truth = None
     try:
         # the companion link goes through a relay; the truth has its own, loss-free link
@@ -144,11 +156,14 @@ def test_lossy_links_in_real_time(stack, loss):
         err = _hover_error(truth, target, 10.0)
         c.pump(0.2)
         failsafe = any("failsafe" in t for t in c.snap.statustexts)
-        print(f"loss {loss:.0%}: hover max error {err:.3f} m, failsafe {failsafe}, "
+        print(f"loss {loss:.0%} (seeds {seeds}): hover max error {err:.3f} m, failsafe {failsafe}, "
               f"HIL relay dropped {hil_relay.dropped}/{hil_relay.dropped + hil_relay.passed}, "
               f"API relay {api_relay.dropped}/{api_relay.dropped + api_relay.passed}")
         if loss <= 0.05:
             assert not failsafe and c.mode() == "AUTO.LOITER"
+            steps = _simulator_summary(stack)
+            print(f"  simulator: {steps}")
+            assert steps["planned"] > 0.05 * steps["steps"]  # commands were lost, and the plan flew them
             assert err < 0.1, f"hover error {err:.3f} m at {loss:.0%} loss"
         else:  # no bar here (the issue asks for a report): the state the vehicle reports is the truth
             if failsafe:

@@ -226,3 +226,31 @@ def test_frame_conventions_agree():
     # positive yaw turns the nose from north to east
     r = np.array(frames.rotation_rows_from_euler(0.0, 0.0, 0.5)).reshape(3, 3)
     assert r[1, 0] > 0
+
+
+def test_the_onboard_prediction_agrees_with_jsbsim_over_one_control_step(model):
+    """flightsim.rigid_body.predict (the companion's plan) is the JSBSim aircraft's physics:
+    20 random airborne states and commands, one 50 ms step each."""
+    from flightsim.frames import quaternion_to_euler
+    from flightsim.rigid_body import predict
+
+    rng = np.random.default_rng(0)
+    worst = np.zeros(4)
+    for _ in range(20):
+        pwm = rng.uniform(25, 80, 4)
+        s = state_at((0.3, -0.2, -1.5), euler=rng.uniform(-0.6, 0.6, 3), velocity_ned=rng.uniform(-1, 1, 3),
+                     body_rates=rng.uniform(-1.5, 1.5, 3), motor_pwm=pwm)
+        model.reset(s)
+        model.step_unchecked(list(pwm))
+        raw = np.asarray(model.raw_state())
+        pos, vel, quat, rates = predict(s.position_ned_m, s.velocity_ned_mps, s.quaternion_wxyz, s.body_rates_radps,
+                                        pwm)
+        euler_err = (np.subtract(quaternion_to_euler(quat), raw[6:9]) + np.pi) % (2 * np.pi) - np.pi
+        err = [np.abs(np.subtract(pos, raw[0:3])).max(), np.abs(np.subtract(vel, raw[3:6])).max(),
+               np.abs(euler_err).max(), np.abs(np.subtract(rates, raw[9:12])).max()]
+        worst = np.maximum(worst, err)
+    # position, velocity, attitude, rates: against a step that moves them by up to ~5 cm, ~0.5 m/s,
+    # ~0.1 rad and ~3 rad/s
+    assert worst[0] < 1e-3 and worst[1] < 1e-2 and worst[2] < 1e-2 and worst[3] < 1e-2, worst
+    moved = predict((0, 0, -1.5), (0, 0, 0), (1, 0, 0, 0), (0, 0, 0), [C.HOVER_PWM + 10, C.HOVER_PWM] * 2)
+    assert moved[3][2] == pytest.approx(0.02 / C.INERTIA_KGM2[2] * 0.05, rel=0.01)  # the CCW pair yaws it +
