@@ -14,6 +14,8 @@
   its cpu_us_p99), real time; the sum of the two p99s, an upper bound of the step's p99;
 - ``bars``: processing_p99_ms <= 0.5, latency_p50_ms <= floor p50 + 0.2 ms, latency_p99_ms <=
   floor p99 + 0.5 ms, each checked on this run's own floor;
+- ``*_no_plan``: the real-time figures with ``uav companion --no-plan`` (no next-step plan
+  with each command: one inference and no prediction per step), the plan's cost;
 - ``inference_us_p50``: one observation through the shipped actor, in process.
 Medians over ``repeats`` timed windows (the latencies: percentiles over the firmware's window
 of recent samples).
@@ -163,6 +165,7 @@ def run(window_s: float = 3.0, repeats: int = 3) -> dict:
     lock_sac = _fly(sac, True, window_s, repeats, cpu=0)
     lock_sac_free = _fly(sac, True, window_s, repeats)
     rt_sac = _fly(sac, False, window_s * 3, repeats)
+    rt_sac_no_plan = _fly(sac[:-1] + ["--no-plan", "--port"], False, window_s * 3, repeats)
     floor50, floor99 = pingpong_floor(window_s * 3 * repeats)
     proc99 = None
     if rt_sac["fw_proc99"] is not None and rt_sac["companion_proc99"] is not None:
@@ -187,12 +190,15 @@ def run(window_s: float = 3.0, repeats: int = 3) -> dict:
         "processing_p99_ms_firmware": _r(rt_sac["fw_proc99"]),
         "processing_p99_ms_companion": _r(rt_sac["companion_proc99"]),
         "bars": bars,
+        "latency_p50_ms_no_plan": _r(rt_sac_no_plan["lat50"]),
+        "latency_p99_ms_no_plan": _r(rt_sac_no_plan["lat99"]),
+        "processing_p99_ms_companion_no_plan": _r(rt_sac_no_plan["companion_proc99"]),
         "lockstep_latency_p50_ms": _r(lock_sac["lat50"]),
         "lockstep_latency_p99_ms": _r(lock_sac["lat99"]),
         "realtime_steps_per_s": round(rt_sac["steps_per_s"], 1),
         "inference_us_p50": round(inference_us(), 1),
         "still_flying": bool(lock_echo["flying"] and lock_sac["flying"] and lock_sac_free["flying"]
-                             and rt_sac["flying"]),
+                             and rt_sac["flying"] and rt_sac_no_plan["flying"]),
         "window_s": window_s, "repeats": repeats,
     }
 
