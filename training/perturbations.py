@@ -1,5 +1,5 @@
 """What the real world does to a controller that the nominal model does not: sensor noise,
-action latency, wind and gusts, and model error, fixed per episode or drawn per episode from
+action latency, lost commands, wind and gusts, and model error, fixed per episode or drawn per episode from
 a seeded domain-randomisation config.
 
 :class:`Perturbations` is one episode's set (a reset option of the environment);
