@@ -213,13 +213,16 @@ def test_fuzz_the_companion_and_the_firmware_api_link_while_the_companion_flies(
         for i in range(20):
             forged_state.time_usec = 10**9 + i * 50_000
             raw.sendto(forged_state.pack(gen_vehicle), ("127.0.0.1", stack.api))
+            c.send_setpoint(hold)  # OFFBOARD's setpoint stream goes on (PX4: it holds when the stream stops)
             time.sleep(0.01)
+        c.send_setpoint(hold)
         raw.settimeout(0.5)
         try:
             answered = raw.recvfrom(65535)[0]
         except TimeoutError:
             answered = b""
         assert answered == b"", "the companion answered a stranger posing as the vehicle"
+        c.send_setpoint(hold)
         raw.setblocking(True)
         targets = [("127.0.0.1", stack.api), firmware_api]
         worst, sent = 0.0, 0
@@ -231,13 +234,14 @@ def test_fuzz_the_companion_and_the_firmware_api_link_while_the_companion_flies(
                 sent += 1
             time.sleep(0.002)
             if sent % 50 == 0:
-                c.send_setpoint(hold)  # OFFBOARD's setpoint stream (PX4: it holds when the stream stops)
+                c.send_setpoint(hold)
             c.pump(0.0)
             worst = max(worst, float(np.linalg.norm(c.position() - hold)))
         raw.close()
         c.pump(0.5)
         assert sent > 1000
-        assert c.armed() and c.mode() == "OFFBOARD" and stack.alive("companion") and stack.alive("sim")
+        assert c.armed() and stack.alive("companion") and stack.alive("sim")
+        assert c.mode() == "OFFBOARD", c.snap.statustexts
         assert not any("failsafe" in t for t in c.snap.statustexts)
         assert worst < 0.1, worst
     finally:
