@@ -27,9 +27,9 @@ heard), and client links that send to ground stations (14550) and to the compani
 from the companion's identity (sysid 1, compid 191), from one address at a time, and only
 finite; the plan in its controls[4:8] (the companion's action for the next step) is passed
 to the simulator in HIL_ACTUATOR_CONTROLS.controls[4:8] (NaN: none), which flies it when the
-next command is lost or late.  When the motors of the previous step were not the companion's (a handover), the
-state datagram also carries that step's HIL_ACTUATOR_CONTROLS, so the companion's
-previous-action input is the action last flown, as in training.
+next command is lost or late.  When the motors of the previous step were not the companion's
+(a handover), the state datagram also carries that step's HIL_ACTUATOR_CONTROLS, so the
+companion's previous-action input is the action last flown, as in training.
 
 The job of each part: :mod:`~firmware_bridge.commands` (commands, modes, arming, parameters),
 :mod:`~firmware_bridge.setpoints`, :mod:`~firmware_bridge.telemetry`,

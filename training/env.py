@@ -11,8 +11,8 @@ floor, the paper's had none).  Truncation: 250 steps (a time-out is not a termin
 
 Beyond the paper (each a constructor argument or a reset option, all off by default):
 ``observation="general"`` (the 30-value layout of policy.observation), ``perturbations``
-(training.perturbations.Perturbations: action delay, lost commands, observation noise per group, wind and
-gusts, model error), ``domain_randomization`` (a DomainRandomization drawn per episode from
+(training.perturbations.Perturbations: action delay, lost commands, observation noise per
+group, wind and gusts, model error), ``domain_randomization`` (a DomainRandomization drawn per episode from
 the env's seed), ``target_yaw_rad`` (default: the start heading, held),
 ``start_distribution="envelope"`` (see :func:`sample_envelope_start`).
 """

@@ -1,6 +1,6 @@
 """What the real world does to a controller that the nominal model does not: sensor noise,
-action latency, lost commands, wind and gusts, and model error, fixed per episode or drawn per episode from
-a seeded domain-randomisation config.
+action latency, lost commands, wind and gusts, and model error, fixed per episode or drawn
+per episode from a seeded domain-randomisation config.
 
 :class:`Perturbations` is one episode's set (a reset option of the environment);
 :class:`DomainRandomization` draws one per episode from ranges (reproducible from the env's
@@ -213,7 +213,9 @@ DR_PRESETS: dict[str, DomainRandomization | None] = {
     # a lossy control link: each step's command lost (the motors hold the last one) with a
     # chance drawn per episode up to 30 % -- 5 % loss on each of the four legs of the MAVLink
     # loop (simulator -> firmware -> companion -> firmware -> simulator) is ~19 % of the steps;
-    # a quarter of the episodes loss-free
+    # a quarter of the episodes loss-free.  Measured (12-15): the shipped recipe trained with it
+    # was no more robust to lost commands (0.09-0.10 m on replayed SITL drop patterns) and less
+    # precise (0.226 m mean on the 216); the companion's plan is what fixed the lossy link.
     "lossy_link": DomainRandomization(probability=0.75, command_loss_probability=(0.0, 0.3)),
 }
 """Named domain-randomisation configs (SACConfig.domain_randomization)."""
