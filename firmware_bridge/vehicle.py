@@ -63,7 +63,7 @@ from mavlink_links import (
     DEFAULT_GCS_PORT,
     FIRMWARE_COMPID,
     HIL_ARMED_FLAG,
-    NO_PLAN_HIL,
+    NO_PLAN,
     SIM_COMPID,
     VEHICLE_SYSID,
     UdpLink,
@@ -421,9 +421,9 @@ class Firmware(Commands, Setpoints, Telemetry):
             pwm = self.pid.update(s.position, s.velocity, s.euler, s.rates, self.target,
                                   self.setpoint_vel if on_track else None, target_yaw_rad=self.target_yaw)
         self.pwm = pwm
-        planned = plan is not None and companion_controls is not None and self.armed
+        planned = plan is not None and self.armed  # a plan comes only with the companion's command
         controls = pwm_to_hil(pwm) + (pwm_to_hil(C.action_to_pwm(np.asarray(plan, dtype=np.float64))) if planned
-                                      else NO_PLAN_HIL) + [0.0] * 8
+                                      else NO_PLAN) + [0.0] * 8
         mode_flags = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | (HIL_ARMED_FLAG if self.armed else 0)
         fields = (max(s.time_usec, 0), controls, mode_flags, 0)
         self.hil.send_raw(pack_fast(self.hil.mav, mavlink.MAVLink_hil_actuator_controls_message, *fields))

@@ -68,8 +68,9 @@ def hil_to_pwm(controls) -> list[float]:
     return [min(max(float(c), 0.0), 1.0) * 100.0 if math.isfinite(c) else 0.0 for c in controls[:4]]
 
 
-NO_PLAN_HIL = [math.nan] * 4
-"""HIL_ACTUATOR_CONTROLS.controls[4:8] when the command carries no plan (the motors hold it)."""
+NO_PLAN = [math.nan] * 4
+"""controls[4:8] of SET_ACTUATOR_CONTROL_TARGET and HIL_ACTUATOR_CONTROLS when a command carries
+no plan (the motors hold it if the next command is lost)."""
 
 
 def hil_plan_to_pwm(controls) -> list[float] | None:
@@ -78,7 +79,7 @@ def hil_plan_to_pwm(controls) -> list[float] | None:
     plan = controls[4:8]
     if len(plan) < 4 or not all(math.isfinite(c) for c in plan):
         return None
-    return [min(max(float(c), 0.0), 1.0) * 100.0 for c in plan]
+    return hil_to_pwm(plan)
 
 
 # Identities

@@ -51,6 +51,7 @@ from mavlink_links import (
     COMPANION_COMPID,
     FIRMWARE_COMPID,
     HIL_ARMED_FLAG,
+    NO_PLAN,
     VEHICLE_SYSID,
     UdpLink,
     hil_to_pwm,
@@ -64,7 +65,6 @@ from policy.observation import ObservationBuilder
 
 COMPANION_INPUT_IDS = frozenset({mavlink.MAVLINK_MSG_ID_ODOMETRY, mavlink.MAVLINK_MSG_ID_POSITION_TARGET_LOCAL_NED,
                                  mavlink.MAVLINK_MSG_ID_HIL_ACTUATOR_CONTROLS})
-NO_PLAN = [math.nan] * 4
 VEHICLE_SILENT_S = 1.0
 """A vehicle address silent this long may be replaced by another (the firmware restarted)."""
 

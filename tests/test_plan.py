@@ -192,47 +192,19 @@ def test_in_lockstep_every_step_flies_its_own_answer():
 
 
 def _lossy_hover(plan: bool, leg_loss: float, seed: int, steps: int = 250) -> tuple[float, int]:
-    """The real companion and the real-time simulator, in one process, the datagrams between them
-    dropped per leg (sim -> firmware -> companion for the state, back for the command; the
-    firmware's action -> PWM pass-through done here): from the baseline's takeoff handover (as in
-    the SITL flight), the largest distance to the target after 2 s, and the steps with a lost
-    command."""
+    """From the baseline's takeoff handover (as in the SITL flight: 1.3 cm above the target,
+    climbing at 25 cm/s, motors at the baseline's last command), the largest distance to the
+    target after 2 s and the steps flown without their own command."""
     from flightsim.model import state_at
-    from flightsim.sim_process import SimConfig, Simulator, state_fields
-    from mavlink_links import NO_PLAN_HIL, pack_fast
+    from training.lossy_link import lossy_flight
 
     target = (0.0, 0.0, -1.543)
-    handover_pwm = 44.35  # the baseline's last command: it climbed to the target, 25 cm/s up
+    handover_pwm = 44.35
     start = state_at((target[0], target[1], target[2] - 0.013), velocity_ned=(0, 0, -0.25),
                      motor_pwm=np.full(4, handover_pwm))
-    sim = Simulator(SimConfig(free_udp_port(), lockstep=False, start=start))
-    comp, sent = _companion("default", plan=plan)
-    rng = np.random.default_rng(seed)
-    try:
-        comp.on_message(_target(position=target))
-        comp.on_message(_hil(0, handover_pwm / 100, None))  # the handover report: the action last flown
-        sim._apply(_hil(sim.time_usec(), handover_pwm / 100, None))
-        worst, lost = 0.0, 0
-        for k in range(steps):
-            if rng.random() >= leg_loss and rng.random() >= leg_loss:  # the state reaches the companion
-                odo = state_fields(sim.raw, False, sim.time_usec())
-                comp.on_message(VEHICLE.decode(bytearray(pack_fast(VEHICLE, M.MAVLink_odometry_message, *odo))))
-                answer = sent[-1][1]
-                if rng.random() >= leg_loss and rng.random() >= leg_loss:  # and its command the simulator
-                    pwm = pwm_to_hil(C.action_to_pwm(np.asarray(answer[:4], dtype=np.float64)))
-                    nxt = answer[4:]
-                    nxt = pwm_to_hil(C.action_to_pwm(np.asarray(nxt, dtype=np.float64))) if plan else NO_PLAN_HIL
-                    msg = M.MAVLink_hil_actuator_controls_message(sim.time_usec(), pwm + nxt + [0.0] * 8,
-                                                                  HIL_ARMED_FLAG, 0)
-                    sim._apply(VEHICLE.decode(bytearray(msg.pack(VEHICLE))))
-            lost += sim.applied_usec != sim.time_usec()
-            sim.step()
-            if k >= 40:
-                worst = max(worst, math.dist(sim.raw[0:3], target))
-        return worst, lost
-    finally:
-        sim.link.close()
-        comp.link.close()
+    distances, lost, _ = lossy_flight(load_actor("default"), start, target, plan=plan, leg_loss=leg_loss, seed=seed,
+                                   steps=steps, first_pwm=handover_pwm, handover=True)
+    return max(distances[40:]), lost
 
 
 def test_with_a_fifth_of_the_commands_lost_the_plan_holds_the_hover_in_every_pattern():
