@@ -2,12 +2,14 @@
 
 Entities (NED world, ``world`` has RIGHT_HAND_Z_DOWN view coordinates):
   world/drone              Transform3D (position, attitude; Rerun quaternions are xyzw, MAVLink's wxyz)
+                           and the velocity arrow (m/s drawn as m x VELOCITY_ARROW_S, body FRD)
   world/drone/arms|nose    the X frame and the nose (static, body FRD)
-  world/drone/rotors       the four rotor discs, coloured by their PWM (blue 0 % -> red 100 %)
-  world/velocity           the velocity arrow (m/s drawn as m x VELOCITY_ARROW_S)
+  world/drone/rotors       the four rotor discs, coloured by their PWM (blue 0 % -> red 100 %, in
+                           PWM_COLOUR_STEP steps, logged when a colour changes)
   world/trail/NNNN         the path flown, in segments of TRAIL_SEGMENT points (each logged
                            while it grows, then left: the data grows linearly with the flight)
-  world/target, world/target_path/NNNN   the target in force and the targets it has been
+  world/target, world/target_path/NNNN   the target in force (logged when it moves) and the
+                           targets it has been
   motors                   the four motors' PWM % (one entity, a series per motor: few chunks)
   rates                    body rates p, q, r, rad/s
   position/<axis>          NED position flown and the target's, per axis, m
@@ -28,6 +30,7 @@ from pathlib import Path
 import numpy as np
 
 from flightsim import constants as C
+from flightsim.frames import rotation_rows_from_quaternion
 from mavlink_links import FIRMWARE_COMPID, VEHICLE_SYSID, mavlink
 
 MOTOR_COLOURS = [(230, 60, 60), (60, 200, 60), (60, 120, 230), (230, 180, 40)]
@@ -38,12 +41,18 @@ TRAIL_SEGMENT = 100
 ROTOR_RADIUS_M = 0.1
 """The AR.Drone 2.0's propellers are ~20 cm across."""
 VELOCITY_ARROW_S = 0.5
+PWM_COLOUR_STEP = 5.0
+"""Rotor colours change in steps of this many PWM %: a hovering drone's rotors keep one colour
+instead of a new one at every report (a live web viewer ingests each one)."""
 AXES = ("north", "east", "down")
 VIEW_NAMES = ("3D: drone, trail, target (NED, m)", "motors [PWM %]", "body rates [rad/s]", "north [m]", "east [m]",
               "down [m]", "distance to target [m]", "events")
 """The blueprint's view names (a browser test looks for each)."""
-LIVE_BATCHING = {"flush_tick": timedelta(milliseconds=250), "flush_num_bytes": 1 << 20, "flush_num_rows": 10_000}
-"""Rerun's micro-batching: at most 4 chunks per entity per second, so a live viewer keeps up."""
+LIVE_BATCHING = {"flush_tick": timedelta(milliseconds=350), "flush_num_bytes": 1 << 20, "flush_num_rows": 10_000}
+"""Rerun's micro-batching: at most ~3 chunks per entity per second.  The web viewer ingests
+incoming chunks for 10 ms per frame, and software-rendered at ~2 frames/s (this machine) it
+fell ever further behind at 4 chunks per entity per second; at ~3 it keeps up (measured in
+tests/test_viewer_live.py)."""
 
 
 def blueprint():
@@ -93,6 +102,7 @@ class FlightRecorder:
         self.rows = 0
         self._mode = None
         self._armed = None
+        self._rotor_steps: tuple[int, ...] | None = None
         rr.send_blueprint(blueprint(), recording=recording)
         self._log_static()
 
@@ -119,11 +129,15 @@ class FlightRecorder:
         rr.log("distance", rr.SeriesLines(colors=[(255, 140, 0)], names=["distance [m]"]), static=True, recording=rec)
 
     def _log_rotors(self, pwm) -> None:
+        steps = tuple(round(float(v) / PWM_COLOUR_STEP) for v in pwm)
+        if steps == self._rotor_steps:
+            return
+        self._rotor_steps = steps
         rr = self.rr
         n = len(C.MOTOR_POSITIONS_FRD_M)
         self.rr.log("world/drone/rotors", rr.Ellipsoids3D(
             centers=C.MOTOR_POSITIONS_FRD_M, half_sizes=[[ROTOR_RADIUS_M, ROTOR_RADIUS_M, 0.008]] * n,
-            colors=_pwm_colours(pwm), fill_mode="solid"), recording=self.rec)
+            colors=_pwm_colours([k * PWM_COLOUR_STEP for k in steps]), fill_mode="solid"), recording=self.rec)
 
     def _time(self, seconds: float) -> None:
         self.rr.set_time("sim_time", duration=float(seconds), recording=self.rec)
@@ -142,11 +156,13 @@ class FlightRecorder:
         if t == "LOCAL_POSITION_NED":
             self._time(msg.time_boot_ms / 1000.0)
             self.position = np.array([msg.x, msg.y, msg.z])
-            rr.log("world/drone", rr.Transform3D(translation=self.position,
-                                                 quaternion=rr.Quaternion(xyzw=self.quat_xyzw)), recording=rec)
-            velocity = np.array([msg.vx, msg.vy, msg.vz])
-            rr.log("world/velocity", rr.Arrows3D(origins=[self.position], vectors=[velocity * VELOCITY_ARROW_S],
-                                                 colors=[(0, 160, 90)], radii=0.012), recording=rec)
+            x, y, z, w = self.quat_xyzw
+            body_to_ned = np.array(rotation_rows_from_quaternion((w, x, y, z))).reshape(3, 3)
+            velocity_frd = body_to_ned.T @ np.array([msg.vx, msg.vy, msg.vz])
+            pose = rr.Transform3D(translation=self.position, quaternion=rr.Quaternion(xyzw=self.quat_xyzw))
+            arrow = rr.Arrows3D(origins=[[0.0, 0.0, 0.0]], vectors=[velocity_frd * VELOCITY_ARROW_S],
+                                colors=[(0, 160, 90)], radii=0.012)
+            rr.log("world/drone", pose, arrow, recording=rec)
             self.trail.append(self.position.tolist())
             if len(self.trail) % TRAIL_EVERY == 0 or len(self.trail) % TRAIL_SEGMENT == 1:
                 self._segmented("world/trail", self.trail, (255, 140, 0), 0.01)
@@ -167,8 +183,8 @@ class FlightRecorder:
             target = np.array([msg.x, msg.y, msg.z])
             moved = self.target is None or float(np.linalg.norm(target - self.target)) > 0.005
             self.target = target
-            rr.log("world/target", rr.Points3D([self.target], colors=[(220, 0, 220)], radii=0.04), recording=rec)
             if moved:
+                rr.log("world/target", rr.Points3D([target], colors=[(220, 0, 220)], radii=0.04), recording=rec)
                 self.targets.append(target.tolist())
                 self._segmented("world/target_path", self.targets, (220, 0, 220), 0.006)
         elif t == "ACTUATOR_OUTPUT_STATUS":

@@ -30,11 +30,14 @@ def viewer_url(web_port: int, grpc_port: int) -> str:
     return f"http://127.0.0.1:{web_port}/?url=rerun%2Bhttp%3A%2F%2F127.0.0.1%3A{grpc_port}%2Fproxy"
 
 
-def screenshot(url: str, png: Path, wait_s: float) -> dict:
-    """Open ``url``, let it draw ``wait_s``, screenshot to ``png``; returns look.mjs's JSON
-    (``shot_wall_ms``: the wall clock, ms since the epoch, when the screenshot began)."""
-    r = subprocess.run(["node", "look.mjs", url, str(png), str(wait_s)], cwd=BROWSER_DIR, capture_output=True,
-                       text=True, timeout=wait_s + 240, env=dict(os.environ, CHROMIUM=shutil.which("chromium") or ""))
+def screenshot(url: str, png: Path, wait_s: float, shots: int = 1, every_s: float = 0.0) -> dict:
+    """Open ``url``, let it draw ``wait_s``, take ``shots`` screenshots ``every_s`` apart (``png``,
+    or ``png``'s stem + ``_0``, ``_1``, ... for several); returns look.mjs's JSON: per shot in
+    ``shots``, ``frame_wall_ms``, the wall clock (ms since the epoch) when the captured frame was
+    drawn, at the latest."""
+    r = subprocess.run(["node", "look.mjs", url, str(png), str(wait_s), str(shots), str(every_s)], cwd=BROWSER_DIR,
+                       capture_output=True, text=True, timeout=wait_s + shots * (every_s + 120) + 120,
+                       env=dict(os.environ, CHROMIUM=shutil.which("chromium") or ""))
     assert r.returncode == 0, r.stderr[-2000:]
     return json.loads(r.stdout.strip().splitlines()[-1])
 

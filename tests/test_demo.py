@@ -41,11 +41,12 @@ def test_demo_flies_with_the_companion_and_writes_a_recording_that_reads_back(de
         n_act += m.get_type() == "ACTUATOR_OUTPUT_STATUS"
     assert n_pos > 500
     # the tlog (pymavlink reads it) and the recording agree on what was flown
-    assert counts["/world/drone"] == n_pos
+    assert counts["/world/drone"] == n_pos  # pose and velocity arrow, one row per position
     assert counts["/distance"] >= n_pos - 20
     assert counts["/motors"] == n_act  # the four motors, one row per report
-    assert counts["/world/drone/rotors"] == n_act + 1  # coloured by PWM at each report (+ the initial one)
-    for ent in ("/rates", "/world/target", "/world/velocity", "/position/north", "/position/down", "/events"):
+    # rotors coloured by PWM in 5 % steps: a new row only when a colour changes (+ the initial one)
+    assert 10 < counts["/world/drone/rotors"] < n_act / 2
+    for ent in ("/rates", "/world/target", "/position/north", "/position/down", "/events"):
         assert counts[ent] > 0, ent
     trail = sorted(k for k in counts if k.startswith("/world/trail/"))
     assert len(trail) == -(-n_pos // 100)  # one segment entity per 100 positions: linear in the flight

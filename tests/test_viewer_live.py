@@ -1,11 +1,14 @@
 """A live `uav view --web` keeps up with a real-time flight: the web viewer's time cursor, read off
-a screenshot in a real browser, is under a second behind the vehicle's clock at that moment."""
+screenshots in a real browser, is under a second behind the vehicle's clock when each captured
+frame was drawn (at the latest: the bound is conservative), after the viewer has caught up with
+the history it receives on connecting, and stays there over the shots."""
 
 from __future__ import annotations
 
 import subprocess
 import threading
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -14,12 +17,15 @@ from tests import rerun_browser as B
 from tests.sitl import ROOT, UAV
 
 LAG_BAR_S = 1.0
+CATCH_UP_S = 40.0
+"""The viewer receives the flight so far when it connects and takes this long to catch up here."""
+SHOTS, EVERY_S = 4, 3.0
 
 
 @pytest.mark.xfail(strict=True, raises=AssertionError,
-                   reason="not reached on this 2-core machine: in headless chromium (software rendering) the web "
-                          "viewer's cursor ran 10-19 s behind a real-time flight and fell further behind (issue "
-                          "#14's bar; see docs/results.md)")
+                   reason="not reached on this 2-core machine: software-rendered (Mesa llvmpipe, ~2 frames/s at "
+                          "1600x1000) the web viewer keeps up with a real-time flight but its cursor stays 1.0-1.9 s "
+                          "behind (issue #14's bar is < 1 s; see docs/results.md)")
 def test_a_live_web_view_stays_under_a_second_behind(stack, tmp_path):
     from gcs.client import VehicleClient
     from mavlink_links import free_udp_port
@@ -46,17 +52,20 @@ def test_a_live_web_view_stays_under_a_second_behind(stack, tmp_path):
 
         thread = threading.Thread(target=follow, daemon=True)
         thread.start()
-        shot = tmp_path / "live.png"
-        info = B.screenshot(B.viewer_url(web, grpc), shot, wait_s=15)
+        info = B.screenshot(B.viewer_url(web, grpc), tmp_path / "live.png", wait_s=CATCH_UP_S, shots=SHOTS,
+                            every_s=EVERY_S)
         done.set()
         thread.join(5)
         walls, vehicle = np.array(clock).T
-        vehicle_at_shot = float(np.interp(info["shot_wall_ms"] / 1000.0, walls, vehicle))
-        shown = B.cursor_time_s(B.ocr_lines(shot))
-        assert shown is not None, f"no time cursor read in {shot}"
-        lag = vehicle_at_shot - shown
-        print(f"live view lag {lag:.3f} s (vehicle {vehicle_at_shot:.3f} s, viewer {shown:.3f} s)")
-        assert -0.5 < lag < LAG_BAR_S, (lag, vehicle_at_shot, shown)
+        lags = []
+        for s in info["shots"]:
+            vehicle_at_frame = float(np.interp(s["frame_wall_ms"] / 1000.0, walls, vehicle))
+            shown = B.cursor_time_s(B.ocr_lines(Path(s["screenshot"])))
+            assert shown is not None, f"no time cursor read in {s['screenshot']}"
+            lags.append(vehicle_at_frame - shown)
+            print(f"live view lag {lags[-1]:.3f} s (vehicle {vehicle_at_frame:.3f} s, viewer {shown:.3f} s, "
+                  f"{s['fps']:.1f} frames/s)")
+        assert all(-0.5 < lag < LAG_BAR_S for lag in lags), lags
     finally:
         import os
         import signal

@@ -1,23 +1,53 @@
 // Open a page (the Rerun web viewer) in Debian's chromium as a person would, let it draw for
-// WAIT_S seconds, and screenshot it.  The viewer draws on a canvas (egui): what it shows is in
-// the pixels, which the Python side reads (OCR).
-// usage: node look.mjs URL SCREENSHOT.png WAIT_S
+// WAIT_S seconds, and take SHOTS screenshots EVERY_S apart.  The viewer draws on a canvas
+// (egui): what it shows is in the pixels, which the Python side reads (OCR).
+//
+// Rendering: ANGLE on Mesa's EGL (llvmpipe, Debian's software rasteriser, which chromium already
+// depends on).  Measured here it draws the viewer ~3x faster than ANGLE's SwiftShader (1.9-2.3
+// against 0.66 frames/s at 1600x1000), and a software renderer is all a GPU-less machine has.
+//
+// Each shot reports when the frame it captured was drawn: the page records the wall clock of
+// every animation frame, and the captured one is the last drawn before the screenshot returned
+// (a screenshot waits for the next frame, which here takes up to a second or two).
+//
+// usage: node look.mjs URL SCREENSHOT.png WAIT_S [SHOTS EVERY_S]
+//   SCREENSHOT.png for one shot; SCREENSHOT_0.png, _1, ... for several.
 import { chromium } from "playwright-core";
 
-const [url, shot, waitS] = process.argv.slice(2);
+const [url, shot, waitS, shotsArg, everyArg] = process.argv.slice(2);
+const shots = Number(shotsArg || 1);
+const everyS = Number(everyArg || 0);
 const browser = await chromium.launch({
   executablePath: process.env.CHROMIUM || "/usr/bin/chromium",
-  args: ["--use-angle=swiftshader", "--enable-unsafe-swiftshader", "--no-sandbox", "--disable-gpu",
+  args: ["--use-angle=gl-egl", "--ignore-gpu-blocklist", "--no-sandbox",
          "--disable-background-networking", "--disable-component-update", "--disable-sync", "--no-first-run"],
 });
 try {
   const page = await browser.newPage({ viewport: { width: 1600, height: 1000 } });
   const t0 = Date.now();
   await page.goto(url, { waitUntil: "load", timeout: 60000 });
+  await page.evaluate(() => {
+    window.__frames = [];
+    const tick = () => { window.__frames.push(Date.now()); requestAnimationFrame(tick); };
+    requestAnimationFrame(tick);
+  });
   await page.waitForTimeout(Number(waitS) * 1000);
-  const shotWall = Date.now();
-  await page.screenshot({ path: shot, timeout: 120000 });
-  console.log(JSON.stringify({ url, screenshot: shot, seconds: (Date.now() - t0) / 1000, shot_wall_ms: shotWall }));
+  const out = [];
+  for (let i = 0; i < shots; i++) {
+    if (i > 0) await page.waitForTimeout(everyS * 1000);
+    const path = shots === 1 ? shot : shot.replace(/\.png$/, `_${i}.png`);
+    const start = Date.now();
+    await page.screenshot({ path, timeout: 120000 });
+    const end = Date.now();
+    const frames = await page.evaluate(() => window.__frames.splice(0));
+    const drawn = frames.filter((t) => t <= end);
+    const last = drawn.length ? drawn[drawn.length - 1] : start;
+    const span = frames.length > 1 ? (frames[frames.length - 1] - frames[0]) / 1000 : 0;
+    out.push({ screenshot: path, shot_wall_ms: start, shot_end_ms: end, frame_wall_ms: last,
+               fps: span > 0 ? (frames.length - 1) / span : null });
+  }
+  console.log(JSON.stringify({ url, seconds: (Date.now() - t0) / 1000, shots: out,
+                               shot_wall_ms: out[0].shot_wall_ms, frame_wall_ms: out[0].frame_wall_ms }));
 } finally {
   await browser.close();
 }
