@@ -1,5 +1,7 @@
 """The Gymnasium environment: registration, checker, MDP, bad input, shared observation."""
 
+import math
+
 import gymnasium as gym
 import numpy as np
 import pytest
@@ -169,3 +171,38 @@ def test_random_actions_never_produce_nonfinite_states():
         if term or trunc:
             env.reset()
             steps = 0
+
+
+def test_reward_weights_default_to_the_shipped_rewards_float_for_float_and_each_takes_effect():
+    from training.env import RewardWeights, general_reward, paper_reward, precision_reward
+
+    rng = np.random.default_rng(3)
+    for d, p, q, r in rng.uniform(-2, 2, (200, 4)):
+        d = abs(d)
+        # the formulas the shipped policies were trained with, written out: equal, not approximately
+        assert paper_reward(d, p, q, r) == 1.5 - d - 0.05 * abs(p) - 0.05 * abs(q) - 0.1 * abs(r)
+        assert precision_reward(d, p, q, r) == paper_reward(d, p, q, r) + 0.5 * math.exp(-((d / 0.1) ** 2))
+        assert general_reward(d, p, q, r) == (2.5 - min(d, 1.5) - min(0.05 * abs(p) + 0.05 * abs(q) + 0.1 * abs(r), 0.4)
+                                              + 0.5 * math.exp(-((d / 0.1) ** 2)))
+    d, p, q, r = 0.3, 0.2, -0.4, 0.6
+    assert paper_reward(d, p, q, r, RewardWeights(distance=2.0)) == pytest.approx(paper_reward(d, p, q, r) - d)
+    assert paper_reward(d, p, q, r, RewardWeights(rates=0.0)) == pytest.approx(1.5 - d)
+    assert precision_reward(0.0, 0, 0, 0, RewardWeights(precision_bonus=1.0)) == pytest.approx(2.5)
+    wide = precision_reward(0.1, 0, 0, 0, RewardWeights(precision_scale_m=0.2))
+    assert wide == pytest.approx(1.4 + 0.5 * math.exp(-0.25))
+    for bad in ({"distance": -1.0}, {"rates": float("nan")}, {"precision_scale_m": 0.0}):
+        with pytest.raises(ValueError, match="reward weight"):
+            RewardWeights(**bad)
+
+
+def test_the_env_flies_the_reward_weights_it_is_given():
+    st = state_at((0.0, 0.0, -1.7 + 0.5))
+    hover = C.pwm_to_action(np.full(4, C.HOVER_PWM)).astype(np.float32)
+    rewards = []
+    for weights in (None, {"distance": 3.0}):
+        env = ArDroneGoToTargetEnv(reward_weights=weights)
+        env.reset(options={"start_state": st})
+        _, r, *_, info = env.step(hover)
+        rewards.append((r, info["distance_m"]))
+    (r1, d1), (r3, d3) = rewards
+    assert d1 == pytest.approx(d3) and r3 == pytest.approx(r1 - 2.0 * d1)

@@ -41,6 +41,31 @@ def test_config_refuses_unknown_fields_and_names_the_valid_ones():
     assert RECIPES["paper"].actor_lr == 1e-4 and not RECIPES["paper"].autotune_alpha
 
 
+def test_reward_weights_and_randomisation_ranges_are_config_fields_a_sweep_can_search():
+    from training.perturbations import DR_PRESETS
+
+    ranges = {"wind_force_n": [0.0, 0.5], "action_delay_steps": [0, 2]}
+    cfg = SACConfig.from_dict({"reward_distance": 2, "reward_rates": 0.5, "domain_randomization": "general",
+                               "domain_randomization_ranges": ranges})
+    w = cfg.reward_weights()
+    assert (w.distance, w.rates, w.precision_bonus) == (2.0, 0.5, 0.5)
+    dr = cfg.domain_randomization_config()
+    assert dr.wind_force_n == (0.0, 0.5) and dr.action_delay_steps == (0, 2)
+    assert dr.mass_scale == DR_PRESETS["general"].mass_scale and dr.probability == 0.5  # the rest: the preset's
+    over_none = SACConfig.from_dict({"domain_randomization_ranges": {"mass_scale": [0.9, 1.1]}})
+    dr = over_none.domain_randomization_config()
+    assert dr.mass_scale == (0.9, 1.1) and dr.probability == 1.0 and dr.wind_force_n == (0.0, 0.0)
+    assert SACConfig().domain_randomization_config() is None and SACConfig().reward_weights() == \
+        __import__("training.env", fromlist=["RewardWeights"]).RewardWeights()
+    for bad, message in (({"reward_distance": -1}, "reward weight distance"),
+                         ({"reward_precision_scale_m": 0}, "precision_scale_m"),
+                         ({"domain_randomization_ranges": {"wind": [0, 1]}}, "unknown domain randomisation field"),
+                         ({"domain_randomization_ranges": {"wind_force_n": [1, 0]}}, "wind_force_n"),
+                         ({"domain_randomization_ranges": [1, 2]}, "must be an object")):
+        with pytest.raises(ValueError, match=message):
+            SACConfig.from_dict(bad)
+
+
 @pytest.mark.parametrize("variant", ["twin_q", "paper"])
 def test_updates_are_finite_and_move_the_networks(variant):
     cfg = SACConfig.from_dict({**TINY, "variant": variant})

@@ -93,6 +93,9 @@ def _finished(trial_dir: Path) -> bool:
     ("name: x\nsearch: {actor_lr: {loguniform: [0.1]}}\n", "must be [low, high]"),
     ("name: x\nsearch: {seed: {grid: [1]}}\nsearcher: annealing\n", "unknown searcher 'annealing'"),
     ("name: x\nconfig: {batch_size: big}\n", "'batch_size' must be an integer"),
+    ("name: x\nsearch: {reward_distance: {grid: [1.0, -1.0]}}\n", "reward weight distance must be"),
+    ("name: x\nsearch: {domain_randomization_ranges: {grid: [{}, {wind: [0, 1]}]}}\n",
+     "unknown domain randomisation field(s) ['wind']"),
 ])
 def test_bad_sweep_files_are_one_line_errors_that_start_nothing(tmp_path, body, message):
     spec = tmp_path / "bad.yaml"
@@ -142,3 +145,14 @@ def test_the_same_sweep_runs_on_a_separately_started_ray_head(tmp_path):
             os.killpg(head.pid, signal.SIGKILL)
             head.wait()
         shutil.rmtree(short, ignore_errors=True)
+
+
+@pytest.mark.parametrize("path", sorted((ROOT / "sweeps").glob("*.yaml")), ids=lambda p: p.name)
+def test_every_committed_sweep_file_is_a_valid_sweep(path):
+    """What the README and docs point at starts: every field known, every range and value valid
+    (reward weights and randomisation ranges included), checked as `uav sweep` checks it."""
+    from training.sweep import SweepSpec
+
+    spec = SweepSpec.load(path)
+    spec.validate()
+    assert spec.search, path

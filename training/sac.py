@@ -111,6 +111,16 @@ class SACConfig:
     reward: str = "precision"
     """Training reward: 'paper' (1.5 - d - rate terms) or 'precision' (paper + a bonus peaking at
     the target).  Evaluation always uses the paper's metrics."""
+    reward_distance: float = 1.0
+    """The reward's weight per metre from the target (training.env.RewardWeights, as the next four)."""
+    reward_rates: float = 1.0
+    """Scales the paper's body-rate weights (0.05, 0.05, 0.1 per rad/s)."""
+    reward_precision_bonus: float = 0.5
+    """'precision'/'general': the height of the bonus that peaks at the target."""
+    reward_precision_scale_m: float = 0.1
+    """Its width (m)."""
+    reward_heading: float = 0.2
+    """'general': the weight of (1 - cos(heading error to the target yaw))."""
     observation: str = "paper"
     """The actor's observation layout (policy.observation): 'paper' (22 values) or 'general' (30:
     + target velocity, heading error, error integral)."""
@@ -123,6 +133,9 @@ class SACConfig:
     env steps; 0 = the general task from the start."""
     domain_randomization: str = "none"
     """'none', or a preset of training.perturbations.DR_PRESETS drawn per episode."""
+    domain_randomization_ranges: dict = field(default_factory=dict)
+    """Ranges over the preset's (training.perturbations.DomainRandomization fields, e.g.
+    {"wind_force_n": [0, 0.5]}); over 'none' they start from a nominal model, every episode drawn."""
     validation: str = "paper"
     """Best-checkpoint selection: 'paper' (the 216 starts) or 'general' (the 216 nominal and the
     216 under a cycle of model errors, delay included)."""
@@ -178,6 +191,27 @@ class SACConfig:
             v = getattr(self, name)
             if v is not None and not math.isfinite(v):
                 raise ValueError(f"{name} must be finite")
+        self.reward_weights()
+        self.domain_randomization_config()
+
+    def reward_weights(self):
+        """The env's :class:`training.env.RewardWeights` (ValueError naming a bad weight)."""
+        from training.env import RewardWeights
+
+        return RewardWeights(distance=self.reward_distance, rates=self.reward_rates,
+                             precision_bonus=self.reward_precision_bonus,
+                             precision_scale_m=self.reward_precision_scale_m, heading=self.reward_heading)
+
+    def domain_randomization_config(self):
+        """The preset with ``domain_randomization_ranges`` over it (None: no randomisation)."""
+        from training.perturbations import DR_PRESETS, DomainRandomization
+
+        preset = DR_PRESETS[self.domain_randomization]
+        if not self.domain_randomization_ranges:
+            return preset
+        over = DomainRandomization.from_dict(self.domain_randomization_ranges)  # checks names and ranges
+        return dataclasses.replace(preset or DomainRandomization(),
+                                   **{k: getattr(over, k) for k in self.domain_randomization_ranges})
 
     def differences(self, other: SACConfig) -> list[str]:
         """Fields whose values differ, as 'name: ours != theirs'."""
@@ -212,6 +246,10 @@ def _typed(name: str, hint, value):
         if not isinstance(value, str):
             raise bad("a string")
         return value
+    if hint is dict:
+        if not isinstance(value, dict):
+            raise bad("an object of name: value")
+        return dict(value)
     if origin is tuple:
         if not isinstance(value, list | tuple) or any(isinstance(v, bool) or not isinstance(v, int) for v in value):
             raise bad("a list of integers")
@@ -783,7 +821,6 @@ def train(cfg: SACConfig, run_dir: Path, resume: bool = False, progress: bool = 
     from tqdm import tqdm
 
     from training.env import ArDroneGoToTargetEnv
-    from training.perturbations import DR_PRESETS
     from training.vec_env import VecArDrone
 
     cfg.validate()
@@ -821,8 +858,8 @@ def train(cfg: SACConfig, run_dir: Path, resume: bool = False, progress: bool = 
     # in-flight episodes restart on resume (JSBSim state is not picklable); a seed offset by the
     # env-step count keeps the resumed start states fresh
     vec = VecArDrone(cfg.num_envs, seed=cfg.seed * 1000 + state.env_steps, env_kwargs={
-        "reward_fn": cfg.reward, "observation": cfg.observation, "task": cfg.task,
-        "domain_randomization": DR_PRESETS[cfg.domain_randomization]})
+        "reward_fn": cfg.reward, "reward_weights": cfg.reward_weights(), "observation": cfg.observation,
+        "task": cfg.task, "domain_randomization": cfg.domain_randomization_config()})
     obs = vec.reset()
     eval_pool = [ArDroneGoToTargetEnv(observation=cfg.observation) for _ in range(EVAL_ENVS)]
     ep_ret = np.zeros(cfg.num_envs)
