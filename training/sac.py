@@ -137,8 +137,9 @@ class SACConfig:
     """Ranges over the preset's (training.perturbations.DomainRandomization fields, e.g.
     {"wind_force_n": [0, 0.5]}); over 'none' they start from a nominal model, every episode drawn."""
     validation: str = "paper"
-    """Best-checkpoint selection: 'paper' (the 216 starts) or 'general' (the 216 nominal and the
-    216 under a cycle of model errors, delay included)."""
+    """Best-checkpoint selection: 'paper' (the 216 starts), 'general' (the 216 nominal and the
+    216 under a cycle of model errors, delay included) or 'envelope' ('general' and 216 seeded
+    envelope starts, not those of `uav eval envelope`)."""
 
     @classmethod
     def from_dict(cls, values: dict) -> SACConfig:
@@ -165,7 +166,7 @@ class SACConfig:
         from training.perturbations import DR_PRESETS
 
         choices = {"variant": VARIANTS, "reward": REWARDS, "observation": tuple(OBSERVATION_SIZES), "task": TASKS,
-                   "domain_randomization": tuple(DR_PRESETS), "validation": ("paper", "general")}
+                   "domain_randomization": tuple(DR_PRESETS), "validation": VALIDATIONS}
         for name, valid in choices.items():
             if getattr(self, name) not in valid:
                 raise ValueError(f"{name} must be one of {list(valid)}, got {getattr(self, name)!r}")
@@ -220,6 +221,7 @@ class SACConfig:
 
 
 VARIANTS = ("twin_q", "paper")
+VALIDATIONS = ("paper", "general", "envelope")
 REWARDS = ("precision", "paper", "general")
 
 
@@ -782,17 +784,34 @@ EVAL_ENVS = 27
 """Environments stepped together in the periodic evaluation (216 = 8 batches of 27)."""
 VALIDATION_ERRORS = ("mass +20%", "mass -20%", "front_right -15%", "rear_left -15%", "motor lag 50 ms",
                      "wind 0.3 N", "noise 1 cm, 0.05 rad/s", "delay 1 step")
+VALIDATION_ENVELOPE_STARTS, VALIDATION_ENVELOPE_SEED = 216, 1001
+"""'envelope' validation: its own seeded starts (`uav eval envelope` draws seed 0): a checkpoint
+is not chosen on the starts it is judged on."""
 
 
 def evaluate_actor(actor, pool=None, validation: str = "paper") -> dict:
     """The periodic evaluation: the 216 robustness starts; with 'general' validation also the
-    216 starts each under one of VALIDATION_ERRORS in turn (``perturbed_*`` keys)."""
-    from training.evaluate import PAPER_EPISODE, EpisodeSpec, PolicyAgent, model_errors, robustness, run_episodes
+    216 starts each under one of VALIDATION_ERRORS in turn (``perturbed_*`` keys); with
+    'envelope' those and the envelope starts (``envelope_*`` keys)."""
+    from training.evaluate import (
+        PAPER_EPISODE,
+        EpisodeSpec,
+        PolicyAgent,
+        envelope_specs,
+        model_errors,
+        robustness,
+        run_episodes,
+    )
     from training.protocols import robustness_start_states
 
     agent = PolicyAgent(actor)
     summary, _ = robustness(agent, parallel=EVAL_ENVS, env_pool=pool)
-    if validation == "general":
+    if validation == "envelope":
+        res = run_episodes(agent, envelope_specs(VALIDATION_ENVELOPE_STARTS, VALIDATION_ENVELOPE_SEED),
+                           parallel=EVAL_ENVS, env_pool=pool)
+        summary["envelope_survived"] = int(sum(r.survived for r in res))
+        summary["envelope_mean_distance_m"] = float(np.mean([r.mean_distance_m for r in res]))
+    if validation in ("general", "envelope"):
         errors = model_errors()
         specs = [EpisodeSpec(s, {**PAPER_EPISODE,
                                  "perturbations": errors[VALIDATION_ERRORS[i % len(VALIDATION_ERRORS)]]})
@@ -808,7 +827,7 @@ def validation_score(ev: dict) -> tuple[float, float]:
     """Higher is better: survivors first, then precision (nominal and perturbed alike)."""
     if "perturbed_survived" not in ev:
         return ev["survived"], -ev["mean_distance_m"]
-    return (ev["survived"] + ev["perturbed_survived"],
+    return (ev["survived"] + ev["perturbed_survived"] + ev.get("envelope_survived", 0),
             -(ev["mean_distance_m"] + ev["perturbed_mean_distance_m"]) / 2 - ev["perturbed_median_final_distance_m"])
 
 
@@ -952,6 +971,8 @@ def train(cfg: SACConfig, run_dir: Path, resume: bool = False, progress: bool = 
                     msg += (f"; perturbed {ev['perturbed_survived']}/{ev['episodes']} mean "
                             f"{ev['perturbed_mean_distance_m']:.3f} m median final "
                             f"{ev['perturbed_median_final_distance_m']:.3f} m")
+                if "envelope_survived" in ev:
+                    msg += f"; envelope {ev['envelope_survived']}/{VALIDATION_ENVELOPE_STARTS}"
                 msg += " *best*" if best else ""
                 (log_fn or bar.write)(msg)
                 plot_learning_curve(metrics_path, run_dir / "learning_curve.png")
@@ -961,7 +982,7 @@ def train(cfg: SACConfig, run_dir: Path, resume: bool = False, progress: bool = 
                              "mean_distance_m": ev["mean_distance_m"],
                              "median_final_distance_m": ev["median_final_distance_m"],
                              "best": bool(best), "bar_met": bool(bar_met),
-                             **{k: v for k, v in ev.items() if k.startswith("perturbed_")}})
+                             **{k: v for k, v in ev.items() if k.startswith(("perturbed_", "envelope_"))}})
                 if bar_met and cfg.stop_at_bar:
                     break
             if state.env_steps >= next_ckpt:
