@@ -100,7 +100,7 @@ def bar_from_log(path: Path = SHIPPED_LOG) -> dict:
 
 def updates_per_s(threads: int, updates: int, repeats: int) -> float:
     """Our updates/s at the shipped sizes (a fresh process: OMP_WAIT_POLICY is read at start)."""
-    from training.sac import SACConfig
+    from training.sac_config import SACConfig
 
     torch.set_num_threads(threads)
     return _ours(SACConfig(), *_transitions(4_000), updates, repeats)
@@ -138,7 +138,7 @@ def contention(updates: int, repeats: int) -> list[dict]:
 
 
 def run(updates: int = 100, repeats: int = 5, threads: int = 2, with_contention: bool = True) -> dict:
-    from training.sac import SACConfig
+    from training.sac_config import SACConfig
 
     torch.set_num_threads(threads)
     cfg = SACConfig()  # the shipped recipe's sizes and batch

@@ -11,7 +11,7 @@ import torch
 
 from policy.actor import load_actor
 from tests.sitl import ROOT, UAV
-from training.sac import SACConfig
+from training.sac_config import SACConfig
 
 
 @pytest.mark.parametrize("values, message", [

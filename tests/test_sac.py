@@ -16,16 +16,9 @@ import torch
 
 from policy.actor import NumpyActor, load_actor
 from tests.sitl import ROOT, UAV
-from training.sac import (
-    RECIPES,
-    SAC,
-    ReplayBuffer,
-    SACConfig,
-    load_checkpoint,
-    train,
-    twin_q_gradients,
-    views_of,
-)
+from training.sac import SAC, ReplayBuffer, load_checkpoint, train
+from training.sac_config import RECIPES, SACConfig
+from training.sac_fast import twin_q_gradients, views_of
 
 TINY = {"total_env_steps": 1600, "learning_starts": 800, "num_envs": 8, "batch_size": 64,
         "critic_hidden": [32, 32], "actor_hidden": [16, 16], "eval_every_env_steps": 800,
@@ -249,7 +242,7 @@ def test_manual_and_autograd_training_steps_agree():
 
 
 def test_flat_adam_matches_torch_adam():
-    from training.sac import FlatAdam, flatten_into_one
+    from training.sac_fast import FlatAdam, flatten_into_one
 
     torch.manual_seed(0)
     a = [torch.randn(5, 3), torch.randn(7)]

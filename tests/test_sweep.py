@@ -39,7 +39,7 @@ def _rows(exp: Path) -> list[dict]:
 
 def test_the_smoke_sweep_reports_both_trials_and_writes_its_table_and_best_recipe(tmp_path):
     _need_ray()
-    from training.sac import SACConfig
+    from training.sac_config import SACConfig
 
     r = _sweep(str(SMOKE), "--out", str(tmp_path), "--json", str(tmp_path / "summary.json"))
     assert r.returncode == 0, r.stderr[-3000:]

@@ -1,21 +1,12 @@
-"""Soft Actor-Critic for the AR.Drone, in one file (CleanRL's layout: config, networks, loop).
+"""Soft Actor-Critic for the AR.Drone, top to bottom (CleanRL's layout): networks, replay
+buffer, the agent's losses and update, the training loop.
 
-Named recipes:
-- ``fast`` (shipped): twin Q with target networks, automatic entropy temperature, a small
-  batch of in-process environments and fewer updates per environment step, small deep
-  critics (3 x 64).  Learns the task in under two minutes on 2 CPU cores.
-- ``wide``: the same with (256, 256) critics and batch 512 (slower, a tighter hover).
-- ``paper``: the paper's variant to reproduce it: a V network with a target V, twin Q, a
-  fixed temperature, Adam lr 1e-4, batch 4000, buffer 1e6, one update per env step.
-
-Speed levers used (measured by ``uav bench train``): the twin critics are one batched
-network (one bmm per layer for both); the twin-Q update's gradients are written out by
-hand (``twin_q_gradients``, a pure function that torch.compile fuses; ``SAC._twin_q_loss``
-is the same update as an autograd loss, and a test pins the two together); every trained
-tensor is a view of one flat tensor, so Adam and the polyak average are a few kernels in
-all; the replay buffer is one torch tensor (sampling is one gather); float32 everywhere;
-a fixed small number of torch threads; environments stepped in-process with the
-observation written straight into a preallocated array.
+The config and its recipes are in training/sac_config.py; the update's speed machinery (the
+hand-written gradient that torch.compile fuses, one flat parameter tensor, a flat Adam) in
+training/sac_fast.py, pinned to this file's autograd loss by tests.  Other speed levers: the
+replay buffer is one torch tensor (sampling is one gather); float32 everywhere; a fixed small
+number of torch threads; environments stepped in-process with the observation written
+straight into a preallocated array.
 """
 
 from __future__ import annotations
@@ -28,9 +19,8 @@ import os
 import signal
 import threading
 import time
-import typing
 import warnings
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -41,247 +31,8 @@ import torch.nn.functional as F
 from flightsim.constants import ACTION_SIZE, MOTOR_NAMES
 from policy.actor import actor_from_state_dict
 from policy.observation import OBSERVATION_SIZES, OBSERVATION_VERSIONS, observation_size
-
-LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0
-
-
-@dataclass
-class SACConfig:
-    """Every knob of a training run.  Unknown names are refused when loading a config."""
-
-    recipe: str = "fast"
-    """Name of the recipe this config came from (informational)."""
-    variant: str = "twin_q"
-    """'twin_q': twin Q + target Qs + auto alpha (modern SAC); 'paper': V network + target V."""
-    seed: int = 1
-    """Seeds torch, numpy and the environments; the same seed reproduces a run."""
-    total_env_steps: int = 400_000
-    """Environment steps (all envs together) before the run stops."""
-    num_envs: int = 16
-    """Environments stepped in lock-step in this process."""
-    learning_starts: int = 10_000
-    """Uniform-random actions for this many env steps before learning."""
-    updates_per_env_step: float = 0.25
-    """Gradient updates per environment step (the update-to-data ratio)."""
-    batch_size: int = 256
-    """Minibatch size of each update."""
-    buffer_size: int = 1_000_000
-    """Replay capacity (transitions)."""
-    gamma: float = 0.99
-    """Discount."""
-    tau: float = 0.005
-    """Polyak factor of the target networks."""
-    actor_lr: float = 3e-4
-    """Adam learning rate of the actor."""
-    critic_lr: float = 3e-4
-    """Adam learning rate of the critics (and V)."""
-    alpha_lr: float = 3e-4
-    """Adam learning rate of log(alpha) when autotuned."""
-    actor_hidden: tuple[int, ...] = (64, 64)
-    """Actor hidden layers (ReLU); the paper's policy is (64, 64)."""
-    critic_hidden: tuple[int, ...] = (64, 64, 64)
-    """Q (and V) hidden layers (ReLU); the paper's are (256, 256)."""
-    autotune_alpha: bool = True
-    """Learn the entropy temperature toward ``target_entropy``."""
-    alpha: float = 0.2
-    """Fixed temperature (or the initial one when autotuned)."""
-    target_entropy: float = -4.0
-    """Entropy target per step when autotuned (-|A| is the usual choice)."""
-    final_target_entropy: float | None = -12.0
-    """If set, the target entropy moves linearly to this value over the run (sharper hover)."""
-    policy_frequency: int = 1
-    """Paper variant: actor/alpha update every this many critic updates (twin_q updates all
-    three together every step)."""
-    eval_every_env_steps: int = 25_000
-    """Evaluate on the 216 robustness starts this often; the best checkpoint is kept by it."""
-    checkpoint_every_env_steps: int = 50_000
-    """Write the resumable checkpoint this often (and at the end / on SIGTERM)."""
-    torch_threads: int = 2
-    """torch intra-op threads (the machine has 2 cores)."""
-    manual_gradients: bool = True
-    """twin_q: compute the update's gradients by hand (fast); False runs the same loss through
-    autograd (the readable definition, for changing the loss)."""
-    compile: bool = True
-    """twin_q: torch.compile the hand-written gradient (fuses its small ops; ~10 s to compile
-    once per process, cached on disk by torch)."""
-    stop_at_bar: bool = False
-    """Stop at the first evaluation that meets the bar (216/216, mean distance <= 0.20 m)."""
-    max_wallclock_s: float = 0.0
-    """Stop after this much wall-clock time (0 = no limit)."""
-    reward: str = "precision"
-    """Training reward: 'paper' (1.5 - d - rate terms) or 'precision' (paper + a bonus peaking at
-    the target).  Evaluation always uses the paper's metrics."""
-    reward_distance: float = 1.0
-    """The reward's weight per metre from the target (training.env.RewardWeights, as the next four)."""
-    reward_rates: float = 1.0
-    """Scales the paper's body-rate weights (0.05, 0.05, 0.1 per rad/s)."""
-    reward_precision_bonus: float = 0.5
-    """'precision'/'general': the height of the bonus that peaks at the target."""
-    reward_precision_scale_m: float = 0.1
-    """Its width (m)."""
-    reward_heading: float = 0.2
-    """'general': the weight of (1 - cos(heading error to the target yaw))."""
-    observation: str = "paper"
-    """The actor's observation layout (policy.observation): 'paper' (22 values) or 'general' (30:
-    + target velocity, heading error, error integral)."""
-    task: str = "paper"
-    """Training episodes: 'paper' (the paper's starts, fixed target) or 'general' (the whole
-    envelope, targets anywhere, moving targets, target yaws: training.env.sample_general_task)."""
-    curriculum_env_steps: int = 0
-    """task 'general': the share of general-task episodes grows linearly from 0 (the paper's
-    starts around its target, which the fast recipe learns in ~350k steps) to 1 over this many
-    env steps; 0 = the general task from the start."""
-    domain_randomization: str = "none"
-    """'none', or a preset of training.perturbations.DR_PRESETS drawn per episode."""
-    domain_randomization_ranges: dict = field(default_factory=dict)
-    """Ranges over the preset's (training.perturbations.DomainRandomization fields, e.g.
-    {"wind_force_n": [0, 0.5]}); over 'none' they start from a nominal model, every episode drawn."""
-    validation: str = "paper"
-    """Best-checkpoint selection: 'paper' (the 216 starts), 'general' (the 216 nominal and the
-    216 under a cycle of model errors, delay included) or 'envelope' ('general' and 216 seeded
-    envelope starts, not those of `uav eval envelope`)."""
-
-    @classmethod
-    def from_dict(cls, values: dict) -> SACConfig:
-        """A config from JSON-like values over the named recipe's: every field typed and checked,
-        unknown names refused (ValueError, one line)."""
-        if not isinstance(values, dict):
-            raise ValueError(f"a config must be a JSON object of field: value, got {type(values).__name__}")
-        known = {f.name for f in fields(cls)}
-        unknown = set(values) - known
-        if unknown:
-            raise ValueError(f"unknown config field(s) {sorted(unknown)}; valid: {sorted(known)}")
-        recipe = values.get("recipe", "fast")
-        if recipe not in RECIPES:
-            raise ValueError(f"unknown recipe {recipe!r}; valid: {sorted(RECIPES)}")
-        hints = typing.get_type_hints(cls)
-        conv = {k: _typed(k, hints[k], v) for k, v in values.items()}
-        cfg = dataclasses.replace(RECIPES[recipe], **conv)
-        cfg.validate()
-        return cfg
-
-    def validate(self) -> None:
-        """Ranges and choices; ValueError naming the field."""
-        from training.env import TASKS
-        from training.perturbations import DR_PRESETS
-
-        choices = {"variant": VARIANTS, "reward": REWARDS, "observation": tuple(OBSERVATION_SIZES), "task": TASKS,
-                   "domain_randomization": tuple(DR_PRESETS), "validation": VALIDATIONS}
-        for name, valid in choices.items():
-            if getattr(self, name) not in valid:
-                raise ValueError(f"{name} must be one of {list(valid)}, got {getattr(self, name)!r}")
-        for name in ("total_env_steps", "num_envs", "batch_size", "buffer_size", "eval_every_env_steps",
-                     "checkpoint_every_env_steps", "torch_threads", "policy_frequency"):
-            if getattr(self, name) <= 0:
-                raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
-        for name in ("actor_lr", "critic_lr", "alpha_lr", "alpha", "updates_per_env_step"):
-            v = getattr(self, name)
-            if not (math.isfinite(v) and v > 0):
-                raise ValueError(f"{name} must be a finite number > 0, got {v}")
-        if self.learning_starts < 0 or self.max_wallclock_s < 0 or self.curriculum_env_steps < 0:
-            raise ValueError("learning_starts, max_wallclock_s and curriculum_env_steps must be >= 0")
-        if not 0 < self.gamma < 1:
-            raise ValueError(f"gamma must be in (0, 1), got {self.gamma}")
-        if not 0 < self.tau <= 1:
-            raise ValueError(f"tau must be in (0, 1], got {self.tau}")
-        for name in ("actor_hidden", "critic_hidden"):
-            sizes = getattr(self, name)
-            if not sizes or any(n <= 0 for n in sizes):
-                raise ValueError(f"{name} must be a non-empty list of layer sizes > 0, got {list(sizes)}")
-        for name in ("target_entropy", "final_target_entropy"):
-            v = getattr(self, name)
-            if v is not None and not math.isfinite(v):
-                raise ValueError(f"{name} must be finite")
-        self.reward_weights()
-        self.domain_randomization_config()
-
-    def reward_weights(self):
-        """The env's :class:`training.env.RewardWeights` (ValueError naming a bad weight)."""
-        from training.env import RewardWeights
-
-        return RewardWeights(distance=self.reward_distance, rates=self.reward_rates,
-                             precision_bonus=self.reward_precision_bonus,
-                             precision_scale_m=self.reward_precision_scale_m, heading=self.reward_heading)
-
-    def domain_randomization_config(self):
-        """The preset with ``domain_randomization_ranges`` over it (None: no randomisation)."""
-        from training.perturbations import DR_PRESETS, DomainRandomization
-
-        preset = DR_PRESETS[self.domain_randomization]
-        if not self.domain_randomization_ranges:
-            return preset
-        over = DomainRandomization.from_dict(self.domain_randomization_ranges)  # checks names and ranges
-        return dataclasses.replace(preset or DomainRandomization(),
-                                   **{k: getattr(over, k) for k in self.domain_randomization_ranges})
-
-    def differences(self, other: SACConfig) -> list[str]:
-        """Fields whose values differ, as 'name: ours != theirs'."""
-        return [f"{f.name}: {getattr(self, f.name)!r} != {getattr(other, f.name)!r}" for f in fields(self)
-                if getattr(self, f.name) != getattr(other, f.name)]
-
-
-VARIANTS = ("twin_q", "paper")
-VALIDATIONS = ("paper", "general", "envelope")
-REWARDS = ("precision", "paper", "general")
-
-
-def _typed(name: str, hint, value):
-    """``value`` as the field's declared type (JSON ints for floats are fine; bools are not numbers)."""
-    def bad(what: str):
-        return ValueError(f"config field {name!r} must be {what}, got {value!r}")
-
-    origin = typing.get_origin(hint)
-    args = typing.get_args(hint)
-    if hint is bool:
-        if not isinstance(value, bool):
-            raise bad("true or false")
-        return value
-    if hint is int:
-        if isinstance(value, bool) or not isinstance(value, int):
-            raise bad("an integer")
-        return value
-    if hint is float:
-        if isinstance(value, bool) or not isinstance(value, int | float):
-            raise bad("a number")
-        return float(value)
-    if hint is str:
-        if not isinstance(value, str):
-            raise bad("a string")
-        return value
-    if hint is dict:
-        if not isinstance(value, dict):
-            raise bad("an object of name: value")
-        return dict(value)
-    if origin is tuple:
-        if not isinstance(value, list | tuple) or any(isinstance(v, bool) or not isinstance(v, int) for v in value):
-            raise bad("a list of integers")
-        return tuple(value)
-    if type(None) in args:  # float | None
-        return None if value is None else _typed(name, next(a for a in args if a is not type(None)), value)
-    raise bad(str(hint))
-
-
-RECIPES: dict[str, SACConfig] = {
-    "fast": SACConfig(),
-    # the first shipped recipe: wider critics, larger batch; a tighter hover (0.146 m mean
-    # distance, 0.007 m median final) at about a third of the update rate of "fast"
-    "wide": SACConfig(recipe="wide", critic_hidden=(256, 256), batch_size=512),
-    "paper": SACConfig(
-        recipe="paper", variant="paper", num_envs=1, learning_starts=4000, updates_per_env_step=1.0,
-        batch_size=4000, buffer_size=1_000_000, actor_lr=1e-4, critic_lr=1e-4, autotune_alpha=False,
-        alpha=0.2, total_env_steps=1_000_000, critic_hidden=(256, 256), actor_hidden=(64, 64),
-        eval_every_env_steps=50_000, final_target_entropy=None, reward="paper",
-    ),
-    # the learned controller to fly instead of the PID: the whole envelope, moving targets, yaw,
-    # model error and latency in training, the 30-value observation
-    "general": SACConfig(
-        recipe="general", observation="general", task="general", domain_randomization="general", reward="general",
-        validation="general", critic_hidden=(64, 64, 64), actor_hidden=(64, 64), batch_size=256,
-        total_env_steps=2_000_000, learning_starts=20_000, eval_every_env_steps=100_000,
-        checkpoint_every_env_steps=100_000, final_target_entropy=-8.0, max_wallclock_s=1200.0,
-        curriculum_env_steps=300_000,
-    ),
-}
+from training.sac_config import LOG_STD_MAX, LOG_STD_MIN, SACConfig
+from training.sac_fast import FlatAdam, ensemble_forward, flatten_into_one, twin_q_gradients, views_of
 
 
 # ----------------------------------------------------------------------------- networks
@@ -338,88 +89,6 @@ class EnsembleMLP(nn.Module):
         return ensemble_forward(list(self.weights), list(self.biases), x.unsqueeze(0).expand(self.ensemble, -1, -1))
 
 
-def ensemble_forward(weights: list[torch.Tensor], biases: list[torch.Tensor], h: torch.Tensor) -> torch.Tensor:
-    """(E, B, in) -> (E, B): one baddbmm per layer for all members."""
-    n = len(weights)
-    for i in range(n):
-        h = torch.baddbmm(biases[i], h, weights[i])
-        if i < n - 1:
-            h = torch.relu(h)
-    return h.squeeze(-1)
-
-
-def twin_q_gradients(nets: tuple, obs, act, rew, next_obs, done, noise, log_alpha, target_entropy,
-                     gamma: float) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
-    """The gradient of ``SAC._twin_q_loss`` written out by hand, as one flat vector in the
-    order of ``SAC.trained`` (critic weights, critic biases, actor layers, log alpha); plus
-    the critic loss, actor loss and entropy.  A pure function of tensors, so torch.compile
-    fuses it (``SACConfig.compile``).
-
-    Actor: h = MLP(x), mean and t = tanh(head) from h, log_std = MIN + c (t + 1),
-    u = mean + std * noise, a = tanh(u),
-    logp = sum(-noise^2 / 2 - log_std - log(2 pi) / 2 + log(1 - tanh(u)^2)).
-    With L_actor = mean(alpha logp - min_e Q_e(s, a)):
-    dL/du = (alpha 2a - dQ/da (1 - a^2)) / B, dL/dmean = dL/du,
-    dL/dlog_std = dL/du * std * noise - alpha / B.
-    Critics: dL/dQ_e = 2 (Q_e - y) / B for each member.  Temperature:
-    dL/dlog_alpha = -mean(logp + target_entropy).
-    """
-    actor_w, actor_b, mean_w, mean_b, std_w, std_b, q_w, q_b, target_w, target_b = nets
-    b = obs.shape[0]
-    alpha = log_alpha.exp()
-    # actor on [s; s'] (the s' half feeds the target only)
-    hidden = [torch.cat([obs, next_obs])]
-    for w, v in zip(actor_w, actor_b, strict=True):
-        hidden.append(torch.relu(torch.addmm(v, hidden[-1], w.t())))
-    mean = torch.addmm(mean_b, hidden[-1], mean_w.t())
-    t = torch.tanh(torch.addmm(std_b, hidden[-1], std_w.t()))
-    c = 0.5 * (LOG_STD_MAX - LOG_STD_MIN)
-    log_std = LOG_STD_MIN + c * (t + 1)
-    std = log_std.exp()
-    u = mean + std * noise
-    a = torch.tanh(u)
-    logp = (-0.5 * noise ** 2 - log_std - 0.5 * math.log(2 * math.pi)
-            - 2 * (math.log(2) - u - F.softplus(-2 * u))).sum(-1)
-    a_pi, logp_pi = a[:b], logp[:b]
-    # target
-    q_next = ensemble_forward(target_w, target_b, torch.cat([next_obs, a[b:]], 1).expand(2, -1, -1)).min(0).values
-    y = rew + gamma * (1 - done) * (q_next - alpha * logp[b:])
-    # online critics on the data (critic loss) and on (s, pi(s)) (actor loss) in one pass of
-    # 2B rows; the weight gradients take the data rows only, the input gradient the pi rows
-    x = torch.cat([torch.cat([obs, act], 1), torch.cat([obs, a_pi], 1)]).expand(2, -1, -1)
-    inputs = [x]
-    for w, v in zip(q_w[:-1], q_b[:-1], strict=True):
-        inputs.append(torch.relu(torch.baddbmm(v, inputs[-1], w)))
-    q_both = torch.baddbmm(q_b[-1], inputs[-1], q_w[-1]).squeeze(-1)
-    err = q_both[:, :b] - y
-    q_pi, argmin = q_both[:, b:].min(0)
-    d_pi = torch.zeros_like(q_pi).expand(2, -1).scatter(0, argmin.unsqueeze(0), -1.0 / b)
-    g = torch.cat([err * (2.0 / b), d_pi], 1).unsqueeze(-1)
-    grad_q_w, grad_q_b = [], []
-    for i in reversed(range(len(q_w))):
-        grad_q_w.insert(0, torch.bmm(inputs[i][:, :b].transpose(1, 2), g[:, :b]))
-        grad_q_b.insert(0, g[:, :b].sum(1, keepdim=True))
-        g = torch.bmm(g, q_w[i].transpose(1, 2))
-        if i > 0:
-            g = torch.ops.aten.threshold_backward(g, inputs[i], 0)
-    # actor through the critics' input gradient, the squash and the heads
-    d_a = g[:, b:, -ACTION_SIZE:].sum(0)  # the critics' input is [obs | action]
-    d_u = d_a * (1 - a_pi * a_pi) + (2.0 / b) * alpha * a_pi
-    d_log_std = d_u * std[:b] * noise[:b] - alpha / b
-    d_t = d_log_std * c * (1 - t[:b] * t[:b])
-    h = hidden[-1][:b]
-    grad_actor = [d_u.t() @ h, d_u.sum(0), d_t.t() @ h, d_t.sum(0)]  # mean, log_std heads
-    d_h = d_u @ mean_w + d_t @ std_w
-    for i in reversed(range(len(actor_w))):
-        d_h = torch.ops.aten.threshold_backward(d_h, hidden[i + 1][:b], 0)
-        grad_actor[:0] = [d_h.t() @ hidden[i][:b], d_h.sum(0)]
-        if i > 0:
-            d_h = d_h @ actor_w[i]
-    grad_alpha = -(logp_pi + target_entropy).mean()
-    flat = torch.cat([*(p.reshape(-1) for p in (*grad_q_w, *grad_q_b, *grad_actor)), grad_alpha.reshape(1)])
-    return flat, (err ** 2).mean(1).sum(), (alpha * logp_pi - q_pi).mean(), -logp_pi.mean()
-
-
 # ----------------------------------------------------------------------------- buffer
 class ReplayBuffer:
     """Transitions as rows of one tensor ``[obs | act | rew | done | next_obs]``: sampling a
@@ -471,55 +140,6 @@ class ReplayBuffer:
         self.add(st["obs"].numpy(), st["act"].numpy(), st["rew"].numpy(), st["next_obs"].numpy(),
                  st["done"].numpy())
         self.pos = int(st["pos"]) % self.capacity
-
-
-# ----------------------------------------------------------------------------- flat parameters
-def flatten_into_one(tensors: list[torch.Tensor]) -> torch.Tensor:
-    """Re-home each tensor as a view of one new flat tensor (values kept) and return it, so
-    an optimiser step or a polyak average over all of them is one kernel per operation."""
-    flat = torch.cat([t.detach().reshape(-1) for t in tensors])
-    views_of(flat, tensors, rebind=True)
-    return flat
-
-
-def views_of(flat: torch.Tensor, like: list[torch.Tensor], rebind: bool = False) -> list[torch.Tensor]:
-    """Views of ``flat`` shaped like ``like``, in order (``rebind``: make them the tensors' data)."""
-    out, off = [], 0
-    for t in like:
-        view = flat[off:off + t.numel()].view_as(t)
-        if rebind:
-            t.data = view
-        out.append(view)
-        off += t.numel()
-    return out
-
-
-class FlatAdam:
-    """torch.optim.Adam's update (eps added to sqrt(v_hat)) for one flat parameter tensor,
-    with a per-element learning rate so the actor, critics and temperature keep their own."""
-
-    def __init__(self, param: torch.Tensor, lr: torch.Tensor, betas=(0.9, 0.999), eps: float = 1e-8):
-        self.param, self.lr, self.betas, self.eps = param, lr, betas, eps
-        self.grad = torch.zeros_like(param)
-        self.m = torch.zeros_like(param)
-        self.v = torch.zeros_like(param)
-        self.steps = 0
-
-    def step(self) -> None:
-        b1, b2 = self.betas
-        self.steps += 1
-        self.m.lerp_(self.grad, 1 - b1)
-        self.v.mul_(b2).addcmul_(self.grad, self.grad, value=1 - b2)
-        denom = (self.v / (1 - b2 ** self.steps)).sqrt_().add_(self.eps)
-        self.param.addcmul_(self.m / denom, self.lr, value=-1 / (1 - b1 ** self.steps))
-
-    def state_dict(self) -> dict:
-        return {"m": self.m.clone(), "v": self.v.clone(), "steps": self.steps}
-
-    def load_state_dict(self, st: dict) -> None:
-        self.m.copy_(st["m"])
-        self.v.copy_(st["v"])
-        self.steps = int(st["steps"])
 
 
 # ----------------------------------------------------------------------------- agent

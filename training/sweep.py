@@ -4,7 +4,7 @@
 A sweep is a YAML file::
 
     name: seeds                   # the folder under --out, and the Tune experiment's name
-    recipe: fast                  # the base recipe (training.sac.RECIPES)
+    recipe: fast                  # the base recipe (training.sac_config.RECIPES)
     config: {total_env_steps: 400000, torch_threads: 1}   # fixed SACConfig overrides
     search:                       # SACConfig field -> a distribution
       seed: {grid: [1, 2, 3]}
@@ -95,7 +95,7 @@ class SweepSpec:
 
     def validate(self) -> None:
         """Every field known, every range well formed, the searcher real: before anything starts."""
-        from training.sac import RECIPES, SACConfig
+        from training.sac_config import RECIPES, SACConfig
 
         if self.recipe not in RECIPES:
             raise SweepError(f"unknown recipe {self.recipe!r}; valid: {sorted(RECIPES)}")
@@ -108,7 +108,7 @@ class SweepSpec:
         fields_ = {f for f in SACConfig.__dataclass_fields__}
         for name in [*self.config, *self.search]:
             if name not in fields_:
-                raise SweepError(f"unknown config field {name!r} (training.sac.SACConfig)")
+                raise SweepError(f"unknown config field {name!r} (training.sac_config.SACConfig)")
         for name, dist in self.search.items():
             if not isinstance(dist, dict) or len(dist) != 1 or next(iter(dist)) not in DISTRIBUTIONS:
                 raise SweepError(f"search.{name} must be one of {{{', '.join(DISTRIBUTIONS)}: ...}}, got {dist!r}")
@@ -145,7 +145,7 @@ class SweepSpec:
         return {"recipe": self.recipe, **self.config}
 
     def torch_threads(self) -> int:
-        from training.sac import RECIPES
+        from training.sac_config import RECIPES
 
         return int(self.config.get("torch_threads", RECIPES[self.recipe].torch_threads))
 
@@ -164,7 +164,8 @@ def _trial(config: dict, base: dict) -> None:
     """One trial: the ordinary training loop, each periodic evaluation reported to Tune."""
     from ray import tune
 
-    from training.sac import SACConfig, train
+    from training.sac import train
+    from training.sac_config import SACConfig
 
     cfg = SACConfig.from_dict({**base, **config})
     run_dir = Path(tune.get_context().get_trial_dir()) / "run"
@@ -217,7 +218,7 @@ def _tuner(spec: SweepSpec, storage: Path, restore: bool):
     if spec.asha is not None:
         from ray.tune.schedulers import ASHAScheduler
 
-        from training.sac import SACConfig
+        from training.sac_config import SACConfig
 
         total = SACConfig.from_dict(spec.base_config()).total_env_steps
         scheduler = ASHAScheduler(time_attr="env_steps", max_t=total,
@@ -274,7 +275,8 @@ def _yaml(spec: SweepSpec) -> str:
 
 def write_results(spec: SweepSpec, grid, exp: Path) -> dict:
     """One row per trial, sorted by the metric's best value; the best trial's config as a recipe."""
-    from training.sac import SACConfig, _jsonable
+    from training.sac import _jsonable
+    from training.sac_config import SACConfig
 
     rows = []
     curves = {}
@@ -325,7 +327,7 @@ def _first(df, flag: str, column: str):
 
 
 def _total(spec: SweepSpec, config: dict) -> int:
-    from training.sac import SACConfig
+    from training.sac_config import SACConfig
 
     return SACConfig.from_dict({**spec.base_config(), **config}).total_env_steps
 

@@ -23,7 +23,8 @@ def train_cmd(
     progress: bool = typer.Option(True, help="show the progress bar"),
 ) -> None:
     """Train SAC; periodic evaluation on the 216 set keeps the best actor."""
-    from training.sac import RECIPES, SACConfig, train
+    from training.sac import train
+    from training.sac_config import RECIPES, SACConfig
 
     if recipe is not None and recipe not in RECIPES:
         usage_error(f"unknown recipe {recipe!r}; valid: {sorted(RECIPES)}")
