@@ -99,6 +99,23 @@ def test_short_training_fills_buffer_writes_artifacts_and_round_trips(tmp_path):
     assert np.allclose(a_ckpt, a_torch, atol=1e-6)
 
 
+def test_envelope_validation_flies_its_own_envelope_starts_and_counts_their_survivors():
+    from training.evaluate import envelope_specs
+    from training.sac import VALIDATION_ENVELOPE_SEED, VALIDATION_ENVELOPE_STARTS, evaluate_actor, validation_score
+
+    # not the starts `uav eval envelope` judges (seed 0): a checkpoint is not chosen on its test set
+    ours = envelope_specs(VALIDATION_ENVELOPE_STARTS, VALIDATION_ENVELOPE_SEED)
+    judged = envelope_specs(1000, 0)
+    assert not any(np.allclose(a.start.position_ned_m, b.start.position_ned_m) for a in ours[:20]
+                   for b in judged)
+    actor = SAC(SACConfig.from_dict({**TINY, "observation": "general"})).numpy_actor()
+    ev = evaluate_actor(actor, validation="envelope")
+    assert ev["episodes"] == 216 and 0 <= ev["envelope_survived"] <= VALIDATION_ENVELOPE_STARTS
+    assert "perturbed_survived" in ev and np.isfinite(ev["envelope_mean_distance_m"])
+    less = dict(ev, envelope_survived=ev["envelope_survived"] - 1)
+    assert validation_score(ev) > validation_score(less)  # an envelope survivor counts
+
+
 def test_same_seed_reproduces_a_run(tmp_path):
     cfg = SACConfig.from_dict({**TINY, "total_env_steps": 1200, "eval_every_env_steps": 10_000})
     train(cfg, tmp_path / "a", progress=False)
