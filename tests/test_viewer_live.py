@@ -25,7 +25,8 @@ SHOTS, EVERY_S = 4, 3.0
 @pytest.mark.xfail(strict=True, raises=AssertionError,
                    reason="not reached on this 2-core machine: software-rendered (Mesa llvmpipe, ~2 frames/s at "
                           "1600x1000) the web viewer keeps up with a real-time flight but its cursor stays 1.0-1.9 s "
-                          "behind (issue #14's bar is < 1 s; see docs/results.md)")
+                          "behind once caught up (3 runs: 1.0-3.6 s; one had not caught up at 40 s) (issue #14's "
+                          "bar is < 1 s; see docs/results.md)")
 def test_a_live_web_view_stays_under_a_second_behind(stack, tmp_path):
     from gcs.client import VehicleClient
     from mavlink_links import free_udp_port
