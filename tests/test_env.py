@@ -174,7 +174,7 @@ def test_random_actions_never_produce_nonfinite_states():
 
 
 def test_reward_weights_default_to_the_shipped_rewards_float_for_float_and_each_takes_effect():
-    from training.env import RewardWeights, general_reward, paper_reward, precision_reward
+    from training.rewards import RewardWeights, general_reward, paper_reward, precision_reward
 
     rng = np.random.default_rng(3)
     for d, p, q, r in rng.uniform(-2, 2, (200, 4)):

@@ -49,7 +49,7 @@ def test_reward_weights_and_randomisation_ranges_are_config_fields_a_sweep_can_s
     dr = over_none.domain_randomization_config()
     assert dr.mass_scale == (0.9, 1.1) and dr.probability == 1.0 and dr.wind_force_n == (0.0, 0.0)
     assert SACConfig().domain_randomization_config() is None and SACConfig().reward_weights() == \
-        __import__("training.env", fromlist=["RewardWeights"]).RewardWeights()
+        __import__("training.rewards", fromlist=["RewardWeights"]).RewardWeights()
     for bad, message in (({"reward_distance": -1}, "reward weight distance"),
                          ({"reward_precision_scale_m": 0}, "precision_scale_m"),
                          ({"domain_randomization_ranges": {"wind": [0, 1]}}, "unknown domain randomisation field"),

@@ -20,7 +20,6 @@ the env's seed), ``target_yaw_rad`` (default: the start heading, held),
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, fields
 from typing import Any
 
 import gymnasium as gym
@@ -33,66 +32,11 @@ from flightsim.paper import EPISODE_STEPS, TERMINATION_DISTANCE_M
 from flightsim.paper import TARGET_NED as PAPER_TARGET_NED
 from policy.observation import ObservationBuilder
 from training.perturbations import DomainRandomization, Gusts, Perturbations
+from training.rewards import REWARDS, RewardWeights
 
 START_XY_VALUES = tuple(np.round(np.arange(-1.5, 1.5001, 0.5), 6))
 START_Z_UP_VALUES = tuple(np.round(np.arange(1.2, 2.2001, 0.1), 6))
 START_ANGLE_VALUES = (0.0, 0.16, -0.16, 0.31, -0.31, 0.47, -0.47, 0.63, -0.63, 0.78, -0.78)
-
-
-@dataclass(frozen=True)
-class RewardWeights:
-    """The training rewards' weights (the defaults are the shipped rewards').  One per term, so a
-    sweep can search them (SACConfig.reward_*); evaluation always uses the paper's metrics."""
-
-    distance: float = 1.0
-    """Per metre from the target."""
-    rates: float = 1.0
-    """Scales the paper's body-rate weights (0.05 |p| + 0.05 |q| + 0.1 |r|, rad/s)."""
-    precision_bonus: float = 0.5
-    """'precision' and 'general': the height of the bonus that peaks at the target."""
-    precision_scale_m: float = 0.1
-    """Its width: exp(-(d / scale)^2)."""
-    heading: float = 0.2
-    """'general': per (1 - cos(heading error to the target yaw))."""
-
-    def __post_init__(self) -> None:
-        for f in fields(self):
-            v = getattr(self, f.name)
-            if not (isinstance(v, int | float) and math.isfinite(v) and v >= 0):
-                raise ValueError(f"reward weight {f.name} must be a finite number >= 0, got {v!r}")
-        if self.precision_scale_m <= 0:
-            raise ValueError(f"reward weight precision_scale_m must be > 0, got {self.precision_scale_m}")
-
-
-DEFAULT_REWARD_WEIGHTS = RewardWeights()
-
-
-def paper_reward(distance: float, p: float, q: float, r: float, w: RewardWeights = DEFAULT_REWARD_WEIGHTS) -> float:
-    # term by term, as the shipped policies were trained (the same floats with the default weights)
-    return 1.5 - w.distance * distance - w.rates * 0.05 * abs(p) - w.rates * 0.05 * abs(q) - w.rates * 0.1 * abs(r)
-
-
-def precision_reward(distance: float, p: float, q: float, r: float,
-                     w: RewardWeights = DEFAULT_REWARD_WEIGHTS) -> float:
-    """The paper's reward plus a bonus that peaks at the target (sharpens the last 10 cm)."""
-    return paper_reward(distance, p, q, r, w) + w.precision_bonus * math.exp(-((distance / w.precision_scale_m) ** 2))
-
-
-def general_reward(distance: float, p: float, q: float, r: float, w: RewardWeights = DEFAULT_REWARD_WEIGHTS) -> float:
-    """For starts and targets far apart: every step alive is worth more than it costs.
-
-    The paper's reward goes negative beyond ~1.5 m, so far from the target an agent learns that
-    crashing early pays (measured: no survivor after 200k steps on the general task).  Here the
-    distance and rate terms are capped, so a step alive is always positive; the precision bonus
-    still peaks at the target.  The env subtracts ``w.heading * (1 - cos(heading error))``.
-    """
-    rates = min(w.rates * (0.05 * abs(p) + 0.05 * abs(q) + 0.1 * abs(r)), 0.4)
-    return (2.5 - w.distance * min(distance, 1.5) - rates
-            + w.precision_bonus * math.exp(-((distance / w.precision_scale_m) ** 2)))
-
-
-REWARDS = {"paper": paper_reward, "precision": precision_reward, "general": general_reward}
-"""Training rewards by name; with "general" the env also subtracts the heading term."""
 
 
 def eval_return_step(distance: float) -> float:

@@ -491,7 +491,7 @@ def train(cfg: SACConfig, run_dir: Path, resume: bool = False, progress: bool = 
         np_rng = np.random.default_rng()
         np_rng.bit_generator.state = ckpt["np_rng"]
     else:
-        cfg_path.write_text(json.dumps(_jsonable(cfg), indent=2))
+        cfg_path.write_text(json.dumps(cfg.to_json(), indent=2))
         with metrics_path.open("w", newline="") as fh:
             csv.writer(fh).writerow(CSV_FIELDS)
     # in-flight episodes restart on resume (JSBSim state is not picklable); a seed offset by the
@@ -520,7 +520,7 @@ def train(cfg: SACConfig, run_dir: Path, resume: bool = False, progress: bool = 
     def save_checkpoint() -> None:
         state.wallclock_s = time.perf_counter() - t0
         _atomic_torch_save({
-            "config": _jsonable(cfg), "agent": agent.state(), "buffer": buffer.state(),
+            "config": cfg.to_json(), "agent": agent.state(), "buffer": buffer.state(),
             "run_state": dataclasses.asdict(state), "torch_rng": torch.get_rng_state(),
             "gen_rng": gen.get_state(), "np_rng": np_rng.bit_generator.state,
         }, ckpt_path)
@@ -628,15 +628,8 @@ def _mean(xs) -> float:
     return float(np.mean(xs)) if len(xs) else float("nan")
 
 
-def _jsonable(cfg: SACConfig) -> dict:
-    d = dataclasses.asdict(cfg)
-    d["actor_hidden"] = list(cfg.actor_hidden)
-    d["critic_hidden"] = list(cfg.critic_hidden)
-    return d
-
-
 def _provenance(cfg: SACConfig, state: RunState, ev: dict) -> dict:
-    return {"config": _jsonable(cfg), "env_steps": state.env_steps, "wallclock_s": round(state.wallclock_s, 1),
+    return {"config": cfg.to_json(), "env_steps": state.env_steps, "wallclock_s": round(state.wallclock_s, 1),
             "eval": ev, "observation_layout": cfg.observation,
             "observation_version": OBSERVATION_VERSIONS[cfg.observation],
             "observation": f"policy.observation.ObservationBuilder({cfg.observation!r}, "

@@ -18,6 +18,7 @@ import typing
 from dataclasses import dataclass, field, fields
 
 from policy.observation import OBSERVATION_SIZES
+from training.rewards import REWARDS, RewardWeights
 
 LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0
 """The actor's log standard deviation is squashed into this range (CleanRL's bounds)."""
@@ -89,15 +90,15 @@ class SACConfig:
     reward: str = "precision"
     """Training reward: 'paper' (1.5 - d - rate terms) or 'precision' (paper + a bonus peaking at
     the target).  Evaluation always uses the paper's metrics."""
-    reward_distance: float = 1.0
-    """The reward's weight per metre from the target (training.env.RewardWeights, as the next four)."""
-    reward_rates: float = 1.0
+    reward_distance: float = RewardWeights.distance
+    """The reward's weight per metre from the target (training.rewards.RewardWeights, as the next four)."""
+    reward_rates: float = RewardWeights.rates
     """Scales the paper's body-rate weights (0.05, 0.05, 0.1 per rad/s)."""
-    reward_precision_bonus: float = 0.5
+    reward_precision_bonus: float = RewardWeights.precision_bonus
     """'precision'/'general': the height of the bonus that peaks at the target."""
-    reward_precision_scale_m: float = 0.1
+    reward_precision_scale_m: float = RewardWeights.precision_scale_m
     """Its width (m)."""
-    reward_heading: float = 0.2
+    reward_heading: float = RewardWeights.heading
     """'general': the weight of (1 - cos(heading error to the target yaw))."""
     observation: str = "paper"
     """The actor's observation layout (policy.observation): 'paper' (22 values) or 'general' (30:
@@ -143,8 +144,8 @@ class SACConfig:
         from training.env import TASKS
         from training.perturbations import DR_PRESETS
 
-        choices = {"variant": VARIANTS, "reward": REWARDS, "observation": tuple(OBSERVATION_SIZES), "task": TASKS,
-                   "domain_randomization": tuple(DR_PRESETS), "validation": VALIDATIONS}
+        choices = {"variant": VARIANTS, "reward": tuple(REWARDS), "observation": tuple(OBSERVATION_SIZES),
+                   "task": TASKS, "domain_randomization": tuple(DR_PRESETS), "validation": VALIDATIONS}
         for name, valid in choices.items():
             if getattr(self, name) not in valid:
                 raise ValueError(f"{name} must be one of {list(valid)}, got {getattr(self, name)!r}")
@@ -174,9 +175,7 @@ class SACConfig:
         self.domain_randomization_config()
 
     def reward_weights(self):
-        """The env's :class:`training.env.RewardWeights` (ValueError naming a bad weight)."""
-        from training.env import RewardWeights
-
+        """The env's :class:`training.rewards.RewardWeights` (ValueError naming a bad weight)."""
         return RewardWeights(distance=self.reward_distance, rates=self.reward_rates,
                              precision_bonus=self.reward_precision_bonus,
                              precision_scale_m=self.reward_precision_scale_m, heading=self.reward_heading)
@@ -192,6 +191,13 @@ class SACConfig:
         return dataclasses.replace(preset or DomainRandomization(),
                                    **{k: getattr(over, k) for k in self.domain_randomization_ranges})
 
+    def to_json(self) -> dict:
+        """The config as JSON values (lists for the layer sizes): config.json, checkpoints, recipes."""
+        d = dataclasses.asdict(self)
+        d["actor_hidden"] = list(self.actor_hidden)
+        d["critic_hidden"] = list(self.critic_hidden)
+        return d
+
     def differences(self, other: SACConfig) -> list[str]:
         """Fields whose values differ, as 'name: ours != theirs'."""
         return [f"{f.name}: {getattr(self, f.name)!r} != {getattr(other, f.name)!r}" for f in fields(self)
@@ -200,7 +206,6 @@ class SACConfig:
 
 VARIANTS = ("twin_q", "paper")
 VALIDATIONS = ("paper", "general", "envelope")
-REWARDS = ("precision", "paper", "general")
 
 
 def _typed(name: str, hint, value):

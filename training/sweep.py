@@ -275,7 +275,6 @@ def _yaml(spec: SweepSpec) -> str:
 
 def write_results(spec: SweepSpec, grid, exp: Path) -> dict:
     """One row per trial, sorted by the metric's best value; the best trial's config as a recipe."""
-    from training.sac import _jsonable
     from training.sac_config import SACConfig
 
     rows = []
@@ -313,7 +312,7 @@ def write_results(spec: SweepSpec, grid, exp: Path) -> dict:
            "errored": [r["trial"] for r in rows if r.get("status") == "no report"]}
     if scored:
         best = SACConfig.from_dict(scored[0]["config"])
-        (exp / "best_recipe.json").write_text(json.dumps(_jsonable(best), indent=2) + "\n")
+        (exp / "best_recipe.json").write_text(json.dumps(best.to_json(), indent=2) + "\n")
         out["best_recipe"] = str(exp / "best_recipe.json")
         out["best_trial"] = scored[0]["trial"]
     _plot(curves, spec.metric, exp / "learning_curves.png")
