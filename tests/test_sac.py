@@ -191,18 +191,22 @@ def test_shipped_policy_loads_without_the_training_code():
     assert meta["config"]["seed"] == 1 and meta["eval"]["survived"] == 216
 
 
-@pytest.mark.parametrize("autotune,critic,actor", [(True, [48, 40], [24, 16]), (False, [48, 40], [24, 16]),
-                                                   (True, [32, 32, 24], [16, 16, 8])])
-def test_hand_written_gradients_equal_autograd_of_the_loss(autotune, critic, actor):
-    """The fast path's gradients are those of the readable loss (``_twin_q_loss``)."""
+@pytest.mark.parametrize("autotune,critic,actor,bc_weight", [(True, [48, 40], [24, 16], 0.0),
+                                                             (False, [48, 40], [24, 16], 0.0),
+                                                             (True, [32, 32, 24], [16, 16, 8], 0.0),
+                                                             (True, [48, 40], [24, 16], 0.7)])
+def test_hand_written_gradients_equal_autograd_of_the_loss(autotune, critic, actor, bc_weight):
+    """The fast path's gradients are those of the readable loss (``_twin_q_loss``), the
+    behaviour-cloning anchor included."""
     cfg = SACConfig.from_dict({**TINY, "critic_hidden": critic, "actor_hidden": actor, "autotune_alpha": autotune})
     agent = SAC(cfg)
+    agent.bc_weight = bc_weight
     buf = ReplayBuffer(400)
     rng = np.random.default_rng(3)
     n = 400
     buf.add(rng.normal(size=(n, 22)).astype(np.float32), rng.uniform(-1, 1, (n, 4)).astype(np.float32),
             rng.normal(size=n).astype(np.float32), rng.normal(size=(n, 22)).astype(np.float32),
-            rng.uniform(size=n) < 0.2)
+            rng.uniform(size=n) < 0.2, rng.uniform(-1, 1, (n, 4)).astype(np.float32))
     batch = buf.sample(128, torch.Generator().manual_seed(0))
     noise = torch.randn(256, 4)
     loss, ref_stats = agent._twin_q_loss(batch, noise)
@@ -302,3 +306,123 @@ def test_the_paper_variant_fits_its_value_and_moves_its_target_by_tau():
     assert np.mean(losses[-20:]) < 0.2 * np.mean(losses[:20])
     v = float(agent.v(torch.zeros(1, 22))[0, 0])
     assert 0.3 < v < 2.5  # on its way to r / (1 - gamma) = 2 (the entropy term is small at alpha 0.01)
+
+
+def test_the_buffer_keeps_the_expert_labels_through_a_checkpoint_and_reads_old_ones():
+    rng = np.random.default_rng(8)
+    n = 50
+    obs, act = rng.normal(size=(n, 22)).astype(np.float32), rng.uniform(-1, 1, (n, 4)).astype(np.float32)
+    expert = rng.uniform(-1, 1, (n, 4)).astype(np.float32)
+    buf = ReplayBuffer(100)
+    buf.add(obs, act, np.ones(n, np.float32), obs, np.zeros(n, bool), expert)
+    buf.add(obs[:5], act[:5], np.ones(5, np.float32), obs[:5], np.zeros(5, bool))  # no labels: zeros
+    again = ReplayBuffer(100)
+    again.load(buf.state())
+    assert torch.equal(again.rows, buf.rows)
+    assert np.allclose(again.state()["expert"][:n].numpy(), expert) and not again.state()["expert"][n:].any()
+    old = {k: v for k, v in buf.state().items() if k != "expert"}  # a checkpoint from before labels
+    again.load(old)
+    assert again.size == n + 5 and not again.state()["expert"].any()
+
+
+def test_demonstrations_are_checked():
+    for bad, message in (({"demonstrations": "mpc"}, "demonstrations must be one of"),
+                         ({"demonstrations": "pid", "variant": "paper"}, "need variant 'twin_q'"),
+                         ({"bc_weight": -1.0}, "bc_weight must be"),
+                         ({"imitation_rounds": 0}, "imitation_rounds must be > 0")):
+        with pytest.raises(ValueError, match=message):
+            SACConfig.from_dict({**TINY, **bad})
+
+
+def test_the_anchor_pulls_the_actor_to_the_experts_action():
+    """With a large bc_weight, SAC's actor update moves the actor's action to the expert's."""
+    cfg = SACConfig.from_dict({**TINY, "actor_lr": 3e-3})
+    agent = SAC(cfg)
+    rng = np.random.default_rng(2)
+    n = 256
+    obs = rng.normal(size=(n, 22)).astype(np.float32)
+    expert = np.tile(np.array([[0.5, -0.5, 0.3, -0.3]], np.float32), (n, 1))
+    buf = ReplayBuffer(n)
+    buf.add(obs, rng.uniform(-1, 1, (n, 4)).astype(np.float32), np.zeros(n, np.float32), obs, np.zeros(n, bool),
+            expert)
+    gen = torch.Generator().manual_seed(0)
+
+    def gap() -> float:
+        with torch.no_grad():
+            return float((torch.tanh(agent.actor(torch.from_numpy(obs))[0]) - torch.from_numpy(expert)).abs().mean())
+
+    before = gap()
+    agent.bc_weight = 100.0
+    for _ in range(300):
+        agent.update(buf.sample(64, gen))
+    assert gap() < 0.25 * before, (before, gap())
+
+
+def test_imitation_clones_the_pid_and_warms_the_critics_with_the_actor_held():
+    """DAgger from the PID: the first round's actions are the PID's labels, the later rounds
+    fly the actor; the cloned actor's actions come close to the PID's on states it has not
+    seen and it flies the paper's starts on its own; the critic warm-up moves the critics,
+    not the actor."""
+    from training.sac import PidLabels, RunState, imitate_expert
+    from training.vec_env import VecArDrone
+
+    cfg = SACConfig.from_dict({**TINY, "recipe": "general", "demonstrations": "pid", "num_envs": 16,
+                               "imitation_rounds": 3, "imitation_env_steps_per_round": 1600,
+                               "imitation_updates_per_round": 600, "critic_warmup_updates": 30, "batch_size": 64,
+                               "actor_hidden": [64, 64], "buffer_size": 10_000, "observation": "general"})
+    torch.manual_seed(0)
+    agent = SAC(cfg)
+    env_kwargs = {"observation": "general"}
+    vec = VecArDrone(16, seed=3, env_kwargs=env_kwargs)
+    held = VecArDrone(16, seed=99, env_kwargs=env_kwargs)  # other episodes, the PID flying
+    pid = PidLabels(held)
+    h_obs, h_lab, o = [], [], held.reset()
+    for _ in range(50):
+        a = pid(o)
+        h_obs.append(o)
+        h_lab.append(a)
+        o, _, term, trunc, _ = held.step(a)
+        pid.episodes_ended(term | trunc)
+    h_obs, h_lab = torch.from_numpy(np.concatenate(h_obs)), torch.from_numpy(np.concatenate(h_lab))
+
+    def gap() -> float:
+        with torch.no_grad():
+            return float(((torch.tanh(agent.actor(h_obs)[0]) - h_lab) ** 2).sum(1).mean())
+
+    def survivors() -> int:
+        test = VecArDrone(16, seed=7, env_kwargs=env_kwargs)
+        o, alive = test.reset(), np.ones(16, bool)
+        for _ in range(250):
+            with torch.no_grad():
+                o, _, term, _, _ = test.step(torch.tanh(agent.actor(torch.from_numpy(o))[0]).numpy())
+            alive &= ~term
+        return int(alive.sum())
+
+    constant = float(((h_lab - h_lab.mean(0)) ** 2).sum(1).mean())  # the best constant action's error
+    before, flown_before = gap(), survivors()
+    buffer = ReplayBuffer(10_000, 30)
+    state = RunState()
+    before_warmup = {}
+
+    def log(msg: str) -> None:  # the last round's line comes just before the warm-up
+        if "round 3/3" in msg:
+            critics = (("q." + k, v) for k, v in agent.q.state_dict().items())
+            before_warmup.update({k: v.clone() for k, v in [*agent.actor.state_dict().items(), *critics]})
+
+    class Bar:
+        def update(self, n):
+            pass
+
+    imitate_expert(agent, vec, vec.reset(), PidLabels(vec), buffer, cfg, state, torch.Generator().manual_seed(1),
+                   Bar(), log)
+    assert state.env_steps == state.imitation_env_steps == buffer.size == 4800
+    after = gap()
+    assert after < 0.3 * before and after < 0.3 * constant, (before, constant, after)
+    assert flown_before == 0 and survivors() >= 15
+    st = buffer.state()
+    assert torch.allclose(st["act"][:1600], st["expert"][:1600])  # round 1: the PID flew
+    assert not torch.allclose(st["act"][1600:], st["expert"][1600:])  # then the actor
+    actor_now = agent.actor.state_dict()
+    assert all(torch.equal(v, actor_now[k]) for k, v in before_warmup.items() if not k.startswith("q."))
+    q_now = agent.q.state_dict()
+    assert any(not torch.equal(v, q_now[k[2:]]) for k, v in before_warmup.items() if k.startswith("q."))

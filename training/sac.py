@@ -91,8 +91,9 @@ class EnsembleMLP(nn.Module):
 
 # ----------------------------------------------------------------------------- buffer
 class ReplayBuffer:
-    """Transitions as rows of one tensor ``[obs | act | rew | done | next_obs]``: sampling a
-    minibatch is one gather, and the fields are column views of it."""
+    """Transitions as rows of one tensor ``[obs | act | rew | done | next_obs | expert]``:
+    sampling a minibatch is one gather, and the fields are column views of it.  ``expert`` is
+    the demonstrator's action in that state (zeros where none was asked)."""
 
     def __init__(self, capacity: int, obs_size: int = OBSERVATION_SIZES["paper"]):
         self.capacity = capacity
@@ -102,34 +103,37 @@ class ReplayBuffer:
         self._REW = n + ACTION_SIZE
         self._DONE = self._REW + 1
         self._NEXT = slice(self._DONE + 1, self._DONE + 1 + n)
-        self.rows = torch.zeros(capacity, 2 * n + ACTION_SIZE + 2)
+        self._EXPERT = slice(self._NEXT.stop, self._NEXT.stop + ACTION_SIZE)
+        self.rows = torch.zeros(capacity, self._EXPERT.stop)
         self.pos = 0
         self.size = 0
 
-    def add(self, obs, act, rew, next_obs, done) -> None:
+    def add(self, obs, act, rew, next_obs, done, expert=None) -> None:
         n = len(obs)
-        block = torch.empty(n, self.rows.shape[1])
+        block = torch.zeros(n, self.rows.shape[1])
         block[:, self._OBS] = torch.from_numpy(np.asarray(obs, np.float32))
         block[:, self._ACT] = torch.from_numpy(np.asarray(act, np.float32))
         block[:, self._REW] = torch.from_numpy(np.asarray(rew, np.float32))
         block[:, self._DONE] = torch.from_numpy(np.asarray(done, np.float32))
         block[:, self._NEXT] = torch.from_numpy(np.asarray(next_obs, np.float32))
+        if expert is not None:
+            block[:, self._EXPERT] = torch.from_numpy(np.asarray(expert, np.float32))
         idx = (torch.arange(n) + self.pos) % self.capacity
         self.rows[idx] = block
         self.pos = (self.pos + n) % self.capacity
         self.size = min(self.size + n, self.capacity)
 
     def sample(self, batch: int, gen: torch.Generator):
-        """(obs, act, rew, next_obs, done) of ``batch`` uniformly drawn transitions."""
+        """(obs, act, rew, next_obs, done, expert) of ``batch`` uniformly drawn transitions."""
         rows = self.rows.index_select(0, torch.randint(0, self.size, (batch,), generator=gen))
         return (rows[:, self._OBS], rows[:, self._ACT], rows[:, self._REW], rows[:, self._NEXT],
-                rows[:, self._DONE])
+                rows[:, self._DONE], rows[:, self._EXPERT])
 
     def state(self) -> dict:
         rows = self.rows[:self.size]
         return {"obs": rows[:, self._OBS].clone(), "act": rows[:, self._ACT].clone(),
                 "rew": rows[:, self._REW].clone(), "next_obs": rows[:, self._NEXT].clone(),
-                "done": rows[:, self._DONE].clone(), "pos": self.pos}
+                "done": rows[:, self._DONE].clone(), "expert": rows[:, self._EXPERT].clone(), "pos": self.pos}
 
     def load(self, st: dict) -> None:
         n = len(st["rew"])
@@ -137,8 +141,9 @@ class ReplayBuffer:
             raise ValueError("checkpoint buffer larger than the configured capacity")
         self.pos = 0
         self.size = 0
+        expert = st.get("expert")  # checkpoints from before demonstrations have none
         self.add(st["obs"].numpy(), st["act"].numpy(), st["rew"].numpy(), st["next_obs"].numpy(),
-                 st["done"].numpy())
+                 st["done"].numpy(), None if expert is None else expert.numpy())
         self.pos = int(st["pos"]) % self.capacity
 
 
@@ -165,6 +170,9 @@ class SAC:
             self._target_pairs = (list(self.v_target.parameters()), list(self.v.parameters()))
         self.log_alpha = torch.tensor(math.log(cfg.alpha), requires_grad=cfg.autotune_alpha)
         self._target_entropy = torch.tensor(float(cfg.target_entropy))  # a tensor: no recompiles as it moves
+        self._bc_weight = torch.tensor(0.0)
+        self.actor_frozen = False
+        """Critics learn, the actor and temperature do not (the critic warm-up after imitation)."""
         if cfg.variant == "twin_q":
             # critics first, so the polyak average is one lerp over the head of the flat tensor
             self.trained = [*critic_params, *self.actor.parameters(), self.log_alpha]
@@ -198,6 +206,15 @@ class SAC:
         self._target_entropy.fill_(value)
 
     @property
+    def bc_weight(self) -> float:
+        """Weight of the behaviour-cloning term in the actor's loss (0: plain SAC)."""
+        return float(self._bc_weight)
+
+    @bc_weight.setter
+    def bc_weight(self, value: float) -> None:
+        self._bc_weight.fill_(value)
+
+    @property
     def alpha(self) -> float:
         return float(self.log_alpha.detach().exp())
 
@@ -219,6 +236,8 @@ class SAC:
             wrt = [p for p in self.trained if p.requires_grad]
             for p, g in zip(wrt, torch.autograd.grad(loss, wrt), strict=True):
                 self.grads[p].copy_(g)
+        if self.actor_frozen:  # zero from the start, so Adam's moments keep them still
+            self.opt.grad[self.n_critic:].zero_()
         self.opt.step()
         with torch.no_grad():
             self.flat_target.lerp_(self.flat[:self.n_critic], self.cfg.tau)
@@ -228,7 +247,7 @@ class SAC:
     def _hand_gradients(self, batch, noise: torch.Tensor):
         """``twin_q_gradients`` on this agent's networks (compiled when configured; if the
         compiler is unavailable, e.g. no C++ toolchain, it says so once and runs eagerly)."""
-        args = (self.nets, *batch, noise, self.log_alpha, self._target_entropy, self.cfg.gamma)
+        args = (self.nets, *batch, noise, self.log_alpha, self._target_entropy, self._bc_weight, self.cfg.gamma)
         try:
             return self._gradients(*args)
         except Exception as exc:  # torch.compile's backends raise assorted errors
@@ -246,9 +265,11 @@ class SAC:
         critics run as one batched network per pass (target on s', online with detached
         weights on (s, pi(s)) for the actor, online on the batch).  The actor thus sees the
         critic from before this step's critic update (a simultaneous rather than sequential
-        update), which is SAC's original formulation.
+        update), which is SAC's original formulation.  With demonstrations the actor's loss adds
+        ``bc_weight`` times the squared distance of its action to the expert's (TD3+BC's anchor,
+        Fujimoto & Gu 2021, on the sampled action).
         """
-        obs, act, rew, next_obs, done = batch
+        obs, act, rew, next_obs, done, expert = batch
         cfg = self.cfg
         b = obs.shape[0]
         alpha = self.log_alpha.detach().exp()
@@ -264,7 +285,7 @@ class SAC:
                                 x_pi).min(0).values
         q_data = self.q(torch.cat([obs, act], 1))
         critic_loss = ((q_data - y) ** 2).mean(1).sum()
-        actor_loss = (alpha * logp_pi - q_pi).mean()
+        actor_loss = (alpha * logp_pi - q_pi).mean() + self._bc_weight * ((a_pi - expert) ** 2).sum(1).mean()
         loss = critic_loss + actor_loss
         if cfg.autotune_alpha:
             loss = loss - (self.log_alpha * (logp_pi.detach() + self.target_entropy)).mean()
@@ -273,7 +294,7 @@ class SAC:
 
     def _update_paper(self, batch) -> dict:
         """The paper's SAC (v1): V and target V, twin Q, fixed or tuned alpha, sequential steps."""
-        obs, act, rew, next_obs, done = batch
+        obs, act, rew, next_obs, done, _ = batch
         cfg = self.cfg
         alpha = self.log_alpha.detach().exp()
         with torch.no_grad():
@@ -366,6 +387,76 @@ class SAC:
             self.opt.load_state_dict(st["opt"])
 
 
+# ----------------------------------------------------------------------------- demonstrations
+class PidLabels:
+    """The firmware's cascaded PID flying beside the learner on the learner's states: its
+    action in each (it keeps its own integrators per environment, reset with each episode)."""
+
+    def __init__(self, vec):
+        from training.evaluate import PidAgent
+
+        self.vec = vec
+        self.pid = PidAgent()
+        for i, env in enumerate(vec.envs):
+            self.pid.reset(i, env)
+
+    def __call__(self, obs: np.ndarray) -> np.ndarray:
+        return self.pid.act(obs, self.vec.envs)
+
+    def episodes_ended(self, done: np.ndarray) -> None:
+        for i in np.flatnonzero(done):
+            self.pid.reset(int(i), self.vec.envs[i])
+
+
+def imitate_expert(agent: SAC, vec, obs: np.ndarray, expert: PidLabels, buffer: ReplayBuffer, cfg: SACConfig,
+                   state: RunState, gen: torch.Generator, bar, log) -> np.ndarray:
+    """DAgger (Ross, Gordon & Bagnell 2011): round 0 flies the expert, later rounds the actor's
+    mean action; the expert labels every state either way, and after each round the actor's
+    mean is fitted to all labels so far (they are the buffer's ``expert`` column).  Every
+    transition stays in the replay buffer, so SAC starts from a policy that flies and a buffer
+    of its flights; a critic warm-up then fits the critics to that policy with the actor held.
+    Returns the environments' current observations."""
+    cloned = [*agent.actor.net.parameters(), *agent.actor.mean.parameters()]
+    opt = torch.optim.Adam(cloned, lr=cfg.imitation_lr)
+    for round_ in range(cfg.imitation_rounds):
+        ended = crashed = 0
+        for _ in range(cfg.imitation_env_steps_per_round // cfg.num_envs):
+            labels = expert(obs)
+            if round_ == 0:
+                actions = labels
+            else:
+                with torch.no_grad():
+                    actions = torch.tanh(agent.actor(torch.from_numpy(obs))[0]).numpy()
+            next_obs, rew, term, trunc, infos = vec.step(actions)
+            done = term | trunc
+            real_next = next_obs.copy()
+            if done.any():
+                real_next[done] = infos["final_obs"][done]
+                expert.episodes_ended(done)
+            buffer.add(obs, actions, rew, real_next, term, labels)
+            obs = next_obs
+            ended += int(done.sum())
+            crashed += int(term.sum())
+            state.env_steps += cfg.num_envs
+            bar.update(cfg.num_envs)
+        for _ in range(cfg.imitation_updates_per_round):
+            o, *_, target = buffer.sample(cfg.imitation_batch_size, gen)
+            loss = ((torch.tanh(agent.actor(o)[0]) - target) ** 2).sum(1).mean()
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+        log(f"imitation round {round_ + 1}/{cfg.imitation_rounds} ({'PID' if round_ == 0 else 'actor'} flying): "
+            f"{ended} episodes ended, {crashed} terminated early; {buffer.size} labels, "
+            f"cloning loss {loss.item():.4f}")
+    opt.zero_grad(set_to_none=True)
+    agent.actor_frozen = True
+    for _ in range(cfg.critic_warmup_updates):
+        agent.update(buffer.sample(cfg.batch_size, gen))
+    agent.actor_frozen = False
+    state.imitation_env_steps = state.env_steps
+    return obs
+
+
 # ----------------------------------------------------------------------------- training loop
 BAR_MEAN_DISTANCE_M = 0.20
 CSV_FIELDS = ["wallclock_s", "env_steps", "updates", "episodes", "train_return", "train_success",
@@ -382,6 +473,8 @@ class RunState:
     bar_env_steps: int | None = None
     bar_wallclock_s: float | None = None
     last_eval: dict = field(default_factory=dict)
+    imitation_env_steps: int | None = None
+    """Env steps when the imitation ended (None: not done, or no demonstrations)."""
 
 
 def _atomic_torch_save(obj, path: Path) -> None:
@@ -501,6 +594,7 @@ def train(cfg: SACConfig, run_dir: Path, resume: bool = False, progress: bool = 
         "task": cfg.task, "domain_randomization": cfg.domain_randomization_config()})
     obs = vec.reset()
     eval_pool = [ArDroneGoToTargetEnv(observation=cfg.observation) for _ in range(EVAL_ENVS)]
+    expert = PidLabels(vec) if cfg.demonstrations == "pid" else None
     ep_ret = np.zeros(cfg.num_envs)
     recent_ret: list[float] = []
     recent_success: list[float] = []
@@ -525,10 +619,64 @@ def train(cfg: SACConfig, run_dir: Path, resume: bool = False, progress: bool = 
             "gen_rng": gen.get_state(), "np_rng": np_rng.bit_generator.state,
         }, ckpt_path)
 
+    def periodic_evaluation() -> bool:
+        """Evaluate the actor (deterministic), keep it if best, log; True when the bar is met."""
+        state.wallclock_s = time.perf_counter() - t0
+        ev = evaluate_actor(agent.numpy_actor(), eval_pool, cfg.validation)
+        score = validation_score(ev)
+        best = score > tuple(state.best_score)
+        bar_met = ev["survived"] == ev["episodes"] and ev["mean_distance_m"] <= BAR_MEAN_DISTANCE_M
+        if bar_met and state.bar_env_steps is None:
+            state.bar_env_steps = state.env_steps
+            state.bar_wallclock_s = state.wallclock_s
+        if best:
+            state.best_score = score
+            agent.numpy_actor(_provenance(cfg, state, ev)).save(run_dir / "best_actor.npz")
+        state.last_eval = ev
+        row = [round(state.wallclock_s, 1), state.env_steps, agent.updates, state.episodes,
+               _mean(recent_ret), _mean(recent_success), _num(last_losses.get("critic_loss")),
+               _num(last_losses.get("actor_loss")), agent.alpha, _num(last_losses.get("entropy")),
+               ev["survived"],
+               ev["mean_distance_m"], ev["median_final_distance_m"], ev["mean_eval_return"], int(best),
+               int(bar_met)]
+        with metrics_path.open("a", newline="") as fh:
+            csv.writer(fh).writerow(row)
+        msg = (f"[{state.wallclock_s:7.1f}s {state.env_steps:>8d} steps] eval survived "
+               f"{ev['survived']}/{ev['episodes']} mean dist {ev['mean_distance_m']:.3f} m median final "
+               f"{ev['median_final_distance_m']:.3f} m")
+        if "perturbed_survived" in ev:
+            msg += (f"; perturbed {ev['perturbed_survived']}/{ev['episodes']} mean "
+                    f"{ev['perturbed_mean_distance_m']:.3f} m median final "
+                    f"{ev['perturbed_median_final_distance_m']:.3f} m")
+        if "envelope_survived" in ev:
+            msg += f"; envelope {ev['envelope_survived']}/{VALIDATION_ENVELOPE_STARTS}"
+        msg += " *best*" if best else ""
+        (log_fn or bar.write)(msg)
+        plot_learning_curve(metrics_path, run_dir / "learning_curve.png")
+        if on_eval is not None:
+            on_eval({"env_steps": state.env_steps, "wallclock_s": round(state.wallclock_s, 1),
+                     "survived": ev["survived"], "episodes": ev["episodes"],
+                     "mean_distance_m": ev["mean_distance_m"],
+                     "median_final_distance_m": ev["median_final_distance_m"],
+                     "best": bool(best), "bar_met": bool(bar_met),
+                     **{k: v for k, v in ev.items() if k.startswith(("perturbed_", "envelope_"))}})
+        return bar_met
+
     bar = tqdm(total=cfg.total_env_steps, initial=state.env_steps, disable=not progress, unit="step",
                dynamic_ncols=True, mininterval=1.0)
     try:
+        if expert is not None and state.imitation_env_steps is None:
+            obs = imitate_expert(agent, vec, obs, expert, buffer, cfg, state, gen, bar, log_fn or bar.write)
+            next_eval = (state.env_steps // cfg.eval_every_env_steps + 1) * cfg.eval_every_env_steps
+            periodic_evaluation()  # the imitation's actor is a candidate for the best
+            save_checkpoint()
         while state.env_steps < cfg.total_env_steps and not stop["flag"]:
+            labels = None
+            if expert is not None:  # the anchor to the expert fades out after the imitation
+                since = state.env_steps - state.imitation_env_steps
+                agent.bc_weight = cfg.bc_weight * max(0.0, 1.0 - since / cfg.bc_decay_env_steps)
+                if agent.bc_weight > 0:
+                    labels = expert(obs)
             if state.env_steps < cfg.learning_starts:
                 actions = np_rng.uniform(-1, 1, (cfg.num_envs, ACTION_SIZE)).astype(np.float32)
             else:
@@ -538,7 +686,9 @@ def train(cfg: SACConfig, run_dir: Path, resume: bool = False, progress: bool = 
             real_next = next_obs.copy()
             if done.any():
                 real_next[done] = infos["final_obs"][done]
-            buffer.add(obs, actions, rew, real_next, term)
+                if expert is not None:
+                    expert.episodes_ended(done)
+            buffer.add(obs, actions, rew, real_next, term, labels)
             obs = next_obs
             ep_ret += rew
             for i in np.flatnonzero(done):
@@ -564,46 +714,7 @@ def train(cfg: SACConfig, run_dir: Path, resume: bool = False, progress: bool = 
                     debt -= 1.0
             if state.env_steps >= next_eval or state.env_steps >= cfg.total_env_steps:
                 next_eval += cfg.eval_every_env_steps
-                state.wallclock_s = time.perf_counter() - t0
-                ev = evaluate_actor(agent.numpy_actor(), eval_pool, cfg.validation)
-                score = validation_score(ev)
-                best = score > tuple(state.best_score)
-                bar_met = ev["survived"] == ev["episodes"] and ev["mean_distance_m"] <= BAR_MEAN_DISTANCE_M
-                if bar_met and state.bar_env_steps is None:
-                    state.bar_env_steps = state.env_steps
-                    state.bar_wallclock_s = state.wallclock_s
-                if best:
-                    state.best_score = score
-                    agent.numpy_actor(_provenance(cfg, state, ev)).save(run_dir / "best_actor.npz")
-                state.last_eval = ev
-                row = [round(state.wallclock_s, 1), state.env_steps, agent.updates, state.episodes,
-                       _mean(recent_ret), _mean(recent_success), _num(last_losses.get("critic_loss")),
-                       _num(last_losses.get("actor_loss")), agent.alpha, _num(last_losses.get("entropy")),
-                       ev["survived"],
-                       ev["mean_distance_m"], ev["median_final_distance_m"], ev["mean_eval_return"], int(best),
-                       int(bar_met)]
-                with metrics_path.open("a", newline="") as fh:
-                    csv.writer(fh).writerow(row)
-                msg = (f"[{state.wallclock_s:7.1f}s {state.env_steps:>8d} steps] eval survived "
-                       f"{ev['survived']}/{ev['episodes']} mean dist {ev['mean_distance_m']:.3f} m median final "
-                       f"{ev['median_final_distance_m']:.3f} m")
-                if "perturbed_survived" in ev:
-                    msg += (f"; perturbed {ev['perturbed_survived']}/{ev['episodes']} mean "
-                            f"{ev['perturbed_mean_distance_m']:.3f} m median final "
-                            f"{ev['perturbed_median_final_distance_m']:.3f} m")
-                if "envelope_survived" in ev:
-                    msg += f"; envelope {ev['envelope_survived']}/{VALIDATION_ENVELOPE_STARTS}"
-                msg += " *best*" if best else ""
-                (log_fn or bar.write)(msg)
-                plot_learning_curve(metrics_path, run_dir / "learning_curve.png")
-                if on_eval is not None:
-                    on_eval({"env_steps": state.env_steps, "wallclock_s": round(state.wallclock_s, 1),
-                             "survived": ev["survived"], "episodes": ev["episodes"],
-                             "mean_distance_m": ev["mean_distance_m"],
-                             "median_final_distance_m": ev["median_final_distance_m"],
-                             "best": bool(best), "bar_met": bool(bar_met),
-                             **{k: v for k, v in ev.items() if k.startswith(("perturbed_", "envelope_"))}})
-                if bar_met and cfg.stop_at_bar:
+                if periodic_evaluation() and cfg.stop_at_bar:
                     break
             if state.env_steps >= next_ckpt:
                 next_ckpt += cfg.checkpoint_every_env_steps

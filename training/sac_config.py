@@ -115,6 +115,29 @@ class SACConfig:
     domain_randomization_ranges: dict = field(default_factory=dict)
     """Ranges over the preset's (training.perturbations.DomainRandomization fields, e.g.
     {"wind_force_n": [0, 0.5]}); over 'none' they start from a nominal model, every episode drawn."""
+    demonstrations: str = "none"
+    """'none', or 'pid': before SAC the actor imitates the firmware's cascaded PID by DAgger
+    (training.sac.imitate_expert) and those flights fill the replay buffer; the PID keeps
+    labelling the states SAC visits while ``bc_weight`` is above 0.  twin_q only."""
+    imitation_rounds: int = 5
+    """DAgger rounds: the first flies the PID, the later ones the actor (its mean action); the
+    PID labels every state either way."""
+    imitation_env_steps_per_round: int = 40_000
+    """Env steps (all envs together) flown in each DAgger round; they count as training env steps."""
+    imitation_updates_per_round: int = 2_000
+    """Behaviour-cloning minibatch steps after each round, on every label so far."""
+    imitation_batch_size: int = 512
+    """Minibatch size of the behaviour cloning."""
+    imitation_lr: float = 1e-3
+    """Adam learning rate of the behaviour cloning (the actor's mean)."""
+    critic_warmup_updates: int = 10_000
+    """After imitation: critic-only SAC updates on the flights so far, so the actor's first SAC
+    steps follow a critic of the policy it is rather than a random one."""
+    bc_weight: float = 0.0
+    """With demonstrations: the weight of |a - a_PID|^2 in the SAC actor's loss when SAC starts
+    (TD3+BC's anchor), falling linearly to 0 over ``bc_decay_env_steps``."""
+    bc_decay_env_steps: int = 300_000
+    """Env steps after imitation over which ``bc_weight`` falls to 0."""
     validation: str = "paper"
     """Best-checkpoint selection: 'paper' (the 216 starts), 'general' (the 216 nominal and the
     216 under a cycle of model errors, delay included) or 'envelope' ('general' and 216 seeded
@@ -145,20 +168,27 @@ class SACConfig:
         from training.perturbations import DR_PRESETS
 
         choices = {"variant": VARIANTS, "reward": tuple(REWARDS), "observation": tuple(OBSERVATION_SIZES),
-                   "task": TASKS, "domain_randomization": tuple(DR_PRESETS), "validation": VALIDATIONS}
+                   "task": TASKS, "domain_randomization": tuple(DR_PRESETS), "validation": VALIDATIONS,
+                   "demonstrations": DEMONSTRATIONS}
         for name, valid in choices.items():
             if getattr(self, name) not in valid:
                 raise ValueError(f"{name} must be one of {list(valid)}, got {getattr(self, name)!r}")
         for name in ("total_env_steps", "num_envs", "batch_size", "buffer_size", "eval_every_env_steps",
-                     "checkpoint_every_env_steps", "torch_threads", "policy_frequency"):
+                     "checkpoint_every_env_steps", "torch_threads", "policy_frequency", "imitation_rounds",
+                     "imitation_env_steps_per_round", "imitation_batch_size", "bc_decay_env_steps"):
             if getattr(self, name) <= 0:
                 raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
-        for name in ("actor_lr", "critic_lr", "alpha_lr", "alpha", "updates_per_env_step"):
+        for name in ("actor_lr", "critic_lr", "alpha_lr", "alpha", "updates_per_env_step", "imitation_lr"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
                 raise ValueError(f"{name} must be a finite number > 0, got {v}")
-        if self.learning_starts < 0 or self.max_wallclock_s < 0 or self.curriculum_env_steps < 0:
-            raise ValueError("learning_starts, max_wallclock_s and curriculum_env_steps must be >= 0")
+        for name in ("learning_starts", "max_wallclock_s", "curriculum_env_steps", "imitation_updates_per_round",
+                     "critic_warmup_updates", "bc_weight"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v >= 0):
+                raise ValueError(f"{name} must be a finite number >= 0, got {v}")
+        if self.demonstrations != "none" and self.variant != "twin_q":
+            raise ValueError(f"demonstrations {self.demonstrations!r} need variant 'twin_q', got {self.variant!r}")
         if not 0 < self.gamma < 1:
             raise ValueError(f"gamma must be in (0, 1), got {self.gamma}")
         if not 0 < self.tau <= 1:
@@ -206,6 +236,7 @@ class SACConfig:
 
 VARIANTS = ("twin_q", "paper")
 VALIDATIONS = ("paper", "general", "envelope")
+DEMONSTRATIONS = ("none", "pid")
 
 
 def _typed(name: str, hint, value):
@@ -256,12 +287,13 @@ RECIPES: dict[str, SACConfig] = {
         eval_every_env_steps=50_000, final_target_entropy=None, reward="paper",
     ),
     # the learned controller to fly instead of the PID: the whole envelope, moving targets, yaw,
-    # model error and latency in training, the 30-value observation
+    # model error and latency in training, the 30-value observation; it starts by imitating
+    # the PID (DAgger), then SAC improves on it with a fading anchor to the PID's actions
     "general": SACConfig(
         recipe="general", observation="general", task="general", domain_randomization="general", reward="general",
-        validation="general", critic_hidden=(64, 64, 64), actor_hidden=(64, 64), batch_size=256,
+        validation="envelope", critic_hidden=(64, 64, 64), actor_hidden=(64, 64), batch_size=256,
         total_env_steps=2_000_000, learning_starts=20_000, eval_every_env_steps=100_000,
         checkpoint_every_env_steps=100_000, final_target_entropy=-8.0, max_wallclock_s=1200.0,
-        curriculum_env_steps=300_000,
+        demonstrations="pid", bc_weight=1.0,
     ),
 }

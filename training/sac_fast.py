@@ -32,8 +32,8 @@ def ensemble_forward(weights: list[torch.Tensor], biases: list[torch.Tensor], h:
     return h.squeeze(-1)
 
 
-def twin_q_gradients(nets: tuple, obs, act, rew, next_obs, done, noise, log_alpha, target_entropy,
-                     gamma: float) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+def twin_q_gradients(nets: tuple, obs, act, rew, next_obs, done, expert, noise, log_alpha, target_entropy,
+                     bc_weight, gamma: float) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
     """The gradient of ``SAC._twin_q_loss`` written out by hand, as one flat vector in the
     order of ``SAC.trained`` (critic weights, critic biases, actor layers, log alpha); plus
     the critic loss, actor loss and entropy.  A pure function of tensors, so torch.compile
@@ -42,8 +42,8 @@ def twin_q_gradients(nets: tuple, obs, act, rew, next_obs, done, noise, log_alph
     Actor: h = MLP(x), mean and t = tanh(head) from h, log_std = MIN + c (t + 1),
     u = mean + std * noise, a = tanh(u),
     logp = sum(-noise^2 / 2 - log_std - log(2 pi) / 2 + log(1 - tanh(u)^2)).
-    With L_actor = mean(alpha logp - min_e Q_e(s, a)):
-    dL/du = (alpha 2a - dQ/da (1 - a^2)) / B, dL/dmean = dL/du,
+    With L_actor = mean(alpha logp - min_e Q_e(s, a) + bc_weight |a - expert|^2):
+    dL/du = (alpha 2a - (dQ/da - 2 bc_weight (a - expert)) (1 - a^2)) / B, dL/dmean = dL/du,
     dL/dlog_std = dL/du * std * noise - alpha / B.
     Critics: dL/dQ_e = 2 (Q_e - y) / B for each member.  Temperature:
     dL/dlog_alpha = -mean(logp + target_entropy).
@@ -87,7 +87,7 @@ def twin_q_gradients(nets: tuple, obs, act, rew, next_obs, done, noise, log_alph
         if i > 0:
             g = torch.ops.aten.threshold_backward(g, inputs[i], 0)
     # actor through the critics' input gradient, the squash and the heads
-    d_a = g[:, b:, -ACTION_SIZE:].sum(0)  # the critics' input is [obs | action]
+    d_a = g[:, b:, -ACTION_SIZE:].sum(0) + (2.0 / b) * bc_weight * (a_pi - expert)  # critics' input: [obs | action]
     d_u = d_a * (1 - a_pi * a_pi) + (2.0 / b) * alpha * a_pi
     d_log_std = d_u * std[:b] * noise[:b] - alpha / b
     d_t = d_log_std * c * (1 - t[:b] * t[:b])
@@ -101,7 +101,8 @@ def twin_q_gradients(nets: tuple, obs, act, rew, next_obs, done, noise, log_alph
             d_h = d_h @ actor_w[i]
     grad_alpha = -(logp_pi + target_entropy).mean()
     flat = torch.cat([*(p.reshape(-1) for p in (*grad_q_w, *grad_q_b, *grad_actor)), grad_alpha.reshape(1)])
-    return flat, (err ** 2).mean(1).sum(), (alpha * logp_pi - q_pi).mean(), -logp_pi.mean()
+    actor_loss = (alpha * logp_pi - q_pi).mean() + bc_weight * ((a_pi - expert) ** 2).sum(1).mean()
+    return flat, (err ** 2).mean(1).sum(), actor_loss, -logp_pi.mean()
 
 
 def flatten_into_one(tensors: list[torch.Tensor]) -> torch.Tensor:
