@@ -103,6 +103,27 @@ def mix(collective_n: float, torque_nm: np.ndarray) -> np.ndarray:
     return np.clip(t, t_min, t_max)
 
 
+def attitude_error(r_des: np.ndarray, r: np.ndarray) -> np.ndarray:
+    """The geometric attitude error vee((R_d^T R - R^T R_d) / 2) = sin(angle) * axis (Lee et al.
+    2010), held at magnitude 1 beyond 90 degrees: sin(angle) falls back to 0 at 180 degrees, so
+    upside down the plain error asks for no rotation at all and the vehicle falls inverted.
+    There the axis comes from the symmetric part of R_d^T R (= axis axis^T at 180 degrees)."""
+    r_err = r_des.T @ r
+    e_mat = 0.5 * (r_err - r_err.T)
+    e_r = np.array([e_mat[2, 1], e_mat[0, 2], e_mat[1, 0]])
+    if np.trace(r_err) >= 1.0:  # angle <= 90 degrees: the usual error
+        return e_r
+    sin_angle = float(np.linalg.norm(e_r))
+    if sin_angle > 0.2:
+        return e_r / sin_angle
+    sym = 0.5 * (r_err + np.eye(3))  # ~ axis axis^T near 180 degrees
+    k = int(np.argmax(np.diag(sym)))
+    axis = sym[:, k] / math.sqrt(max(sym[k, k], 1e-12))
+    if axis @ e_r < 0:  # keep turning the short way where the plain error still has a direction
+        axis = -axis
+    return axis
+
+
 @dataclass
 class CascadedController:
     """Flies to a position target with yaw hold.  ``update`` returns four PWM values."""
@@ -173,8 +194,7 @@ class CascadedController:
         collective = float(-f @ r[:, 2])
         collective = max(collective, 0.0)
         # attitude error (geometric, SO(3)) -> rate command
-        e_mat = 0.5 * (r_des.T @ r - r.T @ r_des)
-        e_r = np.array([e_mat[2, 1], e_mat[0, 2], e_mat[1, 0]])
+        e_r = attitude_error(r_des, r)
         w_cmd = -np.asarray(g.att_p) * e_r
         w_cmd = np.clip(w_cmd, -np.asarray(g.max_rate), np.asarray(g.max_rate))
         # rate loop

@@ -90,3 +90,30 @@ def test_gains_fly_the_default_model_on_hard_starts():
     res = run_episodes(PidAgent(DEFAULT_GAINS), [EpisodeSpec(s, {}) for s in hard], parallel=len(hard))
     assert all(r.survived for r in res)
     assert np.median([r.final_distance_m for r in res]) < 0.03
+
+
+def test_recovers_from_upside_down_and_from_pitch_90():
+    """The recovery protocol's two starts, (0, 0, 6) m z-up at pitch 90 deg and at roll 180 deg:
+    the plain geometric attitude error is sin(angle) * axis, which is 0 upside down, so without
+    the held error beyond 90 degrees the controller asks for no rotation and falls inverted."""
+    from training import evaluate as E
+
+    summary, _ = E.recovery(E.PidAgent())
+    assert summary["survived"] and summary["final_distance_m"] < 0.05
+    assert summary["upside_down"]["survived"] and summary["upside_down"]["final_distance_m"] < 0.05
+
+
+def test_attitude_error_is_the_geometric_one_within_90_degrees_and_turns_beyond():
+    from firmware_bridge.controller import attitude_error
+    from flightsim.frames import rotation_rows_from_euler
+
+    def rot(roll, pitch, yaw):
+        return np.array(rotation_rows_from_euler(roll, pitch, yaw)).reshape(3, 3)
+
+    level = rot(0, 0, 0)
+    for angle in (0.1, 0.8, 1.5):  # sin(angle) about the roll axis, as Lee et al.
+        assert np.allclose(attitude_error(level, rot(angle, 0, 0)), [np.sin(angle), 0, 0], atol=1e-9)
+    for angle in (2.0, 3.0, np.pi):  # beyond 90 degrees: magnitude 1 about the roll axis, never 0
+        e = attitude_error(level, rot(angle, 0, 0))
+        assert np.isclose(np.linalg.norm(e), 1.0) and abs(e[0]) > 0.99
+    assert attitude_error(level, rot(2.0, 0, 0))[0] > 0  # the short way round
