@@ -15,7 +15,12 @@ import numpy as np
 from flightsim.constants import ACTION_SIZE
 from policy.observation import OBSERVATION_VERSIONS, observation_size
 
-DEFAULT_WEIGHTS = Path(__file__).parent / "weights" / "sac_ardrone.npz"
+PAPER_WEIGHTS = Path(__file__).parent / "weights" / "sac_ardrone.npz"
+"""The paper-observation policy (the reproduction of the paper)."""
+GENERAL_WEIGHTS = PAPER_WEIGHTS.parent / "general" / PAPER_WEIGHTS.name
+"""The general-observation policy of the 'general' recipe (the whole envelope, yaw, moving targets)."""
+DEFAULT_WEIGHTS = GENERAL_WEIGHTS
+"""What ``--policy default`` flies."""
 
 
 class NumpyActor:
@@ -81,12 +86,11 @@ class NumpyActor:
         path.with_suffix(".json").write_text(json.dumps(meta, indent=2))
 
 
-SHIPPED = {"default": DEFAULT_WEIGHTS, "paper": DEFAULT_WEIGHTS,
-           "wide": DEFAULT_WEIGHTS.parent / "wide" / DEFAULT_WEIGHTS.name,
-           "general": DEFAULT_WEIGHTS.parent / "general" / DEFAULT_WEIGHTS.name}
-"""Named shipped policies: 'paper' is the paper-observation policy (the reproduction, and the
-default); 'general' the general-observation policy of the 'general' recipe (not yet the default:
-docs/results.md says where it stands)."""
+SHIPPED = {"default": DEFAULT_WEIGHTS, "general": GENERAL_WEIGHTS, "paper": PAPER_WEIGHTS,
+           "wide": PAPER_WEIGHTS.parent / "wide" / PAPER_WEIGHTS.name}
+"""Named shipped policies: 'general' (the default) the general-observation policy of the
+'general' recipe; 'paper' the paper-observation policy (the reproduction); 'wide' the
+paper-observation policy of the 'wide' recipe."""
 
 
 def load_actor(spec: str | Path) -> NumpyActor:

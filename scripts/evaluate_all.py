@@ -1,6 +1,8 @@
 """Every protocol of issue #11 for the named policies and the PID, in one run, as one JSON file.
 
-usage: .venv/bin/python scripts/evaluate_all.py OUT.json [POLICY ...]   (default: general)
+usage: .venv/bin/python scripts/evaluate_all.py OUT.json [POLICY ...]   (default: general pid)
+(a POLICY is a shipped name, a weights file, or 'pid' for the firmware's cascaded PID;
+two processes, e.g. one for the policy and one for the PID, use both cores)
 (each protocol alone: `uav eval robustness|trajectories|recovery|envelope|model-error`)
 """
 
@@ -15,8 +17,7 @@ from training import evaluate as E
 
 
 def main(out: str, policies: list[str]) -> None:
-    agents = {name: E.PolicyAgent(load_actor(name)) for name in policies}
-    agents["pid"] = E.PidAgent()
+    agents = {name: E.PidAgent() if name == "pid" else E.PolicyAgent(load_actor(name)) for name in policies}
     results = {}
     t0 = time.time()
     for name, agent in agents.items():
@@ -34,4 +35,4 @@ def main(out: str, policies: list[str]) -> None:
 
 
 if __name__ == "__main__":
-    main(sys.argv[1], sys.argv[2:] or ["general"])
+    main(sys.argv[1], sys.argv[2:] or ["general", "pid"])

@@ -294,6 +294,6 @@ RECIPES: dict[str, SACConfig] = {
         validation="envelope", critic_hidden=(64, 64, 64), actor_hidden=(64, 64), batch_size=256,
         total_env_steps=2_000_000, learning_starts=20_000, eval_every_env_steps=100_000,
         checkpoint_every_env_steps=100_000, final_target_entropy=-8.0, max_wallclock_s=1200.0,
-        demonstrations="pid", bc_weight=1.0,
+        demonstrations="pid", bc_weight=10.0, bc_decay_env_steps=1_500_000, actor_lr=1e-4,
     ),
 }
