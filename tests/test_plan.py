@@ -51,7 +51,7 @@ def _companion(policy: str, plan: bool = True):
     return comp, sent
 
 
-@pytest.mark.parametrize("policy", ["default", "general"])
+@pytest.mark.parametrize("policy", ["default", "paper"])
 def test_the_companion_plans_the_next_step_from_the_predicted_state(policy):
     comp, sent = _companion(policy)
     try:
@@ -191,7 +191,7 @@ def test_in_lockstep_every_step_flies_its_own_answer():
         sim.link.close()
 
 
-def _lossy_hover(plan: bool, leg_loss: float, seed: int, steps: int = 250) -> tuple[float, int]:
+def _lossy_hover(plan: bool, leg_loss: float, seed: int, steps: int = 250, policy: str = "paper") -> tuple[float, int]:
     """From the baseline's takeoff handover (as in the SITL flight: 1.3 cm above the target,
     climbing at 25 cm/s, motors at the baseline's last command), the largest distance to the
     target after 2 s and the steps flown without their own command."""
@@ -202,7 +202,7 @@ def _lossy_hover(plan: bool, leg_loss: float, seed: int, steps: int = 250) -> tu
     handover_pwm = 44.35
     start = state_at((target[0], target[1], target[2] - 0.013), velocity_ned=(0, 0, -0.25),
                      motor_pwm=np.full(4, handover_pwm))
-    distances, lost, _ = lossy_flight(load_actor("default"), start, target, plan=plan, leg_loss=leg_loss, seed=seed,
+    distances, lost, _ = lossy_flight(load_actor(policy), start, target, plan=plan, leg_loss=leg_loss, seed=seed,
                                    steps=steps, first_pwm=handover_pwm, handover=True)
     return max(distances[40:]), lost
 
@@ -225,3 +225,17 @@ def test_with_a_third_of_the_commands_lost_the_plan_still_holds_most_hovers():
     worst = np.array([_lossy_hover(plan=True, leg_loss=0.10, seed=s)[0] for s in range(12)])
     print(f"plan, a third lost: worst hover error per pattern {np.round(worst, 3).tolist()}")
     assert (worst < 0.1).sum() >= 10 and np.median(worst) < 0.03, worst
+
+
+def test_the_default_policy_with_the_plan_loses_little_to_lost_commands():
+    """The default (general) policy settles more slowly from this handover than the paper's
+    (0.046 m from the target at 2 s with nothing lost, the paper's 0.022 m), so the bars above,
+    measured on the paper's policy, are not its bars: here, at 10 % loss per leg, every one of
+    12 drop patterns must stay within 2 cm of the same flight with nothing lost (holding the
+    last command instead: 0.125 m in one pattern, measured)."""
+    leg_loss = 0.10
+    lossless = _lossy_hover(plan=True, leg_loss=0.0, seed=0, policy="default")[0]
+    worst = np.array([_lossy_hover(plan=True, leg_loss=leg_loss, seed=s, policy="default")[0] for s in range(12)])
+    print(f"default policy, {leg_loss:.0%} per leg: worst hover error per pattern {np.round(worst, 3).tolist()}, "
+          f"nothing lost {lossless:.3f} m")
+    assert worst.max() < lossless + 0.02, (lossless, worst)

@@ -329,7 +329,10 @@ def test_demonstrations_are_checked():
     for bad, message in (({"demonstrations": "mpc"}, "demonstrations must be one of"),
                          ({"demonstrations": "pid", "variant": "paper"}, "need variant 'twin_q'"),
                          ({"bc_weight": -1.0}, "bc_weight must be"),
-                         ({"imitation_rounds": 0}, "imitation_rounds must be > 0")):
+                         ({"imitation_rounds": 0}, "imitation_rounds must be > 0"),
+                         ({"expert_gains": {"pos_gain": 2}}, "unknown expert_gains field 'pos_gain'"),
+                         ({"expert_gains": {"pos_p": [1, 2]}}, "pos_p must be 3 finite"),
+                         ({"expert_gains": {"max_speed_xy": -1}}, "max_speed_xy must be 1 finite")):
         with pytest.raises(ValueError, match=message):
             SACConfig.from_dict({**TINY, **bad})
 
@@ -426,3 +429,10 @@ def test_imitation_clones_the_pid_and_warms_the_critics_with_the_actor_held():
     assert all(torch.equal(v, actor_now[k]) for k, v in before_warmup.items() if not k.startswith("q."))
     q_now = agent.q.state_dict()
     assert any(not torch.equal(v, q_now[k[2:]]) for k, v in before_warmup.items() if k.startswith("q."))
+
+
+def test_expert_gains_go_over_the_firmwares():
+    from firmware_bridge.controller import DEFAULT_GAINS
+
+    gains = SACConfig.from_dict({"expert_gains": {"pos_p": [2.6, 2.6, 2.8], "max_speed_xy": 2}}).demonstrator_gains()
+    assert gains.pos_p == (2.6, 2.6, 2.8) and gains.max_speed_xy == 2.0 and gains.vel_p == DEFAULT_GAINS.vel_p

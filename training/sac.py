@@ -392,11 +392,11 @@ class PidLabels:
     """The firmware's cascaded PID flying beside the learner on the learner's states: its
     action in each (it keeps its own integrators per environment, reset with each episode)."""
 
-    def __init__(self, vec):
+    def __init__(self, vec, gains=None):
         from training.evaluate import PidAgent
 
         self.vec = vec
-        self.pid = PidAgent()
+        self.pid = PidAgent(gains)
         for i, env in enumerate(vec.envs):
             self.pid.reset(i, env)
 
@@ -594,7 +594,7 @@ def train(cfg: SACConfig, run_dir: Path, resume: bool = False, progress: bool = 
         "task": cfg.task, "domain_randomization": cfg.domain_randomization_config()})
     obs = vec.reset()
     eval_pool = [ArDroneGoToTargetEnv(observation=cfg.observation) for _ in range(EVAL_ENVS)]
-    expert = PidLabels(vec) if cfg.demonstrations == "pid" else None
+    expert = PidLabels(vec, cfg.demonstrator_gains()) if cfg.demonstrations == "pid" else None
     ep_ret = np.zeros(cfg.num_envs)
     recent_ret: list[float] = []
     recent_success: list[float] = []

@@ -119,6 +119,10 @@ class SACConfig:
     """'none', or 'pid': before SAC the actor imitates the firmware's cascaded PID by DAgger
     (training.sac.imitate_expert) and those flights fill the replay buffer; the PID keeps
     labelling the states SAC visits while ``bc_weight`` is above 0.  twin_q only."""
+    expert_gains: dict = field(default_factory=dict)
+    """With demonstrations: the demonstrator's gains over the firmware's
+    (firmware_bridge.controller.Gains fields, e.g. {"pos_p": [2.6, 2.6, 2.8]}); the firmware's
+    own baseline keeps its defaults."""
     imitation_rounds: int = 5
     """DAgger rounds: the first flies the PID, the later ones the actor (its mean action); the
     PID labels every state either way."""
@@ -203,12 +207,31 @@ class SACConfig:
                 raise ValueError(f"{name} must be finite")
         self.reward_weights()
         self.domain_randomization_config()
+        self.demonstrator_gains()
 
     def reward_weights(self):
         """The env's :class:`training.rewards.RewardWeights` (ValueError naming a bad weight)."""
         return RewardWeights(distance=self.reward_distance, rates=self.reward_rates,
                              precision_bonus=self.reward_precision_bonus,
                              precision_scale_m=self.reward_precision_scale_m, heading=self.reward_heading)
+
+    def demonstrator_gains(self):
+        """The PID demonstrator's firmware_bridge.controller.Gains (ValueError naming a bad field)."""
+        from firmware_bridge.controller import DEFAULT_GAINS, Gains
+
+        known = {f.name: f for f in fields(Gains)}
+        over = {}
+        for name, value in self.expert_gains.items():
+            if name not in known:
+                raise ValueError(f"unknown expert_gains field {name!r}; valid: {sorted(known)}")
+            default = getattr(DEFAULT_GAINS, name)
+            size = len(default) if isinstance(default, tuple) else None
+            values = value if isinstance(value, list | tuple) else [value]
+            if any(isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v) or v < 0
+                   for v in values) or (size or 1) != len(values):
+                raise ValueError(f"expert_gains {name} must be {size or 1} finite number(s) >= 0, got {value!r}")
+            over[name] = tuple(float(v) for v in values) if size else float(values[0])
+        return dataclasses.replace(DEFAULT_GAINS, **over)
 
     def domain_randomization_config(self):
         """The preset with ``domain_randomization_ranges`` over it (None: no randomisation)."""

@@ -23,7 +23,8 @@ class Protocol(str, Enum):
 @app.command("eval")
 def eval_cmd(
     protocol: Protocol = typer.Argument(..., help="which of the paper's protocols"),
-    policy: str = typer.Option(None, "--policy", help="a shipped policy (default = general, paper, wide) or a checkpoint/weights path"),
+    policy: str = typer.Option(None, "--policy",
+                               help="a shipped policy (default = general, paper, wide) or a checkpoint/weights path"),
     controller: str = typer.Option(None, "--controller", help="'pid' for the classical baseline"),
     json_path: Path = typer.Option(None, "--json", help="write the results as JSON here"),
     plots: Path = typer.Option(Path("eval_plots"), "--plots", help="folder for the PNG figures"),
