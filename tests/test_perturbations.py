@@ -232,18 +232,23 @@ def test_the_curriculum_share_picks_the_paper_task_or_the_general_one():
 
 def test_the_general_task_turns_some_starts_over_and_gives_them_room():
     """About a tenth of the general task's starts are tilted beyond 90 degrees (up to upside
-    down), each at least 3 m up; the rest stay within 90 degrees and at least 1 m up."""
+    down), each 3-7 m up; the rest stay within 90 degrees and at least 1 m up; a tenth start on
+    the target, level and at rest (a yaw step at hover when a target yaw is drawn)."""
     from training.env import sample_general_task
 
     rng = np.random.default_rng(4)
-    over = 0
+    over = on_target = 0
     n = 600
     for _ in range(n):
-        start = sample_general_task(rng, 250)["start_state"]
+        task = sample_general_task(rng, 250)
+        start = task["start_state"]
+        target = task["target_ned"] if "target_ned" in task else task["target_path_ned"][0]
+        on_target += bool(np.allclose(start.position_ned_m, target) and np.allclose(start.quaternion_wxyz[1:3], 0))
         w, x, y, z = start.quaternion_wxyz
         body_z_down = 1 - 2 * (x * x + y * y)  # the body z axis's NED z component: cos(tilt)
         assert start.position_ned_m[2] <= -1.0
         if body_z_down < 0:
             over += 1
-            assert start.position_ned_m[2] <= -3.0
+            assert -7.0 <= start.position_ned_m[2] <= -3.0
     assert 0.06 * n <= over <= 0.14 * n
+    assert 0.06 * n <= on_target <= 0.14 * n

@@ -72,7 +72,8 @@ def sample_envelope_start(rng: np.random.Generator, target_ned=PAPER_TARGET_NED,
     pos = t + rng.uniform(-position_m, position_m, 3)
     pos[2] = min(pos[2], -0.5)
     yaw = rng.uniform(-math.pi, math.pi)
-    tilt = tilt_rad * math.sqrt((min_tilt_rad / tilt_rad) ** 2 + (1 - (min_tilt_rad / tilt_rad) ** 2) * rng.random())
+    low = (min_tilt_rad / tilt_rad) ** 2 if tilt_rad > 0 else 0.0
+    tilt = tilt_rad * math.sqrt(low + (1 - low) * rng.random())
     axis = rng.uniform(-math.pi, math.pi)
     roll, pitch = tilt * math.cos(axis), tilt * math.sin(axis)
 
@@ -91,13 +92,16 @@ START_DISTRIBUTIONS = {"paper": sample_paper_start, "envelope": sample_envelope_
 def sample_general_task(rng: np.random.Generator, steps: int, dt: float = C.CONTROL_DT_S) -> dict:
     """One episode of the general training distribution (reset options): a target anywhere in
     the fence; half the starts the paper's kind around it (+-1.5 m, tilt to 45 deg, any heading,
-    at rest), 40 % anywhere in the envelope (+-2 m, any heading, tilt to 90 deg, velocity to
+    at rest; a fifth of them on the target, level: a yaw step at hover when a target yaw is
+    drawn), 40 % anywhere in the envelope (+-2 m, any heading, tilt to 90 deg, velocity to
     2 m/s, rates to 3 rad/s), at least 1 m up, and 10 % tilted beyond 90 deg up to upside down
-    (the same otherwise, at least 3 m up: room to turn over); half the time a moving target (a
-    smooth random path at 0-2 m/s, with its velocity), half the time a target yaw to turn to."""
+    (the same otherwise, 3-7 m up: room to turn over); half the time a moving target (a smooth
+    random path at 0-2 m/s, with its velocity), half the time a target yaw to turn to."""
     target = np.array([rng.uniform(-3, 3), rng.uniform(-3, 3), -rng.uniform(1.5, 3.5)])
     kind = rng.random()
-    if kind < 0.5:  # the paper's starts, around this target
+    if kind < 0.1:  # on the target, level, at rest
+        start = sample_envelope_start(rng, target, position_m=0.0, tilt_rad=0.0, speed_mps=0.0, rate_radps=0.0)
+    elif kind < 0.5:  # the paper's starts, around this target
         offset = np.array([rng.uniform(-1.5, 1.5), rng.uniform(-1.5, 1.5), rng.uniform(-0.5, 0.5)])
         start = sample_envelope_start(rng, target + offset, position_m=0.0, tilt_rad=math.radians(45.0),
                                       speed_mps=0.0, rate_radps=0.0)
@@ -107,7 +111,7 @@ def sample_general_task(rng: np.random.Generator, steps: int, dt: float = C.CONT
     else:  # turned over
         start = sample_envelope_start(rng, target, position_m=2.0, tilt_rad=math.pi, speed_mps=2.0,
                                       rate_radps=3.0, min_tilt_rad=math.radians(90.0))
-        start.position_ned_m[2] = min(start.position_ned_m[2], -3.0)
+        start.position_ned_m[2] = -rng.uniform(3.0, 7.0)
     start.position_ned_m[2] = min(start.position_ned_m[2], -1.0)  # room to recover above the ground
     opts: dict[str, Any] = {"start_state": start}
     if rng.random() < 0.5:
