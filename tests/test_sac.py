@@ -436,3 +436,36 @@ def test_expert_gains_go_over_the_firmwares():
 
     gains = SACConfig.from_dict({"expert_gains": {"pos_p": [2.6, 2.6, 2.8], "max_speed_xy": 2}}).demonstrator_gains()
     assert gains.pos_p == (2.6, 2.6, 2.8) and gains.max_speed_xy == 2.0 and gains.vel_p == DEFAULT_GAINS.vel_p
+
+
+def test_sigterm_during_the_imitation_stops_at_once_and_a_resume_imitates_again(tmp_path):
+    cfg = {**TINY, "recipe": "general", "demonstrations": "pid", "total_env_steps": 9600,
+           "imitation_rounds": 2, "imitation_env_steps_per_round": 4000, "imitation_updates_per_round": 50,
+           "critic_warmup_updates": 10, "eval_every_env_steps": 100_000, "validation": "paper",
+           "buffer_size": 20_000}
+    (tmp_path / "cfg.json").write_text(json.dumps(cfg))
+    run = tmp_path / "run"
+    args = UAV + ["train", "--run-dir", str(run), "--config", str(tmp_path / "cfg.json"), "--no-progress"]
+    p = subprocess.Popen(args, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                         start_new_session=True)
+    try:
+        lines = []
+        for line in p.stdout:  # the first round's line: the second round (the actor flying) has begun
+            lines.append(line)
+            if "imitation round 1/2" in line:
+                break
+        assert any("imitation round 1/2" in x for x in lines), "".join(lines)[-2000:]
+        os.killpg(p.pid, signal.SIGTERM)
+        p.wait(timeout=20)  # without the check inside the imitation it ran on through both rounds
+    finally:
+        if p.poll() is None:
+            os.killpg(p.pid, signal.SIGKILL)
+            p.wait()
+    state = load_checkpoint(run / "checkpoint.pt")["run_state"]
+    assert state["imitation_env_steps"] is None and 4000 <= state["env_steps"] < 8000
+    r = subprocess.run(UAV + ["train", "--run-dir", str(run), "--config", str(tmp_path / "cfg.json"), "--resume",
+                              "--no-progress"], cwd=ROOT, capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert "imitation round 2/2" in r.stdout + r.stderr
+    state = load_checkpoint(run / "checkpoint.pt")["run_state"]
+    assert state["imitation_env_steps"] is not None and state["env_steps"] >= 9600

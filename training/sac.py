@@ -409,18 +409,21 @@ class PidLabels:
 
 
 def imitate_expert(agent: SAC, vec, obs: np.ndarray, expert: PidLabels, buffer: ReplayBuffer, cfg: SACConfig,
-                   state: RunState, gen: torch.Generator, bar, log) -> np.ndarray:
+                   state: RunState, gen: torch.Generator, bar, log, stopped=lambda: False) -> np.ndarray:
     """DAgger (Ross, Gordon & Bagnell 2011): round 0 flies the expert, later rounds the actor's
     mean action; the expert labels every state either way, and after each round the actor's
     mean is fitted to all labels so far (they are the buffer's ``expert`` column).  Every
     transition stays in the replay buffer, so SAC starts from a policy that flies and a buffer
     of its flights; a critic warm-up then fits the critics to that policy with the actor held.
-    Returns the environments' current observations."""
+    Returns the environments' current observations; if ``stopped()`` turns true (SIGTERM) it
+    returns at once, unfinished (a resumed run imitates again from the start)."""
     cloned = [*agent.actor.net.parameters(), *agent.actor.mean.parameters()]
     opt = torch.optim.Adam(cloned, lr=cfg.imitation_lr)
     for round_ in range(cfg.imitation_rounds):
         ended = crashed = 0
         for _ in range(cfg.imitation_env_steps_per_round // cfg.num_envs):
+            if stopped():
+                return obs
             labels = expert(obs)
             if round_ == 0:
                 actions = labels
@@ -666,10 +669,12 @@ def train(cfg: SACConfig, run_dir: Path, resume: bool = False, progress: bool = 
                dynamic_ncols=True, mininterval=1.0)
     try:
         if expert is not None and state.imitation_env_steps is None:
-            obs = imitate_expert(agent, vec, obs, expert, buffer, cfg, state, gen, bar, log_fn or bar.write)
+            obs = imitate_expert(agent, vec, obs, expert, buffer, cfg, state, gen, bar, log_fn or bar.write,
+                                 stopped=lambda: stop["flag"])
             next_eval = (state.env_steps // cfg.eval_every_env_steps + 1) * cfg.eval_every_env_steps
-            periodic_evaluation()  # the imitation's actor is a candidate for the best
-            save_checkpoint()
+            if state.imitation_env_steps is not None:
+                periodic_evaluation()  # the imitation's actor is a candidate for the best
+                save_checkpoint()
         while state.env_steps < cfg.total_env_steps and not stop["flag"]:
             labels = None
             if expert is not None:  # the anchor to the expert fades out after the imitation
