@@ -311,12 +311,14 @@ RECIPES: dict[str, SACConfig] = {
     ),
     # the learned controller to fly instead of the PID: the whole envelope, moving targets, yaw,
     # model error and latency in training, the 30-value observation; it starts by imitating
-    # the PID (DAgger), then SAC improves on it with a fading anchor to the PID's actions
+    # a faster-tuned PID (DAgger, 8 rounds), then SAC tries to improve on it with a fading
+    # anchor to the PID's actions; the best checkpoint by the envelope validation is kept
     "general": SACConfig(
         recipe="general", observation="general", task="general", domain_randomization="general", reward="general",
-        validation="envelope", critic_hidden=(64, 64, 64), actor_hidden=(64, 64), batch_size=256,
-        total_env_steps=2_000_000, learning_starts=20_000, eval_every_env_steps=100_000,
+        validation="envelope", critic_hidden=(64, 64, 64), actor_hidden=(128, 128), batch_size=256,
+        total_env_steps=620_000, learning_starts=20_000, eval_every_env_steps=100_000,
         checkpoint_every_env_steps=100_000, final_target_entropy=-8.0, max_wallclock_s=1200.0,
-        demonstrations="pid", bc_weight=10.0, bc_decay_env_steps=1_500_000, actor_lr=1e-4,
+        demonstrations="pid", imitation_rounds=8, bc_weight=10.0, bc_decay_env_steps=1_500_000, actor_lr=1e-4,
+        expert_gains={"pos_p": [2.6, 2.6, 2.8], "vel_p": [4.0, 4.0, 5.0], "max_tilt_rad": math.radians(50.0)},
     ),
 }
