@@ -181,14 +181,17 @@ def test_bad_checkpoints_and_policies_are_clear_errors(tmp_path):
 
 
 def test_shipped_policy_loads_without_the_training_code():
-    code = ("import sys; from policy.actor import load_actor; a = load_actor('default'); "
-            "import numpy as np; print(a.act(np.zeros(22, np.float32)).shape); "
+    code = ("import sys; from policy.actor import load_actor; import numpy as np\n"
+            "for name in ('default', 'paper'):\n"
+            "    a = load_actor(name); print(a.obs_size, a.act(np.zeros(a.obs_size, np.float32)).shape)\n"
             "print('training' in sys.modules, 'torch' in sys.modules)")
     r = subprocess.run([UAV[0], "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=60)
     assert r.returncode == 0, r.stderr
-    assert r.stdout.split() == ["(4,)", "False", "False"]
+    assert r.stdout.split() == ["30", "(4,)", "22", "(4,)", "False", "False"]
     meta = json.loads((ROOT / "policy" / "weights" / "sac_ardrone.json").read_text())
     assert meta["config"]["seed"] == 1 and meta["eval"]["survived"] == 216
+    meta = json.loads((ROOT / "policy" / "weights" / "general" / "sac_ardrone.json").read_text())
+    assert meta["config"]["recipe"] == "general" and meta["config"]["seed"] == 2 and meta["eval"]["survived"] == 216
 
 
 @pytest.mark.parametrize("autotune,critic,actor,bc_weight", [(True, [48, 40], [24, 16], 0.0),

@@ -387,6 +387,20 @@ class SAC:
             self.opt.load_state_dict(st["opt"])
 
 
+def step_and_store(vec, obs: np.ndarray, actions: np.ndarray, buffer: ReplayBuffer, labels=None, expert=None):
+    """Step the environments and store the transitions (the true last observation of an
+    episode that ended, not the next episode's first); the expert's episodes end with them."""
+    next_obs, rew, term, trunc, infos = vec.step(actions)
+    done = term | trunc
+    real_next = next_obs.copy()
+    if done.any():
+        real_next[done] = infos["final_obs"][done]
+        if expert is not None:
+            expert.episodes_ended(done)
+    buffer.add(obs, actions, rew, real_next, term, labels)
+    return next_obs, rew, term, trunc
+
+
 # ----------------------------------------------------------------------------- demonstrations
 class PidLabels:
     """The firmware's cascaded PID flying beside the learner on the learner's states: its
@@ -430,14 +444,9 @@ def imitate_expert(agent: SAC, vec, obs: np.ndarray, expert: PidLabels, buffer: 
             else:
                 with torch.no_grad():
                     actions = torch.tanh(agent.actor(torch.from_numpy(obs))[0]).numpy()
-            next_obs, rew, term, trunc, infos = vec.step(actions)
-            done = term | trunc
-            real_next = next_obs.copy()
-            if done.any():
-                real_next[done] = infos["final_obs"][done]
-                expert.episodes_ended(done)
-            buffer.add(obs, actions, rew, real_next, term, labels)
+            next_obs, rew, term, trunc = step_and_store(vec, obs, actions, buffer, labels, expert)
             obs = next_obs
+            done = term | trunc
             ended += int(done.sum())
             crashed += int(term.sum())
             state.env_steps += cfg.num_envs
@@ -686,14 +695,8 @@ def train(cfg: SACConfig, run_dir: Path, resume: bool = False, progress: bool = 
                 actions = np_rng.uniform(-1, 1, (cfg.num_envs, ACTION_SIZE)).astype(np.float32)
             else:
                 actions = agent.act(obs)
-            next_obs, rew, term, trunc, infos = vec.step(actions)
+            next_obs, rew, term, trunc = step_and_store(vec, obs, actions, buffer, labels, expert)
             done = term | trunc
-            real_next = next_obs.copy()
-            if done.any():
-                real_next[done] = infos["final_obs"][done]
-                if expert is not None:
-                    expert.episodes_ended(done)
-            buffer.add(obs, actions, rew, real_next, term, labels)
             obs = next_obs
             ep_ret += rew
             for i in np.flatnonzero(done):
