@@ -148,11 +148,14 @@ def test_a_mode_change_or_disarm_answers_the_pending_state_at_once():
                         if m.get_type() == "HIL_ACTUATOR_CONTROLS"]
             return out
 
+        def companion_answers(t_usec: int) -> None:
+            m = comp.decode(bytearray(M.MAVLink_set_actuator_control_target_message(t_usec, 0, 1, 1, [0.0] * 8)
+                                      .pack(comp)))
+            m.src_addr = ("127.0.0.1", 9)
+            fw.msg_set_actuator_control_target(fw.api[0], m)
+
         state(50_000)
-        m = comp.decode(bytearray(M.MAVLink_set_actuator_control_target_message(50_000, 0, 1, 1, [0.0] * 8)
-                                  .pack(comp)))
-        m.src_addr = ("127.0.0.1", 9)
-        fw.msg_set_actuator_control_target(fw.api[0], m)
+        companion_answers(50_000)
         assert fw.arm()[0]
         offboard_setpoint(fw, (0.0, 0.0, -1.5))
         assert fw.set_mode("OFFBOARD", announce=True)
@@ -161,6 +164,9 @@ def test_a_mode_change_or_disarm_answers_the_pending_state_at_once():
         assert fw.pending_time_usec == 100_000 and answers() == []  # the companion's to answer
         fw.set_mode("POSCTL", announce=True)
         assert fw.pending_time_usec is None and answers() == [100_000]  # answered by the baseline, now
+        # the companion is alive (it answers, late): OFFBOARD is refused without a sign of life in
+        # FS_TIMEOUT (0.25 s of wall clock), which the waits above took on a loaded CI machine
+        companion_answers(100_000)
         offboard_setpoint(fw, (0.0, 0.0, -1.5))
         assert fw.set_mode("OFFBOARD", announce=True)
         state(150_000)
