@@ -688,8 +688,9 @@ def train(cfg: SACConfig, run_dir: Path, resume: bool = False, progress: bool = 
             labels = None
             if expert is not None:  # the anchor to the expert fades out after the imitation
                 since = state.env_steps - state.imitation_env_steps
-                agent.bc_weight = cfg.bc_weight * max(0.0, 1.0 - since / cfg.bc_decay_env_steps)
-                if agent.bc_weight > 0:
+                weight = cfg.bc_weight * max(0.0, 1.0 - since / cfg.bc_decay_env_steps)
+                agent.bc_weight = weight
+                if weight > 0:
                     labels = expert(obs)
             if state.env_steps < cfg.learning_starts:
                 actions = np_rng.uniform(-1, 1, (cfg.num_envs, ACTION_SIZE)).astype(np.float32)
