@@ -188,6 +188,10 @@ def test_fuzz_the_companion_and_the_firmware_api_link_while_the_companion_flies(
         c = VehicleClient(stack.gcs, timeout_s=20)
         c.arm()
         c.takeoff(1.5)
+        # the companion takes over in AUTO.LOITER: let it answer before OFFBOARD is asked (once in
+        # CI, asked at that instant, OFFBOARD was refused "no companion": its last answer was from
+        # before the takeoff, more than FS_TIMEOUT of wall clock earlier)
+        c.pump(0.5)
         c.send_setpoint((0.0, 0.0, -1.6))
         c.set_mode("OFFBOARD")
         hold = np.array([0.0, 0.0, -1.6])
