@@ -30,26 +30,56 @@ def viewer_url(web_port: int, grpc_port: int) -> str:
     return f"http://127.0.0.1:{web_port}/?url=rerun%2Bhttp%3A%2F%2F127.0.0.1%3A{grpc_port}%2Fproxy"
 
 
-def screenshot(url: str, png: Path, wait_s: float, shots: int = 1, every_s: float = 0.0) -> dict:
+def screenshot(url: str, png: Path, wait_s: float, shots: int = 1, every_s: float = 0.0,
+               stamp: bool = False) -> dict:
     """Open ``url``, let it draw ``wait_s``, take ``shots`` screenshots ``every_s`` apart (``png``,
     or ``png``'s stem + ``_0``, ``_1``, ... for several); returns look.mjs's JSON: per shot in
     ``shots``, ``frame_wall_ms``, the wall clock (ms since the epoch) when the captured frame was
-    drawn, at the latest."""
+    drawn, at the latest. With ``stamp`` every frame also carries its own clock in its pixels
+    (read it with ``frame_stamp_ms``)."""
+    env = dict(os.environ, CHROMIUM=shutil.which("chromium") or "", STAMP="1" if stamp else "0")
     r = subprocess.run(["node", "look.mjs", url, str(png), str(wait_s), str(shots), str(every_s)], cwd=BROWSER_DIR,
-                       capture_output=True, text=True, timeout=wait_s + shots * (every_s + 120) + 120,
-                       env=dict(os.environ, CHROMIUM=shutil.which("chromium") or ""))
+                       capture_output=True, text=True, timeout=wait_s + shots * (every_s + 120) + 120, env=env)
     assert r.returncode == 0, r.stderr[-2000:]
     return json.loads(r.stdout.strip().splitlines()[-1])
 
 
-def ocr_lines(png: Path) -> list[str]:
-    """Tesseract on the screenshot scaled 3x in grey (UI text is small); non-empty lines."""
+def frame_stamp_ms(png: Path, info: dict) -> float | None:
+    """The wall clock (ms since the epoch) of the frame a stamped screenshot captured, read off its
+    top-right strip (look.mjs): None when the strip is not there or does not check (sync pair or
+    parity wrong), so a misread never passes for a time."""
+    from PIL import Image
+
+    bits, cell = info["stamp_bits"], info["stamp_cell_px"]
+    im = Image.open(png).convert("L")
+    x0 = im.width - (bits + 3) * cell
+    values = [im.getpixel((x0 + i * cell + cell // 2, cell // 2)) for i in range(bits + 3)]
+    if any(40 < v < 215 for v in values):
+        return None
+    on = [v >= 128 for v in values]
+    payload = on[2:2 + bits]
+    if not (on[0] and not on[1]) or sum(payload) % 2 != on[-1]:
+        return None
+    return info["stamp_t0_ms"] + sum(1 << (bits - 1 - i) for i, b in enumerate(payload) if b)
+
+
+TIME_PANEL_PX = 60
+"""The bottom band of the viewer that holds the time panel (its cursor: ``cursor_time_s``)."""
+
+
+def ocr_lines(png: Path, bottom_px: int | None = None) -> list[str]:
+    """Tesseract on the screenshot scaled 3x in grey (UI text is small); non-empty lines.
+    ``bottom_px``: read only that band at the bottom (the time panel: ~15x faster)."""
     from PIL import Image
 
     up = png.with_name(png.stem + "_ocr.png")
     im = Image.open(png).convert("L")
+    if bottom_px is not None:
+        im = im.crop((0, im.height - bottom_px, im.width, im.height))
     im.resize((im.width * 3, im.height * 3), Image.LANCZOS).save(up)
-    r = subprocess.run(["tesseract", str(up), "-", "--psm", "11"], capture_output=True, text=True, timeout=180)
+    # one OpenMP thread: on this 2-core machine tesseract's spinning threads made a read ~9x slower
+    r = subprocess.run(["tesseract", str(up), "-", "--psm", "11"], capture_output=True, text=True, timeout=180,
+                       env=dict(os.environ, OMP_THREAD_LIMIT="1"))
     up.unlink(missing_ok=True)
     assert r.returncode == 0, r.stderr
     return [ln.strip() for ln in r.stdout.splitlines() if ln.strip()]

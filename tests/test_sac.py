@@ -333,6 +333,7 @@ def test_demonstrations_are_checked():
                          ({"demonstrations": "pid", "variant": "paper"}, "need variant 'twin_q'"),
                          ({"bc_weight": -1.0}, "bc_weight must be"),
                          ({"imitation_rounds": 0}, "imitation_rounds must be > 0"),
+                         ({"imitation_log_std": 3.0}, "imitation_log_std must be in"),
                          ({"expert_gains": {"pos_gain": 2}}, "unknown expert_gains field 'pos_gain'"),
                          ({"expert_gains": {"pos_p": [1, 2]}}, "pos_p must be 3 finite"),
                          ({"expert_gains": {"max_speed_xy": -1}}, "max_speed_xy must be 1 finite")):
@@ -432,6 +433,36 @@ def test_imitation_clones_the_pid_and_warms_the_critics_with_the_actor_held():
     assert all(torch.equal(v, actor_now[k]) for k, v in before_warmup.items() if not k.startswith("q."))
     q_now = agent.q.state_dict()
     assert any(not torch.equal(v, q_now[k[2:]]) for k, v in before_warmup.items() if k.startswith("q."))
+
+
+@pytest.mark.parametrize("log_std", [None, -2.4])
+def test_the_imitation_sets_the_exploration_width_when_asked(log_std):
+    """imitation_log_std: the cloning fits the actor's log std too, so SAC starts exploring at that
+    width; without it the log-std head stays where its initialisation and the cloned trunk put it."""
+    from training.sac import PidLabels, RunState, imitate_expert
+    from training.vec_env import VecArDrone
+
+    cfg = SACConfig.from_dict({**TINY, "recipe": "general", "demonstrations": "pid", "observation": "general",
+                               "num_envs": 8, "imitation_rounds": 1, "imitation_env_steps_per_round": 800,
+                               "imitation_updates_per_round": 300, "critic_warmup_updates": 0,
+                               "imitation_log_std": log_std})
+    torch.manual_seed(0)
+    agent = SAC(cfg)
+    vec = VecArDrone(8, seed=3, env_kwargs={"observation": "general"})
+    buffer = ReplayBuffer(2000, 30)
+
+    class Bar:
+        def update(self, n):
+            pass
+
+    imitate_expert(agent, vec, vec.reset(), PidLabels(vec), buffer, cfg, RunState(), torch.Generator().manual_seed(1),
+                   Bar(), lambda msg: None)
+    with torch.no_grad():
+        fitted = agent.actor(buffer.state()["obs"][:800])[1]
+    if log_std is None:
+        assert float((fitted - -2.4).abs().mean()) > 0.5
+    else:
+        assert float((fitted - log_std).abs().mean()) < 0.1, fitted
 
 
 def test_expert_gains_go_over_the_firmwares():

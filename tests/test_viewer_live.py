@@ -1,7 +1,8 @@
 """A live `uav view --web` keeps up with a real-time flight: the web viewer's time cursor, read off
-screenshots in a real browser, is under a second behind the vehicle's clock when each captured
-frame was drawn (at the latest: the bound is conservative), after the viewer has caught up with
-the history it receives on connecting, and stays there over the shots."""
+screenshots in a real browser, is under a second behind the vehicle's clock at the instant each
+captured frame was drawn (the page stamps every frame with its wall clock, in pixels the
+screenshot carries: tests/browser/look.mjs), after the viewer has caught up with the history it
+receives on connecting, and stays there over the shots."""
 
 from __future__ import annotations
 
@@ -17,17 +18,17 @@ from tests import rerun_browser as B
 from tests.sitl import ROOT, UAV
 
 LAG_BAR_S = 1.0
-CATCH_UP_S = 40.0
-"""The viewer receives the flight so far when it connects and takes this long to catch up here."""
-SHOTS, EVERY_S = 4, 3.0
+CATCH_UP_S = 15.0
+"""The first shot this long after the page opens: the viewer receives the flight so far when it
+connects and catches up with it (measured here: by 15 s in most runs, ~20 s in some)."""
+SHOTS, EVERY_S = 8, 3.0
+SHOTS_CAUGHT_UP = 4
+"""The viewer must have caught up by the shot that leaves this many, and stay under the bar in
+every shot from the first one under it."""
 
 
-@pytest.mark.xfail(strict=True, raises=AssertionError,
-                   reason="not reached on this 2-core machine: software-rendered (Mesa llvmpipe, ~2 frames/s at "
-                          "1600x1000) the web viewer keeps up with a real-time flight but its cursor stays 1.0-1.9 s "
-                          "behind once caught up (3 runs: 1.0-3.6 s; one had not caught up at 40 s) (issue #14's "
-                          "bar is < 1 s; see docs/results.md)")
-def test_a_live_web_view_stays_under_a_second_behind(stack, tmp_path):
+@pytest.mark.parametrize("run", range(2))  # timing-dependent: more than one run
+def test_a_live_web_view_stays_under_a_second_behind(stack, tmp_path, run):
     from gcs.client import VehicleClient
     from mavlink_links import free_udp_port
 
@@ -54,19 +55,29 @@ def test_a_live_web_view_stays_under_a_second_behind(stack, tmp_path):
         thread = threading.Thread(target=follow, daemon=True)
         thread.start()
         info = B.screenshot(B.viewer_url(web, grpc), tmp_path / "live.png", wait_s=CATCH_UP_S, shots=SHOTS,
-                            every_s=EVERY_S)
+                            every_s=EVERY_S, stamp=True)
         done.set()
         thread.join(5)
         walls, vehicle = np.array(clock).T
         lags = []
         for s in info["shots"]:
-            vehicle_at_frame = float(np.interp(s["frame_wall_ms"] / 1000.0, walls, vehicle))
-            shown = B.cursor_time_s(B.ocr_lines(Path(s["screenshot"])))
+            frame_ms = B.frame_stamp_ms(Path(s["screenshot"]), info)
+            assert frame_ms is not None, f"no frame stamp read in {s['screenshot']}"
+            assert s["shot_wall_ms"] - 5000 <= frame_ms <= s["frame_wall_ms"], (frame_ms, s)
+            vehicle_at_frame = float(np.interp(frame_ms / 1000.0, walls, vehicle))
+            shown = B.cursor_time_s(B.ocr_lines(Path(s["screenshot"]), bottom_px=B.TIME_PANEL_PX))
             assert shown is not None, f"no time cursor read in {s['screenshot']}"
             lags.append(vehicle_at_frame - shown)
-            print(f"live view lag {lags[-1]:.3f} s (vehicle {vehicle_at_frame:.3f} s, viewer {shown:.3f} s, "
-                  f"{s['fps']:.1f} frames/s)")
-        assert all(-0.5 < lag < LAG_BAR_S for lag in lags), lags
+            latest = float(np.interp(s["frame_wall_ms"] / 1000.0, walls, vehicle)) - shown
+            print(f"live view lag {lags[-1]:.3f} s (vehicle {vehicle_at_frame:.3f} s, viewer {shown:.3f} s; "
+                  f"frame drawn {frame_ms - s['shot_wall_ms']:+.0f} ms from the shot's request; "
+                  f"the latest-frame bound {latest:.3f} s; {s['fps']:.1f} frames/s)")
+        under = [-0.5 < lag < LAG_BAR_S for lag in lags]
+        caught = under.index(True) if any(under) else None
+        assert caught is not None and caught <= SHOTS - SHOTS_CAUGHT_UP, f"not caught up: {lags}"
+        assert all(under[caught:]), f"fell behind again after catching up at shot {caught}: {lags}"
+        print(f"caught up by shot {caught}, "
+              f"{(info['shots'][caught]['shot_wall_ms'] - info['opened_wall_ms']) / 1000:.1f} s after the page opened")
     finally:
         import os
         import signal
@@ -77,3 +88,33 @@ def test_a_live_web_view_stays_under_a_second_behind(stack, tmp_path):
         except subprocess.TimeoutExpired:
             os.killpg(viewer.pid, signal.SIGKILL)
             viewer.wait()
+
+
+def _stamped_png(path: Path, ms: int, bits: int = 24, cell: int = 8, flip: int | None = None) -> None:
+    """A viewport-sized image with look.mjs's strip drawn as the page draws it."""
+    from PIL import Image
+
+    payload = [(ms >> (bits - 1 - i)) & 1 for i in range(bits)]
+    cells = [1, 0, *payload, sum(payload) % 2]
+    if flip is not None:
+        cells[flip] ^= 1
+    im = Image.new("L", (1600, 1000), 90)
+    for i, on in enumerate(cells):
+        x0 = 1600 - (bits + 3) * cell + i * cell
+        im.paste(255 if on else 0, (x0, 0, x0 + cell, cell))
+    im.save(path)
+
+
+def test_the_frame_stamp_reads_back_and_a_misread_is_refused(tmp_path):
+    info = {"stamp_t0_ms": 1_765_000_000_000, "stamp_bits": 24, "stamp_cell_px": 8}
+    png = tmp_path / "s.png"
+    for ms in (0, 1, 41_237, 2**24 - 1):
+        _stamped_png(png, ms)
+        assert B.frame_stamp_ms(png, info) == info["stamp_t0_ms"] + ms
+    for flip in (0, 1, 7, 26):  # the sync pair, a payload bit, the parity cell
+        _stamped_png(png, 41_237, flip=flip)
+        assert B.frame_stamp_ms(png, info) is None, flip
+    from PIL import Image
+
+    Image.new("L", (1600, 1000), 90).save(png)  # no strip at all (a grey viewer corner)
+    assert B.frame_stamp_ms(png, info) is None

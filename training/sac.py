@@ -431,7 +431,9 @@ def imitate_expert(agent: SAC, vec, obs: np.ndarray, expert: PidLabels, buffer: 
     of its flights; a critic warm-up then fits the critics to that policy with the actor held.
     Returns the environments' current observations; if ``stopped()`` turns true (SIGTERM) it
     returns at once, unfinished (a resumed run imitates again from the start)."""
-    cloned = [*agent.actor.net.parameters(), *agent.actor.mean.parameters()]
+    fit_std = cfg.imitation_log_std is not None
+    cloned = [*agent.actor.net.parameters(), *agent.actor.mean.parameters(),
+              *(agent.actor.log_std.parameters() if fit_std else ())]
     opt = torch.optim.Adam(cloned, lr=cfg.imitation_lr)
     for round_ in range(cfg.imitation_rounds):
         ended = crashed = 0
@@ -453,7 +455,10 @@ def imitate_expert(agent: SAC, vec, obs: np.ndarray, expert: PidLabels, buffer: 
             bar.update(cfg.num_envs)
         for _ in range(cfg.imitation_updates_per_round):
             o, *_, target = buffer.sample(cfg.imitation_batch_size, gen)
-            loss = ((torch.tanh(agent.actor(o)[0]) - target) ** 2).sum(1).mean()
+            mean, log_std = agent.actor(o)
+            loss = ((torch.tanh(mean) - target) ** 2).sum(1).mean()
+            if fit_std:
+                loss = loss + ((log_std - cfg.imitation_log_std) ** 2).mean()
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()

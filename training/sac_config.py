@@ -134,6 +134,10 @@ class SACConfig:
     """Minibatch size of the behaviour cloning."""
     imitation_lr: float = 1e-3
     """Adam learning rate of the behaviour cloning (the actor's mean)."""
+    imitation_log_std: float | None = None
+    """With demonstrations: the behaviour cloning also fits the actor's (pre-tanh) log std to
+    this value, so SAC starts exploring near the expert at a chosen width instead of the
+    width the untrained log-std head happens to give (None: left as initialised)."""
     critic_warmup_updates: int = 10_000
     """After imitation: critic-only SAC updates on the flights so far, so the actor's first SAC
     steps follow a critic of the policy it is rather than a random one."""
@@ -191,6 +195,9 @@ class SACConfig:
             v = getattr(self, name)
             if not (math.isfinite(v) and v >= 0):
                 raise ValueError(f"{name} must be a finite number >= 0, got {v}")
+        log_std = self.imitation_log_std
+        if log_std is not None and not LOG_STD_MIN <= log_std <= LOG_STD_MAX:
+            raise ValueError(f"imitation_log_std must be in [{LOG_STD_MIN}, {LOG_STD_MAX}], got {log_std}")
         if self.demonstrations != "none" and self.variant != "twin_q":
             raise ValueError(f"demonstrations {self.demonstrations!r} need variant 'twin_q', got {self.variant!r}")
         if not 0 < self.gamma < 1:

@@ -296,7 +296,10 @@ def write_results(spec: SweepSpec, grid, exp: Path) -> dict:
                      "bar_wallclock_s": _first(df, "bar_met", "wallclock_s"),
                      "status": "stopped early" if int(last["env_steps"]) < _total(spec, result.config) else "done",
                      "config": {**spec.base_config(), **result.config}})
-        curves[rows[-1]["trial"]] = (df["env_steps"].tolist(), df[spec.metric].tolist())
+        # a label matplotlib shows (it hides those starting with "_", as Tune's trial names do)
+        label = ", ".join(f"{k}={_label_value(result.config.get(k))}" for k in spec.search) or rows[-1]["trial"]
+        curves[label if label not in curves else f"{label} ({rows[-1]['trial'].lstrip('_')})"] = (
+            df["env_steps"].tolist(), df[spec.metric].tolist())
     key = f"best {spec.metric}"
     scored = sorted((r for r in rows if key in r), key=lambda r: r[key], reverse=spec.mode == "max")
     rows = scored + [r for r in rows if key not in r]
@@ -344,6 +347,10 @@ def _markdown(rows: list[dict], columns: list[str]) -> str:
     return "\n".join(lines)
 
 
+def _label_value(v) -> str:
+    return f"{v:.4g}" if isinstance(v, float) else str(v)
+
+
 def _plot(curves: dict, metric: str, png: Path) -> None:
     import matplotlib
 
@@ -352,7 +359,7 @@ def _plot(curves: dict, metric: str, png: Path) -> None:
 
     fig, ax = plt.subplots(figsize=(8, 4.5))
     for name, (x, y) in curves.items():
-        ax.plot(x, y, marker="o", ms=3, lw=1, label=name[:40])
+        ax.plot(x, y, marker="o", ms=3, lw=1, label=name[:60])
     ax.set_xlabel("env steps")
     ax.set_ylabel(metric)
     ax.set_title(f"sweep: {metric} at each periodic evaluation")

@@ -6,16 +6,23 @@
 // depends on).  Measured here it draws the viewer ~3x faster than ANGLE's SwiftShader (1.9-2.3
 // against 0.66 frames/s at 1600x1000), and a software renderer is all a GPU-less machine has.
 //
-// Each shot reports when the frame it captured was drawn: the page records the wall clock of
-// every animation frame, and the captured one is the last drawn before the screenshot returned
-// (a screenshot waits for the next frame, which here takes up to a second or two).
+// Each shot reports when the frame it captured was drawn, at the latest: the page records the
+// wall clock of every animation frame, and the captured one was drawn before the screenshot
+// returned (a screenshot waits for the next frame, which here takes up to a second or two).
+// With STAMP=1 the page also draws that clock into every frame it paints, so a shot carries the
+// exact time of its own frame: a strip of STAMP_BITS black/white 8 px cells in the top-right
+// corner (a white-black sync pair, then the milliseconds since `stamp_t0_ms`, most significant
+// bit first, then an even-parity cell), updated in the same animation frame in which the viewer
+// draws its canvas; tests/rerun_browser.py reads it back (`frame_stamp_ms`).
 //
-// usage: node look.mjs URL SCREENSHOT.png WAIT_S [SHOTS EVERY_S]
+// usage: [STAMP=1] node look.mjs URL SCREENSHOT.png WAIT_S [SHOTS EVERY_S]
 //   SCREENSHOT.png for one shot; SCREENSHOT_0.png, _1, ... for several.
 import { chromium } from "playwright-core";
 
 const [url, shot, waitS, shotsArg, everyArg] = process.argv.slice(2);
 const shots = Number(shotsArg || 1);
+const STAMP_BITS = 24; // ms since stamp_t0_ms: 4.6 h
+const STAMP_CELL_PX = 8;
 const everyS = Number(everyArg || 0);
 const browser = await chromium.launch({
   executablePath: process.env.CHROMIUM || "/usr/bin/chromium",
@@ -26,11 +33,42 @@ try {
   const page = await browser.newPage({ viewport: { width: 1600, height: 1000 } });
   const t0 = Date.now();
   await page.goto(url, { waitUntil: "load", timeout: 60000 });
-  await page.evaluate(() => {
+  const stamp = process.env.STAMP === "1";
+  const stampT0 = Date.now();
+  await page.evaluate(([stamp, t0, bits, cell]) => {
     window.__frames = [];
-    const tick = () => { window.__frames.push(Date.now()); requestAnimationFrame(tick); };
+    let cells = [];
+    if (stamp) {
+      const strip = document.createElement("div");
+      strip.style.cssText = `position:fixed;top:0;right:0;z-index:2147483647;display:flex;pointer-events:none`;
+      for (let i = 0; i < bits + 3; i++) {
+        const c = document.createElement("div");
+        c.style.cssText = `width:${cell}px;height:${cell}px;background:#000`;
+        strip.appendChild(c);
+        cells.push(c);
+      }
+      document.body.appendChild(strip);
+    }
+    const paint = (now) => {
+      const ms = now - t0;
+      let ones = 0;
+      cells[0].style.background = "#fff";
+      cells[1].style.background = "#000";
+      for (let i = 0; i < bits; i++) {
+        const bit = Math.floor(ms / 2 ** (bits - 1 - i)) % 2;
+        ones += bit;
+        cells[2 + i].style.background = bit ? "#fff" : "#000";
+      }
+      cells[bits + 2].style.background = ones % 2 ? "#fff" : "#000";
+    };
+    const tick = () => {
+      const now = Date.now();
+      window.__frames.push(now);
+      if (cells.length) paint(now);
+      requestAnimationFrame(tick);
+    };
     requestAnimationFrame(tick);
-  });
+  }, [stamp, stampT0, STAMP_BITS, STAMP_CELL_PX]);
   await page.waitForTimeout(Number(waitS) * 1000);
   const out = [];
   for (let i = 0; i < shots; i++) {
@@ -46,7 +84,9 @@ try {
     out.push({ screenshot: path, shot_wall_ms: start, shot_end_ms: end, frame_wall_ms: last,
                fps: span > 0 ? (frames.length - 1) / span : null });
   }
-  console.log(JSON.stringify({ url, seconds: (Date.now() - t0) / 1000, shots: out,
+  console.log(JSON.stringify({ url, seconds: (Date.now() - t0) / 1000, opened_wall_ms: t0, shots: out,
+                               ...(stamp ? { stamp_t0_ms: stampT0, stamp_bits: STAMP_BITS,
+                                             stamp_cell_px: STAMP_CELL_PX } : {}),
                                shot_wall_ms: out[0].shot_wall_ms, frame_wall_ms: out[0].frame_wall_ms }));
 } finally {
   await browser.close();
