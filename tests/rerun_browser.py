@@ -31,13 +31,15 @@ def viewer_url(web_port: int, grpc_port: int) -> str:
 
 
 def screenshot(url: str, png: Path, wait_s: float, shots: int = 1, every_s: float = 0.0,
-               stamp: bool = False) -> dict:
+               stamp: bool = False, trace: Path | None = None) -> dict:
     """Open ``url``, let it draw ``wait_s``, take ``shots`` screenshots ``every_s`` apart (``png``,
     or ``png``'s stem + ``_0``, ``_1``, ... for several); returns look.mjs's JSON: per shot in
     ``shots``, ``frame_wall_ms``, the wall clock (ms since the epoch) when the captured frame was
     drawn, at the latest. With ``stamp`` every frame also carries its own clock in its pixels
-    (read it with ``frame_stamp_ms``)."""
-    env = dict(os.environ, CHROMIUM=shutil.which("chromium") or "", STAMP="1" if stamp else "0")
+    (read it with ``frame_stamp_ms``); with ``trace`` a Chrome trace of the shots is written there
+    (``presented_wall_ms`` follows a stamped frame to the screen)."""
+    env = dict(os.environ, CHROMIUM=shutil.which("chromium") or "", STAMP="1" if stamp else "0",
+               TRACE=str(trace) if trace else "")
     r = subprocess.run(["node", "look.mjs", url, str(png), str(wait_s), str(shots), str(every_s)], cwd=BROWSER_DIR,
                        capture_output=True, text=True, timeout=wait_s + shots * (every_s + 120) + 120, env=env)
     assert r.returncode == 0, r.stderr[-2000:]
@@ -108,3 +110,50 @@ def free_tcp_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
+
+
+def presented_wall_ms(trace: Path, stamps_ms: list[int]) -> dict[int, tuple[float, float | None]]:
+    """When each stamped frame reached the screen and when the next page frame replaced it (wall
+    clock, ms; None: not in the trace), from look.mjs's TRACE: the frame's user-timing mark
+    ("stamp <ms>") lies in the main-thread stage of one compositor frame (PipelineReporter's
+    SendBeginMainFrameToCommit) and that frame's reporter ends at its presentation; trace time is
+    mapped to wall time by the marks themselves.  A stamp whose frame is not found, or was not
+    presented, is left out."""
+    events = json.loads(trace.read_text())
+    events = events["traceEvents"] if isinstance(events, dict) else events
+    marks: dict[int, tuple[int, float]] = {}  # stamp -> (pid, trace ms)
+    for e in events:
+        name = e.get("name", "")
+        if name.startswith("stamp ") and e.get("cat") == "blink.user_timing" and e.get("ph") in ("R", "I", "n", "b"):
+            marks.setdefault(int(name.split()[1]), (e["pid"], e["ts"] / 1000.0))
+    if not marks:
+        return {}
+    offset = sorted(stamp - ts for stamp, (_, ts) in marks.items())[len(marks) // 2]
+    frames, open_ = [], {}
+    for e in sorted((e for e in events if e.get("ph") in ("b", "e")), key=lambda e: e["ts"]):
+        key = (e["pid"], e.get("id") or str(e.get("id2")))
+        if e["name"] == "PipelineReporter":
+            if e["ph"] == "b":
+                open_[key] = {"pid": e["pid"], "args": e.get("args", {}), "main": [None, None]}
+            elif key in open_:
+                frame = open_.pop(key)
+                frame["end_ms"] = e["ts"] / 1000.0
+                frames.append(frame)
+        elif e["name"] == "SendBeginMainFrameToCommit" and key in open_:
+            open_[key]["main"][0 if e["ph"] == "b" else 1] = e["ts"] / 1000.0
+    def presented(f: dict) -> bool:
+        state = (f["args"].get("frame_reporter") or f["args"].get("chrome_frame_reporter") or {}).get("state")
+        return state == "STATE_PRESENTED_ALL" and None not in f["main"]
+
+    out = {}
+    for stamp in stamps_ms:
+        if stamp not in marks:
+            continue
+        pid, ts = marks[stamp]
+        page = sorted((f for f in frames if f["pid"] == pid and presented(f)), key=lambda f: f["end_ms"])
+        mine = next((f for f in page if f["main"][0] <= ts <= f["main"][1]), None)
+        if mine is None:
+            continue
+        after = [f["end_ms"] for f in page if f["end_ms"] > mine["end_ms"]]
+        out[stamp] = (mine["end_ms"] + offset, after[0] + offset if after else None)
+    return out

@@ -1,8 +1,10 @@
 """A live `uav view --web` keeps up with a real-time flight: the web viewer's time cursor, read off
-screenshots in a real browser, is under a second behind the vehicle's clock at the instant each
-captured frame was drawn (the page stamps every frame with its wall clock, in pixels the
-screenshot carries: tests/browser/look.mjs), after the viewer has caught up with the history it
-receives on connecting, and stays there over the shots."""
+screenshots in a real browser, is under a second behind the vehicle's clock for as long as each
+captured frame is on screen, until the next one replaces it.  The page stamps every frame with
+its wall clock, in pixels the screenshot carries, and a Chrome trace follows that frame to the
+screen (tests/browser/look.mjs; software GL takes ~0.2-1 s from a frame's callback to its
+presentation here).  After the viewer has caught up with the history it receives on connecting,
+it stays there over the shots."""
 
 from __future__ import annotations
 
@@ -54,24 +56,31 @@ def test_a_live_web_view_stays_under_a_second_behind(stack, tmp_path, run):
 
         thread = threading.Thread(target=follow, daemon=True)
         thread.start()
+        trace = tmp_path / "trace.json"
         info = B.screenshot(B.viewer_url(web, grpc), tmp_path / "live.png", wait_s=CATCH_UP_S, shots=SHOTS,
-                            every_s=EVERY_S, stamp=True)
+                            every_s=EVERY_S, stamp=True, trace=trace)
         done.set()
         thread.join(5)
         walls, vehicle = np.array(clock).T
+        stamps = [B.frame_stamp_ms(Path(s["screenshot"]), info) for s in info["shots"]]
+        assert None not in stamps, f"a frame stamp not read: {stamps}"
+        on_screen = B.presented_wall_ms(trace, stamps)
         lags = []
-        for s in info["shots"]:
-            frame_ms = B.frame_stamp_ms(Path(s["screenshot"]), info)
-            assert frame_ms is not None, f"no frame stamp read in {s['screenshot']}"
-            assert s["shot_wall_ms"] - 5000 <= frame_ms <= s["frame_wall_ms"], (frame_ms, s)
-            vehicle_at_frame = float(np.interp(frame_ms / 1000.0, walls, vehicle))
+        for s, frame_ms in zip(info["shots"], stamps, strict=True):
+            assert frame_ms in s["frames_ms"], (frame_ms, s)
+            assert frame_ms in on_screen and on_screen[frame_ms][1] is not None, f"frame {frame_ms} not in the trace"
+            presented_ms, replaced_ms = on_screen[frame_ms]
             shown = B.cursor_time_s(B.ocr_lines(Path(s["screenshot"]), bottom_px=B.TIME_PANEL_PX))
             assert shown is not None, f"no time cursor read in {s['screenshot']}"
-            lags.append(vehicle_at_frame - shown)
-            latest = float(np.interp(s["frame_wall_ms"] / 1000.0, walls, vehicle)) - shown
-            print(f"live view lag {lags[-1]:.3f} s (vehicle {vehicle_at_frame:.3f} s, viewer {shown:.3f} s; "
-                  f"frame drawn {frame_ms - s['shot_wall_ms']:+.0f} ms from the shot's request; "
-                  f"the latest-frame bound {latest:.3f} s; {s['fps']:.1f} frames/s)")
+
+            def behind(wall_ms: float, shown: float = shown) -> float:
+                return float(np.interp(wall_ms / 1000.0, walls, vehicle)) - shown
+
+            lags.append(behind(replaced_ms))  # the most it is behind while on screen
+            print(f"live view behind: {behind(frame_ms):.3f} s when the frame was computed, "
+                  f"{behind(presented_ms):.3f} s when it reached the screen ({presented_ms - frame_ms:.0f} ms later), "
+                  f"{lags[-1]:.3f} s when the next one replaced it ({replaced_ms - presented_ms:.0f} ms on); "
+                  f"cursor {shown:.3f} s, {s['fps']:.1f} frames/s")
         under = [-0.5 < lag < LAG_BAR_S for lag in lags]
         caught = under.index(True) if any(under) else None
         assert caught is not None and caught <= SHOTS - SHOTS_CAUGHT_UP, f"not caught up: {lags}"

@@ -297,7 +297,7 @@ def write_results(spec: SweepSpec, grid, exp: Path) -> dict:
                      "status": "stopped early" if int(last["env_steps"]) < _total(spec, result.config) else "done",
                      "config": {**spec.base_config(), **result.config}})
         # a label matplotlib shows (it hides those starting with "_", as Tune's trial names do)
-        label = ", ".join(f"{k}={_label_value(result.config.get(k))}" for k in spec.search) or rows[-1]["trial"]
+        label = ", ".join(f"{k}={_format_value(result.config.get(k))}" for k in spec.search) or rows[-1]["trial"]
         curves[label if label not in curves else f"{label} ({rows[-1]['trial'].lstrip('_')})"] = (
             df["env_steps"].tolist(), df[spec.metric].tolist())
     key = f"best {spec.metric}"
@@ -335,19 +335,15 @@ def _total(spec: SweepSpec, config: dict) -> int:
 
 
 def _markdown(rows: list[dict], columns: list[str]) -> str:
-    def fmt(v) -> str:
-        if v is None:
-            return ""
-        if isinstance(v, float):
-            return f"{v:.4g}"
-        return str(v)
-
     lines = ["| " + " | ".join(columns) + " |", "|" + "---|" * len(columns)]
-    lines += ["| " + " | ".join(fmt(r.get(c)) for c in columns) + " |" for r in rows]
+    lines += ["| " + " | ".join(_format_value(r.get(c)) for c in columns) + " |" for r in rows]
     return "\n".join(lines)
 
 
-def _label_value(v) -> str:
+def _format_value(v) -> str:
+    """A value in the results table and the curves' legend: floats to 4 significant digits."""
+    if v is None:
+        return ""
     return f"{v:.4g}" if isinstance(v, float) else str(v)
 
 

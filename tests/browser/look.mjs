@@ -2,9 +2,13 @@
 // WAIT_S seconds, and take SHOTS screenshots EVERY_S apart.  The viewer draws on a canvas
 // (egui): what it shows is in the pixels, which the Python side reads (OCR).
 //
-// Rendering: ANGLE on Mesa's EGL (llvmpipe, Debian's software rasteriser, which chromium already
-// depends on).  Measured here it draws the viewer ~3x faster than ANGLE's SwiftShader (1.9-2.3
-// against 0.66 frames/s at 1600x1000), and a software renderer is all a GPU-less machine has.
+// Rendering: WebGL on ANGLE on Mesa's EGL (llvmpipe, Debian's software rasteriser, which chromium
+// already depends on).  Measured here it draws the viewer ~3x faster than ANGLE's SwiftShader
+// (1.9-2.3 against 0.66 frames/s at 1600x1000), and a software renderer is all a GPU-less machine
+// has.  The page itself is composited in software (--disable-gpu-compositing): compositing it
+// with GL on llvmpipe took ~215 ms a frame and queued frames behind each other, 634-770 ms from
+// a frame's callback to the screen; Chrome's software compositor takes 212-304 ms (a TRACE of
+// the live-view test, 2026-12-16).
 //
 // Each shot reports when the frame it captured was drawn, at the latest: the page records the
 // wall clock of every animation frame, and the captured one was drawn before the screenshot
@@ -26,8 +30,9 @@ const STAMP_CELL_PX = 8;
 const everyS = Number(everyArg || 0);
 const browser = await chromium.launch({
   executablePath: process.env.CHROMIUM || "/usr/bin/chromium",
-  args: ["--use-angle=gl-egl", "--ignore-gpu-blocklist", "--no-sandbox",
-         "--disable-background-networking", "--disable-component-update", "--disable-sync", "--no-first-run"],
+  args: ["--use-angle=gl-egl", "--ignore-gpu-blocklist", "--disable-gpu-compositing", "--no-sandbox",
+         "--disable-background-networking", "--disable-component-update", "--disable-sync", "--no-first-run",
+         ...(process.env.CHROMIUM_EXTRA_ARGS || "").split(" ").filter(Boolean)],
 });
 try {
   const page = await browser.newPage({ viewport: { width: 1600, height: 1000 } });
@@ -64,13 +69,23 @@ try {
     const tick = () => {
       const now = Date.now();
       window.__frames.push(now);
-      if (cells.length) paint(now);
+      if (cells.length) {
+        paint(now);
+        performance.mark(`stamp ${now}`); // ties the stamp to this frame in a TRACE
+      }
       requestAnimationFrame(tick);
     };
     requestAnimationFrame(tick);
   }, [stamp, stampT0, STAMP_BITS, STAMP_CELL_PX]);
   await page.waitForTimeout(Number(waitS) * 1000);
   const out = [];
+  // TRACE=FILE: a Chrome trace of the shots: the compositor's per-frame pipeline up to the frame's
+  // presentation on screen (PipelineReporter) and, with STAMP=1, a user-timing mark in each
+  // frame's callback naming its stamp, so a shot's frame can be followed to the screen
+  if (process.env.TRACE) {
+    await browser.startTracing(page, { categories: ["benchmark", "cc", "blink.user_timing",
+      "disabled-by-default-devtools.timeline.frame"] });
+  }
   for (let i = 0; i < shots; i++) {
     if (i > 0) await page.waitForTimeout(everyS * 1000);
     const path = shots === 1 ? shot : shot.replace(/\.png$/, `_${i}.png`);
@@ -82,7 +97,12 @@ try {
     const last = drawn.length ? drawn[drawn.length - 1] : start;
     const span = frames.length > 1 ? (frames[frames.length - 1] - frames[0]) / 1000 : 0;
     out.push({ screenshot: path, shot_wall_ms: start, shot_end_ms: end, frame_wall_ms: last,
+               frames_ms: frames.filter((t) => t >= start - 2000 && t <= end),
                fps: span > 0 ? (frames.length - 1) / span : null });
+  }
+  if (process.env.TRACE) {
+    await page.waitForTimeout(3000); // the last shot's frame reaches the screen and is replaced
+    (await import("node:fs")).writeFileSync(process.env.TRACE, await browser.stopTracing());
   }
   console.log(JSON.stringify({ url, seconds: (Date.now() - t0) / 1000, opened_wall_ms: t0, shots: out,
                                ...(stamp ? { stamp_t0_ms: stampT0, stamp_bits: STAMP_BITS,
