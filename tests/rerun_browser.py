@@ -101,8 +101,9 @@ def seen(name: str, lines: list[str]) -> bool:
 
 
 def cursor_time_s(lines: list[str]) -> float | None:
-    """The time panel's cursor ("+51.600s"): the only time the viewer prints with milliseconds."""
-    times = [float(m.group(1)) for ln in lines for m in re.finditer(r"\+(\d+\.\d{3})\s?s", ln)]
+    """The time panel's cursor ("+51.600s"): the only time the viewer prints with milliseconds
+    (always three decimals, so a unit 's' read as '5', "+32.2995", is still that time)."""
+    times = [float(m.group(1)) for ln in lines for m in re.finditer(r"\+(\d+\.\d{3})\s?[s5]", ln)]
     return max(times) if times else None
 
 

@@ -127,3 +127,9 @@ def test_the_frame_stamp_reads_back_and_a_misread_is_refused(tmp_path):
 
     Image.new("L", (1600, 1000), 90).save(png)  # no strip at all (a grey viewer corner)
     assert B.frame_stamp_ms(png, info) is None
+
+
+def test_the_cursor_is_read_through_a_misread_unit():
+    assert B.cursor_time_s(["sim_time ~", "+18.800s"]) == 18.8
+    assert B.cursor_time_s(["i rs |", "+32.2995"]) == 32.299  # read off a shot of the live test
+    assert B.cursor_time_s(["+1.6s", "+10s", "INFO | AUTO.LOITER ARMED"]) is None  # no cursor: not a time
