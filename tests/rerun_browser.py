@@ -34,10 +34,11 @@ def screenshot(url: str, png: Path, wait_s: float, shots: int = 1, every_s: floa
                stamp: bool = False, trace: Path | None = None) -> dict:
     """Open ``url``, let it draw ``wait_s``, take ``shots`` screenshots ``every_s`` apart (``png``,
     or ``png``'s stem + ``_0``, ``_1``, ... for several); returns look.mjs's JSON: per shot in
-    ``shots``, ``frame_wall_ms``, the wall clock (ms since the epoch) when the captured frame was
-    drawn, at the latest. With ``stamp`` every frame also carries its own clock in its pixels
-    (read it with ``frame_stamp_ms``); with ``trace`` a Chrome trace of the shots is written there
-    (``presented_wall_ms`` follows a stamped frame to the screen)."""
+    ``shots``, ``shot_wall_ms`` / ``shot_end_ms`` (when it was asked for / returned, ms since the
+    epoch) and ``frames_ms``, the page's animation frames around it. With ``stamp`` every frame
+    also carries its own clock in its pixels (read it with ``frame_stamp_ms``); with ``trace`` a
+    Chrome trace of the shots is written there (``presented_wall_ms`` follows a stamped frame to
+    the screen)."""
     env = dict(os.environ, CHROMIUM=shutil.which("chromium") or "", STAMP="1" if stamp else "0",
                TRACE=str(trace) if trace else "")
     r = subprocess.run(["node", "look.mjs", url, str(png), str(wait_s), str(shots), str(every_s)], cwd=BROWSER_DIR,
@@ -146,15 +147,16 @@ def presented_wall_ms(trace: Path, stamps_ms: list[int]) -> dict[int, tuple[floa
         state = (f["args"].get("frame_reporter") or f["args"].get("chrome_frame_reporter") or {}).get("state")
         return state == "STATE_PRESENTED_ALL" and None not in f["main"]
 
+    shown = sorted((f for f in frames if presented(f)), key=lambda f: f["end_ms"])
     out = {}
     for stamp in stamps_ms:
         if stamp not in marks:
             continue
         pid, ts = marks[stamp]
-        page = sorted((f for f in frames if f["pid"] == pid and presented(f)), key=lambda f: f["end_ms"])
-        mine = next((f for f in page if f["main"][0] <= ts <= f["main"][1]), None)
-        if mine is None:
+        page = [f for f in shown if f["pid"] == pid]
+        i = next((i for i, f in enumerate(page) if f["main"][0] <= ts <= f["main"][1]), None)
+        if i is None:
             continue
-        after = [f["end_ms"] for f in page if f["end_ms"] > mine["end_ms"]]
-        out[stamp] = (mine["end_ms"] + offset, after[0] + offset if after else None)
+        replaced = page[i + 1]["end_ms"] + offset if i + 1 < len(page) else None
+        out[stamp] = (page[i]["end_ms"] + offset, replaced)
     return out

@@ -2,8 +2,8 @@
 screenshots in a real browser, is under a second behind the vehicle's clock for as long as each
 captured frame is on screen, until the next one replaces it.  The page stamps every frame with
 its wall clock, in pixels the screenshot carries, and a Chrome trace follows that frame to the
-screen (tests/browser/look.mjs; software GL takes ~0.2-1 s from a frame's callback to its
-presentation here).  After the viewer has caught up with the history it receives on connecting,
+screen (tests/browser/look.mjs; here a frame reaches the screen ~0.2-0.3 s after its callback,
+composited in software).  After the viewer has caught up with the history it receives on connecting,
 it stays there over the shots."""
 
 from __future__ import annotations

@@ -389,7 +389,8 @@ class SAC:
 
 def step_and_store(vec, obs: np.ndarray, actions: np.ndarray, buffer: ReplayBuffer, labels=None, expert=None):
     """Step the environments and store the transitions (the true last observation of an
-    episode that ended, not the next episode's first); the expert's episodes end with them."""
+    episode that ended, not the next episode's first); the expert's episodes end with them.
+    Returns the next observations, rewards, terminations, truncations and their union."""
     next_obs, rew, term, trunc, infos = vec.step(actions)
     done = term | trunc
     real_next = next_obs.copy()
@@ -398,7 +399,7 @@ def step_and_store(vec, obs: np.ndarray, actions: np.ndarray, buffer: ReplayBuff
         if expert is not None:
             expert.episodes_ended(done)
     buffer.add(obs, actions, rew, real_next, term, labels)
-    return next_obs, rew, term, trunc
+    return next_obs, rew, term, trunc, done
 
 
 # ----------------------------------------------------------------------------- demonstrations
@@ -446,9 +447,7 @@ def imitate_expert(agent: SAC, vec, obs: np.ndarray, expert: PidLabels, buffer: 
             else:
                 with torch.no_grad():
                     actions = torch.tanh(agent.actor(torch.from_numpy(obs))[0]).numpy()
-            next_obs, rew, term, trunc = step_and_store(vec, obs, actions, buffer, labels, expert)
-            obs = next_obs
-            done = term | trunc
+            obs, _, term, _, done = step_and_store(vec, obs, actions, buffer, labels, expert)
             ended += int(done.sum())
             crashed += int(term.sum())
             state.env_steps += cfg.num_envs
@@ -701,9 +700,7 @@ def train(cfg: SACConfig, run_dir: Path, resume: bool = False, progress: bool = 
                 actions = np_rng.uniform(-1, 1, (cfg.num_envs, ACTION_SIZE)).astype(np.float32)
             else:
                 actions = agent.act(obs)
-            next_obs, rew, term, trunc = step_and_store(vec, obs, actions, buffer, labels, expert)
-            done = term | trunc
-            obs = next_obs
+            obs, rew, term, trunc, done = step_and_store(vec, obs, actions, buffer, labels, expert)
             ep_ret += rew
             for i in np.flatnonzero(done):
                 recent_ret.append(float(ep_ret[i]))

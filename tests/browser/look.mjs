@@ -10,16 +10,14 @@
 // a frame's callback to the screen; Chrome's software compositor takes 212-304 ms (a TRACE of
 // the live-view test, 2026-12-16).
 //
-// Each shot reports when the frame it captured was drawn, at the latest: the page records the
-// wall clock of every animation frame, and the captured one was drawn before the screenshot
-// returned (a screenshot waits for the next frame, which here takes up to a second or two).
-// With STAMP=1 the page also draws that clock into every frame it paints, so a shot carries the
-// exact time of its own frame: a strip of STAMP_BITS black/white 8 px cells in the top-right
+// The page records the wall clock of every animation frame (per shot: `frames_ms`, and `fps`).
+// With STAMP=1 it also draws that clock into every frame it paints, so a shot carries the time
+// of its own frame: a strip of STAMP_BITS black/white 8 px cells in the top-right
 // corner (a white-black sync pair, then the milliseconds since `stamp_t0_ms`, most significant
 // bit first, then an even-parity cell), updated in the same animation frame in which the viewer
 // draws its canvas; tests/rerun_browser.py reads it back (`frame_stamp_ms`).
 //
-// usage: [STAMP=1] node look.mjs URL SCREENSHOT.png WAIT_S [SHOTS EVERY_S]
+// usage: [STAMP=1] [TRACE=FILE] node look.mjs URL SCREENSHOT.png WAIT_S [SHOTS EVERY_S]
 //   SCREENSHOT.png for one shot; SCREENSHOT_0.png, _1, ... for several.
 import { chromium } from "playwright-core";
 
@@ -31,8 +29,7 @@ const everyS = Number(everyArg || 0);
 const browser = await chromium.launch({
   executablePath: process.env.CHROMIUM || "/usr/bin/chromium",
   args: ["--use-angle=gl-egl", "--ignore-gpu-blocklist", "--disable-gpu-compositing", "--no-sandbox",
-         "--disable-background-networking", "--disable-component-update", "--disable-sync", "--no-first-run",
-         ...(process.env.CHROMIUM_EXTRA_ARGS || "").split(" ").filter(Boolean)],
+         "--disable-background-networking", "--disable-component-update", "--disable-sync", "--no-first-run"],
 });
 try {
   const page = await browser.newPage({ viewport: { width: 1600, height: 1000 } });
@@ -93,10 +90,8 @@ try {
     await page.screenshot({ path, timeout: 120000 });
     const end = Date.now();
     const frames = await page.evaluate(() => window.__frames.splice(0));
-    const drawn = frames.filter((t) => t <= end);
-    const last = drawn.length ? drawn[drawn.length - 1] : start;
     const span = frames.length > 1 ? (frames[frames.length - 1] - frames[0]) / 1000 : 0;
-    out.push({ screenshot: path, shot_wall_ms: start, shot_end_ms: end, frame_wall_ms: last,
+    out.push({ screenshot: path, shot_wall_ms: start, shot_end_ms: end,
                frames_ms: frames.filter((t) => t >= start - 2000 && t <= end),
                fps: span > 0 ? (frames.length - 1) / span : null });
   }
@@ -106,8 +101,7 @@ try {
   }
   console.log(JSON.stringify({ url, seconds: (Date.now() - t0) / 1000, opened_wall_ms: t0, shots: out,
                                ...(stamp ? { stamp_t0_ms: stampT0, stamp_bits: STAMP_BITS,
-                                             stamp_cell_px: STAMP_CELL_PX } : {}),
-                               shot_wall_ms: out[0].shot_wall_ms, frame_wall_ms: out[0].frame_wall_ms }));
+                                             stamp_cell_px: STAMP_CELL_PX } : {}) }));
 } finally {
   await browser.close();
 }
