@@ -114,6 +114,13 @@ def free_tcp_port() -> int:
         return s.getsockname()[1]
 
 
+def read_cursor_s(png: Path) -> float | None:
+    """The time cursor of a shot: the time-panel band first (fast), the whole shot when the band
+    misreads it (seen: "+47100s", the decimal point lost; the whole shot read 47.1)."""
+    shown = cursor_time_s(ocr_lines(png, bottom_px=TIME_PANEL_PX))
+    return shown if shown is not None else cursor_time_s(ocr_lines(png))
+
+
 def presented_wall_ms(trace: Path, stamps_ms: list[int]) -> dict[int, tuple[float, float | None]]:
     """When each stamped frame reached the screen and when the next page frame replaced it (wall
     clock, ms; None: not in the trace), from look.mjs's TRACE: the frame's user-timing mark

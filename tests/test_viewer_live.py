@@ -70,7 +70,7 @@ def test_a_live_web_view_stays_under_a_second_behind(stack, tmp_path, run):
             assert frame_ms in s["frames_ms"], (frame_ms, s)
             assert frame_ms in on_screen and on_screen[frame_ms][1] is not None, f"frame {frame_ms} not in the trace"
             presented_ms, replaced_ms = on_screen[frame_ms]
-            shown = B.cursor_time_s(B.ocr_lines(Path(s["screenshot"]), bottom_px=B.TIME_PANEL_PX))
+            shown = B.read_cursor_s(Path(s["screenshot"]))
             assert shown is not None, f"no time cursor read in {s['screenshot']}"
 
             def behind(wall_ms: float, shown: float = shown) -> float:
