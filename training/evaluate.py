@@ -7,6 +7,7 @@ distance to the target, and the evaluation return 4.0 - 1.25 d per step.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass, field
 from typing import Protocol
@@ -17,6 +18,7 @@ from flightsim import constants as C
 from flightsim.frames import quaternion_to_euler
 from flightsim.model import VehicleState
 from flightsim.paper import EPISODE_STEPS, PATHS, SPEEDS, TARGET_NED, TERMINATION_DISTANCE_M, trajectory
+from policy.observation import OBSERVATION_SIZES
 from training import protocols as P
 from training.env import ArDroneGoToTargetEnv
 from training.perturbations import Perturbations
@@ -70,6 +72,49 @@ class PidAgent:
                              target_yaw_rad=base.target_yaw_rad)
             out[i] = C.pwm_to_action(pwm)
         return out
+
+
+class ObservationPidAgent:
+    """The cascaded PID flying from the ``general`` observation alone: no state of its own.
+
+    Its velocity and rate integrators are off; the observation's integral of the position error
+    (policy.observation, conditional and clipped) takes their place as a position-loop I term,
+    ``position_i`` times the integral subtracted from the velocity command.  Its action is then
+    a function of what a learner sees, so a clone of it can be exact (a clone of the firmware's
+    PID cannot: its labels depend on integrator states no observation holds).
+    """
+
+    name = "observation-pid"
+    observation = "general"
+
+    def __init__(self, gains=None, position_i=(1.0, 1.0, 1.5)):
+        from firmware_bridge.controller import DEFAULT_GAINS, CascadedController
+
+        self.gains = dataclasses.replace(gains or DEFAULT_GAINS, vel_i=(0.0, 0.0, 0.0), rate_i=(0.0, 0.0, 0.0))
+        self.position_i = np.asarray(position_i, dtype=np.float64)
+        self._ctl = CascadedController(gains=self.gains)
+
+    def reset(self, index: int, env) -> None:
+        pass
+
+    def action(self, obs: np.ndarray) -> np.ndarray:
+        """One observation (30 values) -> its action in [-1, 1]."""
+        o = np.asarray(obs, dtype=np.float64)
+        r = o[3:12].reshape(3, 3)
+        euler = (math.atan2(r[2, 1], r[2, 2]), -math.asin(max(-1.0, min(1.0, r[2, 0]))),
+                 math.atan2(r[1, 0], r[0, 0]))
+        target_yaw = euler[2] + math.atan2(o[25], o[26])
+        velocity_command = o[22:25] - self.position_i * o[27:30]
+        self._ctl.reset()  # zero integrators, no held heading: the same output for the same input
+        pwm = self._ctl.update(o[0:3], o[15:18], euler, o[12:15], np.zeros(3), velocity_command,
+                               target_yaw_rad=target_yaw)
+        return C.pwm_to_action(pwm)
+
+    def act(self, obs: np.ndarray, envs: list, slots: list[int] | None = None) -> np.ndarray:
+        if obs.shape[1] != OBSERVATION_SIZES["general"]:
+            raise ValueError(f"the observation PID reads the 'general' observation ({OBSERVATION_SIZES['general']} "
+                             f"values), got {obs.shape[1]}")
+        return np.array([self.action(o) for o in obs], dtype=np.float32)
 
 
 class PolicyAgent:

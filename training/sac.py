@@ -403,27 +403,31 @@ def step_and_store(vec, obs: np.ndarray, actions: np.ndarray, buffer: ReplayBuff
 
 
 # ----------------------------------------------------------------------------- demonstrations
-class PidLabels:
-    """The firmware's cascaded PID flying beside the learner on the learner's states: its
-    action in each (it keeps its own integrators per environment, reset with each episode)."""
+class ExpertLabels:
+    """The demonstrator flying beside the learner on the learner's states: its action in each.
+    'pid' is the firmware's cascaded PID (it keeps its own integrators per environment, reset
+    with each episode); 'observation_pid' the same cascade flying from the observation alone
+    (training.evaluate.ObservationPidAgent)."""
 
-    def __init__(self, vec, gains=None):
-        from training.evaluate import PidAgent
+    def __init__(self, vec, cfg: SACConfig):
+        from training.evaluate import ObservationPidAgent, PidAgent
 
         self.vec = vec
-        self.pid = PidAgent(gains)
+        gains = cfg.demonstrator_gains()
+        self.agent = ObservationPidAgent(gains, cfg.expert_position_i) if cfg.demonstrations == "observation_pid" \
+            else PidAgent(gains)
         for i, env in enumerate(vec.envs):
-            self.pid.reset(i, env)
+            self.agent.reset(i, env)
 
     def __call__(self, obs: np.ndarray) -> np.ndarray:
-        return self.pid.act(obs, self.vec.envs)
+        return self.agent.act(obs, self.vec.envs)
 
     def episodes_ended(self, done: np.ndarray) -> None:
         for i in np.flatnonzero(done):
-            self.pid.reset(int(i), self.vec.envs[i])
+            self.agent.reset(int(i), self.vec.envs[i])
 
 
-def imitate_expert(agent: SAC, vec, obs: np.ndarray, expert: PidLabels, buffer: ReplayBuffer, cfg: SACConfig,
+def imitate_expert(agent: SAC, vec, obs: np.ndarray, expert: ExpertLabels, buffer: ReplayBuffer, cfg: SACConfig,
                    state: RunState, gen: torch.Generator, bar, log, stopped=lambda: False) -> np.ndarray:
     """DAgger (Ross, Gordon & Bagnell 2011): round 0 flies the expert, later rounds the actor's
     mean action; the expert labels every state either way, and after each round the actor's
@@ -610,7 +614,7 @@ def train(cfg: SACConfig, run_dir: Path, resume: bool = False, progress: bool = 
         "task": cfg.task, "domain_randomization": cfg.domain_randomization_config()})
     obs = vec.reset()
     eval_pool = [ArDroneGoToTargetEnv(observation=cfg.observation) for _ in range(EVAL_ENVS)]
-    expert = PidLabels(vec, cfg.demonstrator_gains()) if cfg.demonstrations == "pid" else None
+    expert = ExpertLabels(vec, cfg) if cfg.demonstrations != "none" else None
     ep_ret = np.zeros(cfg.num_envs)
     recent_ret: list[float] = []
     recent_success: list[float] = []

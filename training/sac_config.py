@@ -116,13 +116,20 @@ class SACConfig:
     """Ranges over the preset's (training.perturbations.DomainRandomization fields, e.g.
     {"wind_force_n": [0, 0.5]}); over 'none' they start from a nominal model, every episode drawn."""
     demonstrations: str = "none"
-    """'none', or 'pid': before SAC the actor imitates the firmware's cascaded PID by DAgger
-    (training.sac.imitate_expert) and those flights fill the replay buffer; the PID keeps
-    labelling the states SAC visits while ``bc_weight`` is above 0.  twin_q only."""
+    """'none', 'pid' or 'observation_pid': before SAC the actor imitates a demonstrator by DAgger
+    (training.sac.imitate_expert) and those flights fill the replay buffer; it keeps labelling
+    the states SAC visits while ``bc_weight`` is above 0.  'pid' is the firmware's cascaded PID
+    (its labels depend on its integrators, which no observation holds); 'observation_pid' the
+    same cascade flying from the 'general' observation alone, the observation's error integral
+    in place of its integrators (training.evaluate.ObservationPidAgent), so its labels are a
+    function of what the actor sees.  twin_q only."""
     expert_gains: dict = field(default_factory=dict)
     """With demonstrations: the demonstrator's gains over the firmware's
     (firmware_bridge.controller.Gains fields, e.g. {"pos_p": [2.6, 2.6, 2.8]}); the firmware's
     own baseline keeps its defaults."""
+    expert_position_i: tuple[float, ...] = (1.0, 1.0, 1.5)
+    """'observation_pid': the velocity command per m*s of the observation's position-error
+    integral (north, east, down): its I term, which removes a steady offset under model error."""
     imitation_rounds: int = 5
     """DAgger rounds: the first flies the PID, the later ones the actor (its mean action); the
     PID labels every state either way."""
@@ -198,6 +205,11 @@ class SACConfig:
         log_std = self.imitation_log_std
         if log_std is not None and not LOG_STD_MIN <= log_std <= LOG_STD_MAX:
             raise ValueError(f"imitation_log_std must be in [{LOG_STD_MIN}, {LOG_STD_MAX}], got {log_std}")
+        if self.demonstrations == "observation_pid" and self.observation != "general":
+            raise ValueError(f"demonstrations 'observation_pid' fly from the 'general' observation, got "
+                             f"observation {self.observation!r}")
+        if len(self.expert_position_i) != 3 or any(not (math.isfinite(v) and v >= 0) for v in self.expert_position_i):
+            raise ValueError(f"expert_position_i must be 3 finite numbers >= 0, got {list(self.expert_position_i)}")
         if self.demonstrations != "none" and self.variant != "twin_q":
             raise ValueError(f"demonstrations {self.demonstrations!r} need variant 'twin_q', got {self.variant!r}")
         if not 0 < self.gamma < 1:
@@ -256,6 +268,7 @@ class SACConfig:
         d = dataclasses.asdict(self)
         d["actor_hidden"] = list(self.actor_hidden)
         d["critic_hidden"] = list(self.critic_hidden)
+        d["expert_position_i"] = list(self.expert_position_i)
         return d
 
     def differences(self, other: SACConfig) -> list[str]:
@@ -266,7 +279,7 @@ class SACConfig:
 
 VARIANTS = ("twin_q", "paper")
 VALIDATIONS = ("paper", "general", "envelope")
-DEMONSTRATIONS = ("none", "pid")
+DEMONSTRATIONS = ("none", "pid", "observation_pid")
 
 
 def _typed(name: str, hint, value):
@@ -296,6 +309,11 @@ def _typed(name: str, hint, value):
         if not isinstance(value, dict):
             raise bad("an object of name: value")
         return dict(value)
+    if origin is tuple and args[0] is float:
+        if not isinstance(value, list | tuple) or any(isinstance(v, bool) or not isinstance(v, int | float)
+                                                      for v in value):
+            raise bad("a list of numbers")
+        return tuple(float(v) for v in value)
     if origin is tuple:
         if not isinstance(value, list | tuple) or any(isinstance(v, bool) or not isinstance(v, int) for v in value):
             raise bad("a list of integers")
