@@ -117,3 +117,48 @@ def test_attitude_error_is_the_geometric_one_within_90_degrees_and_turns_beyond(
         e = attitude_error(level, rot(angle, 0, 0))
         assert np.isclose(np.linalg.norm(e), 1.0) and abs(e[0]) > 0.99
     assert attitude_error(level, rot(2.0, 0, 0))[0] > 0  # the short way round
+
+
+def _observation_pid_final_distances(position_i, perturbations) -> list[float]:
+    from training.evaluate import PAPER_EPISODE, EpisodeSpec, ObservationPidAgent, run_episodes
+    from training.protocols import robustness_start_states
+
+    starts = robustness_start_states()[::27]  # 8 of the 216
+    agent = ObservationPidAgent(position_i=position_i)
+    specs = [EpisodeSpec(s, {**PAPER_EPISODE, "perturbations": perturbations}) for s in starts]
+    return [r.final_distance_m for r in run_episodes(agent, specs, parallel=len(specs))]
+
+
+def test_the_observation_pid_removes_a_model_error_offset_through_the_observations_integral():
+    """20 % lighter: without an I term the cascade settles 0.1 m off; the observation's error
+    integral as its I term brings every start within 3 cm (as the firmware's integrators do)."""
+    from flightsim.model import ModelOptions
+    from training.perturbations import Perturbations
+
+    lighter = Perturbations(model_options=ModelOptions(mass_scale=0.8))
+    without = _observation_pid_final_distances((0.0, 0.0, 0.0), lighter)
+    with_integral = _observation_pid_final_distances((1.0, 1.0, 1.5), lighter)
+    assert min(without) > 0.05, without
+    assert max(with_integral) < 0.03, with_integral
+
+
+def test_the_observation_pid_is_a_function_of_the_observation():
+    """No state of its own: the same observations in another order, or again, give the same
+    actions (what makes its clone exact); it refuses the paper's 22-value observation."""
+    from training.env import ArDroneGoToTargetEnv
+    from training.evaluate import ObservationPidAgent
+
+    env = ArDroneGoToTargetEnv(observation="general")
+    obs, _ = env.reset(seed=4)
+    agent = ObservationPidAgent()
+    seen = [obs.copy()]
+    for _ in range(30):
+        obs, *_ = env.step(agent.act(obs[None], [env])[0])
+        seen.append(obs.copy())
+    batch = np.stack(seen)
+    forward = agent.act(batch, [env] * len(batch))
+    backward = agent.act(batch[::-1].copy(), [env] * len(batch))[::-1]
+    assert np.array_equal(forward, backward)
+    assert np.abs(np.diff(forward, axis=0)).max() > 0.01  # it did fly: the actions changed
+    with pytest.raises(ValueError, match="'general' observation"):
+        agent.act(np.zeros((1, 22), np.float32), [env])

@@ -230,6 +230,32 @@ def test_the_curriculum_share_picks_the_paper_task_or_the_general_one():
     assert 10 <= moved <= 30  # about half drawn from the general task
 
 
+def test_the_general_task_flies_the_papers_shapes_turned_and_placed_anywhere():
+    """A share of the moving targets follow one of the paper's paths: at its speed (0.2-2 m/s),
+    with its velocity, from the drawn target, turned to any heading, never below 0.8 m."""
+    from training.env import PAPER_SHAPE_SHARE, paper_shape_path, sample_general_task
+
+    rng = np.random.default_rng(5)
+    headings = []
+    for _ in range(60):
+        pos, vel = paper_shape_path(rng, (1.0, -2.0, -1.0), 250)
+        assert pos.shape == vel.shape == (251, 3)
+        assert pos[:, 2].max() <= -0.8 + 1e-9
+        assert np.allclose(pos[0, :2], (1.0, -2.0))
+        assert 0.2 - 1e-6 <= np.linalg.norm(vel[1]) <= 2.0 + 1e-6  # (a line or a sine stops at its end)
+        assert np.allclose(pos[-1] - pos[0], (vel[:-1] * 0.05).sum(0), atol=0.15)  # the velocity is the path's
+        step = pos[1] - pos[0]
+        if np.linalg.norm(step[:2]) > 1e-6:
+            headings.append(np.arctan2(step[1], step[0]))
+    assert np.ptp(headings) > 4.0  # any heading
+    # a smooth random path climbs at 0.3 rad at most (<= 0.6 m/s up or down): faster is a sine
+    tasks = [sample_general_task(rng, 250) for _ in range(600)]
+    moving = [t for t in tasks if "target_velocity_ned" in t]
+    sines = sum(np.abs(t["target_velocity_ned"][:, 2]).max() > 0.65 for t in moving)
+    assert 0.3 * len(tasks) <= len(moving) <= 0.7 * len(tasks)
+    assert 0.03 * len(moving) <= sines <= PAPER_SHAPE_SHARE * len(moving) / 3 * 1.5, (sines, len(moving))
+
+
 def test_the_general_task_turns_some_starts_over_and_gives_them_room():
     """About a tenth of the general task's starts are tilted beyond 90 degrees (up to upside
     down), each 3-7 m up; the rest stay within 90 degrees and at least 1 m up; a tenth start on

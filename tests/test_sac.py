@@ -365,15 +365,16 @@ def test_the_anchor_pulls_the_actor_to_the_experts_action():
     assert gap() < 0.25 * before, (before, gap())
 
 
-def test_imitation_clones_the_pid_and_warms_the_critics_with_the_actor_held():
+@pytest.mark.parametrize("demonstrator", ["pid", "observation_pid"])
+def test_imitation_clones_the_pid_and_warms_the_critics_with_the_actor_held(demonstrator):
     """DAgger from the PID: the first round's actions are the PID's labels, the later rounds
     fly the actor; the cloned actor's actions come close to the PID's on states it has not
     seen and it flies the paper's starts on its own; the critic warm-up moves the critics,
     not the actor."""
-    from training.sac import PidLabels, RunState, imitate_expert
+    from training.sac import ExpertLabels, RunState, imitate_expert
     from training.vec_env import VecArDrone
 
-    cfg = SACConfig.from_dict({**TINY, "recipe": "general", "demonstrations": "pid", "num_envs": 16,
+    cfg = SACConfig.from_dict({**TINY, "recipe": "general", "demonstrations": demonstrator, "num_envs": 16,
                                "imitation_rounds": 3, "imitation_env_steps_per_round": 1600,
                                "imitation_updates_per_round": 600, "critic_warmup_updates": 30, "batch_size": 64,
                                "actor_hidden": [64, 64], "buffer_size": 10_000, "observation": "general"})
@@ -382,7 +383,7 @@ def test_imitation_clones_the_pid_and_warms_the_critics_with_the_actor_held():
     env_kwargs = {"observation": "general"}
     vec = VecArDrone(16, seed=3, env_kwargs=env_kwargs)
     held = VecArDrone(16, seed=99, env_kwargs=env_kwargs)  # other episodes, the PID flying
-    pid = PidLabels(held)
+    pid = ExpertLabels(held, cfg)
     h_obs, h_lab, o = [], [], held.reset()
     for _ in range(50):
         a = pid(o)
@@ -420,8 +421,8 @@ def test_imitation_clones_the_pid_and_warms_the_critics_with_the_actor_held():
         def update(self, n):
             pass
 
-    imitate_expert(agent, vec, vec.reset(), PidLabels(vec), buffer, cfg, state, torch.Generator().manual_seed(1),
-                   Bar(), log)
+    imitate_expert(agent, vec, vec.reset(), ExpertLabels(vec, cfg), buffer, cfg, state,
+                   torch.Generator().manual_seed(1), Bar(), log)
     assert state.env_steps == state.imitation_env_steps == buffer.size == 4800
     after = gap()
     assert after < 0.3 * before and after < 0.3 * constant, (before, constant, after)
@@ -439,7 +440,7 @@ def test_imitation_clones_the_pid_and_warms_the_critics_with_the_actor_held():
 def test_the_imitation_sets_the_exploration_width_when_asked(log_std):
     """imitation_log_std: the cloning fits the actor's log std too, so SAC starts exploring at that
     width; without it the log-std head stays where its initialisation and the cloned trunk put it."""
-    from training.sac import PidLabels, RunState, imitate_expert
+    from training.sac import ExpertLabels, RunState, imitate_expert
     from training.vec_env import VecArDrone
 
     cfg = SACConfig.from_dict({**TINY, "recipe": "general", "demonstrations": "pid", "observation": "general",
@@ -455,8 +456,8 @@ def test_the_imitation_sets_the_exploration_width_when_asked(log_std):
         def update(self, n):
             pass
 
-    imitate_expert(agent, vec, vec.reset(), PidLabels(vec), buffer, cfg, RunState(), torch.Generator().manual_seed(1),
-                   Bar(), lambda msg: None)
+    imitate_expert(agent, vec, vec.reset(), ExpertLabels(vec, cfg), buffer, cfg, RunState(),
+                   torch.Generator().manual_seed(1), Bar(), lambda msg: None)
     with torch.no_grad():
         fitted = agent.actor(buffer.state()["obs"][:800])[1]
     if log_std is None:
@@ -470,6 +471,40 @@ def test_expert_gains_go_over_the_firmwares():
 
     gains = SACConfig.from_dict({"expert_gains": {"pos_p": [2.6, 2.6, 2.8], "max_speed_xy": 2}}).demonstrator_gains()
     assert gains.pos_p == (2.6, 2.6, 2.8) and gains.max_speed_xy == 2.0 and gains.vel_p == DEFAULT_GAINS.vel_p
+
+
+def test_the_cloning_loss_weights_the_states_turned_over():
+    """imitation_inverted_weight: a state with the body z axis above the horizon (R[2,2] < 0)
+    counts that many times in the cloning loss; upright ones once; 1.0 is the plain mean."""
+    from training.sac import BODY_Z_DOWN, Actor, cloning_loss
+
+    torch.manual_seed(0)
+    actor = Actor((8,), obs_size=30)
+    obs = torch.randn(6, 30)
+    obs[:, BODY_Z_DOWN] = torch.tensor([1.0, 0.5, 0.1, -0.1, -1.0, 0.9])
+    expert = torch.rand(6, 4) * 2 - 1
+    with torch.no_grad():
+        err = ((torch.tanh(actor(obs)[0]) - expert) ** 2).sum(1)
+    for weight in (1.0, 5.0):
+        cfg = SACConfig.from_dict({"recipe": "general", "imitation_inverted_weight": weight})
+        w = torch.tensor([1.0, 1.0, 1.0, weight, weight, 1.0])
+        with torch.no_grad():
+            assert torch.isclose(cloning_loss(actor, obs, expert, cfg), (w * err).sum() / w.sum())
+    with pytest.raises(ValueError, match="imitation_inverted_weight"):
+        SACConfig.from_dict({"imitation_inverted_weight": 0})
+
+
+def test_the_observation_pid_needs_the_general_observation_and_three_gains():
+    with pytest.raises(ValueError, match="observation_pid.*'general' observation"):
+        SACConfig.from_dict({"demonstrations": "observation_pid"})
+    with pytest.raises(ValueError, match="expert_position_i must be 3"):
+        SACConfig.from_dict({"recipe": "general", "expert_position_i": [1.0, 1.0]})
+    with pytest.raises(ValueError, match="expert_position_i.*a list of numbers"):
+        SACConfig.from_dict({"recipe": "general", "expert_position_i": "1"})
+    cfg = SACConfig.from_dict({"recipe": "general", "demonstrations": "observation_pid",
+                               "expert_position_i": [0.5, 0.5, 2]})
+    assert cfg.expert_position_i == (0.5, 0.5, 2.0)
+    assert SACConfig.from_dict(cfg.to_json()) == cfg
 
 
 def test_sigterm_during_the_imitation_stops_at_once_and_a_resume_imitates_again(tmp_path):

@@ -28,7 +28,7 @@ import numpy as np
 from flightsim import constants as C
 from flightsim.frames import rotation_rows_from_euler
 from flightsim.model import ArDroneModel, ModelOptions, VehicleState, euler_to_quaternion
-from flightsim.paper import EPISODE_STEPS, TERMINATION_DISTANCE_M
+from flightsim.paper import EPISODE_STEPS, PATHS, TERMINATION_DISTANCE_M, trajectory
 from flightsim.paper import TARGET_NED as PAPER_TARGET_NED
 from policy.observation import ObservationBuilder
 from training.perturbations import DomainRandomization, Gusts, Perturbations
@@ -89,6 +89,25 @@ def sample_envelope_start(rng: np.random.Generator, target_ned=PAPER_TARGET_NED,
 START_DISTRIBUTIONS = {"paper": sample_paper_start, "envelope": sample_envelope_start}
 
 
+PAPER_SHAPE_SHARE = 0.4
+"""Of the general task's moving targets, the share that follows one of the paper's shapes (the
+rest a smooth random path): the square's corners and the sine's climbs at 1.5 m/s (up to
+~5 m/s^2 vertically) are manoeuvres a smooth path at a 0.3 rad climb never asks for."""
+
+
+def paper_shape_path(rng: np.random.Generator, start_ned, steps: int, dt: float = C.CONTROL_DT_S):
+    """One of the paper's paths (line, square, sine) at a random speed of 0.2-2 m/s, turned to
+    a random heading and starting at ``start_ned`` (raised where it would dip below 0.8 m):
+    (positions (steps + 1, 3), velocities (steps + 1, 3)), NED."""
+    path = trajectory(PATHS[int(rng.integers(len(PATHS)))], float(rng.uniform(0.2, 2.0)), steps=steps, dt=dt)
+    heading = rng.uniform(-math.pi, math.pi)
+    c, s = math.cos(heading), math.sin(heading)
+    turn = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+    pos = (path.positions_ned - path.positions_ned[0]) @ turn.T + np.asarray(start_ned, dtype=np.float64)
+    pos[:, 2] -= max(0.0, pos[:, 2].max() + 0.8)
+    return pos, path.velocities_ned @ turn.T
+
+
 def sample_general_task(rng: np.random.Generator, steps: int, dt: float = C.CONTROL_DT_S) -> dict:
     """One episode of the general training distribution (reset options): a target anywhere in
     the fence; half the starts the paper's kind around it (+-1.5 m, tilt to 45 deg, any heading,
@@ -96,7 +115,8 @@ def sample_general_task(rng: np.random.Generator, steps: int, dt: float = C.CONT
     drawn), 40 % anywhere in the envelope (+-2 m, any heading, tilt to 90 deg, velocity to
     2 m/s, rates to 3 rad/s), at least 1 m up, and 10 % tilted beyond 90 deg up to upside down
     (the same otherwise, 3-7 m up: room to turn over); half the time a moving target (a smooth
-    random path at 0-2 m/s, with its velocity), half the time a target yaw to turn to."""
+    random path at 0-2 m/s or, PAPER_SHAPE_SHARE of them, one of the paper's shapes, with its
+    velocity), half the time a target yaw to turn to."""
     target = np.array([rng.uniform(-3, 3), rng.uniform(-3, 3), -rng.uniform(1.5, 3.5)])
     kind = rng.random()
     if kind < 0.1:  # on the target, level, at rest
@@ -114,7 +134,13 @@ def sample_general_task(rng: np.random.Generator, steps: int, dt: float = C.CONT
         start.position_ned_m[2] = -rng.uniform(3.0, 7.0)
     start.position_ned_m[2] = min(start.position_ned_m[2], -1.0)  # room to recover above the ground
     opts: dict[str, Any] = {"start_state": start}
-    if rng.random() < 0.5:
+    moving = rng.random() < 0.5
+    if moving and rng.random() < PAPER_SHAPE_SHARE:
+        pos, vel = paper_shape_path(rng, target, steps, dt)
+        opts["target_path_ned"] = pos
+        opts["target_velocity_ned"] = vel
+        opts["max_steps"] = steps
+    elif moving:
         speed = rng.uniform(0.0, 2.0)
         heading, climb = rng.uniform(-math.pi, math.pi), rng.uniform(-0.3, 0.3)
         turn = rng.normal(0.0, 0.3)  # rad/s, slowly varying: a smooth path

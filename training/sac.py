@@ -30,7 +30,7 @@ import torch.nn.functional as F
 
 from flightsim.constants import ACTION_SIZE, MOTOR_NAMES
 from policy.actor import actor_from_state_dict
-from policy.observation import OBSERVATION_SIZES, OBSERVATION_VERSIONS, observation_size
+from policy.observation import OBSERVATION_LAYOUT, OBSERVATION_SIZES, OBSERVATION_VERSIONS, observation_size
 from training.sac_config import LOG_STD_MAX, LOG_STD_MIN, SACConfig
 from training.sac_fast import FlatAdam, ensemble_forward, flatten_into_one, twin_q_gradients, views_of
 
@@ -427,6 +427,21 @@ class ExpertLabels:
             self.agent.reset(int(i), self.vec.envs[i])
 
 
+BODY_Z_DOWN = OBSERVATION_LAYOUT["rotation_matrix"].start + 8
+"""The observation's R[2, 2]: the body z axis's downward component, cos(tilt); below 0 upside down."""
+
+
+def cloning_loss(actor: Actor, obs: torch.Tensor, expert: torch.Tensor, cfg: SACConfig) -> torch.Tensor:
+    """The squared distance of the actor's mean action to the expert's, states turned over
+    weighted by ``imitation_inverted_weight``; with ``imitation_log_std`` also the log std's to it."""
+    mean, log_std = actor(obs)
+    weight = torch.where(obs[:, BODY_Z_DOWN] < 0.0, cfg.imitation_inverted_weight, 1.0)
+    loss = (weight * ((torch.tanh(mean) - expert) ** 2).sum(1)).sum() / weight.sum()
+    if cfg.imitation_log_std is not None:
+        loss = loss + ((log_std - cfg.imitation_log_std) ** 2).mean()
+    return loss
+
+
 def imitate_expert(agent: SAC, vec, obs: np.ndarray, expert: ExpertLabels, buffer: ReplayBuffer, cfg: SACConfig,
                    state: RunState, gen: torch.Generator, bar, log, stopped=lambda: False) -> np.ndarray:
     """DAgger (Ross, Gordon & Bagnell 2011): round 0 flies the expert, later rounds the actor's
@@ -458,10 +473,7 @@ def imitate_expert(agent: SAC, vec, obs: np.ndarray, expert: ExpertLabels, buffe
             bar.update(cfg.num_envs)
         for _ in range(cfg.imitation_updates_per_round):
             o, *_, target = buffer.sample(cfg.imitation_batch_size, gen)
-            mean, log_std = agent.actor(o)
-            loss = ((torch.tanh(mean) - target) ** 2).sum(1).mean()
-            if fit_std:
-                loss = loss + ((log_std - cfg.imitation_log_std) ** 2).mean()
+            loss = cloning_loss(agent.actor, o, target, cfg)
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()

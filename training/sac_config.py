@@ -141,6 +141,10 @@ class SACConfig:
     """Minibatch size of the behaviour cloning."""
     imitation_lr: float = 1e-3
     """Adam learning rate of the behaviour cloning (the actor's mean)."""
+    imitation_inverted_weight: float = 1.0
+    """The cloning loss's weight of states tilted beyond 90 degrees over the others: they are
+    ~0.4 % of the general task's flights, and the flip back (least collective, full torque) is
+    unlike anything upright."""
     imitation_log_std: float | None = None
     """With demonstrations: the behaviour cloning also fits the actor's (pre-tanh) log std to
     this value, so SAC starts exploring near the expert at a chosen width instead of the
@@ -193,7 +197,8 @@ class SACConfig:
                      "imitation_env_steps_per_round", "imitation_batch_size", "bc_decay_env_steps"):
             if getattr(self, name) <= 0:
                 raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
-        for name in ("actor_lr", "critic_lr", "alpha_lr", "alpha", "updates_per_env_step", "imitation_lr"):
+        for name in ("actor_lr", "critic_lr", "alpha_lr", "alpha", "updates_per_env_step", "imitation_lr",
+                     "imitation_inverted_weight"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
                 raise ValueError(f"{name} must be a finite number > 0, got {v}")
