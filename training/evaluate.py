@@ -78,20 +78,25 @@ class ObservationPidAgent:
     """The cascaded PID flying from the ``general`` observation alone: no state of its own.
 
     Its velocity and rate integrators are off; the observation's integral of the position error
-    (policy.observation, conditional and clipped) takes their place as a position-loop I term,
-    ``position_i`` times the integral subtracted from the velocity command.  Its action is then
-    a function of what a learner sees, so a clone of it can be exact (a clone of the firmware's
-    PID cannot: its labels depend on integrator states no observation holds).
+    (policy.observation: conditional, clipped) takes their place.  Horizontally it is an I term
+    of the position loop (``position_i`` times the integral off the velocity command); vertically
+    it scales the collective (the mass the cascade computes its thrust for, by ``collective_i``
+    per m*s), not the vertical acceleration command: an acceleration offset would also shrink the
+    thrust the tilt is computed from, so a 20 % lighter vehicle would see a 25 % higher lateral
+    loop gain (measured: a 0.06-0.09 m limit cycle).  Its action is a function of what a learner
+    sees, so a clone of it can be exact (a clone of the firmware's PID cannot: its labels depend
+    on integrator states no observation holds).
     """
 
     name = "observation-pid"
     observation = "general"
 
-    def __init__(self, gains=None, position_i=(1.0, 1.0, 1.5)):
+    def __init__(self, gains=None, position_i=(1.0, 1.0, 0.0), collective_i: float = 0.8):
         from firmware_bridge.controller import DEFAULT_GAINS, CascadedController
 
         self.gains = dataclasses.replace(gains or DEFAULT_GAINS, vel_i=(0.0, 0.0, 0.0), rate_i=(0.0, 0.0, 0.0))
         self.position_i = np.asarray(position_i, dtype=np.float64)
+        self.collective_i = float(collective_i)
         self._ctl = CascadedController(gains=self.gains)
 
     def reset(self, index: int, env) -> None:
@@ -104,8 +109,10 @@ class ObservationPidAgent:
         euler = (math.atan2(r[2, 1], r[2, 2]), -math.asin(max(-1.0, min(1.0, r[2, 0]))),
                  math.atan2(r[1, 0], r[0, 0]))
         target_yaw = euler[2] + math.atan2(o[25], o[26])
-        velocity_command = o[22:25] - self.position_i * o[27:30]
+        integral = o[27:30]
+        velocity_command = o[22:25] - self.position_i * integral
         self._ctl.reset()  # zero integrators, no held heading: the same output for the same input
+        self._ctl.mass_kg = C.MASS_KG * (1.0 + self.collective_i * integral[2])  # above the target: lighter
         pwm = self._ctl.update(o[0:3], o[15:18], euler, o[12:15], np.zeros(3), velocity_command,
                                target_yaw_rad=target_yaw)
         return C.pwm_to_action(pwm)

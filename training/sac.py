@@ -414,8 +414,10 @@ class ExpertLabels:
 
         self.vec = vec
         gains = cfg.demonstrator_gains()
-        self.agent = ObservationPidAgent(gains, cfg.expert_position_i) if cfg.demonstrations == "observation_pid" \
-            else PidAgent(gains)
+        if cfg.demonstrations == "observation_pid":
+            self.agent = ObservationPidAgent(gains, cfg.expert_position_i, cfg.expert_collective_i)
+        else:
+            self.agent = PidAgent(gains)
         for i, env in enumerate(vec.envs):
             self.agent.reset(i, env)
 

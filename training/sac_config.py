@@ -127,9 +127,12 @@ class SACConfig:
     """With demonstrations: the demonstrator's gains over the firmware's
     (firmware_bridge.controller.Gains fields, e.g. {"pos_p": [2.6, 2.6, 2.8]}); the firmware's
     own baseline keeps its defaults."""
-    expert_position_i: tuple[float, ...] = (1.0, 1.0, 1.5)
+    expert_position_i: tuple[float, ...] = (1.0, 1.0, 0.0)
     """'observation_pid': the velocity command per m*s of the observation's position-error
     integral (north, east, down): its I term, which removes a steady offset under model error."""
+    expert_collective_i: float = 0.8
+    """'observation_pid': the collective's fractional change per m*s of the integral's down
+    component (a mass estimate: the vertical I term; training.evaluate.ObservationPidAgent)."""
     imitation_rounds: int = 5
     """DAgger rounds: the first flies the PID, the later ones the actor (its mean action); the
     PID labels every state either way."""
@@ -203,7 +206,7 @@ class SACConfig:
             if not (math.isfinite(v) and v > 0):
                 raise ValueError(f"{name} must be a finite number > 0, got {v}")
         for name in ("learning_starts", "max_wallclock_s", "curriculum_env_steps", "imitation_updates_per_round",
-                     "critic_warmup_updates", "bc_weight"):
+                     "critic_warmup_updates", "bc_weight", "expert_collective_i"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v >= 0):
                 raise ValueError(f"{name} must be a finite number >= 0, got {v}")
@@ -341,14 +344,16 @@ RECIPES: dict[str, SACConfig] = {
     ),
     # the learned controller to fly instead of the PID: the whole envelope, moving targets, yaw,
     # model error and latency in training, the 30-value observation; it starts by imitating
-    # a faster-tuned PID (DAgger, 8 rounds), then SAC tries to improve on it with a fading
+    # a PID that flies from that observation alone (DAgger, 8 rounds; its integral the
+    # observation's, its outer loops retuned), then SAC tries to improve on it with a fading
     # anchor to the PID's actions; the best checkpoint by the envelope validation is kept
     "general": SACConfig(
         recipe="general", observation="general", task="general", domain_randomization="general", reward="general",
-        validation="envelope", critic_hidden=(64, 64, 64), actor_hidden=(128, 128), batch_size=256,
+        validation="envelope", critic_hidden=(64, 64, 64), actor_hidden=(256, 256), batch_size=256,
         total_env_steps=620_000, learning_starts=20_000, eval_every_env_steps=100_000,
         checkpoint_every_env_steps=100_000, final_target_entropy=-8.0, max_wallclock_s=1200.0,
-        demonstrations="pid", imitation_rounds=8, bc_weight=10.0, bc_decay_env_steps=1_500_000, actor_lr=1e-4,
-        expert_gains={"pos_p": [2.6, 2.6, 2.8], "vel_p": [4.0, 4.0, 5.0], "max_tilt_rad": math.radians(50.0)},
+        demonstrations="observation_pid", imitation_rounds=8, imitation_updates_per_round=4000,
+        imitation_inverted_weight=20.0, bc_weight=10.0, bc_decay_env_steps=1_500_000, actor_lr=1e-4,
+        expert_gains={"pos_p": [2.0, 2.0, 3.5], "vel_p": [4.5, 4.5, 6.0], "max_tilt_rad": math.radians(50.0)},
     ),
 }
