@@ -353,7 +353,7 @@ RECIPES: dict[str, SACConfig] = {
         total_env_steps=620_000, learning_starts=20_000, eval_every_env_steps=100_000,
         checkpoint_every_env_steps=100_000, final_target_entropy=-8.0, max_wallclock_s=1200.0,
         demonstrations="observation_pid", imitation_rounds=8, imitation_updates_per_round=4000,
-        imitation_inverted_weight=20.0, bc_weight=10.0, bc_decay_env_steps=1_500_000, actor_lr=1e-4,
-        expert_gains={"pos_p": [2.0, 2.0, 3.5], "vel_p": [4.5, 4.5, 6.0], "max_tilt_rad": math.radians(50.0)},
+        imitation_inverted_weight=10.0, bc_weight=10.0, bc_decay_env_steps=1_500_000, actor_lr=1e-4,
+        expert_gains={"pos_p": [2.3, 2.3, 3.5], "vel_p": [3.75, 3.75, 6.0], "max_tilt_rad": math.radians(50.0)},
     ),
 }
