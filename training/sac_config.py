@@ -7,7 +7,8 @@ Named recipes:
 - ``wide``: the same with (256, 256) critics and batch 512 (slower, a tighter hover).
 - ``paper``: the paper's variant to reproduce it: a V network with a target V, twin Q, a
   fixed temperature, Adam lr 1e-4, batch 4000, buffer 1e6, one update per env step.
-- ``general``: the learned controller for the whole envelope (issue #11; not the default).
+- ``general``: the default policy's: the learned controller for the whole envelope (issue #11),
+  DAgger from the observation PID, then SAC.
 """
 
 from __future__ import annotations
