@@ -43,3 +43,9 @@ def rotation_rows_from_euler(roll: float, pitch: float, yaw: float) -> tuple[flo
         cp * sy, sr * sp * sy + cr * cy, cr * sp * sy - sr * cy,
         -sp, sr * cp, cr * cp,
     )
+
+
+def euler_from_rotation_rows(rows) -> tuple[float, float, float]:
+    """(roll, pitch, yaw) of a body(FRD)->world(NED) rotation given as 9 row-major values (the
+    inverse of :func:`rotation_rows_from_euler`; pitch clamped at +-90 degrees)."""
+    return (math.atan2(rows[7], rows[8]), -math.asin(max(-1.0, min(1.0, rows[6]))), math.atan2(rows[3], rows[0]))

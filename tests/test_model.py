@@ -254,3 +254,13 @@ def test_the_onboard_prediction_agrees_with_jsbsim_over_one_control_step(model):
     assert worst[0] < 1e-3 and worst[1] < 1e-2 and worst[2] < 1e-2 and worst[3] < 1e-2, worst
     moved = predict((0, 0, -1.5), (0, 0, 0), (1, 0, 0, 0), (0, 0, 0), [C.HOVER_PWM + 10, C.HOVER_PWM] * 2)
     assert moved[3][2] == pytest.approx(0.02 / C.INERTIA_KGM2[2] * 0.05, rel=0.01)  # the CCW pair yaws it +
+
+
+def test_euler_from_rotation_rows_inverts_rotation_rows_from_euler():
+    from flightsim.frames import euler_from_rotation_rows, rotation_rows_from_euler
+
+    rng = np.random.default_rng(0)
+    for roll, pitch, yaw in zip(rng.uniform(-3.1, 3.1, 50), rng.uniform(-1.5, 1.5, 50), rng.uniform(-3.1, 3.1, 50),
+                                strict=True):
+        back = euler_from_rotation_rows(rotation_rows_from_euler(roll, pitch, yaw))
+        assert np.allclose(back, (roll, pitch, yaw), atol=1e-9)

@@ -15,14 +15,16 @@ from typing import Protocol
 import numpy as np
 
 from flightsim import constants as C
-from flightsim.frames import quaternion_to_euler
+from flightsim.frames import euler_from_rotation_rows, quaternion_to_euler
 from flightsim.model import VehicleState
 from flightsim.paper import EPISODE_STEPS, PATHS, SPEEDS, TARGET_NED, TERMINATION_DISTANCE_M, trajectory
+from policy.observation import OBSERVATION_LAYOUT as L
 from policy.observation import OBSERVATION_SIZES
 from training import protocols as P
 from training.env import ArDroneGoToTargetEnv
 from training.perturbations import Perturbations
 
+ROTATION = L["rotation_matrix"]
 PAPER_EPISODE = {"max_steps": EPISODE_STEPS, "termination_distance_m": TERMINATION_DISTANCE_M}
 """The reset options of one of the paper's evaluation episodes."""
 
@@ -64,9 +66,7 @@ class PidAgent:
             base = env.unwrapped
             o = np.asarray(obs[i], dtype=np.float64)
             target = base.target_ned
-            r = o[3:12].reshape(3, 3)
-            euler = (math.atan2(r[2, 1], r[2, 2]), -math.asin(max(-1.0, min(1.0, r[2, 0]))),
-                     math.atan2(r[1, 0], r[0, 0]))
+            euler = euler_from_rotation_rows(o[ROTATION])
             ctl = self._ctl[slots[i] if slots else i]
             pwm = ctl.update(o[0:3] + target, o[15:18], euler, o[12:15], target, base.target_velocity_ned,
                              target_yaw_rad=base.target_yaw_rad)
@@ -105,16 +105,14 @@ class ObservationPidAgent:
     def action(self, obs: np.ndarray) -> np.ndarray:
         """One observation (30 values) -> its action in [-1, 1]."""
         o = np.asarray(obs, dtype=np.float64)
-        r = o[3:12].reshape(3, 3)
-        euler = (math.atan2(r[2, 1], r[2, 2]), -math.asin(max(-1.0, min(1.0, r[2, 0]))),
-                 math.atan2(r[1, 0], r[0, 0]))
-        target_yaw = euler[2] + math.atan2(o[25], o[26])
-        integral = o[27:30]
-        velocity_command = o[22:25] - self.position_i * integral
+        euler = euler_from_rotation_rows(o[ROTATION])
+        sin_e, cos_e = o[L["heading_error_sin_cos"]]
+        integral = o[L["position_error_integral"]]
+        feed_forward = o[L["target_velocity_ned"]] - self.position_i * integral
         self._ctl.reset()  # zero integrators, no held heading: the same output for the same input
         self._ctl.mass_kg = C.MASS_KG * (1.0 + self.collective_i * integral[2])  # above the target: lighter
-        pwm = self._ctl.update(o[0:3], o[15:18], euler, o[12:15], np.zeros(3), velocity_command,
-                               target_yaw_rad=target_yaw)
+        pwm = self._ctl.update(o[L["relative_position_ned"]], o[L["velocity_ned"]], euler, o[L["body_rates"]],
+                               np.zeros(3), feed_forward, target_yaw_rad=euler[2] + math.atan2(sin_e, cos_e))
         return C.pwm_to_action(pwm)
 
     def act(self, obs: np.ndarray, envs: list, slots: list[int] | None = None) -> np.ndarray:
