@@ -119,25 +119,26 @@ def test_attitude_error_is_the_geometric_one_within_90_degrees_and_turns_beyond(
     assert attitude_error(level, rot(2.0, 0, 0))[0] > 0  # the short way round
 
 
-def _observation_pid_final_distances(position_i, perturbations) -> list[float]:
+def _observation_pid_final_distances(position_i, collective_i, perturbations) -> list[float]:
     from training.evaluate import PAPER_EPISODE, EpisodeSpec, ObservationPidAgent, run_episodes
     from training.protocols import robustness_start_states
 
     starts = robustness_start_states()[::27]  # 8 of the 216
-    agent = ObservationPidAgent(position_i=position_i)
+    agent = ObservationPidAgent(position_i=position_i, collective_i=collective_i)
     specs = [EpisodeSpec(s, {**PAPER_EPISODE, "perturbations": perturbations}) for s in starts]
     return [r.final_distance_m for r in run_episodes(agent, specs, parallel=len(specs))]
 
 
 def test_the_observation_pid_removes_a_model_error_offset_through_the_observations_integral():
     """20 % lighter: without an I term the cascade settles 0.1 m off; the observation's error
-    integral as its I term brings every start within 3 cm (as the firmware's integrators do)."""
+    integral as its I term (on the collective vertically) brings every start within 3 cm (as
+    the firmware's integrators do)."""
     from flightsim.model import ModelOptions
     from training.perturbations import Perturbations
 
     lighter = Perturbations(model_options=ModelOptions(mass_scale=0.8))
-    without = _observation_pid_final_distances((0.0, 0.0, 0.0), lighter)
-    with_integral = _observation_pid_final_distances((1.0, 1.0, 1.5), lighter)
+    without = _observation_pid_final_distances((0.0, 0.0, 0.0), 0.0, lighter)
+    with_integral = _observation_pid_final_distances((1.0, 1.0, 0.0), 0.8, lighter)
     assert min(without) > 0.05, without
     assert max(with_integral) < 0.03, with_integral
 
