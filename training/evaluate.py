@@ -68,8 +68,8 @@ class PidAgent:
             target = base.target_ned
             euler = euler_from_rotation_rows(o[ROTATION])
             ctl = self._ctl[slots[i] if slots else i]
-            pwm = ctl.update(o[0:3] + target, o[15:18], euler, o[12:15], target, base.target_velocity_ned,
-                             target_yaw_rad=base.target_yaw_rad)
+            pwm = ctl.update(o[L["relative_position_ned"]] + target, o[L["velocity_ned"]], euler, o[L["body_rates"]],
+                             target, base.target_velocity_ned, target_yaw_rad=base.target_yaw_rad)
             out[i] = C.pwm_to_action(pwm)
         return out
 
