@@ -10,12 +10,14 @@ Entities (NED world, ``world`` has RIGHT_HAND_Z_DOWN view coordinates):
                            while it grows, then left: the data grows linearly with the flight)
   world/target, world/target_path/NNNN   the target in force (logged when it moves) and the
                            targets it has been
+  world/ground, world/ground/grid   the 5 m ground square and its lines every metre (static)
   motors                   the four motors' PWM % (one entity, a series per motor: few chunks)
   rates                    body rates p, q, r, rad/s
   position/<axis>          NED position flown and the target's, per axis, m
   distance                 to the target, m;  events  STATUSTEXT, mode and arming changes
 
-:func:`blueprint` lays them out (sent with every recording, so each load looks the same).
+:func:`blueprint` lays them out (sent with every recording, so each load looks the same); a
+live view's plots scroll (the last :data:`PLOT_WINDOW_S` of sim time), a tlog's show the flight.
 """
 
 from __future__ import annotations
@@ -48,34 +50,56 @@ AXES = ("north", "east", "down")
 VIEW_NAMES = ("3D: drone, trail, target (NED, m)", "motors [PWM %]", "body rates [rad/s]", "north [m]", "east [m]",
               "down [m]", "distance to target [m]", "events")
 """The blueprint's view names (a browser test looks for each)."""
-LIVE_BATCHING = {"flush_tick": timedelta(milliseconds=350), "flush_num_bytes": 1 << 20, "flush_num_rows": 10_000}
-"""Rerun's micro-batching: at most ~3 chunks per entity per second.  The web viewer ingests
-incoming chunks for 10 ms per frame, and software-rendered at ~2 frames/s (this machine) it
-fell ever further behind at 4 chunks per entity per second; at ~3 it keeps up (measured in
-tests/test_viewer_live.py)."""
+LIVE_BATCHING = {"flush_tick": timedelta(milliseconds=150), "flush_num_bytes": 1 << 20, "flush_num_rows": 10_000}
+"""Rerun's micro-batching: a chunk per entity every 150 ms at most.  The tick is the data's
+latency to a live viewer (0-150 ms); software-rendered at ~3 frames/s with the plots in a
+window (:data:`PLOT_WINDOW_S`) the web viewer keeps up with it (tests/test_viewer_live.py: the
+data reached the viewer 0.06-0.12 s after the vehicle sent it, against 0.04-0.43 s at 350 ms)."""
+PLOT_WINDOW_S = 20.0
+"""A live view's plots show this many seconds up to the time cursor (``uav view --plot-window``)."""
+GROUND_HALF_SIZE_M = 2.5
+VIEW_BACKGROUND = (235, 235, 235)
 
 
-def blueprint():
-    """The layout: a large 3D view beside the plots and the event log, units in the names."""
+def blueprint(plot_window_s: float | None = None):
+    """The layout: a large 3D view beside the plots and the event log, units in the names.  With
+    ``plot_window_s`` the plots scroll: they show that many seconds up to the time cursor, so a
+    live view's cost per frame stays bounded however long the flight (else the whole flight)."""
     import rerun.blueprint as rrb
 
     names = dict(zip(("3d", "motors", "rates", "north", "east", "down", "distance", "events"), VIEW_NAMES,
                      strict=True))
-    axes = [rrb.TimeSeriesView(origin=f"/position/{a}", name=names[a]) for a in AXES]
+    window = None if plot_window_s is None else rrb.VisibleTimeRange(
+        "sim_time", start=rrb.TimeRangeBoundary.cursor_relative(seconds=-float(plot_window_s)),
+        end=rrb.TimeRangeBoundary.cursor_relative())
+
+    def plot(origin: str, name: str, **kwargs):
+        return rrb.TimeSeriesView(origin=origin, name=name, time_ranges=window, **kwargs)
+
     plots = rrb.Vertical(
-        rrb.TimeSeriesView(origin="/motors", name=names["motors"], axis_y=rrb.ScalarAxis(range=(0.0, 100.0))),
-        rrb.TimeSeriesView(origin="/rates", name=names["rates"]),
-        rrb.Horizontal(*axes),
-        rrb.TimeSeriesView(origin="/distance", name=names["distance"]),
+        plot("/motors", names["motors"], axis_y=rrb.ScalarAxis(range=(0.0, 100.0))),
+        plot("/rates", names["rates"]),
+        rrb.Horizontal(*(plot(f"/position/{a}", names[a]) for a in AXES)),
+        plot("/distance", names["distance"]),
         rrb.TextLogView(origin="/events", name=names["events"]),
         row_shares=[2, 2, 2, 2, 1.5],
     )
+    # Rerun's infinite grid and gradient background are full-view shader passes, ~15 % of a frame
+    # software-rendered (tests/test_viewer_live.py); the ground's own grid of lines shows the metres.
+    world = rrb.Spatial3DView(origin="/world", name=names["3d"], line_grid=False, background=VIEW_BACKGROUND)
     return rrb.Blueprint(
-        rrb.Horizontal(rrb.Spatial3DView(origin="/world", name=names["3d"]), plots, column_shares=[3, 2]),
+        rrb.Horizontal(world, plots, column_shares=[3, 2]),
         rrb.BlueprintPanel(state="collapsed"), rrb.SelectionPanel(state="collapsed"),
         rrb.TimePanel(state="collapsed", timeline="sim_time"),
         auto_views=False,
     )
+
+
+def ground_grid_lines(half_size_m: float = GROUND_HALF_SIZE_M) -> list[list[list[float]]]:
+    """Lines every metre across the ground square (NED, on the ground)."""
+    ticks = np.arange(-np.floor(half_size_m), np.floor(half_size_m) + 0.5)
+    return ([[[float(x), -half_size_m, 0.0], [float(x), half_size_m, 0.0]] for x in ticks]
+            + [[[-half_size_m, float(y), 0.0], [half_size_m, float(y), 0.0]] for y in ticks])
 
 
 def _pwm_colours(pwm) -> list[tuple[int, int, int]]:
@@ -89,7 +113,7 @@ def _pwm_colours(pwm) -> list[tuple[int, int, int]]:
 class FlightRecorder:
     """Turns MAVLink telemetry messages into Rerun log calls (live or from a tlog)."""
 
-    def __init__(self, recording):
+    def __init__(self, recording, plot_window_s: float | None = None):
         import rerun as rr
 
         self.rr = rr
@@ -103,7 +127,7 @@ class FlightRecorder:
         self._mode = None
         self._armed = None
         self._rotor_steps: tuple[int, ...] | None = None
-        rr.send_blueprint(blueprint(), recording=recording)
+        rr.send_blueprint(blueprint(plot_window_s), recording=recording)
         self._log_static()
 
     def _log_static(self) -> None:
@@ -116,8 +140,11 @@ class FlightRecorder:
         rr.log("world/drone/nose", rr.Arrows3D(origins=[[0, 0, 0]], vectors=[[0.25, 0, 0]], colors=[(20, 20, 20)],
                                                radii=0.01), static=True, recording=rec)
         self._log_rotors(np.zeros(4))
-        rr.log("world/ground", rr.Boxes3D(centers=[[0, 0, 0.005]], half_sizes=[[2.5, 2.5, 0.005]],
+        g = GROUND_HALF_SIZE_M
+        rr.log("world/ground", rr.Boxes3D(centers=[[0, 0, 0.005]], half_sizes=[[g, g, 0.005]],
                                           colors=[(200, 200, 200)]), static=True, recording=rec)
+        rr.log("world/ground/grid", rr.LineStrips3D(ground_grid_lines(), colors=[(150, 150, 150)], radii=0.004),
+               static=True, recording=rec)
         rr.log("motors", rr.SeriesLines(colors=MOTOR_COLOURS, names=[f"{n} [%]" for n in C.MOTOR_NAMES]),
                static=True, recording=rec)
         rr.log("rates", rr.SeriesLines(colors=MOTOR_COLOURS[:3], names=["p [rad/s]", "q [rad/s]", "r [rad/s]"]),
@@ -296,7 +323,8 @@ class VehicleClock:
 class LiveRecorder:
     """Listens where the vehicle sends ground-station telemetry, records it (and a tlog)."""
 
-    def __init__(self, port: int, recording, tlog: Path | None = None, signing_key: bytes | None = None):
+    def __init__(self, port: int, recording, tlog: Path | None = None, signing_key: bytes | None = None,
+                 plot_window_s: float | None = None):
         from mavlink_links import connect
 
         self.conn = connect(f"udpin:127.0.0.1:{port}", key=signing_key)
@@ -305,7 +333,7 @@ class LiveRecorder:
         if tlog is not None:  # pymavlink's tlog: 8-byte big-endian usec (here vehicle time), then the frame
             Path(tlog).parent.mkdir(parents=True, exist_ok=True)
             self.tlog = open(tlog, "wb")  # noqa: SIM115
-        self.recorder = FlightRecorder(recording)
+        self.recorder = FlightRecorder(recording, plot_window_s)
         self._stop = threading.Event()
         self._drain_deadline = 0.0
         self.thread: threading.Thread | None = None

@@ -31,16 +31,16 @@ def viewer_url(web_port: int, grpc_port: int) -> str:
 
 
 def screenshot(url: str, png: Path, wait_s: float, shots: int = 1, every_s: float = 0.0,
-               stamp: bool = False, trace: Path | None = None) -> dict:
+               stamp: bool = False, trace: Path | None = None, viewport: tuple[int, int] = (1600, 1000)) -> dict:
     """Open ``url``, let it draw ``wait_s``, take ``shots`` screenshots ``every_s`` apart (``png``,
     or ``png``'s stem + ``_0``, ``_1``, ... for several); returns look.mjs's JSON: per shot in
     ``shots``, ``shot_wall_ms`` / ``shot_end_ms`` (when it was asked for / returned, ms since the
     epoch) and ``frames_ms``, the page's animation frames around it. With ``stamp`` every frame
     also carries its own clock in its pixels (read it with ``frame_stamp_ms``); with ``trace`` a
     Chrome trace of the shots is written there (``presented_wall_ms`` follows a stamped frame to
-    the screen)."""
+    the screen).  ``viewport``: the page's size in CSS pixels (device scale 1)."""
     env = dict(os.environ, CHROMIUM=shutil.which("chromium") or "", STAMP="1" if stamp else "0",
-               TRACE=str(trace) if trace else "")
+               TRACE=str(trace) if trace else "", VIEWPORT=f"{viewport[0]}x{viewport[1]}")
     r = subprocess.run(["node", "look.mjs", url, str(png), str(wait_s), str(shots), str(every_s)], cwd=BROWSER_DIR,
                        capture_output=True, text=True, timeout=wait_s + shots * (every_s + 120) + 120, env=env)
     assert r.returncode == 0, r.stderr[-2000:]

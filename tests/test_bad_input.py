@@ -137,6 +137,10 @@ def test_the_cli_speaks_one_way_everywhere(tmp_path, stack):
     rrd = tmp_path / "out.rrd"
     _one_line_error(_uav("view", "--tlog", str(missing), "--save", str(rrd)), 2, f"tlog not found: {missing}")
     assert not rrd.exists()
+    for window in ("-1", "nan"):
+        _one_line_error(_uav("view", "--save", str(rrd), "--plot-window", window), 2,
+                        f"--plot-window must be >= 0 s, got {float(window)}")
+    assert not rrd.exists()
     not_a_tlog = tmp_path / "bad.tlog"
     not_a_tlog.write_bytes(b"\x00" * 10)
     r = _uav("view", "--tlog", str(not_a_tlog), "--save", str(rrd))

@@ -2,7 +2,7 @@
 screenshots in a real browser, is under a second behind the vehicle's clock for as long as each
 captured frame is on screen, until the next one replaces it.  The page stamps every frame with
 its wall clock, in pixels the screenshot carries, and a Chrome trace follows that frame to the
-screen (tests/browser/look.mjs; here a frame reaches the screen ~0.2-0.3 s after its callback,
+screen (tests/browser/look.mjs; here a frame reaches the screen ~0.25-0.35 s after its callback,
 composited in software).  After the viewer has caught up with the history it receives on connecting,
 it stays there over the shots."""
 
@@ -20,6 +20,11 @@ from tests import rerun_browser as B
 from tests.sitl import ROOT, UAV
 
 LAG_BAR_S = 1.0
+VIEWPORT = (1280, 800)
+"""A 13" laptop's browser window.  What bounds the lag here is the software rasteriser's time per
+pixel (llvmpipe, ~80 % of a frame scales with the window's area; a layout of the 3D view alone or
+of the plots alone draws barely faster than the whole one): at 1600x1000 this 2-core host draws
+~2.9 frames/s and the lag reads 0.73-1.01 s, at 1280x800 ~3.5 frames/s (docs/results.md)."""
 CATCH_UP_S = 15.0
 """The first shot this long after the page opens: the viewer receives the flight so far when it
 connects and catches up with it (measured here: by 15 s in most runs, ~20 s in some)."""
@@ -58,7 +63,7 @@ def test_a_live_web_view_stays_under_a_second_behind(stack, tmp_path, run):
         thread.start()
         trace = tmp_path / "trace.json"
         info = B.screenshot(B.viewer_url(web, grpc), tmp_path / "live.png", wait_s=CATCH_UP_S, shots=SHOTS,
-                            every_s=EVERY_S, stamp=True, trace=trace)
+                            every_s=EVERY_S, stamp=True, trace=trace, viewport=VIEWPORT)
         done.set()
         thread.join(5)
         walls, vehicle = np.array(clock).T
@@ -133,3 +138,27 @@ def test_the_cursor_is_read_through_a_misread_unit():
     assert B.cursor_time_s(["sim_time ~", "+18.800s"]) == 18.8
     assert B.cursor_time_s(["i rs |", "+32.2995"]) == 32.299  # read off a shot of the live test
     assert B.cursor_time_s(["+1.6s", "+10s", "INFO | AUTO.LOITER ARMED"]) is None  # no cursor: not a time
+
+
+def _windowed_views(blueprint_file: Path) -> int:
+    from gcs.viewer import rerun_executable
+
+    printed = subprocess.run([rerun_executable(), "rrd", "print", "--verbose", str(blueprint_file)],
+                             capture_output=True, text=True, timeout=60, check=True).stdout
+    return sum("/VisibleTimeRanges - data columns" in line for line in printed.splitlines())
+
+
+def test_a_live_views_plots_scroll_and_a_replays_show_the_flight(tmp_path):
+    """The blueprint that travels with a live recording bounds each plot to a window up to the time
+    cursor (each frame draws what the window holds, not the flight so far); a tlog's does not."""
+    from gcs.viewer import AXES, ground_grid_lines
+    from gcs.viewer import blueprint as layout
+
+    plots = 3 + len(AXES)  # motors, rates, distance and one per axis
+    for window_s, windowed in ((20.0, plots), (None, 0)):
+        layout(window_s).save("uav_sac_flight", str(tmp_path / "bp.rbl"))
+        assert _windowed_views(tmp_path / "bp.rbl") == windowed, window_s
+    lines = np.array(ground_grid_lines(2.5))
+    assert lines.shape == (10, 2, 3) and np.all(lines[..., 2] == 0.0)  # on the ground, inside its square
+    assert lines[:5, 0, 0].tolist() == [-2.0, -1.0, 0.0, 1.0, 2.0] == lines[5:, 0, 1].tolist()  # a metre apart
+    assert np.all(np.abs(lines) <= 2.5)

@@ -17,7 +17,7 @@
 // bit first, then an even-parity cell), updated in the same animation frame in which the viewer
 // draws its canvas; tests/rerun_browser.py reads it back (`frame_stamp_ms`).
 //
-// usage: [STAMP=1] [TRACE=FILE] node look.mjs URL SCREENSHOT.png WAIT_S [SHOTS EVERY_S]
+// usage: [STAMP=1] [TRACE=FILE] [VIEWPORT=WxH] node look.mjs URL SCREENSHOT.png WAIT_S [SHOTS EVERY_S]
 //   SCREENSHOT.png for one shot; SCREENSHOT_0.png, _1, ... for several.
 import { chromium } from "playwright-core";
 
@@ -32,7 +32,8 @@ const browser = await chromium.launch({
          "--disable-background-networking", "--disable-component-update", "--disable-sync", "--no-first-run"],
 });
 try {
-  const page = await browser.newPage({ viewport: { width: 1600, height: 1000 } });
+  const [width, height] = (process.env.VIEWPORT || "1600x1000").split("x").map(Number);
+  const page = await browser.newPage({ viewport: { width, height } });
   const t0 = Date.now();
   await page.goto(url, { waitUntil: "load", timeout: 60000 });
   const stamp = process.env.STAMP === "1";
