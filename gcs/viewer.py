@@ -54,7 +54,8 @@ LIVE_BATCHING = {"flush_tick": timedelta(milliseconds=150), "flush_num_bytes": 1
 """Rerun's micro-batching: a chunk per entity every 150 ms at most.  The tick is the data's
 latency to a live viewer (0-150 ms); software-rendered at ~3 frames/s with the plots in a
 window (:data:`PLOT_WINDOW_S`) the web viewer keeps up with it (tests/test_viewer_live.py: the
-data reached the viewer 0.06-0.12 s after the vehicle sent it, against 0.04-0.43 s at 350 ms)."""
+data reached the viewer 0.06-0.23 s after the vehicle sent it, against 0.04-0.43 s at 350 ms;
+at 75 ms it did not catch up with the history it receives on connecting)."""
 PLOT_WINDOW_S = 20.0
 """A live view's plots show this many seconds up to the time cursor (``uav view --plot-window``)."""
 GROUND_HALF_SIZE_M = 2.5

@@ -47,6 +47,14 @@ def screenshot(url: str, png: Path, wait_s: float, shots: int = 1, every_s: floa
     return json.loads(r.stdout.strip().splitlines()[-1])
 
 
+def rrd_printed(path: Path) -> str:
+    """``rerun rrd print --verbose`` of a recording or blueprint file: what travels in it."""
+    from gcs.viewer import rerun_executable
+
+    return subprocess.run([rerun_executable(), "rrd", "print", "--verbose", str(path)], capture_output=True,
+                          text=True, timeout=120, check=True).stdout
+
+
 def frame_stamp_ms(png: Path, info: dict) -> float | None:
     """The wall clock (ms since the epoch) of the frame a stamped screenshot captured, read off its
     top-right strip (look.mjs): None when the strip is not there or does not check (sync pair or

@@ -50,10 +50,10 @@ def test_demo_flies_with_the_companion_and_writes_a_recording_that_reads_back(de
         assert counts[ent] > 0, ent
     trail = sorted(k for k in counts if k.startswith("/world/trail/"))
     assert len(trail) == -(-n_pos // 100)  # one segment entity per 100 positions: linear in the flight
-    from gcs.viewer import VIEW_NAMES, rerun_executable
+    from gcs.viewer import VIEW_NAMES
+    from tests.rerun_browser import rrd_printed
 
-    printed = subprocess.run([rerun_executable(), "rrd", "print", "--verbose", str(out / "flight.rrd")],
-                             capture_output=True, text=True, timeout=120).stdout
+    printed = rrd_printed(out / "flight.rrd")
     assert printed.count("ViewBlueprint:display_name") == len(VIEW_NAMES)  # the blueprint travels in the file
     # a tlog converts to the same recording
     rrd2 = tmp_path / "from_tlog.rrd"

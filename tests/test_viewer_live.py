@@ -141,11 +141,7 @@ def test_the_cursor_is_read_through_a_misread_unit():
 
 
 def _windowed_views(blueprint_file: Path) -> int:
-    from gcs.viewer import rerun_executable
-
-    printed = subprocess.run([rerun_executable(), "rrd", "print", "--verbose", str(blueprint_file)],
-                             capture_output=True, text=True, timeout=60, check=True).stdout
-    return sum("/VisibleTimeRanges - data columns" in line for line in printed.splitlines())
+    return sum("/VisibleTimeRanges - data columns" in line for line in B.rrd_printed(blueprint_file).splitlines())
 
 
 def test_a_live_views_plots_scroll_and_a_replays_show_the_flight(tmp_path):

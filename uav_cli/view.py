@@ -24,8 +24,9 @@ def view_cmd(
     tlog_out: Path = typer.Option(None, "--tlog-out", help="also record the raw telemetry as a tlog"),
     duration: float = typer.Option(None, help="stop after N seconds (default: until Ctrl-C); with --tlog --web, "
                                              "how long to keep serving"),
-    plot_window: float = typer.Option(20.0, "--plot-window", help="live: the plots scroll, showing the last S "
-                                                                 "seconds of sim time (0: the whole flight)"),
+    plot_window: float = typer.Option(None, "--plot-window", help="live: the plots scroll, showing the last S "
+                                                                  "seconds of sim time (default: gcs.viewer."
+                                                                  "PLOT_WINDOW_S, 20 s; 0: the whole flight)"),
     signing_key: str = typer.Option(None, "--signing-key", help="MAVLink 2 signing passphrase of the vehicle's "
                                                                  "links (as given to `uav sim`)"),
 ) -> None:
@@ -39,7 +40,7 @@ def view_cmd(
 
     if not (spawn or web or save):
         usage_error("choose at least one of --spawn, --web, --save FILE.rrd")
-    if not (plot_window >= 0.0):
+    if plot_window is not None and not (plot_window >= 0.0):
         usage_error(f"--plot-window must be >= 0 s, got {plot_window}")
     if tlog is not None and not tlog.is_file():
         usage_error(f"tlog not found: {tlog}")  # before any .rrd is created
@@ -68,7 +69,7 @@ def view_cmd(
                     time.sleep(0.2)
             return
         live = viewer.LiveRecorder(port, rec, tlog_out, derive(signing_key) if signing_key else None,
-                                   plot_window_s=plot_window or None)
+                                   plot_window_s=viewer.PLOT_WINDOW_S if plot_window is None else plot_window or None)
         signal.signal(signal.SIGTERM, lambda *_: live._stop.set())
         try:
             live.run(duration)
