@@ -334,11 +334,28 @@ def test_demonstrations_are_checked():
                          ({"bc_weight": -1.0}, "bc_weight must be"),
                          ({"imitation_rounds": 0}, "imitation_rounds must be > 0"),
                          ({"imitation_log_std": 3.0}, "imitation_log_std must be in"),
+                         ({"imitation_final_lr": 2e-3}, "imitation_final_lr must be a finite number in"),
+                         ({"imitation_final_lr": 0.0}, "imitation_final_lr must be a finite number in"),
                          ({"expert_gains": {"pos_gain": 2}}, "unknown expert_gains field 'pos_gain'"),
                          ({"expert_gains": {"pos_p": [1, 2]}}, "pos_p must be 3 finite"),
                          ({"expert_gains": {"max_speed_xy": -1}}, "max_speed_xy must be 1 finite")):
         with pytest.raises(ValueError, match=message):
             SACConfig.from_dict({**TINY, **bad})
+
+
+def test_each_rounds_cloning_anneals_to_the_final_rate():
+    """imitation_final_lr: every round starts at imitation_lr and ends at the final rate along a
+    half cosine, falling all the way; without it the rate is constant."""
+    from training.sac import cloning_lr
+
+    cfg = SACConfig.from_dict({**TINY, "imitation_lr": 1e-3, "imitation_final_lr": 1e-5,
+                               "imitation_updates_per_round": 101})
+    rates = [cloning_lr(cfg, u) for u in range(101)]
+    assert rates[0] == pytest.approx(1e-3) and rates[-1] == pytest.approx(1e-5)
+    assert rates[50] == pytest.approx(0.5 * (1e-3 + 1e-5))
+    assert all(a > b for a, b in zip(rates[:-1], rates[1:], strict=True))
+    constant = SACConfig.from_dict({**TINY, "imitation_lr": 1e-3})
+    assert {cloning_lr(constant, u) for u in range(0, 2000, 97)} == {1e-3}
 
 
 def test_the_anchor_pulls_the_actor_to_the_experts_action():

@@ -444,6 +444,20 @@ def cloning_loss(actor: Actor, obs: torch.Tensor, expert: torch.Tensor, cfg: SAC
     return loss
 
 
+CLONING_LOSS_WINDOW = 200
+"""Cloning minibatches whose mean loss a round reports (one minibatch's is noise)."""
+
+
+def cloning_lr(cfg: SACConfig, update: int) -> float:
+    """The cloning step size at ``update`` of a round: ``imitation_lr``, or with
+    ``imitation_final_lr`` a half cosine from it down to that over the round."""
+    if cfg.imitation_final_lr is None:
+        return cfg.imitation_lr
+    progress = update / max(cfg.imitation_updates_per_round - 1, 1)
+    span = cfg.imitation_lr - cfg.imitation_final_lr
+    return cfg.imitation_final_lr + 0.5 * span * (1 + math.cos(math.pi * progress))
+
+
 def imitate_expert(agent: SAC, vec, obs: np.ndarray, expert: ExpertLabels, buffer: ReplayBuffer, cfg: SACConfig,
                    state: RunState, gen: torch.Generator, bar, log, stopped=lambda: False) -> np.ndarray:
     """DAgger (Ross, Gordon & Bagnell 2011): round 0 flies the expert, later rounds the actor's
@@ -473,15 +487,18 @@ def imitate_expert(agent: SAC, vec, obs: np.ndarray, expert: ExpertLabels, buffe
             crashed += int(term.sum())
             state.env_steps += cfg.num_envs
             bar.update(cfg.num_envs)
-        for _ in range(cfg.imitation_updates_per_round):
+        recent_losses = []
+        for update in range(cfg.imitation_updates_per_round):
+            opt.param_groups[0]["lr"] = cloning_lr(cfg, update)
             o, *_, target = buffer.sample(cfg.imitation_batch_size, gen)
             loss = cloning_loss(agent.actor, o, target, cfg)
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()
+            recent_losses = [*recent_losses[-(CLONING_LOSS_WINDOW - 1):], loss.item()]
         log(f"imitation round {round_ + 1}/{cfg.imitation_rounds} ({'PID' if round_ == 0 else 'actor'} flying): "
             f"{ended} episodes ended, {crashed} terminated early; {buffer.size} labels, "
-            f"cloning loss {loss.item():.4f}")
+            f"cloning loss {np.mean(recent_losses) if recent_losses else float('nan'):.4f}")
     opt.zero_grad(set_to_none=True)
     agent.actor_frozen = True
     for _ in range(cfg.critic_warmup_updates):

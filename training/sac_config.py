@@ -145,6 +145,10 @@ class SACConfig:
     """Minibatch size of the behaviour cloning."""
     imitation_lr: float = 1e-3
     """Adam learning rate of the behaviour cloning (the actor's mean)."""
+    imitation_final_lr: float | None = None
+    """With demonstrations: each round's cloning anneals its learning rate from ``imitation_lr``
+    to this along a half cosine, so every round ends on a settled fit rather than on one
+    noisy step at the full rate (None: constant)."""
     imitation_inverted_weight: float = 1.0
     """The cloning loss's weight of states tilted beyond 90 degrees over the others: they are
     ~0.4 % of the general task's flights, and the flip back (least collective, full torque) is
@@ -211,6 +215,10 @@ class SACConfig:
             v = getattr(self, name)
             if not (math.isfinite(v) and v >= 0):
                 raise ValueError(f"{name} must be a finite number >= 0, got {v}")
+        final_lr = self.imitation_final_lr
+        if final_lr is not None and not (math.isfinite(final_lr) and 0 < final_lr <= self.imitation_lr):
+            raise ValueError(f"imitation_final_lr must be a finite number in (0, imitation_lr={self.imitation_lr}], "
+                             f"got {final_lr}")
         log_std = self.imitation_log_std
         if log_std is not None and not LOG_STD_MIN <= log_std <= LOG_STD_MAX:
             raise ValueError(f"imitation_log_std must be in [{LOG_STD_MIN}, {LOG_STD_MAX}], got {log_std}")
