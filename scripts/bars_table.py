@@ -1,5 +1,6 @@
 """Issue #11's bars, one Markdown row per policy, from scripts/evaluate_all.py's JSON files (the
-PID's 1.5 m/s figures, the bar those trajectories are held to, from docs/eval_general_v3.json).
+PID's 1.5 m/s figures, the bar those trajectories are held to, from the files' "pid" entry when
+they hold one - the PID measured in the same run - else from docs/eval_general_v3.json).
 
 usage: .venv/bin/python scripts/bars_table.py EVAL.json [EVAL.json ...]
 """
@@ -10,7 +11,7 @@ import json
 import sys
 from pathlib import Path
 
-PID = json.loads((Path(__file__).resolve().parents[1] / "docs" / "eval_general_v3.json").read_text())["pid"]
+RECORDED_PID = Path(__file__).resolve().parents[1] / "docs" / "eval_general_v3.json"
 NOT_MODEL_ERRORS = ("nominal", "delay 1 step", "delay 2 steps", "command loss 20%")
 
 
@@ -18,10 +19,10 @@ def fast_paths(r: dict) -> dict[str, float]:
     return {t["path"]: t["mean_distance_m"] for t in r["trajectories"] if t["speed_mps"] == 1.5}
 
 
-def bars(r: dict) -> dict[str, bool]:
+def bars(r: dict, pid: dict) -> dict[str, bool]:
     me, rob, yaw, rec = r["model_error"], r["robustness"], r["yaw_step"], r["recovery"]
     errors = [k for k in me if k not in NOT_MODEL_ERRORS]
-    fast, pid_fast = fast_paths(r), fast_paths(PID)
+    fast, pid_fast = fast_paths(r), fast_paths(pid)
     return {
         "envelope": r["envelope"]["survived"] >= 995,
         "216 mean": rob["survived"] == 216 and rob["mean_distance_m"] <= 0.15,
@@ -63,13 +64,16 @@ def main(paths: list[str]) -> None:
     print("| policy | envelope | 216 mean / median | worst model-error median | mass −20 % | delay 1 | "
           "1.5 m/s line / square / sine | 0.2 m/s worst | yaw step | pitch 90° / upside down | bars met |")
     print("|" + "---|" * 11)
+    pid = policies.get("pid") or json.loads(RECORDED_PID.read_text())["pid"]
     count: dict[str, int] = {}
     for name, r in policies.items():
-        met = bars(r)
+        met = bars(r, pid)
         for k, v in met.items():
             count[k] = count.get(k, 0) + int(v)
         print(row(name, r, met))
     print(f"\npolicies meeting each bar (of {len(policies)}): " + ", ".join(f"{k} {v}" for k, v in count.items()))
+    print("PID reference for the 1.5 m/s bar: " + ("the 'pid' entry of these files" if "pid" in policies
+                                                     else f"{RECORDED_PID.name} (not measured in this run)"))
 
 
 if __name__ == "__main__":

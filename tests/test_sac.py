@@ -358,6 +358,40 @@ def test_each_rounds_cloning_anneals_to_the_final_rate():
     assert {cloning_lr(constant, u) for u in range(0, 2000, 97)} == {1e-3}
 
 
+def test_the_matching_loss_pulls_by_the_action_error_even_at_the_motor_limits():
+    """imitation_loss 'matching': the gradient on the actor's mean is tanh(mean) - label per motor
+    (no tanh slope, so a label at a limit still pulls a mean far out), the loss is zero at the fit
+    and positive elsewhere; 'squared' keeps the slope, which vanishes out there."""
+    from training.sac import cloning_loss
+
+    class Mean(torch.nn.Module):
+        def __init__(self, values):
+            super().__init__()
+            self.m = torch.nn.Parameter(torch.tensor([values]))
+
+        def forward(self, obs):
+            return self.m, self.m
+
+    upright = torch.zeros(1, 30)
+    upright[0, 11] = 1.0
+    labels = torch.tensor([[0.3, -1.0, 1.0, 0.5]])
+    grads = {}
+    for loss_name in ("matching", "squared"):
+        cfg = SACConfig.from_dict({**TINY, "recipe": "general", "imitation_loss": loss_name})
+        mean = Mean([0.3, 3.0, -3.0, 0.0])  # motors 2 and 3 saturated the wrong way
+        loss = cloning_loss(mean, upright, labels, cfg)
+        loss.backward()
+        grads[loss_name] = mean.m.grad[0]
+        assert loss.item() > 0
+        fitted = Mean(torch.atanh(torch.tensor([0.3, -0.999999, 0.999999, 0.5])).tolist())
+        assert cloning_loss(fitted, upright, labels, cfg).item() == pytest.approx(0.0, abs=1e-4)
+    expected = torch.tanh(torch.tensor([0.3, 3.0, -3.0, 0.0])) - labels[0]
+    assert torch.allclose(grads["matching"], expected, atol=1e-6)
+    assert grads["matching"][1].abs() > 1.9 and grads["squared"][1].abs() < 0.1  # the slope at |mean| = 3
+    with pytest.raises(ValueError, match="imitation_loss must be one of"):
+        SACConfig.from_dict({**TINY, "imitation_loss": "huber"})
+
+
 def test_the_anchor_pulls_the_actor_to_the_experts_action():
     """With a large bc_weight, SAC's actor update moves the actor's action to the expert's."""
     cfg = SACConfig.from_dict({**TINY, "actor_lr": 3e-3})
@@ -392,6 +426,7 @@ def test_imitation_clones_the_pid_and_warms_the_critics_with_the_actor_held(demo
     from training.vec_env import VecArDrone
 
     cfg = SACConfig.from_dict({**TINY, "recipe": "general", "demonstrations": demonstrator, "num_envs": 16,
+                               "total_env_steps": 10_000, "imitation_final_lr": None,  # a constant rate: 600 updates
                                "imitation_rounds": 3, "imitation_env_steps_per_round": 1600,
                                "imitation_updates_per_round": 600, "critic_warmup_updates": 30, "batch_size": 64,
                                "actor_hidden": [64, 64], "buffer_size": 10_000, "observation": "general"})
@@ -451,6 +486,29 @@ def test_imitation_clones_the_pid_and_warms_the_critics_with_the_actor_held(demo
     assert all(torch.equal(v, actor_now[k]) for k, v in before_warmup.items() if not k.startswith("q."))
     q_now = agent.q.state_dict()
     assert any(not torch.equal(v, q_now[k[2:]]) for k, v in before_warmup.items() if k.startswith("q."))
+
+
+def test_a_run_that_ends_with_the_imitation_skips_the_critic_warm_up():
+    """The general recipe stops after its DAgger rounds: no SAC follows, so the critic warm-up
+    (there for SAC's first steps) is not spent; the critics stay as initialised."""
+    from training.sac import ExpertLabels, RunState, imitate_expert
+    from training.vec_env import VecArDrone
+
+    cfg = SACConfig.from_dict({**TINY, "recipe": "general", "observation": "general", "num_envs": 8,
+                               "imitation_rounds": 1, "imitation_env_steps_per_round": 800,
+                               "total_env_steps": 800, "imitation_updates_per_round": 20,
+                               "critic_warmup_updates": 50})
+    agent = SAC(cfg)
+    critics = {k: v.clone() for k, v in agent.q.state_dict().items()}
+    vec = VecArDrone(8, seed=3, env_kwargs={"observation": "general"})
+
+    class Bar:
+        def update(self, n):
+            pass
+
+    imitate_expert(agent, vec, vec.reset(), ExpertLabels(vec, cfg), ReplayBuffer(1000, 30), cfg, RunState(),
+                   torch.Generator().manual_seed(1), Bar(), lambda msg: None)
+    assert all(torch.equal(v, agent.q.state_dict()[k]) for k, v in critics.items())
 
 
 @pytest.mark.parametrize("log_std", [None, -2.4])

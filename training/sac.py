@@ -433,12 +433,23 @@ BODY_Z_DOWN = OBSERVATION_LAYOUT["rotation_matrix"].start + 8
 """The observation's R[2, 2]: the body z axis's downward component, cos(tilt); below 0 upside down."""
 
 
+MATCHING_EDGE = 1.0 - 1e-6
+"""Labels are clamped this far inside (-1, 1) only to place the matching loss's zero."""
+
+
 def cloning_loss(actor: Actor, obs: torch.Tensor, expert: torch.Tensor, cfg: SACConfig) -> torch.Tensor:
-    """The squared distance of the actor's mean action to the expert's, states turned over
-    weighted by ``imitation_inverted_weight``; with ``imitation_log_std`` also the log std's to it."""
+    """The distance of the actor's mean action to the expert's (``imitation_loss``: squared, or
+    the tanh's matching loss, zero at the fit), states turned over weighted by
+    ``imitation_inverted_weight``; with ``imitation_log_std`` also the log std's to it."""
     mean, log_std = actor(obs)
     weight = torch.where(obs[:, BODY_Z_DOWN] < 0.0, cfg.imitation_inverted_weight, 1.0)
-    loss = (weight * ((torch.tanh(mean) - expert) ** 2).sum(1)).sum() / weight.sum()
+    if cfg.imitation_loss == "matching":  # = BCE of logits 2*mean on (1 + a)/2, less its floor
+        per_motor = F.binary_cross_entropy_with_logits(2.0 * mean, (1.0 + expert) / 2.0, reduction="none") \
+            - F.binary_cross_entropy_with_logits(2.0 * torch.atanh(expert.clamp(-MATCHING_EDGE, MATCHING_EDGE)),
+                                                 (1.0 + expert) / 2.0, reduction="none")
+    else:
+        per_motor = (torch.tanh(mean) - expert) ** 2
+    loss = (weight * per_motor.sum(1)).sum() / weight.sum()
     if cfg.imitation_log_std is not None:
         loss = loss + ((log_std - cfg.imitation_log_std) ** 2).mean()
     return loss
@@ -464,7 +475,8 @@ def imitate_expert(agent: SAC, vec, obs: np.ndarray, expert: ExpertLabels, buffe
     mean action; the expert labels every state either way, and after each round the actor's
     mean is fitted to all labels so far (they are the buffer's ``expert`` column).  Every
     transition stays in the replay buffer, so SAC starts from a policy that flies and a buffer
-    of its flights; a critic warm-up then fits the critics to that policy with the actor held.
+    of its flights; a critic warm-up then fits the critics to that policy with the actor held
+    (when SAC follows: a run that ends with the imitation skips it).
     Returns the environments' current observations; if ``stopped()`` turns true (SIGTERM) it
     returns at once, unfinished (a resumed run imitates again from the start)."""
     fit_std = cfg.imitation_log_std is not None
@@ -501,7 +513,7 @@ def imitate_expert(agent: SAC, vec, obs: np.ndarray, expert: ExpertLabels, buffe
             f"cloning loss {np.mean(recent_losses) if recent_losses else float('nan'):.4f}")
     opt.zero_grad(set_to_none=True)
     agent.actor_frozen = True
-    for _ in range(cfg.critic_warmup_updates):
+    for _ in range(cfg.critic_warmup_updates if state.env_steps < cfg.total_env_steps else 0):  # SAC follows
         agent.update(buffer.sample(cfg.batch_size, gen))
     agent.actor_frozen = False
     state.imitation_env_steps = state.env_steps

@@ -145,6 +145,11 @@ class SACConfig:
     """Minibatch size of the behaviour cloning."""
     imitation_lr: float = 1e-3
     """Adam learning rate of the behaviour cloning (the actor's mean)."""
+    imitation_loss: str = "squared"
+    """The cloning loss per motor: 'squared' ((tanh(mean) - a_PID)^2) or 'matching' (the
+    matching loss of the tanh, log cosh(mean) - a_PID * mean: its gradient is tanh(mean) - a_PID
+    without tanh's own slope, so labels at a motor's limit - the PID cutting or flooring a motor -
+    still pull the actor's mean all the way out)."""
     imitation_final_lr: float | None = None
     """With demonstrations: each round's cloning anneals its learning rate from ``imitation_lr``
     to this along a half cosine, so every round ends on a settled fit rather than on one
@@ -196,7 +201,7 @@ class SACConfig:
 
         choices = {"variant": VARIANTS, "reward": tuple(REWARDS), "observation": tuple(OBSERVATION_SIZES),
                    "task": TASKS, "domain_randomization": tuple(DR_PRESETS), "validation": VALIDATIONS,
-                   "demonstrations": DEMONSTRATIONS}
+                   "demonstrations": DEMONSTRATIONS, "imitation_loss": IMITATION_LOSSES}
         for name, valid in choices.items():
             if getattr(self, name) not in valid:
                 raise ValueError(f"{name} must be one of {list(valid)}, got {getattr(self, name)!r}")
@@ -297,6 +302,7 @@ class SACConfig:
 VARIANTS = ("twin_q", "paper")
 VALIDATIONS = ("paper", "general", "envelope")
 DEMONSTRATIONS = ("none", "pid", "observation_pid")
+IMITATION_LOSSES = ("squared", "matching")
 
 
 def _typed(name: str, hint, value):
@@ -352,17 +358,20 @@ RECIPES: dict[str, SACConfig] = {
         eval_every_env_steps=50_000, final_target_entropy=None, reward="paper",
     ),
     # the learned controller to fly instead of the PID: the whole envelope, moving targets, yaw,
-    # model error and latency in training, the 30-value observation; it starts by imitating
-    # a PID that flies from that observation alone (DAgger, 8 rounds; its integral the
-    # observation's, its outer loops retuned), then SAC tries to improve on it with a fading
-    # anchor to the PID's actions; the best checkpoint by the envelope validation is kept
+    # model error and latency in training, the 30-value observation; it imitates a PID that
+    # flies from that observation alone (DAgger, 8 rounds, each round's cloning annealed; its
+    # integral the observation's, its outer loops retuned: fast vertical velocity loop for the
+    # sine's climbs) and ends there, its one evaluation kept as the best checkpoint.  A longer
+    # total_env_steps goes on into SAC with a fading anchor to the PID's actions (every run of
+    # that so far scored worse than the clone: docs/results.md)
     "general": SACConfig(
         recipe="general", observation="general", task="general", domain_randomization="general", reward="general",
         validation="envelope", critic_hidden=(64, 64, 64), actor_hidden=(256, 256), batch_size=256,
-        total_env_steps=620_000, learning_starts=20_000, eval_every_env_steps=100_000,
+        total_env_steps=320_000, learning_starts=20_000, eval_every_env_steps=100_000,
         checkpoint_every_env_steps=100_000, final_target_entropy=-8.0, max_wallclock_s=1200.0,
         demonstrations="observation_pid", imitation_rounds=8, imitation_updates_per_round=4000,
-        imitation_inverted_weight=10.0, bc_weight=10.0, bc_decay_env_steps=1_500_000, actor_lr=1e-4,
-        expert_gains={"pos_p": [2.3, 2.3, 3.5], "vel_p": [3.75, 3.75, 6.0], "max_tilt_rad": math.radians(50.0)},
+        imitation_final_lr=1e-5, imitation_inverted_weight=10.0, bc_weight=10.0, bc_decay_env_steps=1_500_000,
+        actor_lr=1e-4,
+        expert_gains={"pos_p": [2.3, 2.3, 2.5], "vel_p": [3.75, 3.75, 9.0], "max_tilt_rad": math.radians(50.0)},
     ),
 }
