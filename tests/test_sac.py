@@ -191,7 +191,7 @@ def test_shipped_policy_loads_without_the_training_code():
     meta = json.loads((ROOT / "policy" / "weights" / "sac_ardrone.json").read_text())
     assert meta["config"]["seed"] == 1 and meta["eval"]["survived"] == 216
     meta = json.loads((ROOT / "policy" / "weights" / "general" / "sac_ardrone.json").read_text())
-    assert meta["config"]["recipe"] == "general" and meta["config"]["seed"] == 2 and meta["eval"]["survived"] == 216
+    assert meta["config"]["recipe"] == "general" and meta["config"]["seed"] == 3 and meta["eval"]["survived"] == 216
 
 
 @pytest.mark.parametrize("autotune,critic,actor,bc_weight", [(True, [48, 40], [24, 16], 0.0),
