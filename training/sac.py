@@ -20,6 +20,7 @@ import signal
 import threading
 import time
 import warnings
+from collections import deque
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -499,7 +500,7 @@ def imitate_expert(agent: SAC, vec, obs: np.ndarray, expert: ExpertLabels, buffe
             crashed += int(term.sum())
             state.env_steps += cfg.num_envs
             bar.update(cfg.num_envs)
-        recent_losses = []
+        recent_losses: deque[float] = deque(maxlen=CLONING_LOSS_WINDOW)
         for update in range(cfg.imitation_updates_per_round):
             opt.param_groups[0]["lr"] = cloning_lr(cfg, update)
             o, *_, target = buffer.sample(cfg.imitation_batch_size, gen)
@@ -507,7 +508,7 @@ def imitate_expert(agent: SAC, vec, obs: np.ndarray, expert: ExpertLabels, buffe
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()
-            recent_losses = [*recent_losses[-(CLONING_LOSS_WINDOW - 1):], loss.item()]
+            recent_losses.append(loss.item())
         log(f"imitation round {round_ + 1}/{cfg.imitation_rounds} ({'PID' if round_ == 0 else 'actor'} flying): "
             f"{ended} episodes ended, {crashed} terminated early; {buffer.size} labels, "
             f"cloning loss {np.mean(recent_losses) if recent_losses else float('nan'):.4f}")
