@@ -8,7 +8,8 @@ Named recipes:
 - ``paper``: the paper's variant to reproduce it: a V network with a target V, twin Q, a
   fixed temperature, Adam lr 1e-4, batch 4000, buffer 1e6, one update per env step.
 - ``general``: the default policy's: the learned controller for the whole envelope (issue #11),
-  DAgger from the observation PID, then SAC.
+  DAgger from the observation PID; it ends with the clone (SAC after it with a longer
+  ``total_env_steps``).
 """
 
 from __future__ import annotations
