@@ -434,20 +434,16 @@ BODY_Z_DOWN = OBSERVATION_LAYOUT["rotation_matrix"].start + 8
 """The observation's R[2, 2]: the body z axis's downward component, cos(tilt); below 0 upside down."""
 
 
-MATCHING_EDGE = 1.0 - 1e-6
-"""Labels are clamped this far inside (-1, 1) only to place the matching loss's zero."""
-
-
 def cloning_loss(actor: Actor, obs: torch.Tensor, expert: torch.Tensor, cfg: SACConfig) -> torch.Tensor:
     """The distance of the actor's mean action to the expert's (``imitation_loss``: squared, or
     the tanh's matching loss, zero at the fit), states turned over weighted by
     ``imitation_inverted_weight``; with ``imitation_log_std`` also the log std's to it."""
     mean, log_std = actor(obs)
     weight = torch.where(obs[:, BODY_Z_DOWN] < 0.0, cfg.imitation_inverted_weight, 1.0)
-    if cfg.imitation_loss == "matching":  # = BCE of logits 2*mean on (1 + a)/2, less its floor
-        per_motor = F.binary_cross_entropy_with_logits(2.0 * mean, (1.0 + expert) / 2.0, reduction="none") \
-            - F.binary_cross_entropy_with_logits(2.0 * torch.atanh(expert.clamp(-MATCHING_EDGE, MATCHING_EDGE)),
-                                                 (1.0 + expert) / 2.0, reduction="none")
+    if cfg.imitation_loss == "matching":  # = BCE of logits 2*mean on p = (1 + a)/2, less its floor (p's entropy)
+        p = (1.0 + expert) / 2.0
+        entropy = -(torch.special.xlogy(p, p) + torch.special.xlogy(1.0 - p, 1.0 - p))
+        per_motor = F.binary_cross_entropy_with_logits(2.0 * mean, p, reduction="none") - entropy
     else:
         per_motor = (torch.tanh(mean) - expert) ** 2
     loss = (weight * per_motor.sum(1)).sum() / weight.sum()
