@@ -196,7 +196,7 @@ def _lossy_hover(plan: bool, leg_loss: float, seed: int, steps: int = 250, polic
     climbing at 25 cm/s, motors at the baseline's last command), the largest distance to the
     target after 2 s and the steps flown without their own command."""
     from flightsim.model import state_at
-    from training.lossy_link import lossy_flight
+    from tests.lossy_link import lossy_flight
 
     target = (0.0, 0.0, -1.543)
     handover_pwm = 44.35

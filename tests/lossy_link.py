@@ -3,8 +3,9 @@ real-time simulator (``flightsim.sim_process``), their own classes and MAVLink m
 datagrams between them dropped per leg -- simulator -> firmware -> companion for the state,
 back the same way for the command -- with the firmware's action -> PWM pass-through done here.
 Fast and seeded: it measures the plan (``Companion(plan=True)``) against holding the last
-command over many drop patterns (``tests/test_plan.py``, ``scripts/lossy_robustness.py``);
-the flight over real UDP between real processes is ``tests/test_faults.py``'s.
+command over many drop patterns (``tests/test_plan.py``); the flight over real UDP between
+real processes is ``tests/test_faults.py``'s.  A test harness beside ``tests/sitl.py``: it
+imports the simulator and the companion together, which no process of ours may.
 """
 
 from __future__ import annotations
