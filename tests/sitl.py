@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import signal
 import subprocess
+import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -11,7 +13,34 @@ from mavlink_links import free_udp_port
 from mavlink_links.launch import UAV, ProcessGroup
 
 ROOT = Path(__file__).resolve().parents[1]
-__all__ = ["ROOT", "UAV", "Stack"]
+__all__ = ["ROOT", "UAV", "Stack", "holds", "wait_until"]
+
+
+def wait_until(cond: Callable, timeout_s: float, what: str | Callable[[], str], poll_s: float = 0.05):
+    """Poll ``cond`` until it returns something true, and return that; after ``timeout_s`` an
+    AssertionError naming ``what`` was awaited (a callable ``what`` is read then, with the state
+    it timed out in)."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        got = cond()
+        if got:
+            return got
+        if time.monotonic() >= deadline:
+            raise AssertionError(f"timed out after {timeout_s:g} s waiting for "
+                                 f"{what() if callable(what) else what}")
+        time.sleep(poll_s)
+
+
+def holds(cond: Callable, duration_s: float, what: str, poll_s: float = 0.05) -> None:
+    """``cond`` stays true for ``duration_s`` (a survival check, not a wait): an AssertionError
+    naming ``what`` the moment it is false."""
+    deadline = time.monotonic() + duration_s
+    while True:
+        if not cond():
+            raise AssertionError(f"no longer true after {duration_s - (deadline - time.monotonic()):.2f} s: {what}")
+        if time.monotonic() >= deadline:
+            return
+        time.sleep(poll_s)
 
 
 @dataclass
@@ -91,7 +120,6 @@ class Truth:
 
     def _run(self) -> None:
         import select
-        import time
 
         from mavlink_links import fast_decode, split_frames
 

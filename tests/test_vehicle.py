@@ -22,14 +22,14 @@ def client(stack, key=None, timeout=15.0) -> VehicleClient:
 
 
 def collect(c: VehicleClient, seconds: float) -> dict[str, list]:
+    """Every message of the next ``seconds``, by type (read through the client: its state follows)."""
     out: dict[str, list] = {}
-    deadline = time.monotonic() + seconds
-    while time.monotonic() < deadline:
-        m = c.conn.recv_match(blocking=True, timeout=0.05)
-        if m is None:
-            continue
-        c._take(m)
+
+    def keep(m) -> bool:
         out.setdefault(m.get_type(), []).append(m)
+        return False
+
+    c.pump(seconds, until=keep)
     return out
 
 
