@@ -19,7 +19,11 @@ class ParamSpec:
 
 PARAM_SPECS: tuple[ParamSpec, ...] = (
     ParamSpec("FS_TIMEOUT", 0.25, 0.05, 5.0, "s",
-              "without a companion motor command (armed, companion in control) before the failsafe"),
+              "without a companion motor command (armed, companion in control) before the failsafe: wall "
+              "clock in real time, vehicle time in lockstep"),
+    ParamSpec("FS_LOCKSTEP_T", 2.0, 0.5, 60.0, "s",
+              "lockstep only: wall clock without a companion motor command (in control) before the failsafe; "
+              "the vehicle waits frozen meanwhile, so this only has to outlast a busy host's stalls"),
     ParamSpec("FS_ACTION", 0.0, 0.0, 1.0, "",
               "companion-loss failsafe: 0 = land where it is, 1 = return to home (AUTO.RTL)"),
     ParamSpec("COM_OF_LOSS_T", 1.0, 0.1, 60.0, "s",

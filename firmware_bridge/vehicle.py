@@ -50,7 +50,7 @@ import numpy as np
 
 from firmware_bridge.commands import COMPANION_MODES, MODE_BY_CUSTOM, MODES, Commands
 from firmware_bridge.controller import CascadedController, Gains, LandingController
-from firmware_bridge.failsafe import CompanionWatchdog
+from firmware_bridge.failsafe import Clock, CompanionWatchdog, LossRule
 from firmware_bridge.params import Params
 from firmware_bridge.setpoints import Setpoints
 from firmware_bridge.telemetry import TELEMETRY_FLUSH_S, RateSchedule, Telemetry
@@ -74,6 +74,7 @@ from mavlink_links import (
     pwm_to_hil,
     quiet_gc,
 )
+from mavlink_links.stats import Window
 
 __all__ = ["Firmware", "FirmwareConfig", "MODES", "MODE_BY_CUSTOM", "COMPANION_MODES", "main"]
 
@@ -83,6 +84,8 @@ STALL_S = 0.1
 COMMAND_WAIT_S = 0.05
 """A state's command is expected within this: until then only the failsafe check runs between
 them; after it, telemetry goes out without waiting for the command."""
+EVENTS_KEPT = 256
+"""STATUSTEXTs kept in memory (``events``, for in-process tests and logs): the latest only."""
 PEER_SILENT_S = 1.0
 """A companion address silent this long may be replaced (the companion restarted)."""
 
@@ -96,6 +99,9 @@ class FirmwareConfig:
     params: dict[str, float] = field(default_factory=dict)
     sim_lost_s: float = 1.0
     """Wall seconds without state before the simulator is reported lost."""
+    lockstep: bool = True
+    """The simulator steps only on our answers (``uav sim --lockstep``, its default): the
+    companion-loss rule reads vehicle time and FS_LOCKSTEP_T (:mod:`firmware_bridge.failsafe`)."""
     gains: Gains = field(default_factory=Gains)
 
 
@@ -169,18 +175,18 @@ class Firmware(Commands, Setpoints, Telemetry):
         self.last_hb_wall = 0.0
         self.boot_wall = time.monotonic()
         self._stop = False
-        self.events: list[str] = []
+        self.events: deque[str] = deque(maxlen=EVENTS_KEPT)
         self.prev_sim_time = 0.0
         # state-out -> motor-command-in latency (wall clock), reported as NAMED_VALUE_FLOAT
         self._state_sent_wall: dict[int, float] = {}
-        self.latency_s: deque[float] = deque(maxlen=5000)
+        self.latency_s = Window()
         # our own processing per step (arrival -> send: the state to the companion, its command to
         # the simulator) in CPU time, apart from the host's scheduling; reported as PRC_P50_MS /
         # PRC_P99_MS
         self._rx_cpu = time.thread_time()
         self._state_proc_s = 0.0
         self._cmd_sent_cpu = 0.0
-        self.processing_s: deque[float] = deque(maxlen=5000)
+        self.processing_s = Window()
 
     # ------------------------------------------------------------------ helpers
     @property
@@ -207,8 +213,14 @@ class Firmware(Commands, Setpoints, Telemetry):
     def companion_in_control(self) -> bool:
         return self.armed and self.mode in COMPANION_MODES and self.params["CTRL_SRC"] == 0
 
+    def clock(self, wall: float | None = None) -> Clock:
+        return Clock(time.monotonic() if wall is None else wall, self.sim_time_s)
+
+    def loss_rule(self) -> LossRule:
+        return LossRule(self.params["FS_TIMEOUT"], self.params["FS_LOCKSTEP_T"] if self.cfg.lockstep else None)
+
     def companion_alive(self) -> bool:
-        return self.watchdog.alive(time.monotonic(), self.params["FS_TIMEOUT"])
+        return self.watchdog.alive(self.clock(), self.loss_rule())
 
     # ------------------------------------------------------------------ main loop
     def stop(self, *_args) -> None:
@@ -238,8 +250,9 @@ class Firmware(Commands, Setpoints, Telemetry):
         # a state is out and its command on the way: only the failsafe check runs, the rest
         # would sit between the two (the 1 Hz report sorts the latency window)
         waiting = self.pending_time_usec is not None and now - self.pending_wall < COMMAND_WAIT_S
-        self.watchdog.control(now, self.companion_in_control())
-        if self.watchdog.expired(now, self.params["FS_TIMEOUT"]):
+        clock = self.clock(now)
+        self.watchdog.control(clock, self.companion_in_control())
+        if self.watchdog.expired(clock, self.loss_rule()):
             self.enter_failsafe()
         if self.mode == "OFFBOARD" and self.armed and now - self.last_setpoint_wall > self.params["COM_OF_LOSS_T"]:
             self.statustext("offboard setpoints lost: holding (AUTO.LOITER)", mavlink.MAV_SEVERITY_WARNING)
@@ -266,12 +279,14 @@ class Firmware(Commands, Setpoints, Telemetry):
 
     def report_latency(self) -> None:
         for prefix, window in (("LAT", self.latency_s), ("PRC", self.processing_s)):  # names fit char[10]
-            if window:
-                ms = np.asarray(window) * 1e3
+            if len(window):
                 for q in (50, 99):
                     name = f"{prefix}_P{q}_MS".encode()
-                    v = float(np.percentile(ms, q))
+                    v = window.percentile(q) * 1e3
                     self.broadcast(mavlink.MAVLink_named_value_float_message(self.time_boot_ms(), name, v))
+        if self.watchdog.longest_gap_s > 0:
+            self.broadcast(mavlink.MAVLink_named_value_float_message(self.time_boot_ms(), b"GAP_MAX_MS",
+                                                                     self.watchdog.longest_gap_s * 1e3))
 
     def report_refusals(self, now: float) -> None:
         """Refused (non-finite) companion commands: a STATUSTEXT at most once a second, with the count."""
@@ -441,19 +456,19 @@ class Firmware(Commands, Setpoints, Telemetry):
         now = time.monotonic()
         addr = getattr(msg, "src_addr", None)
         known = self.companion_addr.get(link.name)
-        if known is not None and addr != known and now - self.watchdog.last_valid_s < PEER_SILENT_S:
+        if known is not None and addr != known and now - self.watchdog.last_valid.wall_s < PEER_SILENT_S:
             return  # a second sender claiming the companion's identity: the first one flies
         controls = list(msg.controls[:4])
-        if not self.watchdog.command(now, controls):
+        if not self.watchdog.command(self.clock(now), controls):
             return  # NaN/inf: refused, counted, reported; no sign of life for the failsafe
         self.companion_addr[link.name] = addr
         sent = self._state_sent_wall.pop(msg.time_usec, None)
         if sent is not None:
-            self.latency_s.append(now - sent)
+            self.latency_s.add(now - sent)
         if self.pending_time_usec is not None and msg.time_usec == self.pending_time_usec:
             plan = list(msg.controls[4:8])
             self.answer_state(companion_controls=controls, plan=plan if all(map(math.isfinite, plan)) else None)
-            self.processing_s.append(self._state_proc_s + self._cmd_sent_cpu - self._rx_cpu)
+            self.processing_s.add(self._state_proc_s + self._cmd_sent_cpu - self._rx_cpu)
 
 
 def main(cfg: FirmwareConfig) -> None:

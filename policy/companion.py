@@ -60,6 +60,7 @@ from mavlink_links import (
     pack_fast,
     quiet_gc,
 )
+from mavlink_links.stats import Window
 from policy.actor import NumpyActor
 from policy.observation import ObservationBuilder
 
@@ -71,20 +72,25 @@ VEHICLE_SILENT_S = 1.0
 
 @dataclass
 class CompanionStats:
+    """Counters since start, latencies over the latest samples (fixed memory: a companion in
+    lockstep answers ~1,000 states a second for hours)."""
+
     answered: int = 0
     repeated: int = 0
     dropped: int = 0
-    inference_us: list[float] = field(default_factory=list)
-    loop_us: list[float] = field(default_factory=list)
+    inference_us: Window = field(default_factory=Window)
+    loop_us: Window = field(default_factory=Window)
     """Wall time from the state's arrival to the command's send."""
-    cpu_us: list[float] = field(default_factory=list)
+    cpu_us: Window = field(default_factory=Window)
     """The same in CPU time (this process's own processing, not the host's scheduling)."""
 
     def summary(self) -> dict:
-        def p(xs, q):
-            return round(float(np.percentile(xs, q)), 1) if xs else None
+        def p(window: Window, q: float) -> float | None:
+            v = window.percentile(q)
+            return None if v is None else round(v, 1)
 
         return {"answered": self.answered, "repeated": self.repeated, "dropped": self.dropped,
+                "window": len(self.loop_us),
                 "inference_us_p50": p(self.inference_us, 50), "inference_us_p99": p(self.inference_us, 99),
                 "loop_us_p50": p(self.loop_us, 50), "loop_us_p99": p(self.loop_us, 99),
                 "cpu_us_p50": p(self.cpu_us, 50), "cpu_us_p99": p(self.cpu_us, 99)}
@@ -152,10 +158,9 @@ class Companion:
         self.last_time_usec = msg.time_usec
         self.last_answer = answer
         self.stats.answered += 1
-        if len(self.stats.inference_us) < 200_000:
-            self.stats.inference_us.append((t2 - t1) * 1e6)
-            self.stats.loop_us.append((time.perf_counter() - t0) * 1e6)
-            self.stats.cpu_us.append((time.thread_time() - self._rx_cpu) * 1e6)
+        self.stats.inference_us.add((t2 - t1) * 1e6)
+        self.stats.loop_us.add((time.perf_counter() - t0) * 1e6)
+        self.stats.cpu_us.add((time.thread_time() - self._rx_cpu) * 1e6)
 
     def next_action(self, msg, action: list[float]) -> list[float]:
         """The plan: the action for the state predicted one step after ``msg`` with ``action``

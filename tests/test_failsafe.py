@@ -6,78 +6,132 @@ import math
 
 import pytest
 
-from firmware_bridge.failsafe import CompanionWatchdog
+from firmware_bridge.failsafe import Clock, CompanionWatchdog, LossRule
 
 TIMEOUT = 0.25
+LOCKSTEP_WALL = 2.0
+REAL_TIME = LossRule(TIMEOUT)
+LOCKSTEP = LossRule(TIMEOUT, LOCKSTEP_WALL)
+
+
+def rt(t: float) -> Clock:
+    """Real time: the vehicle's clock is the wall clock."""
+    return Clock(t, t)
 
 
 def test_no_command_since_taking_control_expires_after_the_timeout():
     w = CompanionWatchdog()
-    w.control(10.0, True)
-    assert not w.expired(10.2, TIMEOUT)
-    assert w.expired(10.26, TIMEOUT)
+    w.control(rt(10.0), True)
+    assert not w.expired(rt(10.2), REAL_TIME)
+    assert w.expired(rt(10.26), REAL_TIME)
 
 
 def test_valid_commands_keep_it_alive_and_their_absence_expires_it():
     w = CompanionWatchdog()
-    w.control(0.0, True)
+    w.control(rt(0.0), True)
     for k in range(1, 21):
-        assert w.command(k * 0.05, [0.1, 0.2, 0.3, 0.4])
-        assert not w.expired(k * 0.05 + 0.01, TIMEOUT)
+        assert w.command(rt(k * 0.05), [0.1, 0.2, 0.3, 0.4])
+        assert not w.expired(rt(k * 0.05 + 0.01), REAL_TIME)
     last = 20 * 0.05
-    assert not w.expired(last + 0.24, TIMEOUT)
-    assert w.expired(last + 0.26, TIMEOUT)
+    assert not w.expired(rt(last + 0.24), REAL_TIME)
+    assert w.expired(rt(last + 0.26), REAL_TIME)
 
 
 def test_repeated_states_do_not_restart_the_clock():
     """Nothing but a valid command (or taking control) restarts it: a held state re-published
     every 0.2 s, which restarted the old check, is not an input of this rule at all."""
     w = CompanionWatchdog()
-    w.control(0.0, True)
+    w.control(rt(0.0), True)
     for t in (0.1, 0.2, 0.3):
-        w.control(t, True)  # still in control: the clock is not restarted
-    assert w.expired(0.3, TIMEOUT)
+        w.control(rt(t), True)  # still in control: the clock is not restarted
+    assert w.expired(rt(0.3), REAL_TIME)
 
 
 def test_nan_and_inf_commands_are_refused_counted_and_no_sign_of_life():
     w = CompanionWatchdog()
-    w.control(0.0, True)
-    assert w.command(0.05, [0.0, 0.0, 0.0, 0.0])
+    w.control(rt(0.0), True)
+    assert w.command(rt(0.05), [0.0, 0.0, 0.0, 0.0])
     for k in range(2, 12):
-        assert not w.command(k * 0.05, [math.nan, 0, 0, 0] if k % 2 else [0, math.inf, 0, 0])
+        assert not w.command(rt(k * 0.05), [math.nan, 0, 0, 0] if k % 2 else [0, math.inf, 0, 0])
     assert w.refused == 10 and w.valid == 1
-    assert w.expired(0.05 + 0.26, TIMEOUT)
+    assert w.expired(rt(0.05 + 0.26), REAL_TIME)
 
 
 def test_taking_control_grants_a_whole_timeout_and_leaving_it_disarms_the_rule():
     w = CompanionWatchdog()
-    assert w.command(0.0, [0, 0, 0, 0])  # the companion answers while the baseline flies
-    w.control(5.0, True)  # handed over long after its last command: a whole timeout from now
-    assert not w.expired(5.2, TIMEOUT)
-    assert w.expired(5.3, TIMEOUT)
-    w.control(5.31, False)  # the baseline flies: nothing to expire
-    assert not w.expired(9.0, TIMEOUT)
-    w.control(9.0, True)
-    assert not w.expired(9.2, TIMEOUT) and w.expired(9.3, TIMEOUT)
+    assert w.command(rt(0.0), [0, 0, 0, 0])  # the companion answers while the baseline flies
+    w.control(rt(5.0), True)  # handed over long after its last command: a whole timeout from now
+    assert not w.expired(rt(5.2), REAL_TIME)
+    assert w.expired(rt(5.3), REAL_TIME)
+    w.control(rt(5.31), False)  # the baseline flies: nothing to expire
+    assert not w.expired(rt(9.0), REAL_TIME)
+    w.control(rt(9.0), True)
+    assert not w.expired(rt(9.2), REAL_TIME) and w.expired(rt(9.3), REAL_TIME)
 
 
 def test_alive_means_a_valid_command_within_the_timeout():
     w = CompanionWatchdog()
-    assert not w.alive(0.0, TIMEOUT)
-    w.command(1.0, [0, 0, 0, 0])
-    assert w.alive(1.2, TIMEOUT) and not w.alive(1.3, TIMEOUT)
+    assert not w.alive(rt(0.0), REAL_TIME)
+    w.command(rt(1.0), [0, 0, 0, 0])
+    assert w.alive(rt(1.2), REAL_TIME) and not w.alive(rt(1.3), REAL_TIME)
 
 
-def test_firmware_refuses_nan_commands_reports_them_and_lands_on_the_rule():
+def test_lockstep_a_host_stall_with_the_vehicle_frozen_is_not_a_loss():
+    """Issue 27: in lockstep the vehicle waits for the companion, so 0.5 s of wall clock with
+    vehicle time standing still (a busy host) is no loss; the same 0.5 s in real time is."""
+    for rule, expired in ((LOCKSTEP, False), (REAL_TIME, True)):
+        w = CompanionWatchdog()
+        w.control(Clock(100.0, 7.0), True)
+        assert w.command(Clock(100.001, 7.0), [0, 0, 0, 0])
+        vehicle = 7.0 if rule.lockstep else 7.5  # lockstep: frozen while it waits; real time: flying on
+        assert w.expired(Clock(100.501, vehicle), rule) == expired, rule
+        if rule.lockstep:  # the companion answers after the stall: the flight goes on
+            assert w.command(Clock(100.502, 7.0), [0, 0, 0, 0])
+            assert not w.expired(Clock(100.55, 7.05), rule)
+            assert w.longest_gap_s == pytest.approx(0.501)
+
+
+def test_lockstep_a_dead_companion_lands_after_the_wall_limit():
+    w = CompanionWatchdog()
+    w.control(Clock(0.0, 3.0), True)
+    w.command(Clock(0.01, 3.0), [0, 0, 0, 0])
+    assert not w.expired(Clock(0.01 + LOCKSTEP_WALL - 0.01, 3.0), LOCKSTEP)
+    assert w.expired(Clock(0.01 + LOCKSTEP_WALL + 0.01, 3.0), LOCKSTEP)
+
+
+def test_lockstep_vehicle_time_without_a_valid_command_is_a_loss():
+    """If the loop runs on (vehicle time advances) while nothing valid comes, FS_TIMEOUT of
+    vehicle time is the limit, however fast the lockstep runs on the wall clock."""
+    w = CompanionWatchdog()
+    w.control(Clock(0.0, 3.0), True)
+    w.command(Clock(0.001, 3.0), [0, 0, 0, 0])
+    assert not w.expired(Clock(0.006, 3.0 + TIMEOUT - 0.01), LOCKSTEP)
+    assert w.expired(Clock(0.007, 3.0 + TIMEOUT + 0.01), LOCKSTEP)
+
+
+def test_lockstep_alive_reads_the_wall_limit():
+    """While the baseline flies, lockstep does not wait for the companion's answers: they may
+    trail vehicle time by many steps at full speed, which is no sign of death."""
+    w = CompanionWatchdog()
+    w.command(Clock(0.0, 1.0), [0, 0, 0, 0])
+    assert w.alive(Clock(1.0, 21.0), LOCKSTEP)
+    assert not w.alive(Clock(LOCKSTEP_WALL + 0.01, 21.0), LOCKSTEP)
+    assert not w.alive(Clock(1.0, 21.0), REAL_TIME)
+
+
+@pytest.mark.parametrize("lockstep", [False, True])
+def test_firmware_refuses_nan_commands_reports_them_and_lands_on_the_rule(lockstep):
     """The firmware in-process, driven by hand: NaN commands from the companion are refused,
-    counted and reported, and the failsafe lands when nothing valid follows."""
+    counted and reported, and the failsafe lands when nothing valid follows: after FS_TIMEOUT
+    of wall clock in real time, FS_LOCKSTEP_T in lockstep (vehicle time stands still here)."""
     import time
 
     from firmware_bridge.vehicle import Firmware, FirmwareConfig
     from mavlink_links import free_udp_port, mavlink, new_mav
 
     M = mavlink
-    fw = Firmware(FirmwareConfig(hil_port=free_udp_port(), gcs_ports=[free_udp_port()], api_ports=[free_udp_port()]))
+    fw = Firmware(FirmwareConfig(hil_port=free_udp_port(), gcs_ports=[free_udp_port()], api_ports=[free_udp_port()],
+                                 lockstep=lockstep))
     try:
         sim = new_mav(1, 25)
         odo = M.MAVLink_odometry_message(50_000, 1, 1, 0, 0, -1.5, [1, 0, 0, 0], 0, 0, 0, 0, 0, 0, [math.nan] * 21,
@@ -104,6 +158,9 @@ def test_firmware_refuses_nan_commands_reports_them_and_lands_on_the_rule():
         fw.report_refusals(now + 1.0)
         assert any("refused 3 NaN/inf" in e for e in fw.events)
         fw.housekeeping(now + 0.3)  # 0.3 s of wall clock with nothing valid
+        if lockstep:
+            assert fw.mode == "OFFBOARD" and not fw.failsafe_active  # the vehicle waits, frozen
+            fw.housekeeping(now + fw.params["FS_LOCKSTEP_T"] + 0.05)
         assert fw.mode == "AUTO.LAND" and fw.failsafe_active
         assert any("failsafe" in e for e in fw.events)
         stranger = new_mav(1, 190)  # not the companion's identity: ignored, whatever it says

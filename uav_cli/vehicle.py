@@ -38,7 +38,10 @@ def simulator_cmd(firmware_port: int = typer.Option(DEFAULT_HIL_PORT, help="the 
 @app.command("firmware", hidden=True)
 def firmware_cmd(hil_port: int = typer.Option(DEFAULT_HIL_PORT), gcs_port: list[int] = typer.Option([DEFAULT_GCS_PORT]),
                  api_port: list[int] = typer.Option([DEFAULT_API_PORT]), signing_key: str = typer.Option(None),
-                 param: list[str] = typer.Option([], help="NAME=VALUE initial parameter")) -> None:
+                 param: list[str] = typer.Option([], help="NAME=VALUE initial parameter"),
+                 lockstep: bool = typer.Option(True, "--lockstep/--realtime",
+                                               help="the simulator's timing (the companion-loss rule's clocks)")
+                 ) -> None:
     """The firmware process alone."""
     from firmware_bridge.vehicle import FirmwareConfig, main
     from mavlink_links import PortInUseError
@@ -47,7 +50,8 @@ def firmware_cmd(hil_port: int = typer.Option(DEFAULT_HIL_PORT), gcs_port: list[
     params = parse_params(list(param))
     try:
         cfg = FirmwareConfig(hil_port=hil_port, gcs_ports=list(gcs_port), api_ports=list(api_port),
-                             signing_key=derive(signing_key) if signing_key else None, params=params)
+                             signing_key=derive(signing_key) if signing_key else None, params=params,
+                             lockstep=lockstep)
         main(cfg)
     except PortInUseError as exc:
         refuse(exc.strerror)
@@ -86,7 +90,7 @@ def sim_cmd(
     parse_model_options(model_options)
     params = parse_params(list(param) + ([] if controller == "companion" else ["CTRL_SRC=1"]))
     check_udp_ports_free([hil_port])
-    fw = UAV + ["firmware", "--hil-port", str(hil_port)]
+    fw = UAV + ["firmware", "--hil-port", str(hil_port), "--lockstep" if lockstep else "--realtime"]
     for p in gcs_port:
         fw += ["--gcs-port", str(p)]
     for p in api_port:

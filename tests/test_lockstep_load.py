@@ -1,0 +1,208 @@
+"""A live companion on a busy host (issue 27), with real processes: in lockstep a stalled companion
+is no loss (the vehicle waits for it, frozen), in real time the same stall is; a companion stopped
+for good still lands in lockstep within FS_LOCKSTEP_T; a long lockstep hover with both cores busy
+ends armed, on target, with no failsafe, and no process grows.  Truth is read on a second API
+port (the simulator's own state, forwarded unchanged).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import signal
+import sys
+import time
+
+import pytest
+
+from gcs.client import VehicleClient
+from mavlink_links import free_udp_port, mavlink, new_mav
+from tests.sitl import Truth
+
+M = mavlink
+GROUND_Z = -0.043
+HOG = [sys.executable, "-c", "while True: pass"]
+"""A CPU-bound process: two of them keep both cores of the CI machine busy."""
+LOAD_TEST_STEPS = 100_000
+"""The CI load test's hover, in control steps (5,000 s of vehicle time)."""
+
+
+def rss_mb(pid: int) -> float:
+    with open(f"/proc/{pid}/status") as fh:
+        for line in fh:
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1]) / 1024
+    raise RuntimeError(f"no VmRSS for pid {pid}")
+
+
+def failsafes(c: VehicleClient) -> list[str]:
+    return [t for t in c.snap.statustexts if "failsafe" in t]
+
+
+def hover(stack, timing: str, truth_port: int) -> tuple[VehicleClient, Truth]:
+    """The sim vehicle, the companion flying it in AUTO.LOITER at 1.5 m."""
+    stack.start_sim(f"--{timing}", extra_api=[truth_port])
+    truth = Truth(truth_port)
+    stack.start_companion()
+    c = VehicleClient(stack.gcs, timeout_s=30)
+    c.arm()
+    c.takeoff(1.5)
+    assert c.mode() == "AUTO.LOITER"  # the companion flies
+    return c, truth
+
+
+def pump_vehicle_time(c: VehicleClient, seconds: float, timeout_s: float) -> None:
+    """Read telemetry until ``seconds`` of vehicle time have passed (or fail after ``timeout_s``)."""
+    c.pump(0.1)
+    goal = c.sim_time_ms() + seconds * 1000
+    c.wait(lambda: c.sim_time_ms() >= goal or failsafes(c), timeout_s, f"{seconds:g} s of vehicle time")
+
+
+@pytest.mark.parametrize("run", range(3))
+def test_lockstep_a_stalled_companion_is_no_loss_and_the_flight_goes_on(stack, run):
+    """SIGSTOP for 0.5 s (two FS_TIMEOUTs of wall clock): the rule before issue 27 landed here."""
+    truth_port = free_udp_port()
+    c, truth = hover(stack, "lockstep", truth_port)
+    try:
+        pump_vehicle_time(c, 2.0, 30)
+        companion = stack.procs["companion"]
+        stopped_at_vehicle_s = truth.samples[-1][1]
+        os.kill(companion.pid, signal.SIGSTOP)
+        time.sleep(0.5)  # the stall itself, not a wait for something
+        frozen_s = truth.samples[-1][1] - stopped_at_vehicle_s
+        os.kill(companion.pid, signal.SIGCONT)
+        pump_vehicle_time(c, 5.0, 30)
+        assert not failsafes(c), c.snap.statustexts
+        assert c.armed() and c.mode() == "AUTO.LOITER"
+        last = truth.samples[-1]
+        error = math.dist(last[2:5], c.target_in_force())
+        print(f"lockstep stall run {run}: vehicle time moved {frozen_s * 1000:.0f} ms during the 500 ms stall; "
+              f"hover error after {error:.3f} m")
+        assert frozen_s <= 0.05 + 1e-6  # the vehicle waited for its companion (at most the step in flight)
+        assert error < 0.05
+    finally:
+        os.kill(stack.procs["companion"].pid, signal.SIGCONT)
+        truth.close()
+
+
+@pytest.mark.parametrize("run", range(3))
+def test_realtime_the_same_stall_triggers_the_failsafe(stack, run):
+    truth_port = free_udp_port()
+    c, truth = hover(stack, "realtime", truth_port)
+    try:
+        c.pump(1.0)
+        companion = stack.procs["companion"]
+        os.kill(companion.pid, signal.SIGSTOP)
+        time.sleep(0.5)  # the stall itself
+        os.kill(companion.pid, signal.SIGCONT)
+        c.wait(lambda: failsafes(c), 5, "the failsafe after a 0.5 s companion stall in real time")
+        c.wait(lambda: not c.armed(), 30, "the landing after the failsafe")
+        assert GROUND_Z - truth.samples[-1][4] < 0.05, "not on the ground (truth)"
+    finally:
+        os.kill(stack.procs["companion"].pid, signal.SIGCONT)
+        truth.close()
+
+
+@pytest.mark.parametrize("run", range(3))
+def test_lockstep_a_companion_stopped_for_good_lands_within_the_wall_limit(stack, run):
+    truth_port = free_udp_port()
+    c, truth = hover(stack, "lockstep", truth_port)
+    try:
+        limit_s = c.param_get("FS_LOCKSTEP_T")
+        pump_vehicle_time(c, 1.0, 30)
+        os.kill(stack.procs["companion"].pid, signal.SIGSTOP)
+        t_stop = time.monotonic()
+        c.wait(lambda: failsafes(c), limit_s + 3.0, "the failsafe of a companion stopped for good")
+        t_failsafe = time.monotonic() - t_stop
+        c.wait(lambda: not c.armed(), 30, "the landing after the failsafe")
+        print(f"lockstep run {run}: failsafe {t_failsafe:.2f} s after SIGSTOP (FS_LOCKSTEP_T {limit_s:g} s), "
+              f"on the ground {time.monotonic() - t_stop:.2f} s after the stop")
+        assert limit_s - 0.1 <= t_failsafe <= limit_s + 1.0
+        assert GROUND_Z - truth.samples[-1][4] < 0.05, "not on the ground (truth)"
+    finally:
+        stack.kill("companion")  # a stopped process takes SIGKILL, not SIGTERM
+        truth.close()
+
+
+def test_lockstep_hover_beside_a_busy_host_ends_on_target_with_no_failsafe(stack):
+    """LOAD_TEST_STEPS lockstep steps at full speed with two CPU hogs beside the three processes."""
+    truth_port = free_udp_port()
+    c, truth = hover(stack, "lockstep", truth_port)
+    try:
+        target = c.target_in_force()
+        for k in range(2):
+            stack.group.start(f"hog{k}", HOG)
+        start_s = truth.samples[-1][1]
+        t0 = time.monotonic()
+        pids = {name: stack.procs[name].pid for name in ("companion",)}
+        pids.update(sim_children(stack))
+        early = None
+        while truth.samples[-1][1] - start_s < LOAD_TEST_STEPS * 0.05 and not failsafes(c):
+            c.pump(0.5)
+            if early is None and truth.samples[-1][1] - start_s > 10_000 * 0.05:
+                early = {name: rss_mb(pid) for name, pid in pids.items()}
+            assert time.monotonic() - t0 < 1200, "the load test ran out of time"
+        late = {name: rss_mb(pid) for name, pid in pids.items()}
+        wall = time.monotonic() - t0
+        c.pump(0.5)
+        last = truth.samples[-1]
+        error = math.dist(last[2:5], target)
+        print(f"load test: {LOAD_TEST_STEPS} steps in {wall:.0f} s beside 2 hogs; error {error:.3f} m; "
+              f"RSS MB at 10k steps {early}, at the end {late}")
+        assert not failsafes(c), c.snap.statustexts
+        assert c.armed() and c.mode() == "AUTO.LOITER"
+        assert GROUND_Z - last[4] > 1.2 and error < 0.05
+        for name in pids:
+            assert late[name] <= early[name] * 1.05 + 1.0, (name, early[name], late[name])
+    finally:
+        for k in range(2):
+            stack.kill(f"hog{k}")
+        truth.close()
+
+
+def sim_children(stack) -> dict[str, int]:
+    """The firmware's and simulator's PIDs under ``uav sim`` (its children), by command line."""
+    out = {}
+    for pid in stack.group.child_pids():
+        try:
+            with open(f"/proc/{pid}/cmdline", "rb") as fh:
+                args = fh.read().split(b"\0")
+        except OSError:
+            continue
+        for name in ("firmware", "simulator"):
+            if name.encode() in args:
+                out[name] = pid
+    return out
+
+
+def test_companion_memory_is_bounded_over_200k_steps():
+    """The companion in process, 200,000 lockstep states through it: its statistics live in fixed
+    windows, so its memory after the last step is where it was after the first 10,000 (the lists
+    it kept before issue 27 grew by ~24 MB over the same run)."""
+    from policy.actor import load_actor
+    from policy.companion import Companion
+
+    companion = Companion(load_actor("default"), free_udp_port(), plan=False)  # the plan adds no statistics
+    try:
+        vehicle = new_mav(1, 1)
+        target = vehicle.decode(bytearray(M.MAVLink_position_target_local_ned_message(
+            0, 1, 0b100111111000, 0, 0, -1.7, 0, 0, 0, 0, 0, 0, 0, 0).pack(vehicle)))
+        state = vehicle.decode(bytearray(M.MAVLink_odometry_message(
+            0, 1, 1, 0.0, 0, -1.7, [1, 0, 0, 0], 0, 0, 0, 0, 0, 0, [math.nan] * 21, [math.nan] * 21, 0, 0, 0)
+            .pack(vehicle)))
+        companion.on_message(target)
+        after_10k = None
+        for k in range(1, 200_001):
+            state.time_usec = k * 50_000
+            state.x = 0.05 * math.sin(k * 0.01)  # a state that moves: every step is computed anew
+            companion.on_message(state)
+            if k == 10_000:
+                after_10k = rss_mb(os.getpid())
+        end = rss_mb(os.getpid())
+        summary = companion.stats.summary()
+        print(f"companion RSS {after_10k:.1f} MB after 10k steps, {end:.1f} MB after 200k; {json.dumps(summary)}")
+        assert summary["answered"] == 200_000 and summary["window"] < 200_000
+        assert end - after_10k < 3.0
+    finally:
+        companion.link.close()
