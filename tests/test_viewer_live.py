@@ -24,7 +24,7 @@ VIEWPORT = (1280, 800)
 """A 13" laptop's browser window.  What bounds the lag here is the software rasteriser's time per
 pixel (llvmpipe, ~80 % of a frame scales with the window's area; a layout of the 3D view alone or
 of the plots alone draws barely faster than the whole one): at 1600x1000 this 2-core host draws
-~2.9 frames/s and the lag reads 0.73-1.01 s, at 1280x800 ~3.5 frames/s (docs/results.md)."""
+~2.9 frames/s and the lag reads 0.73-1.01 s, at 1280x800 ~3.5 frames/s (docs/history/results-2026.md)."""
 CATCH_UP_S = 15.0
 """The first shot this long after the page opens: the viewer receives the flight so far when it
 connects and catches up with it (measured here: by 15 s in most runs, ~20 s in some)."""

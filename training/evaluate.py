@@ -23,6 +23,7 @@ from policy.observation import OBSERVATION_SIZES
 from training import protocols as P
 from training.env import ArDroneGoToTargetEnv
 from training.perturbations import Perturbations
+from training.report import PROTOCOLS
 
 ROTATION = L["rotation_matrix"]
 PAPER_EPISODE = {"max_steps": EPISODE_STEPS, "termination_distance_m": TERMINATION_DISTANCE_M}
@@ -389,3 +390,12 @@ def yaw_step(agent, step_rad: float = math.pi / 2, seconds: float = 6.0) -> dict
             break
     return {"step_deg": math.degrees(step_rad), "reached_s": within_since, "max_distance_m": worst,
             "survived": not term}
+
+
+def every_protocol(agent, protocols: tuple[str, ...] = PROTOCOLS, envelope_episodes: int = 1000) -> dict:
+    """Each named protocol's summary for one agent (default: all of ``training.report.PROTOCOLS``,
+    issue #11's whole table), as `uav eval all` writes it and ``training.report.bars_table`` reads it."""
+    run = {"robustness": lambda: robustness(agent)[0], "envelope": lambda: envelope(agent, n=envelope_episodes)[0],
+           "model_error": lambda: model_error(agent), "trajectories": lambda: trajectories(agent)[0],
+           "yaw_step": lambda: yaw_step(agent), "recovery": lambda: recovery(agent)[0]}
+    return {p: run[p]() for p in protocols}

@@ -2,12 +2,14 @@
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import numpy as np
 
 from flightsim import constants as C
 from flightsim.paper import EPISODE_STEPS
+from policy.actor import GENERAL_WEIGHTS
 from training import protocols as P
 
 
@@ -220,3 +222,91 @@ def plot_envelope(rows: dict[str, dict], out: Path) -> Path:
     fig.savefig(out, dpi=90)
     plt.close(fig)
     return out
+
+
+# Issue #11's bars over `uav eval all`'s JSON (one entry per policy: every protocol's summary)
+
+PROTOCOLS = ("robustness", "envelope", "model_error", "trajectories", "yaw_step", "recovery")
+"""The protocols one entry of `uav eval all`'s JSON holds, in the order it runs them
+(``training.evaluate.every_protocol``); the bars need all six."""
+NOT_MODEL_ERRORS = ("nominal", "delay 1 step", "delay 2 steps", "command loss 20%")
+"""model_error's cases that are not a model error (the bar on model errors skips them)."""
+BARS_HEADER = ("| policy | envelope | 216 mean / median | worst model-error median | mass −20 % | delay 1 | "
+               "1.5 m/s line / square / sine | 0.2 m/s worst | yaw step | pitch 90° / upside down | bars met |")
+
+
+def _fast_paths(r: dict) -> dict[str, float]:
+    return {t["path"]: t["mean_distance_m"] for t in r["trajectories"] if t["speed_mps"] == 1.5}
+
+
+def issue11_bars(r: dict, pid: dict) -> dict[str, bool]:
+    """Which of issue #11's nine bars one policy's results meet; ``pid`` is the PID's results, the
+    reference the 1.5 m/s trajectories are held to."""
+    me, rob, yaw, rec = r["model_error"], r["robustness"], r["yaw_step"], r["recovery"]
+    errors = [k for k in me if k not in NOT_MODEL_ERRORS]
+    fast, pid_fast = _fast_paths(r), _fast_paths(pid)
+    return {
+        "envelope": r["envelope"]["survived"] >= 995,
+        "216 mean": rob["survived"] == 216 and rob["mean_distance_m"] <= 0.15,
+        "216 median": rob["median_final_distance_m"] <= 0.01,
+        "model errors": all(me[k]["survived"] == 216 and me[k]["median_final_distance_m"] <= 0.03 for k in errors),
+        "delay 1": me["delay 1 step"]["survived"] == 216 and me["delay 1 step"]["mean_distance_m"] <= 0.25,
+        "1.5 m/s <= PID": all(fast[p] <= pid_fast[p] for p in fast),
+        "0.2 m/s": all(t["mean_distance_m"] <= 0.03 for t in r["trajectories"] if t["speed_mps"] == 0.2),
+        "yaw": bool(yaw["survived"]) and yaw["reached_s"] is not None and yaw["reached_s"] <= 3
+        and yaw["max_distance_m"] <= 0.1,
+        "recovery": bool(rec["survived"]) and bool(rec["upside_down"]["survived"]),
+    }
+
+
+def bars_row(name: str, r: dict, met: dict[str, bool]) -> str:
+    """One Markdown row of the bars table (columns: ``BARS_HEADER``)."""
+    me, rob, yaw, rec = r["model_error"], r["robustness"], r["yaw_step"], r["recovery"]
+    errors = [k for k in me if k not in NOT_MODEL_ERRORS]
+    worst = max(errors, key=lambda k: me[k]["median_final_distance_m"])
+    fast = _fast_paths(r)
+    slow = max(t["mean_distance_m"] for t in r["trajectories"] if t["speed_mps"] == 0.2)
+    reached = "not reached" if yaw["reached_s"] is None else f"{yaw['reached_s']:.2f} s"
+    cells = [
+        name, f"{r['envelope']['survived']}/{r['envelope']['episodes']}",
+        f"{rob['mean_distance_m']:.3f} / {rob['median_final_distance_m']:.3f} m",
+        f"{me[worst]['median_final_distance_m']:.3f} m ({worst})",
+        f"{me['mass -20%']['median_final_distance_m']:.3f} m",
+        f"{me['delay 1 step']['survived']}, {me['delay 1 step']['mean_distance_m']:.3f} m",
+        f"{fast['line']:.3f} / {fast['square']:.3f} / {fast['sine']:.3f} m", f"{slow:.3f} m",
+        f"{reached}, {yaw['max_distance_m']:.3f} m",
+        f"{'yes' if rec['survived'] else 'no'} / {'yes' if rec['upside_down']['survived'] else 'no'}",
+        f"{sum(met.values())}/{len(met)}",
+    ]
+    return "| " + " | ".join(cells) + " |"
+
+
+def missing_protocols(policies: dict[str, dict]) -> list[str]:
+    """'name: protocol' for each protocol the bars need that an entry lacks (a partial `uav eval all`)."""
+    return [f"{name}: {p}" for name, r in policies.items() for p in PROTOCOLS if p not in r]
+
+
+RECORDED_PID = GENERAL_WEIGHTS.parent / "eval.json"
+"""The PID measured in the same run as the shipped general policy (its "pid" entry): the 1.5 m/s
+bar's reference when the files given to `uav eval bars` hold no PID of their own."""
+
+
+def bars_table(policies: dict[str, dict]) -> str:
+    """Issue #11's bars, one Markdown row per policy, a count of the policies meeting each bar,
+    and the PID reference: the policies' "pid" entry (the PID measured in the same run), else
+    ``RECORDED_PID``'s."""
+    if "pid" in policies:
+        pid, source = policies["pid"], "the 'pid' entry of these files"
+    else:
+        pid = json.loads(RECORDED_PID.read_text())["pid"]
+        source = "policy/weights/general/eval.json (not measured in this run)"
+    lines = [BARS_HEADER, "|" + "---|" * 11]
+    count: dict[str, int] = {}
+    for name, r in policies.items():
+        met = issue11_bars(r, pid)
+        for k, v in met.items():
+            count[k] = count.get(k, 0) + int(v)
+        lines.append(bars_row(name, r, met))
+    lines += ["", f"policies meeting each bar (of {len(policies)}): " + ", ".join(f"{k} {v}" for k, v in count.items()),
+              f"PID reference for the 1.5 m/s bar: {source}"]
+    return "\n".join(lines)

@@ -28,9 +28,10 @@ def main_options(version: bool = typer.Option(False, "--version", callback=_vers
     """SAC low-level control of a JSBSim AR.Drone 2.0 over MAVLink."""
 
 
-for sub in (vehicle, train, sweep, evaluation, view, demo):
+for sub in (vehicle, train, sweep, view, demo):
     app.registered_commands.extend(sub.app.registered_commands)
 app.add_typer(gcs.app, name="gcs")
+app.add_typer(evaluation.app, name="eval")
 app.add_typer(bench.app, name="bench")
 
 

@@ -1,7 +1,11 @@
-"""``uav eval``: the paper's protocols and ours, a policy beside the PID and the paper's policy."""
+"""``uav eval``: the paper's protocols and ours, a policy beside the PID and the paper's policy;
+``uav eval all`` (every protocol of issue #11, many policies, one JSON) and ``uav eval bars``
+(issue #11's bars from those files)."""
 
 from __future__ import annotations
 
+import json
+import time
 from enum import Enum
 from pathlib import Path
 
@@ -9,7 +13,7 @@ import typer
 
 from uav_cli.common import usage_error, write_json
 
-app = typer.Typer()
+app = typer.Typer(help="Evaluate policies and the PID: the paper's protocols and ours.", no_args_is_help=True)
 
 
 class Protocol(str, Enum):
@@ -20,18 +24,42 @@ class Protocol(str, Enum):
     model_error = "model-error"
 
 
-@app.command("eval")
-def eval_cmd(
-    protocol: Protocol = typer.Argument(..., help="which of the paper's protocols"),
-    policy: str = typer.Option(None, "--policy",
-                               help="a shipped policy (default = general, paper, wide) or a checkpoint/weights path"),
-    controller: str = typer.Option(None, "--controller", help="'pid' for the classical baseline"),
-    json_path: Path = typer.Option(None, "--json", help="write the results as JSON here"),
-    plots: Path = typer.Option(Path("eval_plots"), "--plots", help="folder for the PNG figures"),
-    compare: bool = typer.Option(True, help="also run the PID baseline (and, beside another policy, the paper's "
-                                            "policy) beside a policy"),
-    episodes: int = typer.Option(1000, help="envelope: seeded random starts"),
-) -> None:
+def _agent(name: str):
+    """'pid' (the firmware's cascaded PID) or a policy: a shipped name or a weights/checkpoint path."""
+    from policy.actor import load_actor
+    from training import evaluate as E
+
+    if name == "pid":
+        return E.PidAgent()
+    try:
+        return E.PolicyAgent(load_actor(name))
+    except (FileNotFoundError, ValueError) as exc:
+        usage_error(str(exc))
+
+
+def _protocol_command(protocol: Protocol):
+    def command(
+        policy: str = typer.Option(None, "--policy", help="a shipped policy (default = general, paper, wide) "
+                                                           "or a checkpoint/weights path"),
+        controller: str = typer.Option(None, "--controller", help="'pid' for the classical baseline"),
+        json_path: Path = typer.Option(None, "--json", help="write the results as JSON here"),
+        plots: Path = typer.Option(Path("eval_plots"), "--plots", help="folder for the PNG figures"),
+        compare: bool = typer.Option(True, help="also run the PID baseline (and, beside another policy, the "
+                                                "paper's policy) beside a policy"),
+        episodes: int = typer.Option(1000, help="envelope: seeded random starts"),
+    ) -> None:
+        run_protocol(protocol, policy, controller, json_path, plots, compare, episodes)
+
+    command.__doc__ = f"Run the {protocol.value} protocol; ours beside the PID and the paper's numbers (or policy)."
+    return command
+
+
+for _p in Protocol:
+    app.command(_p.value)(_protocol_command(_p))
+
+
+def run_protocol(protocol: Protocol, policy: str | None, controller: str | None, json_path: Path | None,
+                 plots: Path, compare: bool, episodes: int) -> None:
     """Run a protocol: the paper's three, or envelope / model-error; ours beside the PID and the
     paper's numbers (or the paper's policy); write JSON and PNGs."""
     from training import evaluate as E
@@ -43,19 +71,13 @@ def eval_cmd(
     if controller is not None:
         if controller != "pid":
             usage_error(f"unknown controller {controller!r}; valid: pid")
-        agents["pid"] = E.PidAgent()
+        agents["pid"] = _agent("pid")
     if policy is not None:
-        from policy.actor import load_actor
-
-        try:
-            actor = load_actor(policy)
-        except (FileNotFoundError, ValueError) as exc:
-            usage_error(str(exc))
-        agents = {"sac": E.PolicyAgent(actor), **agents}
+        agents = {"sac": _agent(policy), **agents}
         if compare and "pid" not in agents:
-            agents["pid"] = E.PidAgent()
+            agents["pid"] = _agent("pid")
         if compare and protocol in (Protocol.envelope, Protocol.model_error) and policy != "paper":
-            agents["paper policy"] = E.PolicyAgent(load_actor("paper"))
+            agents["paper policy"] = _agent("paper")
     primary = next(iter(agents))
     results = {}
     for name, agent in agents.items():
@@ -91,3 +113,64 @@ def eval_cmd(
         payload = {protocol.value: results[primary], "agent": primary,
                    "others": {k: v for k, v in results.items() if k != primary}}
         write_json(json_path, payload)
+
+
+@app.command("all")
+def all_cmd(
+    out: Path = typer.Argument(..., help="the JSON file to write: one entry per policy, every protocol's summary"),
+    policies: list[str] = typer.Argument(None, help="shipped names, weights/checkpoint paths, or 'pid' "
+                                                    "(the firmware's cascaded PID) [default: general pid]"),
+    only: list[str] = typer.Option(None, "--only", help="run only this protocol (repeatable): robustness, "
+                                                        "envelope, model-error, trajectories, yaw-step, recovery"),
+    episodes: int = typer.Option(1000, help="envelope: seeded random starts"),
+) -> None:
+    """Every protocol of issue #11 for the named policies, in one JSON file (`uav eval bars` reads it).
+
+    Minutes a policy, more for the PID; two processes (e.g. one for the policies, one for the PID)
+    use both cores. Each protocol alone: `uav eval robustness|trajectories|...`."""
+    from training.report import PROTOCOLS
+
+    protocols = tuple(p.replace("-", "_") for p in only) if only else PROTOCOLS
+    unknown = [p for p in protocols if p not in PROTOCOLS]
+    if unknown:
+        usage_error(f"unknown protocol {unknown[0]!r}; valid: " + ", ".join(p.replace("_", "-") for p in PROTOCOLS))
+    if episodes < 1:
+        usage_error(f"--episodes must be >= 1, got {episodes}")
+    names = list(dict.fromkeys(policies or ["general", "pid"]))
+    agents = {name: _agent(name) for name in names}  # every name checked before anything flies
+    from training.evaluate import every_protocol
+
+    results, t0 = {}, time.time()
+    for name, agent in agents.items():
+        results[name] = every_protocol(agent, protocols, envelope_episodes=episodes)
+        typer.echo(f"{name}: done at {time.time() - t0:.0f} s", err=True)
+        write_json(out, results)  # after each policy: a long run keeps what it has measured
+
+
+@app.command("bars")
+def bars_cmd(
+    files: list[str] = typer.Argument(..., help="`uav eval all` JSON files (their entries merged, later files win)"),
+) -> None:
+    """Issue #11's bars, one Markdown row per policy of `uav eval all`'s JSON files.
+
+    The 1.5 m/s bar's PID reference is the files' "pid" entry (the PID measured in the same run),
+    else the one measured beside the shipped general policy (policy/weights/general/eval.json)."""
+    from training.report import bars_table, missing_protocols
+
+    policies: dict[str, dict] = {}
+    for f in files:
+        try:
+            data = json.loads(Path(f).read_text())
+        except (OSError, json.JSONDecodeError) as exc:
+            usage_error(f"{f}: {exc}")
+        if not isinstance(data, dict) or not all(isinstance(v, dict) for v in data.values()):
+            usage_error(f"{f}: not `uav eval all` output (a JSON object of policy -> protocol results)")
+        policies.update(data)
+    missing = missing_protocols(policies)
+    if missing:
+        usage_error("the bars need every protocol (`uav eval all` without --only); missing " + ", ".join(missing))
+    try:
+        table = bars_table(policies)
+    except (KeyError, TypeError) as exc:
+        usage_error(f"not `uav eval all` output: no {exc} in an entry")
+    typer.echo(table)

@@ -1,0 +1,58 @@
+"""``uav eval all`` and ``uav eval bars``: issue #11's table from the data, a short real run, and
+a one-line error with exit 2 for each wrong argument (nothing written)."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+
+from policy.actor import DEFAULT_WEIGHTS
+from tests.sitl import ROOT, UAV
+from training.report import bars_table
+
+SHIPPED_EVAL = DEFAULT_WEIGHTS.parent / "eval.json"
+
+
+def _uav(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run(UAV + ["eval", *args], cwd=ROOT, capture_output=True, text=True, timeout=120)
+
+
+def _usage_error(r: subprocess.CompletedProcess, text: str) -> None:
+    assert r.returncode == 2, (r.returncode, r.stderr[-2000:])
+    assert text in r.stderr and "Traceback" not in r.stderr, r.stderr
+
+
+def test_the_bars_of_the_shipped_evaluation_are_the_ones_the_results_page_claims():
+    r = _uav("bars", str(SHIPPED_EVAL))
+    assert r.returncode == 0, r.stderr
+    rows = {line.split(" | ")[0].strip("| "): line for line in r.stdout.splitlines() if line.startswith("| ")}
+    assert rows["default"].endswith("| 9/9 |") and rows["pid"].endswith("| 8/9 |")
+    fast = "0.111 / 0.391 / 0.367 m"  # the 1.5 m/s paths
+    assert fast in rows["default"] and fast in (ROOT / "docs" / "results.md").read_text()
+    assert "the 'pid' entry of these files" in r.stdout
+
+
+def test_without_a_pid_entry_the_bars_take_the_recorded_one():
+    default = {"default": json.loads(SHIPPED_EVAL.read_text())["default"]}
+    table = bars_table(default)
+    assert "| 9/9 |" in table and "not measured in this run" in table
+
+
+def test_a_short_run_writes_every_named_protocol_and_the_bars_refuse_a_partial_file(tmp_path):
+    out = tmp_path / "out.json"
+    r = _uav("all", str(out), "pid", "--only", "yaw-step", "--only", "recovery")
+    assert r.returncode == 0, r.stderr
+    pid = json.loads(out.read_text())["pid"]
+    assert set(pid) == {"yaw_step", "recovery"} and pid["recovery"]["survived"]
+    _usage_error(_uav("bars", str(out)), "missing pid: robustness")
+
+
+def test_wrong_arguments_are_one_line_errors_with_exit_2(tmp_path):
+    out = tmp_path / "out.json"
+    _usage_error(_uav("all", str(out), "pid", "--only", "bogus"), "unknown protocol 'bogus'")
+    _usage_error(_uav("all", str(out), "no-such-policy"), "policy not found")
+    assert not out.exists()
+    _usage_error(_uav("bars", str(tmp_path / "missing.json")), "No such file")
+    (tmp_path / "list.json").write_text("[1, 2]")
+    _usage_error(_uav("bars", str(tmp_path / "list.json")), "not `uav eval all` output")
+    _usage_error(_uav("robustness"), "give --policy")
