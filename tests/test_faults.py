@@ -15,9 +15,10 @@ import time
 import numpy as np
 import pytest
 
+from flightsim.constants import CONTROL_DT_S
 from gcs.client import VehicleClient
 from mavlink_links import free_udp_port, mavlink
-from tests.sitl import UAV, LossyRelay, Truth, fuzz_datagram
+from tests.sitl import UAV, LossyRelay, Truth, fuzz_datagram, holds, wait_until
 
 M = mavlink
 GROUND_Z = -0.043
@@ -103,8 +104,9 @@ def test_firmware_killed_companion_and_simulator_survive_and_reconnect(stack):
     c.pump(1.0)
     c.close()
     stack.kill("firmware")
-    time.sleep(2.0)
-    assert stack.alive("simulator") and stack.alive("companion")
+    # the simulator re-publishes every 0.2 s into the dead port (refused), the companion hears nothing
+    holds(lambda: stack.alive("simulator") and stack.alive("companion"), 1.0,
+          "the simulator and the companion alive without a firmware")
     stack.start_firmware()
     c = VehicleClient(stack.gcs, timeout_s=20)
     c.arm()
@@ -116,10 +118,16 @@ def test_firmware_killed_companion_and_simulator_survive_and_reconnect(stack):
 
 
 def _hover_error(truth: Truth, target, seconds: float) -> float:
+    """The largest distance from ``target`` over the next ``seconds`` of vehicle time (the truth)."""
     t0 = time.monotonic()
-    time.sleep(seconds)
-    pts = np.array([s[2:5] for s in truth.since(t0)])
-    assert len(pts) > 0.5 * seconds / 0.05, "too few states"
+
+    def flown():
+        s = truth.since(t0)
+        return s if s and s[-1][1] - s[0][1] >= seconds else None
+
+    samples = wait_until(flown, 3 * seconds, f"{seconds:g} s of vehicle time in the truth")
+    pts = np.array([s[2:5] for s in samples])
+    assert len(pts) > 0.5 * seconds / CONTROL_DT_S, "too few states"
     return float(np.linalg.norm(pts - np.asarray(target), axis=1).max())
 
 
@@ -144,7 +152,8 @@ def test_lossy_links_in_real_time(stack, loss, seeds):
     try:
         # the companion link goes through a relay; the truth has its own, loss-free link
         stack.group.start("firmware", UAV + ["firmware", "--hil-port", str(stack.hil), "--gcs-port", str(stack.gcs),
-                                             "--api-port", str(api_relay.port), "--api-port", str(truth_port)])
+                                             "--api-port", str(api_relay.port), "--api-port", str(truth_port),
+                                             "--realtime"])
         stack.start_simulator("--realtime", "--firmware-port", str(hil_relay.port))
         stack.start_companion()
         truth = Truth(truth_port)
@@ -218,7 +227,7 @@ def test_fuzz_the_companion_and_the_firmware_api_link_while_the_companion_flies(
             forged_state.time_usec = 10**9 + i * 50_000
             raw.sendto(forged_state.pack(gen_vehicle), ("127.0.0.1", stack.api))
             c.send_setpoint(hold)  # OFFBOARD's setpoint stream goes on (PX4: it holds when the stream stops)
-            time.sleep(0.01)
+            time.sleep(0.01)  # paced: 20 forged states over 0.2 s (pacing, not a wait)
         c.send_setpoint(hold)
         raw.settimeout(0.5)
         try:
@@ -236,7 +245,7 @@ def test_fuzz_the_companion_and_the_firmware_api_link_while_the_companion_flies(
                 data = fuzz_datagram(rng, valid, intact_share=0.3)
                 raw.sendto(data, addr)
                 sent += 1
-            time.sleep(0.002)
+            time.sleep(0.002)  # paced: an unpaced sender only fills socket buffers
             if sent % 50 == 0:
                 c.send_setpoint(hold)
             c.pump(0.0)
