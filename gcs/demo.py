@@ -30,7 +30,7 @@ def run_demo(out: Path, policy: str = "default", spawn: bool = False, lockstep: 
     is not the one flying: a demo that the baseline flew is no SAC result."""
     from flightsim.paper import trajectory
     from gcs.client import GcsError, VehicleClient
-    from gcs.viewer import LiveRecorder, new_recording
+    from gcs.sources import LiveRecorder, new_recording
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)

@@ -1,6 +1,7 @@
 """Looking at the Rerun web viewer as a person does: Debian's chromium driven by playwright-core
 (tests/browser/look.mjs) takes a screenshot; tesseract reads it (the viewer draws on a canvas,
-so what it shows is only in the pixels)."""
+so what it shows is only in the pixels).  And what a recording file holds (:func:`rrd_printed`,
+:func:`rrd_row_counts`)."""
 
 from __future__ import annotations
 
@@ -49,10 +50,23 @@ def screenshot(url: str, png: Path, wait_s: float, shots: int = 1, every_s: floa
 
 def rrd_printed(path: Path) -> str:
     """``rerun rrd print --verbose`` of a recording or blueprint file: what travels in it."""
-    from gcs.viewer import rerun_executable
+    from gcs.sources import rerun_executable
 
     return subprocess.run([rerun_executable(), "rrd", "print", "--verbose", str(path)], capture_output=True,
                           text=True, timeout=120, check=True).stdout
+
+
+def rrd_row_counts(path: Path) -> dict[str, int]:
+    """Rows per entity path of an .rrd file (read back through rerun's chunk reader)."""
+    from rerun.chunk import RrdReader
+
+    counts: dict[str, int] = {}
+    for chunk in RrdReader(str(path)).stream():
+        if chunk.is_static:
+            counts[chunk.entity_path] = counts.get(chunk.entity_path, 0)
+            continue
+        counts[chunk.entity_path] = counts.get(chunk.entity_path, 0) + chunk.num_rows
+    return counts
 
 
 def frame_stamp_ms(png: Path, info: dict) -> float | None:

@@ -149,7 +149,7 @@ def test_the_cli_speaks_one_way_everywhere(tmp_path, stack):
                  ["view", "--help"], ["demo", "--help"]):
         r = _uav(*args)
         assert r.returncode == 0 and len(r.stdout.split()) > 20, args
-    from gcs.viewer import PLOT_WINDOW_S
+    from gcs.recording import PLOT_WINDOW_S
 
     assert f"PLOT_WINDOW_S, {PLOT_WINDOW_S:g} s" in " ".join(_uav("view", "--help").stdout.split())  # its one value
     assert "s (wall clock) to wait for touchdown" in " ".join(_uav("gcs", "land", "--help").stdout.split())

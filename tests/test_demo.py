@@ -24,8 +24,8 @@ def demo(tmp_path_factory) -> tuple[Path, dict]:
 
 
 def test_demo_flies_with_the_companion_and_writes_a_recording_that_reads_back(demo, tmp_path):
-    from gcs.viewer import rrd_row_counts
     from mavlink_links import mavutil
+    from tests.rerun_browser import rrd_row_counts
 
     out, result = demo
     assert result["landed"] and result["goto_error_m"] < 0.1
@@ -50,7 +50,7 @@ def test_demo_flies_with_the_companion_and_writes_a_recording_that_reads_back(de
         assert counts[ent] > 0, ent
     trail = sorted(k for k in counts if k.startswith("/world/trail/"))
     assert len(trail) == -(-n_pos // 100)  # one segment entity per 100 positions: linear in the flight
-    from gcs.viewer import VIEW_NAMES
+    from gcs.recording import VIEW_NAMES
     from tests.rerun_browser import rrd_printed
 
     printed = rrd_printed(out / "flight.rrd")
@@ -93,7 +93,8 @@ def test_the_demo_recording_shows_the_blueprint_in_a_real_browser(demo):
     """Open the demo's .rrd in the Rerun web viewer in headless chromium, screenshot it beside the
     demo's outputs (viewer.png), and read the view names off the pixels (OCR): the viewer draws
     on a canvas, so the names a person reads are only in the picture."""
-    from gcs.viewer import VIEW_NAMES, rerun_executable
+    from gcs.recording import VIEW_NAMES
+    from gcs.sources import rerun_executable
     from mavlink_links.launch import ProcessGroup
     from tests import rerun_browser as B
 

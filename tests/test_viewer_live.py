@@ -147,8 +147,8 @@ def _windowed_views(blueprint_file: Path) -> int:
 def test_a_live_views_plots_scroll_and_a_replays_show_the_flight(tmp_path):
     """The blueprint that travels with a live recording bounds each plot to a window up to the time
     cursor (each frame draws what the window holds, not the flight so far); a tlog's does not."""
-    from gcs.viewer import AXES, ground_grid_lines
-    from gcs.viewer import blueprint as layout
+    from gcs.recording import AXES, ground_grid_lines
+    from gcs.recording import blueprint as layout
 
     plots = 3 + len(AXES)  # motors, rates, distance and one per axis
     for window_s, windowed in ((20.0, plots), (None, 0)):

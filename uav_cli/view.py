@@ -25,7 +25,7 @@ def view_cmd(
     duration: float = typer.Option(None, help="stop after N seconds (default: until Ctrl-C); with --tlog --web, "
                                              "how long to keep serving"),
     plot_window: float = typer.Option(None, "--plot-window", help="live: the plots scroll, showing the last S "
-                                                                  "seconds of sim time (default: gcs.viewer."
+                                                                  "seconds of sim time (default: gcs.recording."
                                                                   "PLOT_WINDOW_S, 20 s; 0: the whole flight)"),
     signing_key: str = typer.Option(None, "--signing-key", help="MAVLink 2 signing passphrase of the vehicle's "
                                                                  "links (as given to `uav sim`)"),
@@ -34,7 +34,7 @@ def view_cmd(
     import signal
     import time
 
-    from gcs import viewer
+    from gcs import recording, sources
     from mavlink_links import signing_key as derive
     from mavlink_links.launch import ProcessGroup
 
@@ -50,13 +50,13 @@ def view_cmd(
     stop = []
     signal.signal(signal.SIGTERM, lambda *_: stop.append(1))
     try:
-        server = viewer.WebViewer(web_port, grpc_port, group) if web else None
-        rec = viewer.new_recording(spawn=spawn, save=save, grpc_url=server.grpc_url if server else None)
+        server = sources.WebViewer(web_port, grpc_port, group) if web else None
+        rec = sources.new_recording(spawn=spawn, save=save, grpc_url=server.grpc_url if server else None)
         if server is not None:
             typer.echo(f"Rerun web viewer: {server.url}", err=True)
         if tlog is not None:
             try:
-                n = viewer.tlog_to_recording(tlog, rec)
+                n = sources.tlog_to_recording(tlog, rec)
             except Exception as exc:
                 if save is not None:
                     save.unlink(missing_ok=True)
@@ -68,8 +68,9 @@ def view_cmd(
                 while not stop and (deadline is None or time.monotonic() < deadline) and group.alive("rerun-web"):
                     time.sleep(0.2)
             return
-        live = viewer.LiveRecorder(port, rec, tlog_out, derive(signing_key) if signing_key else None,
-                                   plot_window_s=viewer.PLOT_WINDOW_S if plot_window is None else plot_window or None)
+        window_s = recording.PLOT_WINDOW_S if plot_window is None else plot_window or None
+        live = sources.LiveRecorder(port, rec, tlog_out, derive(signing_key) if signing_key else None,
+                                    plot_window_s=window_s)
         signal.signal(signal.SIGTERM, lambda *_: live._stop.set())
         try:
             live.run(duration)
