@@ -35,6 +35,7 @@ from pathlib import Path
 
 import numpy as np
 
+from flightsim.constants import CONTROL_DT_S
 from mavlink_links import COMPANION_COMPID, VEHICLE_SYSID, UdpLink, free_udp_port, mavlink, new_mav
 from mavlink_links.launch import UAV, ProcessGroup
 
@@ -66,7 +67,7 @@ def udp_echo(port: int) -> None:
         sock.sendto(data, addr)
 
 
-def pingpong_floor(duration_s: float, period_s: float = 0.05) -> tuple[float, float]:
+def pingpong_floor(duration_s: float, period_s: float = CONTROL_DT_S) -> tuple[float, float]:
     """p50/p99 (ms) of a bare two-process UDP round trip at the control rate."""
     port = free_udp_port()
     group = ProcessGroup()
@@ -120,7 +121,7 @@ def _fly(companion_cmd: list[str], lockstep: bool, window_s: float, repeats: int
             c.pump(0.2)
             t0w, t0s = time.monotonic(), c.sim_time_ms()
             c.pump(window_s)
-            rates.append((c.sim_time_ms() - t0s) / 50.0 / (time.monotonic() - t0w))
+            rates.append((c.sim_time_ms() - t0s) / (CONTROL_DT_S * 1000) / (time.monotonic() - t0w))
             for name, store in (("LAT_P50_MS", lat50), ("LAT_P99_MS", lat99), ("PRC_P99_MS", proc99)):
                 m = c.pump(1.5, until=lambda m, n=name: m.get_type() == "NAMED_VALUE_FLOAT" and m.name == n)
                 if m is not None:
@@ -144,7 +145,7 @@ def inference_us(repeats: int = 20000) -> float:
     from policy.actor import load_actor
 
     actor = load_actor("default")
-    obs = np.random.default_rng(0).normal(size=22).astype(np.float32) * 0.3
+    obs = np.random.default_rng(0).normal(size=actor.obs_size).astype(np.float32) * 0.3  # the actor's layout
     for _ in range(200):
         actor.act(obs)
     samples = []
@@ -181,7 +182,7 @@ def run(window_s: float = 3.0, repeats: int = 3) -> dict:
         "lockstep_steps_per_s": round(lock_echo["steps_per_s"], 1),
         "lockstep_steps_per_s_sac": round(lock_sac["steps_per_s"], 1),
         "lockstep_steps_per_s_sac_unpinned": round(lock_sac_free["steps_per_s"], 1),
-        "lockstep_realtime_factor_sac": round(lock_sac["steps_per_s"] * 0.05, 1),
+        "lockstep_realtime_factor_sac": round(lock_sac["steps_per_s"] * CONTROL_DT_S, 1),
         "latency_p50_ms": _r(rt_sac["lat50"]),
         "latency_p99_ms": _r(rt_sac["lat99"]),
         "floor_pingpong_p50_ms": _r(floor50),

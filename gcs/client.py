@@ -12,7 +12,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from flightsim.constants import MOTOR_NAMES
+from flightsim.constants import CONTROL_DT_S, MOTOR_NAMES
 from mavlink_links import (
     DEFAULT_GCS_PORT,
     FIRMWARE_COMPID,
@@ -264,7 +264,7 @@ class VehicleClient:
     def set_message_interval(self, msg_id: int, hz: float) -> None:
         self.command(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, msg_id, 1e6 / hz if hz > 0 else -1)
 
-    def track(self, positions: np.ndarray, velocities: np.ndarray, dt: float = 0.05, tolerance_m: float = 0.1,
+    def track(self, positions: np.ndarray, velocities: np.ndarray, dt: float = CONTROL_DT_S, tolerance_m: float = 0.1,
               timeout_s: float = 300.0) -> dict:
         """Go to the path's start, then stream it in the vehicle's time; returns tracking figures.
 

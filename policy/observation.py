@@ -30,20 +30,14 @@ import math
 
 import numpy as np
 
-CONTROL_DT_S = 0.05
-"""The integral's time step: one control period (flightsim.constants.CONTROL_DT_S)."""
+from flightsim.constants import CONTROL_DT_S  # the integral's time step: one control period
+
 INTEGRAL_LIMIT_M_S = 0.5
 INTEGRAL_ZONE_M = 0.5
 """The integral accumulates only this close to the target (conditional integration, as a PID's
 anti-wind-up): the approach from far away leaves it at zero."""
 INTEGRAL_DECAY = 0.9
 """Per control step outside the zone the integral shrinks by this factor (a 0.5 s time constant)."""
-OBSERVATION_SIZES = {"paper": 22, "general": 30}
-"""Layout name -> size.  "paper" is the paper's reference-code observation."""
-OBSERVATION_VERSIONS = {"paper": 1, "general": 2}
-"""Layout name -> version of its definition; an actor records the version it was trained on."""
-OBSERVATION_SIZE = OBSERVATION_SIZES["paper"]
-"""Size of the paper's layout (kept for the paper-only callers)."""
 OBSERVATION_LAYOUT = {
     "relative_position_ned": slice(0, 3),
     "rotation_matrix": slice(3, 12),
@@ -54,6 +48,15 @@ OBSERVATION_LAYOUT = {
     "heading_error_sin_cos": slice(25, 27),
     "position_error_integral": slice(27, 30),
 }
+"""Part name -> its values: the paper's layout is the parts up to ``previous_action``, the
+general one all of them (the slices every reader and the builder below use)."""
+_L = OBSERVATION_LAYOUT
+OBSERVATION_SIZES = {"paper": _L["previous_action"].stop, "general": _L["position_error_integral"].stop}
+"""Layout name -> size.  "paper" is the paper's reference-code observation."""
+OBSERVATION_VERSIONS = {"paper": 1, "general": 2}
+"""Layout name -> version of its definition; an actor records the version it was trained on."""
+OBSERVATION_SIZE = OBSERVATION_SIZES["paper"]
+"""Size of the paper's layout (kept for the paper-only callers)."""
 
 
 def observation_size(name: str) -> int:
@@ -71,16 +74,17 @@ def build_observation(
     previous_action,
     out: np.ndarray | None = None,
 ) -> np.ndarray:
-    """Assemble the paper's 22 values; ``rotation_matrix`` is 3x3 or 9 row-major values.
-    With a longer ``out`` only its first 22 values are written."""
+    """Assemble the paper's layout (OBSERVATION_SIZE values); ``rotation_matrix`` is 3x3 or 9
+    row-major values.  With a longer ``out`` only its first OBSERVATION_SIZE values are written."""
     obs = np.empty(OBSERVATION_SIZE, dtype=np.float32) if out is None else out
-    obs[0] = position_ned[0] - target_ned[0]
-    obs[1] = position_ned[1] - target_ned[1]
-    obs[2] = position_ned[2] - target_ned[2]
-    obs[3:12] = rotation_matrix if len(rotation_matrix) == 9 else np.ravel(rotation_matrix)
-    obs[12:15] = body_rates
-    obs[15:18] = velocity_ned
-    obs[18:22] = previous_action
+    r = _L["relative_position_ned"].start
+    obs[r] = position_ned[0] - target_ned[0]
+    obs[r + 1] = position_ned[1] - target_ned[1]
+    obs[r + 2] = position_ned[2] - target_ned[2]
+    obs[_L["rotation_matrix"]] = rotation_matrix if len(rotation_matrix) == 9 else np.ravel(rotation_matrix)
+    obs[_L["body_rates"]] = body_rates
+    obs[_L["velocity_ned"]] = velocity_ned
+    obs[_L["previous_action"]] = previous_action
     return obs
 
 
@@ -121,15 +125,16 @@ class ObservationBuilder:
         obs = build_observation(position_ned, target_ned, rotation_matrix, body_rates, velocity_ned,
                                 self.previous_action, self.obs)
         if self.size > OBSERVATION_SIZE:
-            obs[22:25] = (0.0, 0.0, 0.0) if target_velocity_ned is None else target_velocity_ned
-            obs[25:27] = heading_error(yaw_rad, yaw_rad if target_yaw_rad is None else target_yaw_rad)
-            err = np.asarray(obs[0:3], dtype=np.float64)
+            obs[_L["target_velocity_ned"]] = (0.0, 0.0, 0.0) if target_velocity_ned is None else target_velocity_ned
+            obs[_L["heading_error_sin_cos"]] = heading_error(yaw_rad, yaw_rad if target_yaw_rad is None
+                                                             else target_yaw_rad)
+            err = np.asarray(obs[_L["relative_position_ned"]], dtype=np.float64)
             if float(err @ err) < INTEGRAL_ZONE_M * INTEGRAL_ZONE_M:
                 np.clip(self.integral + CONTROL_DT_S * err, -INTEGRAL_LIMIT_M_S, INTEGRAL_LIMIT_M_S,
                         out=self._pending_integral)
             else:
                 np.multiply(self.integral, INTEGRAL_DECAY, out=self._pending_integral)
-            obs[27:30] = self._pending_integral
+            obs[_L["position_error_integral"]] = self._pending_integral
         return obs
 
     def applied(self, action) -> None:

@@ -124,6 +124,7 @@ def gcs_track(path: str = typer.Argument(..., help="line | square | sine (the pa
               speed: float = typer.Option(0.2, help="m/s"),
               json_path: Path = typer.Option(None, "--json", help="write the tracking figures here")) -> None:
     """Stream a paper path as a moving target in the vehicle's time; print the tracking error."""
+    from flightsim.constants import CONTROL_DT_S
     from flightsim.paper import PATHS, TRAJECTORY_STEPS, path_length_m, trajectory
 
     if path not in PATHS:
@@ -131,7 +132,7 @@ def gcs_track(path: str = typer.Argument(..., help="line | square | sine (the pa
     if not (math.isfinite(speed) and speed > 0):
         usage_error(f"--speed must be a finite number > 0 m/s, got {speed}")
     # the paper's horizon at its two speeds, else one pass along the path
-    steps = TRAJECTORY_STEPS.get((path, speed)) or int(path_length_m(path) / (speed * 0.05))
+    steps = TRAJECTORY_STEPS.get((path, speed)) or int(path_length_m(path) / (speed * CONTROL_DT_S))
     traj = trajectory(path, speed, steps)
 
     def go(c):
