@@ -16,6 +16,9 @@ import time
 import numpy as np
 import pytest
 
+from mavlink_links import mavlink
+from tests.sitl import wait_until
+
 
 def _mavproxy_exe() -> str | None:
     exe = shutil.which("mavproxy.py") or os.path.join(os.path.dirname(sys.executable), "mavproxy.py")
@@ -59,6 +62,25 @@ class MavProxy:
             self.lines.append(line)
         raise AssertionError(f"MAVProxy never printed {text!r}; last lines:\n" + "\n".join(self.lines[-25:]))
 
+    def status(self, kind: str, timeout: float = 10.0) -> str:
+        """The latest ``kind`` message MAVProxy holds, as its ``status KIND`` prints it (asked
+        again every second until it holds one: it prints nothing before)."""
+        def ask() -> str | None:
+            self.send(f"status {kind}")
+            try:
+                return self.expect(f"{kind} {{", 1.0)
+            except AssertionError:
+                return None
+
+        return wait_until(ask, timeout, f"MAVProxy to hold a {kind}", poll_s=0.0)
+
+    def field(self, kind: str, name: str) -> int:
+        """An integer field of the latest ``kind`` message MAVProxy holds."""
+        line = self.status(kind)
+        found = re.search(rf"\b{name} : (\d+)", line)
+        assert found, f"no {name} in {line!r}"
+        return int(found.group(1))
+
     def close(self) -> None:
         try:
             self.p.stdin.close()  # EOF ends MAVProxy cleanly
@@ -85,8 +107,8 @@ def test_mavproxy_flies_30_s_with_no_link_loss_modes_by_number_and_rtl(stack, tm
     try:
         mp.expect("Detected vehicle 1:1", 30)
         mp.expect("online system 1", 10)
-        time.sleep(1.0)
-        assert not any("fence breach" in line.lower() for line in mp.lines)  # SYS_STATUS: inside the fence
+        health = mp.field("SYS_STATUS", "onboard_control_sensors_health")  # as MAVProxy read it
+        assert health & mavlink.MAV_SYS_STATUS_GEOFENCE, f"outside the fence: health {health:#x}"
         mp.send("arm throttle")
         mp.expect("COMPONENT_ARM_DISARM: ACCEPTED")
         mp.expect("ARMED")
@@ -99,7 +121,7 @@ def test_mavproxy_flies_30_s_with_no_link_loss_modes_by_number_and_rtl(stack, tm
         mp.expect("DO_SET_MODE: ACCEPTED")
         mp.send("position 0.5 0 0")  # a setpoint in LOITER: kept for OFFBOARD, not flown (PX4's rule)
         mp.expect("setpoint kept for OFFBOARD", 10)
-        time.sleep(10.0)  # ~30 s of vehicle time in all
+        wait_until(lambda: mp.field("ATTITUDE", "time_boot_ms") >= 30_000, 60, "30 s of vehicle time")
         mp.send("link")
         line = mp.expect("% loss", 10)
         assert "0 lost" in line and " 0.0% loss" in line, line
@@ -132,17 +154,8 @@ def test_mavsdk_health_in_air_goto_location_offboard_and_return_to_launch(stack)
         system = m.first_autopilot(20.0)
         assert system is not None, "MAVSDK found no autopilot"
         tel, act, off = Telemetry(system), Action(system), Offboard(system)
-
-        def wait(cond, timeout, what):
-            deadline = time.monotonic() + timeout
-            while time.monotonic() < deadline:
-                if cond():
-                    return
-                time.sleep(0.1)
-            raise AssertionError(f"timeout: {what}")
-
-        wait(lambda: abs(tel.position_velocity_ned().position.down_m) < 0.2, 10, "no position")
-        wait(lambda: tel.health_all_ok(), 10, f"health not ok before arming: {tel.health()}")
+        wait_until(lambda: abs(tel.position_velocity_ned().position.down_m) < 0.2, 10, "a position on the ground")
+        wait_until(lambda: tel.health_all_ok(), 10, lambda: f"health all ok before arming ({tel.health()})")
         assert tel.health().is_armable and not tel.in_air()
         q = tel.attitude_quaternion()
         assert abs(q.w) == pytest.approx(1.0, abs=1e-3)
@@ -151,10 +164,10 @@ def test_mavsdk_health_in_air_goto_location_offboard_and_return_to_launch(stack)
         home_down = tel.position_velocity_ned().position.down_m  # the airframe at rest, NED
         act.set_takeoff_altitude(1.5)
         act.arm()
-        wait(lambda: tel.armed(), 5, "not armed")
+        wait_until(lambda: tel.armed(), 5, "armed")
         act.takeoff()
-        wait(lambda: tel.in_air() and tel.position_velocity_ned().position.down_m < -1.4, 30, "no takeoff")
-        wait(lambda: tel.flight_mode().name == "HOLD", 10, "not holding after takeoff")
+        wait_until(lambda: tel.in_air() and tel.position_velocity_ned().position.down_m < -1.4, 30, "the takeoff")
+        wait_until(lambda: tel.flight_mode().name == "HOLD", 10, "HOLD after the takeoff")
 
         def dist_ned(n, e, d):
             p = tel.position_velocity_ned().position
@@ -163,21 +176,21 @@ def test_mavsdk_health_in_air_goto_location_offboard_and_return_to_launch(stack)
         # goto_location: DO_REPOSITION, flown in HOLD; 0.8 m north of home, 1.6 m up
         lat = home.latitude_deg + math.degrees(0.8 / 6_378_137.0)
         act.goto_location(lat, home.longitude_deg, home.absolute_altitude_m + 1.6, float("nan"))
-        wait(lambda: dist_ned(0.8, 0.0, home_down - 1.6) < 0.15, 30,
-             f"goto_location not reached ({dist_ned(0.8, 0.0, home_down - 1.6):.2f} m)")
+        wait_until(lambda: dist_ned(0.8, 0.0, home_down - 1.6) < 0.15, 30,
+                   lambda: f"the goto_location target ({dist_ned(0.8, 0.0, home_down - 1.6):.2f} m from it)")
         assert tel.flight_mode().name == "HOLD"
         off.set_position_ned(PositionNedYaw(1.0, 0.5, -1.8, 0.0))  # MAVSDK streams it from here on
         off.start()
-        wait(lambda: tel.flight_mode().name == "OFFBOARD", 5, "not in offboard")
-        wait(lambda: dist_ned(1.0, 0.5, -1.8) < 0.15, 30,
-             f"offboard setpoint not reached ({dist_ned(1.0, 0.5, -1.8):.2f} m)")
+        wait_until(lambda: tel.flight_mode().name == "OFFBOARD", 5, "OFFBOARD")
+        wait_until(lambda: dist_ned(1.0, 0.5, -1.8) < 0.15, 30,
+                   lambda: f"the offboard setpoint ({dist_ned(1.0, 0.5, -1.8):.2f} m from it)")
         off.stop()
         act.return_to_launch()
-        wait(lambda: tel.flight_mode().name == "RETURN_TO_LAUNCH", 5, "not returning")
-        wait(lambda: not tel.armed(), 60, "did not return, land and disarm")
+        wait_until(lambda: tel.flight_mode().name == "RETURN_TO_LAUNCH", 5, "RETURN_TO_LAUNCH")
+        wait_until(lambda: not tel.armed(), 60, "the return, landing and disarm")
         p = tel.position_velocity_ned().position
         assert math.hypot(p.north_m, p.east_m) < 0.2 and p.down_m > -0.1  # landed at home
-        wait(lambda: not tel.in_air(), 5, "in_air still true after landing")
+        wait_until(lambda: not tel.in_air(), 5, "in_air false after the landing")
     finally:
         m.destroy()
 
