@@ -22,9 +22,10 @@ SHIPPED_LOG = Path(__file__).resolve().parents[1] / "policy" / "weights" / "trai
 
 
 def _ours(cfg, obs, act, rew, nxt, done, updates: int, repeats: int) -> float:
-    from training.sac import SAC, ReplayBuffer
+    from training.sac import ReplayBuffer
+    from training.sac_fast import make_agent
 
-    agent = SAC(cfg)
+    agent = make_agent(cfg)
     buf = ReplayBuffer(len(obs))
     buf.add(obs, act, rew, nxt, done)
     gen = torch.Generator().manual_seed(0)

@@ -82,7 +82,8 @@ def test_lands_from_2m_softly_and_cuts_motors():
 
 def test_gains_fly_the_default_model_on_hard_starts():
     """Pins the documented gains: the hardest robustness corners (all angles at +-0.78) survive."""
-    from training.evaluate import EpisodeSpec, PidAgent, run_episodes
+    from firmware_bridge.pid_agents import PidAgent
+    from training.evaluate import EpisodeSpec, run_episodes
     from training.protocols import robustness_start_states
 
     hard = [s for s in robustness_start_states() if np.count_nonzero(np.abs(s.quaternion_wxyz[1:]) > 0.1) >= 3]
@@ -96,9 +97,10 @@ def test_recovers_from_upside_down_and_from_pitch_90():
     """The recovery protocol's two starts, (0, 0, 6) m z-up at pitch 90 deg and at roll 180 deg:
     the plain geometric attitude error is sin(angle) * axis, which is 0 upside down, so without
     the held error beyond 90 degrees the controller asks for no rotation and falls inverted."""
+    from firmware_bridge.pid_agents import PidAgent
     from training import evaluate as E
 
-    summary, _ = E.recovery(E.PidAgent())
+    summary, _ = E.recovery(PidAgent())
     assert summary["survived"] and summary["final_distance_m"] < 0.05
     assert summary["upside_down"]["survived"] and summary["upside_down"]["final_distance_m"] < 0.05
 
@@ -120,7 +122,8 @@ def test_attitude_error_is_the_geometric_one_within_90_degrees_and_turns_beyond(
 
 
 def _observation_pid_final_distances(position_i, collective_i, perturbations) -> list[float]:
-    from training.evaluate import PAPER_EPISODE, EpisodeSpec, ObservationPidAgent, run_episodes
+    from firmware_bridge.pid_agents import ObservationPidAgent
+    from training.evaluate import PAPER_EPISODE, EpisodeSpec, run_episodes
     from training.protocols import robustness_start_states
 
     starts = robustness_start_states()[::27]  # 8 of the 216
@@ -146,8 +149,8 @@ def test_the_observation_pid_removes_a_model_error_offset_through_the_observatio
 def test_the_observation_pid_is_a_function_of_the_observation():
     """No state of its own: the same observations in another order, or again, give the same
     actions (what makes its clone exact); it refuses the paper's 22-value observation."""
+    from firmware_bridge.pid_agents import ObservationPidAgent
     from training.env import ArDroneGoToTargetEnv
-    from training.evaluate import ObservationPidAgent
 
     env = ArDroneGoToTargetEnv(observation="general")
     obs, _ = env.reset(seed=4)

@@ -202,7 +202,8 @@ def test_an_actor_records_its_observation_and_refuses_another():
 
 
 def test_evaluators_take_wrapped_envs_and_the_pid_sees_the_sensors():
-    from training.evaluate import EpisodeSpec, PidAgent, make_env, run_episodes
+    from firmware_bridge.pid_agents import PidAgent
+    from training.evaluate import EpisodeSpec, make_env, run_episodes
 
     agent = PidAgent()
     specs = [EpisodeSpec(START, {"max_steps": 60})]

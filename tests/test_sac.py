@@ -8,17 +8,18 @@ import json
 import os
 import signal
 import subprocess
-import time
 
 import numpy as np
 import pytest
 import torch
 
 from policy.actor import NumpyActor, load_actor
-from tests.sitl import ROOT, UAV
-from training.sac import SAC, ReplayBuffer, load_checkpoint, train
+from tests.sitl import ROOT, UAV, wait_until
+from training.imitation import ExpertLabels, imitate_expert
+from training.sac import SAC, ReplayBuffer
 from training.sac_config import RECIPES, SACConfig
-from training.sac_fast import twin_q_gradients, views_of
+from training.sac_fast import FastSAC, make_agent, twin_q_gradients, views_of
+from training.trainer import RunState, load_checkpoint, train
 
 TINY = {"total_env_steps": 1600, "learning_starts": 800, "num_envs": 8, "batch_size": 64,
         "critic_hidden": [32, 32], "actor_hidden": [16, 16], "eval_every_env_steps": 800,
@@ -59,10 +60,11 @@ def test_reward_weights_and_randomisation_ranges_are_config_fields_a_sweep_can_s
             SACConfig.from_dict(bad)
 
 
-@pytest.mark.parametrize("variant", ["twin_q", "paper"])
-def test_updates_are_finite_and_move_the_networks(variant):
-    cfg = SACConfig.from_dict({**TINY, "variant": variant})
-    agent = SAC(cfg)
+@pytest.mark.parametrize("variant, manual", [("twin_q", True), ("twin_q", False), ("paper", False)])
+def test_updates_are_finite_and_move_the_networks(variant, manual):
+    cfg = SACConfig.from_dict({**TINY, "variant": variant, "manual_gradients": manual})
+    agent = make_agent(cfg)
+    assert isinstance(agent, FastSAC) == manual
     buf = ReplayBuffer(1000)
     rng = np.random.default_rng(0)
     n = 500
@@ -87,7 +89,7 @@ def test_short_training_fills_buffer_writes_artifacts_and_round_trips(tmp_path):
     assert len(rows) == 2 and all(np.isfinite(float(r["critic_loss"])) for r in rows)
     ckpt = load_checkpoint(tmp_path / "checkpoint.pt")
     assert len(ckpt["buffer"]["rew"]) == cfg.total_env_steps
-    agent = SAC(SACConfig.from_dict(ckpt["config"]))
+    agent = make_agent(SACConfig.from_dict(ckpt["config"]))
     agent.load(ckpt["agent"])
     for a, b in zip(agent.actor.state_dict().values(), ckpt["agent"]["actor"].values(), strict=True):
         assert torch.equal(a, b)
@@ -101,7 +103,7 @@ def test_short_training_fills_buffer_writes_artifacts_and_round_trips(tmp_path):
 
 def test_envelope_validation_flies_its_own_envelope_starts_and_counts_their_survivors():
     from training.evaluate import envelope_specs
-    from training.sac import VALIDATION_ENVELOPE_SEED, VALIDATION_ENVELOPE_STARTS, evaluate_actor, validation_score
+    from training.trainer import VALIDATION_ENVELOPE_SEED, VALIDATION_ENVELOPE_STARTS, evaluate_actor, validation_score
 
     # not the starts `uav eval envelope` judges (seed 0): a checkpoint is not chosen on its test set
     ours = envelope_specs(VALIDATION_ENVELOPE_STARTS, VALIDATION_ENVELOPE_SEED)
@@ -132,13 +134,18 @@ def test_resume_continues_after_sigkill(tmp_path):
     p = subprocess.Popen(UAV + ["train", "--run-dir", str(run), "--config", str(tmp_path / "cfg.json"),
                                 "--no-progress"], cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
                          start_new_session=True)
-    deadline = time.monotonic() + 240
-    while time.monotonic() < deadline and not (run / "checkpoint.pt").exists():
-        time.sleep(0.2)
-    time.sleep(1.0)
-    os.killpg(p.pid, signal.SIGKILL)
-    p.wait()
-    killed_at = load_checkpoint(run / "checkpoint.pt")["run_state"]["env_steps"]
+    def checkpointed_steps() -> int:  # 0 until a checkpoint is there and readable
+        try:
+            return load_checkpoint(run / "checkpoint.pt")["run_state"]["env_steps"]
+        except (FileNotFoundError, ValueError):
+            return 0
+
+    try:  # killed once a checkpoint past the first is written: mid-run, with a buffer to restore
+        wait_until(lambda: checkpointed_steps() >= 800, 240, "a second checkpoint", poll_s=0.1)
+    finally:
+        os.killpg(p.pid, signal.SIGKILL)
+        p.wait()
+    killed_at = checkpointed_steps()
     assert 0 < killed_at < 4000
     # a resume that would change the run is refused, naming what differs; nothing is trained
     r = subprocess.run(UAV + ["train", "--run-dir", str(run), "--resume", "--seed", "7", "--no-progress"],
@@ -199,10 +206,10 @@ def test_shipped_policy_loads_without_the_training_code():
                                                              (True, [32, 32, 24], [16, 16, 8], 0.0),
                                                              (True, [48, 40], [24, 16], 0.7)])
 def test_hand_written_gradients_equal_autograd_of_the_loss(autotune, critic, actor, bc_weight):
-    """The fast path's gradients are those of the readable loss (``_twin_q_loss``), the
+    """The fast path's gradients are those of the readable loss (``SAC.loss``), the
     behaviour-cloning anchor included."""
     cfg = SACConfig.from_dict({**TINY, "critic_hidden": critic, "actor_hidden": actor, "autotune_alpha": autotune})
-    agent = SAC(cfg)
+    agent = FastSAC(cfg)
     agent.bc_weight = bc_weight
     buf = ReplayBuffer(400)
     rng = np.random.default_rng(3)
@@ -212,11 +219,11 @@ def test_hand_written_gradients_equal_autograd_of_the_loss(autotune, critic, act
             rng.uniform(size=n) < 0.2, rng.uniform(-1, 1, (n, 4)).astype(np.float32))
     batch = buf.sample(128, torch.Generator().manual_seed(0))
     noise = torch.randn(256, 4)
-    loss, ref_stats = agent._twin_q_loss(batch, noise)
+    loss, ref_stats = agent.loss(batch, noise)
     wrt = [p for p in agent.trained if p.requires_grad]
     reference = dict(zip(wrt, torch.autograd.grad(loss, wrt), strict=True))
     with torch.no_grad():
-        flat, *stats = agent._hand_gradients(batch, noise)
+        flat, *stats = agent.hand_gradients(batch, noise)
     grads = dict(zip(agent.trained, views_of(flat, agent.trained), strict=True))
     for p, g in reference.items():
         assert torch.allclose(grads[p], g, rtol=1e-4, atol=1e-6 * float(g.abs().max() + 1e-3)), p.shape
@@ -226,8 +233,8 @@ def test_hand_written_gradients_equal_autograd_of_the_loss(autotune, critic, act
 
 def test_compiled_gradients_equal_eager_ones():
     cfg = SACConfig.from_dict({**TINY, "critic_hidden": [64, 64, 64], "batch_size": 256})
-    eager = SAC(cfg)
-    compiled = SAC(dataclasses.replace(cfg, compile=True))
+    eager = FastSAC(cfg)
+    compiled = FastSAC(dataclasses.replace(cfg, compile=True))
     compiled.load(eager.state())
     buf = ReplayBuffer(1000)
     rng = np.random.default_rng(5)
@@ -237,32 +244,48 @@ def test_compiled_gradients_equal_eager_ones():
     batch = buf.sample(256, torch.Generator().manual_seed(1))
     noise = torch.randn(512, 4)
     with torch.no_grad():
-        a, *_ = eager._hand_gradients(batch, noise)
-        b, *_ = compiled._hand_gradients(batch, noise)
+        a, *_ = eager.hand_gradients(batch, noise)
+        b, *_ = compiled.hand_gradients(batch, noise)
     assert compiled._gradients is not twin_q_gradients  # really compiled (a C++ toolchain is present)
     assert torch.allclose(a, b, rtol=1e-4, atol=1e-6 * float(a.abs().max()))
 
 
-def test_manual_and_autograd_training_steps_agree():
+@pytest.mark.parametrize("frozen", [False, True])
+def test_the_fast_path_trains_as_the_autograd_update(frozen):
+    """``manual_gradients`` picks the agent: FastSAC (hand-written gradient, flat Adam) and SAC
+    (autograd of ``SAC.loss``, torch.optim.Adam), from the same initial networks and on the same
+    minibatches and noise, end ten updates at the same actor, critics, targets and temperature;
+    with the actor frozen (the critic warm-up) both leave the actor and temperature where they were."""
     cfg = SACConfig.from_dict(TINY)
     buf = ReplayBuffer(500)
     rng = np.random.default_rng(4)
     buf.add(rng.normal(size=(500, 22)).astype(np.float32), rng.uniform(-1, 1, (500, 4)).astype(np.float32),
             rng.normal(size=500).astype(np.float32), rng.normal(size=(500, 22)).astype(np.float32),
-            np.zeros(500, bool))
-    weights = []
-    torch.manual_seed(7)
-    initial = SAC(cfg).flat.clone()
+            np.zeros(500, bool), rng.uniform(-1, 1, (500, 4)).astype(np.float32))
+
+    def weights(agent) -> torch.Tensor:
+        st = agent.state()
+        parts = [*st["actor"].values(), *st["q"].values(), *st["q_target"].values(), st["log_alpha"]]
+        return torch.cat([t.reshape(-1) for t in parts])
+
+    runs = []
     for manual in (True, False):
         torch.manual_seed(7)
-        agent = SAC(dataclasses.replace(cfg, manual_gradients=manual))
-        assert torch.equal(agent.flat, initial)
+        agent = make_agent(dataclasses.replace(cfg, manual_gradients=manual))
+        assert isinstance(agent, FastSAC) == manual
+        initial = weights(agent)
+        agent.bc_weight, agent.actor_frozen = 0.5, frozen
         gen = torch.Generator().manual_seed(0)
         for _ in range(10):
             agent.update(buf.sample(cfg.batch_size, gen))
-        weights.append(torch.cat([agent.flat, agent.flat_target]))
-    assert torch.allclose(weights[0], weights[1], atol=1e-5)
-    assert (weights[0][:len(initial)] - initial).abs().max() > 1e-3
+        runs.append((initial, weights(agent), agent))
+    (init_fast, fast, agent), (init_auto, auto, _) = runs
+    assert torch.equal(init_fast, init_auto)
+    assert torch.allclose(fast, auto, atol=1e-5), float((fast - auto).abs().max())
+    n_actor = sum(p.numel() for p in agent.actor.parameters())
+    moved = (fast - init_fast).abs()
+    assert moved[n_actor:].max() > 1e-3  # the critics learn either way
+    assert (moved[:n_actor].max() > 1e-3) != frozen and (moved[-1] > 0) != frozen
 
 
 def test_flat_adam_matches_torch_adam():
@@ -291,7 +314,8 @@ def test_the_paper_variant_fits_its_value_and_moves_its_target_by_tau():
     the target V follows by exactly tau per update (Haarnoja et al. 2018, v1)."""
     cfg = SACConfig.from_dict({**TINY, "variant": "paper", "gamma": 0.5, "tau": 0.01, "critic_lr": 3e-3,
                                "autotune_alpha": False, "alpha": 0.01})
-    agent = SAC(cfg)
+    agent = make_agent(cfg)
+    assert type(agent) is SAC
     n = 256
     obs = np.zeros((n, 22), dtype=np.float32)
     buf = ReplayBuffer(n)
@@ -329,40 +353,68 @@ def test_the_buffer_keeps_the_expert_labels_through_a_checkpoint_and_reads_old_o
 
 
 def test_demonstrations_are_checked():
-    for bad, message in (({"demonstrations": "mpc"}, "demonstrations must be one of"),
-                         ({"demonstrations": "pid", "variant": "paper"}, "need variant 'twin_q'"),
-                         ({"bc_weight": -1.0}, "bc_weight must be"),
-                         ({"imitation_rounds": 0}, "imitation_rounds must be > 0"),
-                         ({"imitation_log_std": 3.0}, "imitation_log_std must be in"),
-                         ({"imitation_final_lr": 2e-3}, "imitation_final_lr must be a finite number in"),
-                         ({"imitation_final_lr": 0.0}, "imitation_final_lr must be a finite number in"),
-                         ({"expert_gains": {"pos_gain": 2}}, "unknown expert_gains field 'pos_gain'"),
+    for bad, message in (({"demonstrator": "mpc"}, r"imitation\.demonstrator must be one of"),
+                         ({"demonstrator": "pid", "variant": "paper"}, "needs variant 'twin_q'"),
+                         ({"bc_weight": -1.0}, r"imitation\.bc_weight must be"),
+                         ({"rounds": 0}, r"imitation\.rounds must be > 0"),
+                         ({"log_std": 3.0}, r"imitation\.log_std must be in"),
+                         ({"final_lr": 2e-3}, r"imitation\.final_lr must be a finite number in"),
+                         ({"final_lr": 0.0}, r"imitation\.final_lr must be a finite number in"),
+                         ({"expert_gains": {"pos_gain": 2}}, "unknown imitation.expert_gains field 'pos_gain'"),
                          ({"expert_gains": {"pos_p": [1, 2]}}, "pos_p must be 3 finite"),
-                         ({"expert_gains": {"max_speed_xy": -1}}, "max_speed_xy must be 1 finite")):
+                         ({"expert_gains": {"max_speed_xy": -1}}, "max_speed_xy must be 1 finite"),
+                         ({"rounds": "8"}, r"'imitation\.rounds' must be an integer"),
+                         ({"round": 8}, r"unknown config field.*imitation\.round'")):
+        section = {k: v for k, v in bad.items() if k != "variant"}
         with pytest.raises(ValueError, match=message):
-            SACConfig.from_dict({**TINY, **bad})
+            SACConfig.from_dict({**TINY, "variant": bad.get("variant", "twin_q"), "imitation": section})
+    with pytest.raises(ValueError, match="'imitation' must be an object"):
+        SACConfig.from_dict({"imitation": [1]})
+
+
+def test_the_imitation_section_loads_nested_dotted_and_from_the_flat_names_of_older_configs():
+    """The shipped weights' train_config.json and older run folders give the section's fields
+    flat (``imitation_rounds``, ``demonstrations``, ``bc_weight``, ...); they load into the same
+    config as the nested form, which is what a config is written as now; layers merge field by field."""
+    from training.sac_config import FLAT_IMITATION_KEYS
+
+    shipped = json.loads((ROOT / "policy" / "weights" / "general" / "train_config.json").read_text())
+    assert set(FLAT_IMITATION_KEYS) & set(shipped) and "imitation" not in shipped
+    cfg = SACConfig.from_dict(shipped)
+    assert cfg.imitation.demonstrator == shipped["demonstrations"]
+    assert cfg.imitation.rounds == shipped["imitation_rounds"]
+    assert cfg.imitation.expert_gains == shipped["expert_gains"] and cfg.seed == shipped["seed"]
+    written = cfg.to_json()
+    assert isinstance(written["imitation"], dict) and not set(FLAT_IMITATION_KEYS) & set(written)
+    assert SACConfig.from_dict(written) == cfg == SACConfig.from_dict(json.loads(json.dumps(written)))
+    nested = SACConfig.from_dict({"recipe": "general", "imitation": {"rounds": 3, "lr": 2e-3}})
+    dotted = SACConfig.from_dict({"recipe": "general", "imitation.rounds": 3, "imitation.lr": 2e-3})
+    flat = SACConfig.from_dict({"recipe": "general", "imitation_rounds": 3, "imitation_lr": 2e-3})
+    assert nested == dotted == flat and nested.imitation.demonstrator == "observation_pid"  # the rest: the recipe's
+    layered = SACConfig.from_dict(written, {"imitation": {"rounds": 3}}, {"seed": 9})
+    assert layered.imitation.rounds == 3 and layered.imitation.lr == cfg.imitation.lr and layered.seed == 9
+    assert layered.differences(cfg) == [f"seed: 9 != {cfg.seed}", f"imitation.rounds: 3 != {cfg.imitation.rounds}"]
 
 
 def test_each_rounds_cloning_anneals_to_the_final_rate():
-    """imitation_final_lr: every round starts at imitation_lr and ends at the final rate along a
+    """imitation.final_lr: every round starts at imitation.lr and ends at the final rate along a
     half cosine, falling all the way; without it the rate is constant."""
-    from training.sac import cloning_lr
+    from training.imitation import cloning_lr
 
-    cfg = SACConfig.from_dict({**TINY, "imitation_lr": 1e-3, "imitation_final_lr": 1e-5,
-                               "imitation_updates_per_round": 101})
-    rates = [cloning_lr(cfg, u) for u in range(101)]
+    cfg = SACConfig.from_dict({**TINY, "imitation": {"lr": 1e-3, "final_lr": 1e-5, "updates_per_round": 101}})
+    rates = [cloning_lr(cfg.imitation, u) for u in range(101)]
     assert rates[0] == pytest.approx(1e-3) and rates[-1] == pytest.approx(1e-5)
     assert rates[50] == pytest.approx(0.5 * (1e-3 + 1e-5))
     assert all(a > b for a, b in zip(rates[:-1], rates[1:], strict=True))
-    constant = SACConfig.from_dict({**TINY, "imitation_lr": 1e-3})
-    assert {cloning_lr(constant, u) for u in range(0, 2000, 97)} == {1e-3}
+    constant = SACConfig.from_dict({**TINY, "imitation": {"lr": 1e-3}})
+    assert {cloning_lr(constant.imitation, u) for u in range(0, 2000, 97)} == {1e-3}
 
 
 def test_the_matching_loss_pulls_by_the_action_error_even_at_the_motor_limits():
-    """imitation_loss 'matching': the gradient on the actor's mean is tanh(mean) - label per motor
+    """imitation.loss 'matching': the gradient on the actor's mean is tanh(mean) - label per motor
     (no tanh slope, so a label at a limit still pulls a mean far out), the loss is zero at the fit
     and positive elsewhere; 'squared' keeps the slope, which vanishes out there."""
-    from training.sac import cloning_loss
+    from training.imitation import cloning_loss
 
     class Mean(torch.nn.Module):
         def __init__(self, values):
@@ -377,7 +429,7 @@ def test_the_matching_loss_pulls_by_the_action_error_even_at_the_motor_limits():
     labels = torch.tensor([[0.3, -1.0, 1.0, 0.5]])
     grads = {}
     for loss_name in ("matching", "squared"):
-        cfg = SACConfig.from_dict({**TINY, "recipe": "general", "imitation_loss": loss_name})
+        cfg = SACConfig.from_dict({**TINY, "recipe": "general", "imitation": {"loss": loss_name}}).imitation
         mean = Mean([0.3, 3.0, -3.0, 0.0])  # motors 2 and 3 saturated the wrong way
         loss = cloning_loss(mean, upright, labels, cfg)
         loss.backward()
@@ -388,14 +440,14 @@ def test_the_matching_loss_pulls_by_the_action_error_even_at_the_motor_limits():
     expected = torch.tanh(torch.tensor([0.3, 3.0, -3.0, 0.0])) - labels[0]
     assert torch.allclose(grads["matching"], expected, atol=1e-6)
     assert grads["matching"][1].abs() > 1.9 and grads["squared"][1].abs() < 0.1  # the slope at |mean| = 3
-    with pytest.raises(ValueError, match="imitation_loss must be one of"):
-        SACConfig.from_dict({**TINY, "imitation_loss": "huber"})
+    with pytest.raises(ValueError, match=r"imitation\.loss must be one of"):
+        SACConfig.from_dict({**TINY, "imitation": {"loss": "huber"}})
 
 
 def test_the_anchor_pulls_the_actor_to_the_experts_action():
     """With a large bc_weight, SAC's actor update moves the actor's action to the expert's."""
     cfg = SACConfig.from_dict({**TINY, "actor_lr": 3e-3})
-    agent = SAC(cfg)
+    agent = make_agent(cfg)
     rng = np.random.default_rng(2)
     n = 256
     obs = rng.normal(size=(n, 22)).astype(np.float32)
@@ -422,16 +474,16 @@ def test_imitation_clones_the_pid_and_warms_the_critics_with_the_actor_held(demo
     fly the actor; the cloned actor's actions come close to the PID's on states it has not
     seen and it flies the paper's starts on its own; the critic warm-up moves the critics,
     not the actor."""
-    from training.sac import ExpertLabels, RunState, imitate_expert
     from training.vec_env import VecArDrone
 
-    cfg = SACConfig.from_dict({**TINY, "recipe": "general", "demonstrations": demonstrator, "num_envs": 16,
-                               "total_env_steps": 10_000, "imitation_final_lr": None,  # a constant rate: 600 updates
-                               "imitation_rounds": 3, "imitation_env_steps_per_round": 1600,
-                               "imitation_updates_per_round": 600, "critic_warmup_updates": 30, "batch_size": 64,
-                               "actor_hidden": [64, 64], "buffer_size": 10_000, "observation": "general"})
+    cfg = SACConfig.from_dict({**TINY, "recipe": "general", "num_envs": 16, "total_env_steps": 10_000,
+                               "batch_size": 64, "actor_hidden": [64, 64], "buffer_size": 10_000,
+                               "observation": "general",
+                               "imitation": {"demonstrator": demonstrator, "final_lr": None,  # constant: 600 updates
+                                             "rounds": 3, "env_steps_per_round": 1600, "updates_per_round": 600,
+                                             "critic_warmup_updates": 30}})
     torch.manual_seed(0)
-    agent = SAC(cfg)
+    agent = make_agent(cfg)
     env_kwargs = {"observation": "general"}
     vec = VecArDrone(16, seed=3, env_kwargs=env_kwargs)
     held = VecArDrone(16, seed=99, env_kwargs=env_kwargs)  # other episodes, the PID flying
@@ -491,14 +543,13 @@ def test_imitation_clones_the_pid_and_warms_the_critics_with_the_actor_held(demo
 def test_a_run_that_ends_with_the_imitation_skips_the_critic_warm_up():
     """The general recipe stops after its DAgger rounds: no SAC follows, so the critic warm-up
     (there for SAC's first steps) is not spent; the critics stay as initialised."""
-    from training.sac import ExpertLabels, RunState, imitate_expert
     from training.vec_env import VecArDrone
 
     cfg = SACConfig.from_dict({**TINY, "recipe": "general", "observation": "general", "num_envs": 8,
-                               "imitation_rounds": 1, "imitation_env_steps_per_round": 800,
-                               "total_env_steps": 800, "imitation_updates_per_round": 20,
-                               "critic_warmup_updates": 50})
-    agent = SAC(cfg)
+                               "total_env_steps": 800,
+                               "imitation": {"rounds": 1, "env_steps_per_round": 800, "updates_per_round": 20,
+                                             "critic_warmup_updates": 50}})
+    agent = make_agent(cfg)
     critics = {k: v.clone() for k, v in agent.q.state_dict().items()}
     vec = VecArDrone(8, seed=3, env_kwargs={"observation": "general"})
 
@@ -513,17 +564,16 @@ def test_a_run_that_ends_with_the_imitation_skips_the_critic_warm_up():
 
 @pytest.mark.parametrize("log_std", [None, -2.4])
 def test_the_imitation_sets_the_exploration_width_when_asked(log_std):
-    """imitation_log_std: the cloning fits the actor's log std too, so SAC starts exploring at that
+    """imitation.log_std: the cloning fits the actor's log std too, so SAC starts exploring at that
     width; without it the log-std head stays where its initialisation and the cloned trunk put it."""
-    from training.sac import ExpertLabels, RunState, imitate_expert
     from training.vec_env import VecArDrone
 
-    cfg = SACConfig.from_dict({**TINY, "recipe": "general", "demonstrations": "pid", "observation": "general",
-                               "num_envs": 8, "imitation_rounds": 1, "imitation_env_steps_per_round": 800,
-                               "imitation_updates_per_round": 300, "critic_warmup_updates": 0,
-                               "imitation_log_std": log_std})
+    cfg = SACConfig.from_dict({**TINY, "recipe": "general", "observation": "general", "num_envs": 8,
+                               "imitation": {"demonstrator": "pid", "rounds": 1, "env_steps_per_round": 800,
+                                             "updates_per_round": 300, "critic_warmup_updates": 0,
+                                             "log_std": log_std}})
     torch.manual_seed(0)
-    agent = SAC(cfg)
+    agent = make_agent(cfg)
     vec = VecArDrone(8, seed=3, env_kwargs={"observation": "general"})
     buffer = ReplayBuffer(2000, 30)
 
@@ -544,14 +594,16 @@ def test_the_imitation_sets_the_exploration_width_when_asked(log_std):
 def test_expert_gains_go_over_the_firmwares():
     from firmware_bridge.controller import DEFAULT_GAINS
 
-    gains = SACConfig.from_dict({"expert_gains": {"pos_p": [2.6, 2.6, 2.8], "max_speed_xy": 2}}).demonstrator_gains()
+    cfg = SACConfig.from_dict({"imitation": {"expert_gains": {"pos_p": [2.6, 2.6, 2.8], "max_speed_xy": 2}}})
+    gains = cfg.imitation.demonstrator_gains()
     assert gains.pos_p == (2.6, 2.6, 2.8) and gains.max_speed_xy == 2.0 and gains.vel_p == DEFAULT_GAINS.vel_p
 
 
 def test_the_cloning_loss_weights_the_states_turned_over():
-    """imitation_inverted_weight: a state with the body z axis above the horizon (R[2,2] < 0)
+    """imitation.inverted_weight: a state with the body z axis above the horizon (R[2,2] < 0)
     counts that many times in the cloning loss; upright ones once; 1.0 is the plain mean."""
-    from training.sac import BODY_Z_DOWN, Actor, cloning_loss
+    from training.imitation import BODY_Z_DOWN, cloning_loss
+    from training.sac import Actor
 
     torch.manual_seed(0)
     actor = Actor((8,), obs_size=30)
@@ -561,31 +613,31 @@ def test_the_cloning_loss_weights_the_states_turned_over():
     with torch.no_grad():
         err = ((torch.tanh(actor(obs)[0]) - expert) ** 2).sum(1)
     for weight in (1.0, 5.0):
-        cfg = SACConfig.from_dict({"recipe": "general", "imitation_inverted_weight": weight})
+        cfg = SACConfig.from_dict({"recipe": "general", "imitation": {"inverted_weight": weight}}).imitation
         w = torch.tensor([1.0, 1.0, 1.0, weight, weight, 1.0])
         with torch.no_grad():
             assert torch.isclose(cloning_loss(actor, obs, expert, cfg), (w * err).sum() / w.sum())
-    with pytest.raises(ValueError, match="imitation_inverted_weight"):
-        SACConfig.from_dict({"imitation_inverted_weight": 0})
+    with pytest.raises(ValueError, match=r"imitation\.inverted_weight"):
+        SACConfig.from_dict({"imitation": {"inverted_weight": 0}})
 
 
 def test_the_observation_pid_needs_the_general_observation_and_three_gains():
     with pytest.raises(ValueError, match="observation_pid.*'general' observation"):
-        SACConfig.from_dict({"demonstrations": "observation_pid"})
+        SACConfig.from_dict({"imitation": {"demonstrator": "observation_pid"}})
     with pytest.raises(ValueError, match="expert_position_i must be 3"):
-        SACConfig.from_dict({"recipe": "general", "expert_position_i": [1.0, 1.0]})
+        SACConfig.from_dict({"recipe": "general", "imitation": {"expert_position_i": [1.0, 1.0]}})
     with pytest.raises(ValueError, match="expert_position_i.*a list of numbers"):
-        SACConfig.from_dict({"recipe": "general", "expert_position_i": "1"})
-    cfg = SACConfig.from_dict({"recipe": "general", "demonstrations": "observation_pid",
-                               "expert_position_i": [0.5, 0.5, 2]})
-    assert cfg.expert_position_i == (0.5, 0.5, 2.0)
+        SACConfig.from_dict({"recipe": "general", "imitation": {"expert_position_i": "1"}})
+    cfg = SACConfig.from_dict({"recipe": "general", "imitation": {"demonstrator": "observation_pid",
+                                                                  "expert_position_i": [0.5, 0.5, 2]}})
+    assert cfg.imitation.expert_position_i == (0.5, 0.5, 2.0)
     assert SACConfig.from_dict(cfg.to_json()) == cfg
 
 
 def test_sigterm_during_the_imitation_stops_at_once_and_a_resume_imitates_again(tmp_path):
-    cfg = {**TINY, "recipe": "general", "demonstrations": "pid", "total_env_steps": 9600,
-           "imitation_rounds": 2, "imitation_env_steps_per_round": 4000, "imitation_updates_per_round": 50,
-           "critic_warmup_updates": 10, "eval_every_env_steps": 100_000, "validation": "paper",
+    cfg = {**TINY, "recipe": "general", "total_env_steps": 9600, "eval_every_env_steps": 100_000,
+           "validation": "paper", "imitation": {"demonstrator": "pid", "rounds": 2, "env_steps_per_round": 4000,
+                                                "updates_per_round": 50, "critic_warmup_updates": 10},
            "buffer_size": 20_000}
     (tmp_path / "cfg.json").write_text(json.dumps(cfg))
     run = tmp_path / "run"

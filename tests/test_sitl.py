@@ -63,10 +63,10 @@ def test_parity_through_a_handover_from_the_baseline_to_the_companion(stack):
     """The baseline flies first (POSCTL), then OFFBOARD hands over to the companion mid-flight: the
     companion's previous-action input is the baseline's last action, as in an env rollout that
     switches controller at the same step, so the flight matches it within 1 mm."""
+    from firmware_bridge.pid_agents import PidAgent
     from flightsim.model import state_at
     from policy.actor import load_actor
     from training.env import ArDroneGoToTargetEnv
-    from training.evaluate import PidAgent
 
     actor = load_actor("paper")  # the paper's observation has no integral to restart at the handover
     start = state_at(START[:3], euler=START[3:])

@@ -1,5 +1,13 @@
 """The SAC trainer's typed config (every knob, one docstring each) and its named recipes.
 
+``SACConfig`` holds the algorithm's and the run's fields flat; everything about learning from a
+demonstrator (DAgger from the PID, the cloning, the anchor) is its nested section
+``SACConfig.imitation``, an :class:`ImitationConfig`.  A config loads from JSON-like values
+(``SACConfig.from_dict``: ``uav train --config C.json``, a run's config.json, a sweep's trials)
+over a named recipe's; the section is given nested (``{"imitation": {"rounds": 8}}``) or dotted
+(``{"imitation.rounds": 8}``), and the flat names of configs written before the section
+(``imitation_rounds``, ``demonstrations``, ``bc_weight``, ...: ``FLAT_IMITATION_KEYS``) still load.
+
 Named recipes:
 - ``fast`` (shipped): twin Q with target networks, automatic entropy temperature, a small
   batch of in-process environments and fewer updates per environment step, small deep
@@ -20,10 +28,110 @@ import typing
 from dataclasses import dataclass, field, fields
 
 from policy.observation import OBSERVATION_SIZES
+from training.config_types import check_fields, jsonable, typed
 from training.rewards import REWARDS, RewardWeights
 
 LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0
 """The actor's log standard deviation is squashed into this range (CleanRL's bounds)."""
+
+
+@dataclass
+class ImitationConfig:
+    """Learning from a demonstrator (training/imitation.py): DAgger before SAC, the anchor during it."""
+
+    demonstrator: str = "none"
+    """'none', 'pid' or 'observation_pid': before SAC the actor imitates a demonstrator by DAgger
+    (training.imitation.imitate_expert) and those flights fill the replay buffer; it keeps labelling
+    the states SAC visits while ``bc_weight`` is above 0.  'pid' is the firmware's cascaded PID
+    (its labels depend on its integrators, which no observation holds); 'observation_pid' the
+    same cascade flying from the 'general' observation alone, the observation's error integral
+    in place of its integrators (firmware_bridge.pid_agents.ObservationPidAgent), so its labels
+    are a function of what the actor sees.  twin_q only."""
+    expert_gains: dict = field(default_factory=dict)
+    """The demonstrator's gains over the firmware's (firmware_bridge.controller.Gains fields,
+    e.g. {"pos_p": [2.6, 2.6, 2.8]}); the firmware's own baseline keeps its defaults."""
+    expert_position_i: tuple[float, ...] = (1.0, 1.0, 0.0)
+    """'observation_pid': the velocity command per m*s of the observation's position-error
+    integral (north, east, down): its I term, which removes a steady offset under model error."""
+    expert_collective_i: float = 0.8
+    """'observation_pid': the collective's fractional change per m*s of the integral's down
+    component (a mass estimate: the vertical I term)."""
+    rounds: int = 5
+    """DAgger rounds: the first flies the PID, the later ones the actor (its mean action); the
+    PID labels every state either way."""
+    env_steps_per_round: int = 40_000
+    """Env steps (all envs together) flown in each DAgger round; they count as training env steps."""
+    updates_per_round: int = 2_000
+    """Behaviour-cloning minibatch steps after each round, on every label so far."""
+    batch_size: int = 512
+    """Minibatch size of the behaviour cloning."""
+    lr: float = 1e-3
+    """Adam learning rate of the behaviour cloning (the actor's mean)."""
+    loss: str = "squared"
+    """The cloning loss per motor: 'squared' ((tanh(mean) - a_PID)^2) or 'matching' (the
+    matching loss of the tanh, log cosh(mean) - a_PID * mean: its gradient is tanh(mean) - a_PID
+    without tanh's own slope, so labels at a motor's limit - the PID cutting or flooring a motor -
+    still pull the actor's mean all the way out)."""
+    final_lr: float | None = None
+    """Each round's cloning anneals its learning rate from ``lr`` to this along a half cosine, so
+    every round ends on a settled fit rather than on one noisy step at the full rate (None: constant)."""
+    inverted_weight: float = 1.0
+    """The cloning loss's weight of states tilted beyond 90 degrees over the others: they are
+    ~0.4 % of the general task's flights, and the flip back (least collective, full torque) is
+    unlike anything upright."""
+    log_std: float | None = None
+    """The behaviour cloning also fits the actor's (pre-tanh) log std to this value, so SAC starts
+    exploring near the expert at a chosen width instead of the width the untrained log-std head
+    happens to give (None: left as initialised)."""
+    critic_warmup_updates: int = 10_000
+    """After imitation: critic-only SAC updates on the flights so far, so the actor's first SAC
+    steps follow a critic of the policy it is rather than a random one."""
+    bc_weight: float = 0.0
+    """The weight of |a - a_PID|^2 in the SAC actor's loss when SAC starts (TD3+BC's anchor),
+    falling linearly to 0 over ``bc_decay_env_steps``."""
+    bc_decay_env_steps: int = 300_000
+    """Env steps after imitation over which ``bc_weight`` falls to 0."""
+
+    def validate(self, cfg: SACConfig) -> None:
+        """Ranges and choices, and what the demonstrator needs of ``cfg``; ValueError naming the field."""
+        check_fields(self, "imitation.", {"demonstrator": DEMONSTRATORS, "loss": IMITATION_LOSSES},
+               counts=("rounds", "env_steps_per_round", "batch_size", "bc_decay_env_steps"),
+               positive=("lr", "inverted_weight"),
+               non_negative=("updates_per_round", "critic_warmup_updates", "bc_weight", "expert_collective_i"))
+        if self.final_lr is not None and not (math.isfinite(self.final_lr) and 0 < self.final_lr <= self.lr):
+            raise ValueError(f"imitation.final_lr must be a finite number in (0, imitation.lr={self.lr}], "
+                             f"got {self.final_lr}")
+        if self.log_std is not None and not LOG_STD_MIN <= self.log_std <= LOG_STD_MAX:
+            raise ValueError(f"imitation.log_std must be in [{LOG_STD_MIN}, {LOG_STD_MAX}], got {self.log_std}")
+        if len(self.expert_position_i) != 3 or any(not (math.isfinite(v) and v >= 0) for v in self.expert_position_i):
+            raise ValueError(f"imitation.expert_position_i must be 3 finite numbers >= 0, got "
+                             f"{list(self.expert_position_i)}")
+        if self.demonstrator == "observation_pid" and cfg.observation != "general":
+            raise ValueError(f"imitation.demonstrator 'observation_pid' flies from the 'general' observation, got "
+                             f"observation {cfg.observation!r}")
+        if self.demonstrator != "none" and cfg.variant != "twin_q":
+            raise ValueError(f"imitation.demonstrator {self.demonstrator!r} needs variant 'twin_q', got "
+                             f"{cfg.variant!r}")
+        self.demonstrator_gains()
+
+    def demonstrator_gains(self):
+        """The PID demonstrator's firmware_bridge.controller.Gains (ValueError naming a bad field)."""
+        from firmware_bridge.controller import DEFAULT_GAINS, Gains
+
+        known = {f.name: f for f in fields(Gains)}
+        over = {}
+        for name, value in self.expert_gains.items():
+            if name not in known:
+                raise ValueError(f"unknown imitation.expert_gains field {name!r}; valid: {sorted(known)}")
+            default = getattr(DEFAULT_GAINS, name)
+            size = len(default) if isinstance(default, tuple) else None
+            values = value if isinstance(value, list | tuple) else [value]
+            if any(isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v) or v < 0
+                   for v in values) or (size or 1) != len(values):
+                raise ValueError(f"imitation.expert_gains {name} must be {size or 1} finite number(s) >= 0, "
+                                 f"got {value!r}")
+            over[name] = tuple(float(v) for v in values) if size else float(values[0])
+        return dataclasses.replace(DEFAULT_GAINS, **over)
 
 
 @dataclass
@@ -80,11 +188,12 @@ class SACConfig:
     torch_threads: int = 2
     """torch intra-op threads (the machine has 2 cores)."""
     manual_gradients: bool = True
-    """twin_q: compute the update's gradients by hand (fast); False runs the same loss through
-    autograd (the readable definition, for changing the loss)."""
+    """twin_q: the fast path, the update's hand-written gradient and a flat Adam
+    (training.sac_fast.FastSAC); False runs training.sac.SAC's autograd loss with torch.optim.Adam
+    (the readable definition, for changing the loss; tests pin the two together)."""
     compile: bool = True
-    """twin_q: torch.compile the hand-written gradient (fuses its small ops; ~10 s to compile
-    once per process, cached on disk by torch)."""
+    """The fast path: torch.compile the hand-written gradient (fuses its small ops; ~10 s to
+    compile once per process, cached on disk by torch)."""
     stop_at_bar: bool = False
     """Stop at the first evaluation that meets the bar (216/216, mean distance <= 0.20 m)."""
     max_wallclock_s: float = 0.0
@@ -117,124 +226,44 @@ class SACConfig:
     domain_randomization_ranges: dict = field(default_factory=dict)
     """Ranges over the preset's (training.perturbations.DomainRandomization fields, e.g.
     {"wind_force_n": [0, 0.5]}); over 'none' they start from a nominal model, every episode drawn."""
-    demonstrations: str = "none"
-    """'none', 'pid' or 'observation_pid': before SAC the actor imitates a demonstrator by DAgger
-    (training.sac.imitate_expert) and those flights fill the replay buffer; it keeps labelling
-    the states SAC visits while ``bc_weight`` is above 0.  'pid' is the firmware's cascaded PID
-    (its labels depend on its integrators, which no observation holds); 'observation_pid' the
-    same cascade flying from the 'general' observation alone, the observation's error integral
-    in place of its integrators (training.evaluate.ObservationPidAgent), so its labels are a
-    function of what the actor sees.  twin_q only."""
-    expert_gains: dict = field(default_factory=dict)
-    """With demonstrations: the demonstrator's gains over the firmware's
-    (firmware_bridge.controller.Gains fields, e.g. {"pos_p": [2.6, 2.6, 2.8]}); the firmware's
-    own baseline keeps its defaults."""
-    expert_position_i: tuple[float, ...] = (1.0, 1.0, 0.0)
-    """'observation_pid': the velocity command per m*s of the observation's position-error
-    integral (north, east, down): its I term, which removes a steady offset under model error."""
-    expert_collective_i: float = 0.8
-    """'observation_pid': the collective's fractional change per m*s of the integral's down
-    component (a mass estimate: the vertical I term; training.evaluate.ObservationPidAgent)."""
-    imitation_rounds: int = 5
-    """DAgger rounds: the first flies the PID, the later ones the actor (its mean action); the
-    PID labels every state either way."""
-    imitation_env_steps_per_round: int = 40_000
-    """Env steps (all envs together) flown in each DAgger round; they count as training env steps."""
-    imitation_updates_per_round: int = 2_000
-    """Behaviour-cloning minibatch steps after each round, on every label so far."""
-    imitation_batch_size: int = 512
-    """Minibatch size of the behaviour cloning."""
-    imitation_lr: float = 1e-3
-    """Adam learning rate of the behaviour cloning (the actor's mean)."""
-    imitation_loss: str = "squared"
-    """The cloning loss per motor: 'squared' ((tanh(mean) - a_PID)^2) or 'matching' (the
-    matching loss of the tanh, log cosh(mean) - a_PID * mean: its gradient is tanh(mean) - a_PID
-    without tanh's own slope, so labels at a motor's limit - the PID cutting or flooring a motor -
-    still pull the actor's mean all the way out)."""
-    imitation_final_lr: float | None = None
-    """With demonstrations: each round's cloning anneals its learning rate from ``imitation_lr``
-    to this along a half cosine, so every round ends on a settled fit rather than on one
-    noisy step at the full rate (None: constant)."""
-    imitation_inverted_weight: float = 1.0
-    """The cloning loss's weight of states tilted beyond 90 degrees over the others: they are
-    ~0.4 % of the general task's flights, and the flip back (least collective, full torque) is
-    unlike anything upright."""
-    imitation_log_std: float | None = None
-    """With demonstrations: the behaviour cloning also fits the actor's (pre-tanh) log std to
-    this value, so SAC starts exploring near the expert at a chosen width instead of the
-    width the untrained log-std head happens to give (None: left as initialised)."""
-    critic_warmup_updates: int = 10_000
-    """After imitation: critic-only SAC updates on the flights so far, so the actor's first SAC
-    steps follow a critic of the policy it is rather than a random one."""
-    bc_weight: float = 0.0
-    """With demonstrations: the weight of |a - a_PID|^2 in the SAC actor's loss when SAC starts
-    (TD3+BC's anchor), falling linearly to 0 over ``bc_decay_env_steps``."""
-    bc_decay_env_steps: int = 300_000
-    """Env steps after imitation over which ``bc_weight`` falls to 0."""
     validation: str = "paper"
     """Best-checkpoint selection: 'paper' (the 216 starts), 'general' (the 216 nominal and the
     216 under a cycle of model errors, delay included) or 'envelope' ('general' and 216 seeded
     envelope starts, not those of `uav eval envelope`)."""
+    imitation: ImitationConfig = field(default_factory=ImitationConfig)
+    """Learning from a demonstrator before and beside SAC (off unless ``imitation.demonstrator``)."""
 
     @classmethod
-    def from_dict(cls, values: dict) -> SACConfig:
-        """A config from JSON-like values over the named recipe's: every field typed and checked,
-        unknown names refused (ValueError, one line)."""
-        if not isinstance(values, dict):
-            raise ValueError(f"a config must be a JSON object of field: value, got {type(values).__name__}")
-        known = {f.name for f in fields(cls)}
-        unknown = set(values) - known
-        if unknown:
-            raise ValueError(f"unknown config field(s) {sorted(unknown)}; valid: {sorted(known)}")
-        recipe = values.get("recipe", "fast")
+    def from_dict(cls, *layers: dict) -> SACConfig:
+        """A config from JSON-like values over the named recipe's, each layer over the one before
+        (a run's saved config, then the options given): every field typed and checked, unknown
+        names refused (ValueError, one line)."""
+        merged: dict = {}
+        for layer in layers:
+            for name, value in _nested(layer).items():
+                merged[name] = {**merged.get(name, {}), **value} if name == "imitation" else value
+        recipe = merged.get("recipe", "fast")
         if recipe not in RECIPES:
             raise ValueError(f"unknown recipe {recipe!r}; valid: {sorted(RECIPES)}")
-        hints = typing.get_type_hints(cls)
-        conv = {k: _typed(k, hints[k], v) for k, v in values.items()}
-        cfg = dataclasses.replace(RECIPES[recipe], **conv)
+        hints, inner = typing.get_type_hints(cls), typing.get_type_hints(ImitationConfig)
+        section = {k: typed(f"imitation.{k}", inner[k], v) for k, v in merged.pop("imitation", {}).items()}
+        base = RECIPES[recipe]
+        cfg = dataclasses.replace(base, **{k: typed(k, hints[k], v) for k, v in merged.items()},
+                                  imitation=dataclasses.replace(base.imitation, **section))
         cfg.validate()
         return cfg
 
     def validate(self) -> None:
-        """Ranges and choices; ValueError naming the field."""
+        """Ranges and choices, then the imitation section's; ValueError naming the field."""
         from training.env import TASKS
         from training.perturbations import DR_PRESETS
 
-        choices = {"variant": VARIANTS, "reward": tuple(REWARDS), "observation": tuple(OBSERVATION_SIZES),
-                   "task": TASKS, "domain_randomization": tuple(DR_PRESETS), "validation": VALIDATIONS,
-                   "demonstrations": DEMONSTRATIONS, "imitation_loss": IMITATION_LOSSES}
-        for name, valid in choices.items():
-            if getattr(self, name) not in valid:
-                raise ValueError(f"{name} must be one of {list(valid)}, got {getattr(self, name)!r}")
-        for name in ("total_env_steps", "num_envs", "batch_size", "buffer_size", "eval_every_env_steps",
-                     "checkpoint_every_env_steps", "torch_threads", "policy_frequency", "imitation_rounds",
-                     "imitation_env_steps_per_round", "imitation_batch_size", "bc_decay_env_steps"):
-            if getattr(self, name) <= 0:
-                raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
-        for name in ("actor_lr", "critic_lr", "alpha_lr", "alpha", "updates_per_env_step", "imitation_lr",
-                     "imitation_inverted_weight"):
-            v = getattr(self, name)
-            if not (math.isfinite(v) and v > 0):
-                raise ValueError(f"{name} must be a finite number > 0, got {v}")
-        for name in ("learning_starts", "max_wallclock_s", "curriculum_env_steps", "imitation_updates_per_round",
-                     "critic_warmup_updates", "bc_weight", "expert_collective_i"):
-            v = getattr(self, name)
-            if not (math.isfinite(v) and v >= 0):
-                raise ValueError(f"{name} must be a finite number >= 0, got {v}")
-        final_lr = self.imitation_final_lr
-        if final_lr is not None and not (math.isfinite(final_lr) and 0 < final_lr <= self.imitation_lr):
-            raise ValueError(f"imitation_final_lr must be a finite number in (0, imitation_lr={self.imitation_lr}], "
-                             f"got {final_lr}")
-        log_std = self.imitation_log_std
-        if log_std is not None and not LOG_STD_MIN <= log_std <= LOG_STD_MAX:
-            raise ValueError(f"imitation_log_std must be in [{LOG_STD_MIN}, {LOG_STD_MAX}], got {log_std}")
-        if self.demonstrations == "observation_pid" and self.observation != "general":
-            raise ValueError(f"demonstrations 'observation_pid' fly from the 'general' observation, got "
-                             f"observation {self.observation!r}")
-        if len(self.expert_position_i) != 3 or any(not (math.isfinite(v) and v >= 0) for v in self.expert_position_i):
-            raise ValueError(f"expert_position_i must be 3 finite numbers >= 0, got {list(self.expert_position_i)}")
-        if self.demonstrations != "none" and self.variant != "twin_q":
-            raise ValueError(f"demonstrations {self.demonstrations!r} need variant 'twin_q', got {self.variant!r}")
+        check_fields(self, "", {"variant": VARIANTS, "reward": tuple(REWARDS), "observation": tuple(OBSERVATION_SIZES),
+                          "task": TASKS, "domain_randomization": tuple(DR_PRESETS), "validation": VALIDATIONS},
+               counts=("total_env_steps", "num_envs", "batch_size", "buffer_size", "eval_every_env_steps",
+                       "checkpoint_every_env_steps", "torch_threads", "policy_frequency"),
+               positive=("actor_lr", "critic_lr", "alpha_lr", "alpha", "updates_per_env_step"),
+               non_negative=("learning_starts", "max_wallclock_s", "curriculum_env_steps"))
         if not 0 < self.gamma < 1:
             raise ValueError(f"gamma must be in (0, 1), got {self.gamma}")
         if not 0 < self.tau <= 1:
@@ -249,31 +278,13 @@ class SACConfig:
                 raise ValueError(f"{name} must be finite")
         self.reward_weights()
         self.domain_randomization_config()
-        self.demonstrator_gains()
+        self.imitation.validate(self)
 
     def reward_weights(self):
         """The env's :class:`training.rewards.RewardWeights` (ValueError naming a bad weight)."""
         return RewardWeights(distance=self.reward_distance, rates=self.reward_rates,
                              precision_bonus=self.reward_precision_bonus,
                              precision_scale_m=self.reward_precision_scale_m, heading=self.reward_heading)
-
-    def demonstrator_gains(self):
-        """The PID demonstrator's firmware_bridge.controller.Gains (ValueError naming a bad field)."""
-        from firmware_bridge.controller import DEFAULT_GAINS, Gains
-
-        known = {f.name: f for f in fields(Gains)}
-        over = {}
-        for name, value in self.expert_gains.items():
-            if name not in known:
-                raise ValueError(f"unknown expert_gains field {name!r}; valid: {sorted(known)}")
-            default = getattr(DEFAULT_GAINS, name)
-            size = len(default) if isinstance(default, tuple) else None
-            values = value if isinstance(value, list | tuple) else [value]
-            if any(isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v) or v < 0
-                   for v in values) or (size or 1) != len(values):
-                raise ValueError(f"expert_gains {name} must be {size or 1} finite number(s) >= 0, got {value!r}")
-            over[name] = tuple(float(v) for v in values) if size else float(values[0])
-        return dataclasses.replace(DEFAULT_GAINS, **over)
 
     def domain_randomization_config(self):
         """The preset with ``domain_randomization_ranges`` over it (None: no randomisation)."""
@@ -287,64 +298,63 @@ class SACConfig:
                                    **{k: getattr(over, k) for k in self.domain_randomization_ranges})
 
     def to_json(self) -> dict:
-        """The config as JSON values (lists for the layer sizes): config.json, checkpoints, recipes."""
-        d = dataclasses.asdict(self)
-        d["actor_hidden"] = list(self.actor_hidden)
-        d["critic_hidden"] = list(self.critic_hidden)
-        d["expert_position_i"] = list(self.expert_position_i)
-        return d
+        """The config as JSON values (lists for tuples, the section nested): config.json,
+        checkpoints, recipes."""
+        return jsonable(dataclasses.asdict(self))
 
     def differences(self, other: SACConfig) -> list[str]:
-        """Fields whose values differ, as 'name: ours != theirs'."""
-        return [f"{f.name}: {getattr(self, f.name)!r} != {getattr(other, f.name)!r}" for f in fields(self)
-                if getattr(self, f.name) != getattr(other, f.name)]
+        """Fields whose values differ, as 'name: ours != theirs' (the section's as 'imitation.name')."""
+        ours, theirs = _flat(self), _flat(other)
+        return [f"{k}: {v!r} != {theirs[k]!r}" for k, v in ours.items() if v != theirs[k]]
 
 
 VARIANTS = ("twin_q", "paper")
 VALIDATIONS = ("paper", "general", "envelope")
-DEMONSTRATIONS = ("none", "pid", "observation_pid")
+DEMONSTRATORS = ("none", "pid", "observation_pid")
 IMITATION_LOSSES = ("squared", "matching")
+FLAT_IMITATION_KEYS = {
+    "demonstrations": "demonstrator",
+    **{f"imitation_{k}": k for k in ("rounds", "env_steps_per_round", "updates_per_round", "batch_size", "lr",
+                                     "loss", "final_lr", "inverted_weight", "log_std")},
+    **{k: k for k in ("expert_gains", "expert_position_i", "expert_collective_i", "critic_warmup_updates",
+                      "bc_weight", "bc_decay_env_steps")},
+}
+"""The flat names of configs from before the imitation section (run folders, the shipped
+weights' train_config.json, commands in docs/) -> the section's field."""
 
 
-def _typed(name: str, hint, value):
-    """``value`` as the field's declared type (JSON ints for floats are fine; bools are not numbers)."""
-    def bad(what: str):
-        return ValueError(f"config field {name!r} must be {what}, got {value!r}")
+def config_names() -> set[str]:
+    """Every name a config may give: the fields, the section's dotted ('imitation.rounds'), the
+    section itself and the flat names of FLAT_IMITATION_KEYS."""
+    return {*_flat(SACConfig()), "imitation", *FLAT_IMITATION_KEYS}
 
-    origin = typing.get_origin(hint)
-    args = typing.get_args(hint)
-    if hint is bool:
-        if not isinstance(value, bool):
-            raise bad("true or false")
-        return value
-    if hint is int:
-        if isinstance(value, bool) or not isinstance(value, int):
-            raise bad("an integer")
-        return value
-    if hint is float:
-        if isinstance(value, bool) or not isinstance(value, int | float):
-            raise bad("a number")
-        return float(value)
-    if hint is str:
-        if not isinstance(value, str):
-            raise bad("a string")
-        return value
-    if hint is dict:
-        if not isinstance(value, dict):
-            raise bad("an object of name: value")
-        return dict(value)
-    if origin is tuple and args[0] is float:
-        if not isinstance(value, list | tuple) or any(isinstance(v, bool) or not isinstance(v, int | float)
-                                                      for v in value):
-            raise bad("a list of numbers")
-        return tuple(float(v) for v in value)
-    if origin is tuple:
-        if not isinstance(value, list | tuple) or any(isinstance(v, bool) or not isinstance(v, int) for v in value):
-            raise bad("a list of integers")
-        return tuple(value)
-    if type(None) in args:  # float | None
-        return None if value is None else _typed(name, next(a for a in args if a is not type(None)), value)
-    raise bad(str(hint))
+
+def _flat(cfg: SACConfig) -> dict:
+    """name -> value, the section's fields as 'imitation.name'."""
+    out = {f.name: getattr(cfg, f.name) for f in fields(cfg) if f.name != "imitation"}
+    return out | {f"imitation.{f.name}": getattr(cfg.imitation, f.name) for f in fields(cfg.imitation)}
+
+
+def _nested(values: dict) -> dict:
+    """One layer of config values with the section as one dict (nested, dotted and flat names
+    merged in that order); unknown names refused."""
+    if not isinstance(values, dict):
+        raise ValueError(f"a config must be a JSON object of field: value, got {type(values).__name__}")
+    section = values.get("imitation", {})
+    if not isinstance(section, dict):
+        raise ValueError(f"config field 'imitation' must be an object of name: value, got {section!r}")
+    section = {f"imitation.{k}": v for k, v in section.items()}
+    section |= {k: v for k, v in values.items() if k.startswith("imitation.")}
+    section |= {f"imitation.{FLAT_IMITATION_KEYS[k]}": v for k, v in values.items() if k in FLAT_IMITATION_KEYS}
+    out = {k: v for k, v in values.items() if k != "imitation" and k not in FLAT_IMITATION_KEYS
+           and not k.startswith("imitation.")}
+    known = set(_flat(SACConfig()))
+    unknown = {*out, *section} - known
+    if unknown:
+        raise ValueError(f"unknown config field(s) {sorted(unknown)}; valid: {sorted(known)}")
+    if section:
+        out["imitation"] = {k.removeprefix("imitation."): v for k, v in section.items()}
+    return out
 
 
 RECIPES: dict[str, SACConfig] = {
@@ -370,9 +380,11 @@ RECIPES: dict[str, SACConfig] = {
         validation="envelope", critic_hidden=(64, 64, 64), actor_hidden=(256, 256), batch_size=256,
         total_env_steps=320_000, learning_starts=20_000, eval_every_env_steps=100_000,
         checkpoint_every_env_steps=100_000, final_target_entropy=-8.0, max_wallclock_s=1200.0,
-        demonstrations="observation_pid", imitation_rounds=8, imitation_updates_per_round=4000,
-        imitation_final_lr=1e-5, imitation_inverted_weight=10.0, bc_weight=10.0, bc_decay_env_steps=1_500_000,
         actor_lr=1e-4,
-        expert_gains={"pos_p": [2.3, 2.3, 2.5], "vel_p": [3.75, 3.75, 9.0], "max_tilt_rad": math.radians(50.0)},
+        imitation=ImitationConfig(
+            demonstrator="observation_pid", rounds=8, updates_per_round=4000, final_lr=1e-5, inverted_weight=10.0,
+            bc_weight=10.0, bc_decay_env_steps=1_500_000,
+            expert_gains={"pos_p": [2.3, 2.3, 2.5], "vel_p": [3.75, 3.75, 9.0], "max_tilt_rad": math.radians(50.0)},
+        ),
     ),
 }

@@ -1,12 +1,13 @@
-"""The SAC update's speed machinery, apart from the algorithm (training/sac.py):
+"""The SAC update's speed path (training/sac.py is the algorithm; this is the same twin-Q
+update, made fast), chosen by ``SACConfig.manual_gradients`` (:func:`make_agent`):
 
-- the twin critics are one batched network: ``ensemble_forward``, one baddbmm per layer for
-  both members;
 - the twin-Q update's gradients written out by hand (``twin_q_gradients``, a pure function
-  that torch.compile fuses; ``SAC._twin_q_loss`` in training/sac.py is the same update as an
-  autograd loss, and tests pin the two together);
+  that torch.compile fuses; :meth:`training.sac.SAC.loss` is the same update as an autograd
+  loss, and tests/test_sac.py pins the two together, gradients and training steps);
 - every trained tensor a view of one flat tensor (``flatten_into_one``, ``views_of``), so Adam
-  (``FlatAdam``) and the polyak average are a few kernels in all.
+  (``FlatAdam``) and the polyak average are a few kernels in all;
+- the twin critics as one batched network (training.sac.ensemble_forward, one baddbmm per
+  layer for both members) in the autograd update as well.
 
 Measured by ``uav bench train``.
 """
@@ -14,28 +15,77 @@ Measured by ``uav bench train``.
 from __future__ import annotations
 
 import math
+import warnings
 
 import torch
+import torch.nn as nn
 import torch.nn.functional as F
 
 from flightsim.constants import ACTION_SIZE
-from training.sac_config import LOG_STD_MAX, LOG_STD_MIN
+from training.sac import SAC, ensemble_forward
+from training.sac_config import LOG_STD_MAX, LOG_STD_MIN, SACConfig
 
 
-def ensemble_forward(weights: list[torch.Tensor], biases: list[torch.Tensor], h: torch.Tensor) -> torch.Tensor:
-    """(E, B, in) -> (E, B): one baddbmm per layer for all members."""
-    n = len(weights)
-    for i in range(n):
-        h = torch.baddbmm(biases[i], h, weights[i])
-        if i < n - 1:
-            h = torch.relu(h)
-    return h.squeeze(-1)
+def make_agent(cfg: SACConfig) -> SAC:
+    """The agent a config asks for: twin_q with ``manual_gradients`` (the default) the fast
+    path, :class:`FastSAC`; otherwise training.sac.SAC's autograd update."""
+    return FastSAC(cfg) if cfg.variant == "twin_q" and cfg.manual_gradients else SAC(cfg)
+
+
+class FastSAC(SAC):
+    """:class:`training.sac.SAC`'s twin-Q update by ``twin_q_gradients`` (compiled when
+    ``SACConfig.compile``) and one :class:`FlatAdam` over one flat tensor of every trained
+    parameter, critics first, so the polyak average is one lerp over its head."""
+
+    def _make_optimisers(self) -> None:
+        cfg = self.cfg
+        self.trained = [*self.q.parameters(), *self.actor.parameters(), self.log_alpha]
+        self.flat = flatten_into_one(self.trained)
+        self.flat_target = flatten_into_one(list(self.q_target.parameters()))
+        self.n_critic = self.flat_target.numel()
+        lr = torch.full_like(self.flat, cfg.actor_lr)
+        lr[:self.n_critic] = cfg.critic_lr
+        lr[-1] = cfg.alpha_lr if cfg.autotune_alpha else 0.0
+        self.opt = FlatAdam(self.flat, lr)
+        linears = [m for m in self.actor.net if isinstance(m, nn.Linear)]
+        self.nets = ([m.weight for m in linears], [m.bias for m in linears], self.actor.mean.weight,
+                     self.actor.mean.bias, self.actor.log_std.weight, self.actor.log_std.bias,
+                     list(self.q.weights), list(self.q.biases), list(self.q_target.weights),
+                     list(self.q_target.biases))
+        self._gradients = torch.compile(twin_q_gradients, dynamic=False) if cfg.compile else twin_q_gradients
+
+    def update(self, batch) -> dict:
+        noise = torch.randn(2 * batch[0].shape[0], ACTION_SIZE)
+        with torch.no_grad():
+            flat, critic_loss, actor_loss, entropy = self.hand_gradients(batch, noise)
+        self.opt.grad.copy_(flat)
+        if self.actor_frozen:  # zero from the start, so Adam's moments keep them still
+            self.opt.grad[self.n_critic:].zero_()
+        self.opt.step()
+        with torch.no_grad():
+            self.flat_target.lerp_(self.flat[:self.n_critic], self.cfg.tau)
+        self.updates += 1
+        return {"critic_loss": critic_loss, "actor_loss": actor_loss, "entropy": entropy}
+
+    def hand_gradients(self, batch, noise: torch.Tensor):
+        """``twin_q_gradients`` on this agent's networks (compiled when configured; if the
+        compiler is unavailable, e.g. no C++ toolchain, it says so once and runs eagerly)."""
+        args = (self.nets, *batch, noise, self.log_alpha, self._target_entropy, self._bc_weight, self.cfg.gamma)
+        try:
+            return self._gradients(*args)
+        except Exception as exc:  # torch.compile's backends raise assorted errors
+            if self._gradients is twin_q_gradients:
+                raise
+            warnings.warn(f"torch.compile unavailable ({type(exc).__name__}: {exc}); running eagerly",
+                          stacklevel=2)
+            self._gradients = twin_q_gradients
+            return twin_q_gradients(*args)
 
 
 def twin_q_gradients(nets: tuple, obs, act, rew, next_obs, done, expert, noise, log_alpha, target_entropy,
                      bc_weight, gamma: float) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
-    """The gradient of ``SAC._twin_q_loss`` written out by hand, as one flat vector in the
-    order of ``SAC.trained`` (critic weights, critic biases, actor layers, log alpha); plus
+    """The gradient of ``training.sac.SAC.loss`` written out by hand, as one flat vector in the
+    order of ``FastSAC.trained`` (critic weights, critic biases, actor layers, log alpha); plus
     the critic loss, actor loss and entropy.  A pure function of tensors, so torch.compile
     fuses it (``SACConfig.compile``).
 

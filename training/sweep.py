@@ -1,13 +1,14 @@
 """Sweeps and seed studies on Ray Tune: each trial is the ordinary training loop
-(:func:`training.sac.train`, the code of ``uav train``), reporting every periodic evaluation.
+(:func:`training.trainer.train`, the code of ``uav train``), reporting every periodic evaluation.
 
 A sweep is a YAML file::
 
     name: seeds                   # the folder under --out, and the Tune experiment's name
     recipe: fast                  # the base recipe (training.sac_config.RECIPES)
     config: {total_env_steps: 400000, torch_threads: 1}   # fixed SACConfig overrides
-    search:                       # SACConfig field -> a distribution
+    search:                       # SACConfig field -> a distribution (the imitation section's dotted)
       seed: {grid: [1, 2, 3]}
+      imitation.rounds: {grid: [8, 12]}
       actor_lr: {loguniform: [1.0e-4, 1.0e-3]}
       batch_size: {choice: [128, 256]}
     searcher: grid                # grid | random | optuna (Tune's searchers)
@@ -95,7 +96,7 @@ class SweepSpec:
 
     def validate(self) -> None:
         """Every field known, every range well formed, the searcher real: before anything starts."""
-        from training.sac_config import RECIPES, SACConfig
+        from training.sac_config import RECIPES, SACConfig, config_names
 
         if self.recipe not in RECIPES:
             raise SweepError(f"unknown recipe {self.recipe!r}; valid: {sorted(RECIPES)}")
@@ -105,9 +106,9 @@ class SweepSpec:
             raise SweepError(f"mode must be min or max, got {self.mode!r}")
         if self.metric not in REPORTED and not self.metric.startswith("perturbed_"):
             raise SweepError(f"unknown metric {self.metric!r}; reported: {list(REPORTED)} (+ perturbed_*)")
-        fields_ = {f for f in SACConfig.__dataclass_fields__}
+        names = config_names()
         for name in [*self.config, *self.search]:
-            if name not in fields_:
+            if name not in names:
                 raise SweepError(f"unknown config field {name!r} (training.sac_config.SACConfig)")
         for name, dist in self.search.items():
             if not isinstance(dist, dict) or len(dist) != 1 or next(iter(dist)) not in DISTRIBUTIONS:
@@ -137,7 +138,7 @@ class SweepSpec:
             for name, dist in self.search.items():
                 kind, args = next(iter(dist.items()))
                 for v in (args if kind in ("grid", "choice") else args[:1]):
-                    SACConfig.from_dict({**base, name: v}).validate()
+                    SACConfig.from_dict(base, {name: v}).validate()
         except ValueError as exc:
             raise SweepError(f"bad trial config: {exc}") from None
 
@@ -164,10 +165,10 @@ def _trial(config: dict, base: dict) -> None:
     """One trial: the ordinary training loop, each periodic evaluation reported to Tune."""
     from ray import tune
 
-    from training.sac import train
     from training.sac_config import SACConfig
+    from training.trainer import train
 
-    cfg = SACConfig.from_dict({**base, **config})
+    cfg = SACConfig.from_dict(base, config)
     run_dir = Path(tune.get_context().get_trial_dir()) / "run"
     train(cfg, run_dir, progress=False, log_fn=lambda _msg: None, on_eval=lambda m: tune.report(m))
 
@@ -331,7 +332,7 @@ def _first(df, flag: str, column: str):
 def _total(spec: SweepSpec, config: dict) -> int:
     from training.sac_config import SACConfig
 
-    return SACConfig.from_dict({**spec.base_config(), **config}).total_env_steps
+    return SACConfig.from_dict(spec.base_config(), config).total_env_steps
 
 
 def _markdown(rows: list[dict], columns: list[str]) -> str:

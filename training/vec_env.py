@@ -4,7 +4,8 @@
 own the CPU anyway).  :class:`SubprocVecArDrone` spreads N environments over W worker
 processes, each stepping its share per message, so IPC is paid once per batch rather than
 once per environment (gymnasium's AsyncVectorEnv pays it per environment).
-Both auto-reset: a finished episode's final observation is in ``infos["final_obs"]``.
+Both auto-reset: a finished episode's final observation is in ``infos["final_obs"]``;
+:func:`step_and_store` steps either and stores the transitions the training loop learns from.
 """
 
 from __future__ import annotations
@@ -108,3 +109,19 @@ class SubprocVecArDrone:
             p.join(timeout=5)
             if p.is_alive():
                 p.kill()
+
+
+def step_and_store(vec, obs: np.ndarray, actions: np.ndarray, buffer, labels=None, expert=None):
+    """Step the environments and store the transitions in ``buffer`` (training.sac.ReplayBuffer:
+    the true last observation of an episode that ended, not the next episode's first); the
+    expert's episodes (training.imitation.ExpertLabels) end with them.
+    Returns the next observations, rewards, terminations, truncations and their union."""
+    next_obs, rew, term, trunc, infos = vec.step(actions)
+    done = term | trunc
+    real_next = next_obs.copy()
+    if done.any():
+        real_next[done] = infos["final_obs"][done]
+        if expert is not None:
+            expert.episodes_ended(done)
+    buffer.add(obs, actions, rew, real_next, term, labels)
+    return next_obs, rew, term, trunc, done

@@ -30,7 +30,9 @@ def _agent(name: str):
     from training import evaluate as E
 
     if name == "pid":
-        return E.PidAgent()
+        from firmware_bridge.pid_agents import PidAgent
+
+        return PidAgent()
     try:
         return E.PolicyAgent(load_actor(name))
     except (FileNotFoundError, ValueError) as exc:

@@ -24,8 +24,8 @@ def train_cmd(
     progress: bool = typer.Option(True, help="show the progress bar"),
 ) -> None:
     """Train SAC; periodic evaluation on the 216 set keeps the best actor."""
-    from training.sac import train
     from training.sac_config import RECIPES, SACConfig
+    from training.trainer import train
 
     if recipe is not None and recipe not in RECIPES:
         usage_error(f"unknown recipe {recipe!r}; valid: {sorted(RECIPES)}")
@@ -48,9 +48,8 @@ def train_cmd(
         if not saved.exists():
             usage_error(f"--resume: no run to resume in {run_dir} ({saved.name} missing)")
         values = json.loads(saved.read_text())
-    values.update(overrides)
     try:
-        cfg = SACConfig.from_dict(values)
+        cfg = SACConfig.from_dict(values, overrides)
     except ValueError as exc:
         usage_error(str(exc))
     try:

@@ -1,0 +1,104 @@
+"""The firmware's cascaded PID (controller.py) as agents that fly from an observation: the
+evaluations' classical baseline and the learner's demonstrator.
+
+An agent maps a batch of observations (policy.observation's layouts, read through the
+layout's names: the one import of the companion's room here, a table of slices) to a batch
+of actions in [-1, 1] by the one inverse map of the action->PWM law.  ``reset(index, env)``
+starts a new episode in slot ``index``; ``act(obs, envs)`` may read each env's setpoint
+(``env.unwrapped``: target, its velocity and yaw), so any Gymnasium wrapper may sit in between.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+
+from firmware_bridge.controller import DEFAULT_GAINS, CascadedController
+from flightsim import constants as C
+from flightsim.frames import euler_from_rotation_rows
+from policy.observation import OBSERVATION_LAYOUT as L
+from policy.observation import OBSERVATION_SIZES
+
+ROTATION = L["rotation_matrix"]
+
+
+class PidAgent:
+    """The firmware's cascaded controller as an agent (PWM -> action by the one inverse map).
+
+    It flies from what the observation says (position, attitude, rates, velocity: sensor noise
+    reaches it as it reaches the policy) and the setpoint (target, its velocity and yaw), read
+    from the unwrapped environment, so any Gymnasium wrapper may sit in between.
+    """
+
+    name = "pid"
+
+    def __init__(self, gains=None):
+        self._gains = gains or DEFAULT_GAINS
+        self._make = lambda: CascadedController(gains=self._gains)
+        self._ctl: dict[int, object] = {}
+
+    def reset(self, index: int, env) -> None:
+        ctl = self._ctl.get(index) or self._make()
+        ctl.reset()
+        self._ctl[index] = ctl
+
+    def act(self, obs: np.ndarray, envs: list, slots: list[int] | None = None) -> np.ndarray:
+        out = np.zeros((len(envs), 4), dtype=np.float32)
+        for i, env in enumerate(envs):
+            base = env.unwrapped
+            o = np.asarray(obs[i], dtype=np.float64)
+            target = base.target_ned
+            euler = euler_from_rotation_rows(o[ROTATION])
+            ctl = self._ctl[slots[i] if slots else i]
+            pwm = ctl.update(o[L["relative_position_ned"]] + target, o[L["velocity_ned"]], euler, o[L["body_rates"]],
+                             target, base.target_velocity_ned, target_yaw_rad=base.target_yaw_rad)
+            out[i] = C.pwm_to_action(pwm)
+        return out
+
+
+class ObservationPidAgent:
+    """The cascaded PID flying from the ``general`` observation alone: no state of its own.
+
+    Its velocity and rate integrators are off; the observation's integral of the position error
+    (policy.observation: conditional, clipped) takes their place.  Horizontally it is an I term
+    of the position loop (``position_i`` times the integral off the velocity command); vertically
+    it scales the collective (the mass the cascade computes its thrust for, by ``collective_i``
+    per m*s), not the vertical acceleration command: an acceleration offset would also shrink the
+    thrust the tilt is computed from, so a 20 % lighter vehicle would see a 25 % higher lateral
+    loop gain (measured: a 0.06-0.09 m limit cycle).  Its action is a function of what a learner
+    sees, so a clone of it can be exact (a clone of the firmware's PID cannot: its labels depend
+    on integrator states no observation holds).
+    """
+
+    name = "observation-pid"
+    observation = "general"
+
+    def __init__(self, gains=None, position_i=(1.0, 1.0, 0.0), collective_i: float = 0.8):
+        self.gains = dataclasses.replace(gains or DEFAULT_GAINS, vel_i=(0.0, 0.0, 0.0), rate_i=(0.0, 0.0, 0.0))
+        self.position_i = np.asarray(position_i, dtype=np.float64)
+        self.collective_i = float(collective_i)
+        self._ctl = CascadedController(gains=self.gains)
+
+    def reset(self, index: int, env) -> None:
+        pass
+
+    def action(self, obs: np.ndarray) -> np.ndarray:
+        """One observation (30 values) -> its action in [-1, 1]."""
+        o = np.asarray(obs, dtype=np.float64)
+        euler = euler_from_rotation_rows(o[ROTATION])
+        sin_e, cos_e = o[L["heading_error_sin_cos"]]
+        integral = o[L["position_error_integral"]]
+        feed_forward = o[L["target_velocity_ned"]] - self.position_i * integral
+        self._ctl.reset()  # zero integrators, no held heading: the same output for the same input
+        self._ctl.mass_kg = C.MASS_KG * (1.0 + self.collective_i * integral[2])  # above the target: lighter
+        pwm = self._ctl.update(o[L["relative_position_ned"]], o[L["velocity_ned"]], euler, o[L["body_rates"]],
+                               np.zeros(3), feed_forward, target_yaw_rad=euler[2] + math.atan2(sin_e, cos_e))
+        return C.pwm_to_action(pwm)
+
+    def act(self, obs: np.ndarray, envs: list, slots: list[int] | None = None) -> np.ndarray:
+        if obs.shape[1] != OBSERVATION_SIZES["general"]:
+            raise ValueError(f"the observation PID reads the 'general' observation ({OBSERVATION_SIZES['general']} "
+                             f"values), got {obs.shape[1]}")
+        return np.array([self.action(o) for o in obs], dtype=np.float32)
