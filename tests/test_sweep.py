@@ -9,14 +9,14 @@ import importlib.util
 import json
 import os
 import signal
+import socket
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import pytest
 
-from tests.sitl import ROOT, UAV
+from tests.sitl import ROOT, UAV, wait_until
 
 SMOKE = ROOT / "sweeps" / "smoke.yaml"
 
@@ -66,15 +66,12 @@ def test_a_killed_sweep_resumes_and_runs_only_its_unfinished_trials(tmp_path):
     p = subprocess.Popen(UAV + ["sweep", str(spec), "--out", str(tmp_path)], cwd=ROOT, stdout=subprocess.PIPE,
                          stderr=subprocess.STDOUT, text=True, start_new_session=True)
     exp = tmp_path / "two"
-    deadline = time.monotonic() + 240
-    first_done = None
-    while time.monotonic() < deadline and first_done is None:  # kill once the first trial has finished
-        done = [d for d in exp.glob("_trial*") if (d / "result.json").exists() and _finished(d)]
-        first_done = done[0] if done else None
-        time.sleep(0.5)
-    os.killpg(p.pid, signal.SIGKILL)  # the driver and the local Ray it started (its process group)
-    p.wait()
-    assert first_done is not None, "no trial finished before the kill"
+    try:  # kill once the first trial has finished
+        first_done = wait_until(lambda: next((d for d in exp.glob("_trial*") if (d / "result.json").exists()
+                                              and _finished(d)), None), 240, "a first finished trial", poll_s=0.5)
+    finally:
+        os.killpg(p.pid, signal.SIGKILL)  # the driver and the local Ray it started (its process group)
+        p.wait()
     finished_lines = (first_done / "result.json").read_text().count("\n")
     r = _sweep("--resume", str(exp))
     assert r.returncode == 0, r.stderr[-3000:]
@@ -115,7 +112,6 @@ def test_the_same_sweep_runs_on_a_separately_started_ray_head(tmp_path):
     """`ray start --head` in another process (its own session, stopped with it), then the same
     `uav sweep` pointed at it with --address: the cluster path this machine allows."""
     import shutil
-    import socket
     import tempfile
 
     _need_ray()
@@ -128,12 +124,7 @@ def test_the_same_sweep_runs_on_a_separately_started_ray_head(tmp_path):
                              "--include-dashboard", "false", "--disable-usage-stats", "--temp-dir", str(short)],
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
     try:
-        deadline = time.monotonic() + 90
-        while time.monotonic() < deadline:
-            with socket.socket() as s:
-                if s.connect_ex(("127.0.0.1", port)) == 0:
-                    break
-            time.sleep(0.5)
+        wait_until(lambda: _listening(port), 90, f"the Ray head listening on port {port}", poll_s=0.5)
         r = _sweep(str(SMOKE), "--out", str(tmp_path / "out"), "--address", f"127.0.0.1:{port}")
         assert r.returncode == 0, r.stderr[-3000:]
         assert len(_rows(tmp_path / "out" / "smoke")) == 2
@@ -145,6 +136,11 @@ def test_the_same_sweep_runs_on_a_separately_started_ray_head(tmp_path):
             os.killpg(head.pid, signal.SIGKILL)
             head.wait()
         shutil.rmtree(short, ignore_errors=True)
+
+
+def _listening(port: int) -> bool:
+    with socket.socket() as s:
+        return s.connect_ex(("127.0.0.1", port)) == 0
 
 
 @pytest.mark.parametrize("path", sorted((ROOT / "sweeps").glob("*.yaml")), ids=lambda p: p.name)
