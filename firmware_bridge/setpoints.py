@@ -1,5 +1,9 @@
 """The firmware's setpoints: validation (finite, geofence, floor), frames, and the target in
-force, which moves toward the last accepted setpoint at a limited speed."""
+force, which moves toward the last accepted setpoint at a limited speed.
+
+A part with its own state: it reads the vehicle's state, home and the parameters it is given,
+and answers a refused setpoint with the reason (the loop tells the ground station).
+"""
 
 from __future__ import annotations
 
@@ -7,26 +11,76 @@ import math
 
 import numpy as np
 
+from firmware_bridge.params import Params
+from firmware_bridge.status import VehicleState, VehicleStatus
 from mavlink_links import mavlink
+
+M = mavlink
+IGNORE_POSITION = M.POSITION_TARGET_TYPEMASK_X_IGNORE | M.POSITION_TARGET_TYPEMASK_Y_IGNORE | \
+    M.POSITION_TARGET_TYPEMASK_Z_IGNORE
+IGNORE_VELOCITY = M.POSITION_TARGET_TYPEMASK_VX_IGNORE | M.POSITION_TARGET_TYPEMASK_VY_IGNORE | \
+    M.POSITION_TARGET_TYPEMASK_VZ_IGNORE
+
+
+class Refused(str):
+    """Why a setpoint was refused (the limit it broke), for a STATUSTEXT."""
 
 
 class Setpoints:
-    """Mixed into :class:`firmware_bridge.vehicle.Firmware`."""
+    """The last accepted setpoint (with its velocity: a moving target) and the target in force."""
 
-    def hold_at(self, position: np.ndarray) -> None:
+    def __init__(self, params: Params, state: VehicleState, status: VehicleStatus):
+        self.params = params
+        self.state = state
+        self.status = status
+        self.target = status.home.copy()
+        """The target in force (rate-limited toward the desired target)."""
+        self.setpoint = self.target.copy()
+        """The last accepted setpoint: its position at ``setpoint_time``."""
+        self.setpoint_vel = np.zeros(3)
+        """Its velocity: the desired target is extrapolated between setpoints."""
+        self.setpoint_time = 0.0
+        self.since_arm = False
+        """A setpoint has been given since the last disarm (an airborne arm keeps it)."""
+        self.yaw = 0.0
+        """The target heading (rad)."""
+        self.has_yaw = False
+        """The heading came with a setpoint; else hold the one the controller in charge took over."""
+        self._prev_sim_time = 0.0
+
+    def restart(self) -> None:
+        """A new vehicle (the simulator restarted): its clock begins again."""
+        self._prev_sim_time = 0.0
+
+    def hold_at(self, position) -> None:
         """A fixed setpoint (no velocity), from now."""
         self.setpoint = np.asarray(position, dtype=np.float64).copy()
         self.setpoint_vel = np.zeros(3)
-        self.setpoint_time = self.sim_time_s
+        self.setpoint_time = self.state.sim_time_s
+
+    def hold_here(self, position) -> None:
+        """Hold at ``position`` with the target in force there at once (no ramp)."""
+        self.hold_at(position)
+        self.target = self.setpoint.copy()
 
     def desired_target(self) -> np.ndarray:
         """The setpoint extrapolated to now with its velocity (a moving target streamed by a GCS)."""
-        return self.setpoint + self.setpoint_vel * max(0.0, self.sim_time_s - self.setpoint_time)
+        return self.setpoint + self.setpoint_vel * max(0.0, self.state.sim_time_s - self.setpoint_time)
 
-    def advance_target(self) -> None:
-        """Move the target in force toward the desired target at <= TGT_SPEED_MAX (+ its own speed)."""
-        dt = self.sim_time_s - self.prev_sim_time
-        self.prev_sim_time = self.sim_time_s
+    def on_track(self) -> bool:
+        """The target in force is on the desired target (not still ramping toward a new one)."""
+        return bool(np.allclose(self.target, self.desired_target()))
+
+    def target_velocity(self) -> np.ndarray:
+        """The velocity of the target in force: the setpoint's while on track, else 0."""
+        return self.setpoint_vel if self.on_track() else np.zeros(3)
+
+    def advance(self) -> None:
+        """A new step: move the target in force toward the desired target at <= TGT_SPEED_MAX
+        (+ its own speed)."""
+        now = self.state.sim_time_s
+        dt = now - self._prev_sim_time
+        self._prev_sim_time = now
         if dt <= 0:
             return
         desired = self.desired_target()
@@ -35,20 +89,14 @@ class Setpoints:
         step = (self.params["TGT_SPEED_MAX"] + math.sqrt(float(self.setpoint_vel @ self.setpoint_vel))) * dt
         self.target = desired if dist <= step else self.target + delta * (step / dist)
 
-    def check_setpoint(self, frame: int, type_mask: int, x: float, y: float, z: float, yaw: float,
-                       velocity=(0.0, 0.0, 0.0)) -> tuple[np.ndarray, np.ndarray] | None:
-        """A setpoint's position and velocity (LOCAL_NED) if it is valid, else None and a
-        STATUSTEXT that names the limit it broke."""
-        M = mavlink
-        ignore_pos = M.POSITION_TARGET_TYPEMASK_X_IGNORE | M.POSITION_TARGET_TYPEMASK_Y_IGNORE | \
-            M.POSITION_TARGET_TYPEMASK_Z_IGNORE
-        if type_mask & ignore_pos == ignore_pos:
-            self.statustext("setpoint refused: position fields ignored", M.MAV_SEVERITY_WARNING)
-            return None
+    def check(self, frame: int, type_mask: int, x: float, y: float, z: float, yaw: float,
+              velocity=(0.0, 0.0, 0.0)) -> tuple[np.ndarray, np.ndarray] | Refused:
+        """A setpoint's position and velocity (LOCAL_NED) if it is valid, else why not."""
+        if type_mask & IGNORE_POSITION == IGNORE_POSITION:
+            return Refused("setpoint refused: position fields ignored")
         vals = (x, y, z)
         if not all(math.isfinite(v) for v in vals):
-            self.statustext("setpoint refused: NaN/inf", M.MAV_SEVERITY_WARNING)
-            return None
+            return Refused("setpoint refused: NaN/inf")
         p = self.state.position
         if frame == M.MAV_FRAME_LOCAL_NED:
             tgt = np.array(vals, dtype=np.float64)
@@ -59,49 +107,44 @@ class Setpoints:
             c, s = math.cos(yw), math.sin(yw)
             tgt = p + np.array([c * x - s * y, s * x + c * y, z])
         else:
-            self.statustext(f"setpoint refused: frame {frame} unsupported", M.MAV_SEVERITY_WARNING)
-            return None
-        height = self.home[2] - tgt[2]
-        radius = math.hypot(tgt[0] - self.home[0], tgt[1] - self.home[1])
+            return Refused(f"setpoint refused: frame {frame} unsupported")
+        home = self.status.home
+        height = home[2] - tgt[2]
+        radius = math.hypot(tgt[0] - home[0], tgt[1] - home[1])
         limits = self.params
         if height < limits["GF_FLOOR"]:
-            self.statustext(f"refused: {height:.2f} m below GF_FLOOR {limits['GF_FLOOR']:g} m", M.MAV_SEVERITY_WARNING)
-            return None
+            return Refused(f"refused: {height:.2f} m below GF_FLOOR {limits['GF_FLOOR']:g} m")
         if height > limits["GF_MAX_ALT"]:
-            self.statustext(f"refused: {height:.1f} m > GF_MAX_ALT {limits['GF_MAX_ALT']:g} m", M.MAV_SEVERITY_WARNING)
-            return None
+            return Refused(f"refused: {height:.1f} m > GF_MAX_ALT {limits['GF_MAX_ALT']:g} m")
         if radius > limits["GF_RADIUS"]:
-            self.statustext(f"outside geofence: {radius:.1f} m > GF_RADIUS {limits['GF_RADIUS']:g} m",
-                            M.MAV_SEVERITY_WARNING)
-            return None
-        ignore_vel = M.POSITION_TARGET_TYPEMASK_VX_IGNORE | M.POSITION_TARGET_TYPEMASK_VY_IGNORE | \
-            M.POSITION_TARGET_TYPEMASK_VZ_IGNORE
+            return Refused(f"outside geofence: {radius:.1f} m > GF_RADIUS {limits['GF_RADIUS']:g} m")
         vel = np.zeros(3)
-        if frame == M.MAV_FRAME_LOCAL_NED and type_mask & ignore_vel != ignore_vel:
+        if frame == M.MAV_FRAME_LOCAL_NED and type_mask & IGNORE_VELOCITY != IGNORE_VELOCITY:
             if not all(math.isfinite(v) for v in velocity):
-                self.statustext("setpoint refused: NaN/inf velocity", M.MAV_SEVERITY_WARNING)
-                return None
+                return Refused("setpoint refused: NaN/inf velocity")
             vel = np.array(velocity, dtype=np.float64)
         return tgt, vel
 
-    def accept_setpoint(self, frame: int, type_mask: int, x: float, y: float, z: float, yaw: float,
-                        velocity=(0.0, 0.0, 0.0), time_boot_ms: int = 0) -> bool:
-        """Validate and fly a position setpoint (with optional velocity: a moving target)."""
-        checked = self.check_setpoint(frame, type_mask, x, y, z, yaw, velocity)
-        if checked is None:
-            return False
+    def accept(self, frame: int, type_mask: int, x: float, y: float, z: float, yaw: float,
+               velocity=(0.0, 0.0, 0.0), time_boot_ms: int = 0) -> Refused | None:
+        """Validate and fly a position setpoint (with optional velocity: a moving target); None
+        when accepted, else why not."""
+        checked = self.check(frame, type_mask, x, y, z, yaw, velocity)
+        if isinstance(checked, Refused):
+            return checked
         tgt, vel = checked
         self.setpoint = tgt
         self.setpoint_vel = vel
+        now = self.state.sim_time_s
         stamp = time_boot_ms / 1000.0
-        self.setpoint_time = stamp if 0 < stamp <= self.sim_time_s + 1.0 else self.sim_time_s
-        self.setpoint_since_arm = True
-        if not self.armed:
+        self.setpoint_time = stamp if 0 < stamp <= now + 1.0 else now
+        self.since_arm = True
+        if not self.status.armed:
             self.target = tgt.copy()
-        if math.isfinite(yaw) and not type_mask & mavlink.POSITION_TARGET_TYPEMASK_YAW_IGNORE:
-            self.target_yaw = math.atan2(math.sin(yaw), math.cos(yaw))
-            self.setpoint_has_yaw = True
-        return True
+        if math.isfinite(yaw) and not type_mask & M.POSITION_TARGET_TYPEMASK_YAW_IGNORE:
+            self.yaw = math.atan2(math.sin(yaw), math.cos(yaw))
+            self.has_yaw = True
+        return None
 
     def lander_target(self) -> np.ndarray:
-        return np.array([self.state.position[0], self.state.position[1], self.home[2]])
+        return np.array([self.state.position[0], self.state.position[1], self.status.home[2]])

@@ -48,10 +48,12 @@ from mavlink_links.ids import (  # noqa: E402
     PX4_MODES,
     SIM_COMPID,
     VEHICLE_SYSID,
+    finite_odometry,
     hil_plan_to_pwm,
     hil_to_pwm,
     latlon_to_ned,
     mode_name,
+    motor_command_fields,
     ned_to_latlon,
     pwm_to_hil,
     px4_custom_mode,
@@ -61,7 +63,8 @@ from mavlink_links.udp import PortInUseError, UdpLink, connect, free_udp_port, q
 
 __all__ = [
     "mavlink", "mavutil", "PX4_MODES", "PX4_MAIN_AUTO", "px4_custom_mode", "mode_name", "pwm_to_hil",
-    "hil_to_pwm", "hil_plan_to_pwm", "NO_PLAN", "HOME_LAT_DEG", "HOME_LON_DEG", "HOME_ALT_M", "EARTH_RADIUS_M",
+    "hil_to_pwm", "hil_plan_to_pwm", "motor_command_fields", "finite_odometry", "NO_PLAN",
+    "HOME_LAT_DEG", "HOME_LON_DEG", "HOME_ALT_M", "EARTH_RADIUS_M",
     "ned_to_latlon", "latlon_to_ned",
     "DEFAULT_HIL_PORT", "DEFAULT_GCS_PORT", "DEFAULT_API_PORT", "VEHICLE_SYSID",
     "FIRMWARE_COMPID", "SIM_COMPID", "COMPANION_COMPID", "GCS_SYSID", "GCS_COMPID", "HIL_ARMED_FLAG",

@@ -73,6 +73,22 @@ NO_PLAN = [math.nan] * 4
 no plan (the motors hold it if the next command is lost)."""
 
 
+def finite_odometry(msg) -> bool:
+    """An ODOMETRY whose position, velocity, rates and quaternion are all finite (a NaN or inf
+    anywhere: dropped by whoever reads it; float32 values cannot overflow the sum)."""
+    return math.isfinite(msg.x + msg.y + msg.z + msg.vx + msg.vy + msg.vz + msg.rollspeed + msg.pitchspeed
+                         + msg.yawspeed + sum(msg.q))
+
+
+def motor_command_fields(time_usec: int, pwm, plan_pwm=None, armed: bool = True) -> tuple:
+    """HIL_ACTUATOR_CONTROLS's fields (pymavlink order) as the firmware sends them: controls[0:4]
+    = PWM / 100, [4:8] the plan (the next step's PWM / 100; NaN: none), the armed flag in
+    ``mode``; the one packer of the motor command (firmware, tests, the in-process lossy link)."""
+    plan = NO_PLAN if plan_pwm is None else pwm_to_hil(plan_pwm)
+    flags = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | (HIL_ARMED_FLAG if armed else 0)
+    return (max(int(time_usec), 0), pwm_to_hil(pwm) + plan + [0.0] * 8, flags, 0)
+
+
 def hil_plan_to_pwm(controls) -> list[float] | None:
     """The plan in HIL_ACTUATOR_CONTROLS.controls[4:8] (the next step's PWM / 100, flown if the
     next command is lost or late) as PWM, clipped; None when absent or not all finite."""

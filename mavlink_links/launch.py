@@ -154,6 +154,35 @@ class ProcessGroup:
         self.stop()
 
 
+def udp_port_bound(port: int) -> bool:
+    """Some process on this host has bound UDP ``port`` (IPv4), read from /proc/net/udp: a
+    readiness check that does not bind the port itself (which would race the owner)."""
+    try:
+        with open("/proc/net/udp") as fh:
+            next(fh)
+            return any(int(line.split()[1].rsplit(":", 1)[1], 16) == port for line in fh)
+    except (OSError, ValueError, IndexError, StopIteration):
+        return False
+
+
+def supervise(group: ProcessGroup, poll_s: float = 0.1) -> tuple[str, int] | None:
+    """Wait until SIGTERM/SIGINT arrives or a child exits; (name, exit code) of the child that
+    exited, None on a signal.  The caller stops the group (``with group:``)."""
+    stopping: list[int] = []
+    previous = {sig: signal.signal(sig, lambda signum, _frame: stopping.append(signum))
+                for sig in (signal.SIGTERM, signal.SIGINT)}
+    try:
+        while not stopping:
+            dead = group.dead()
+            if dead:
+                return dead[0]
+            time.sleep(poll_s)
+        return None
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+
+
 def _signal_pid(pid: int, sig: int) -> None:
     try:
         os.kill(pid, sig)

@@ -54,6 +54,7 @@ from mavlink_links import (
     NO_PLAN,
     VEHICLE_SYSID,
     UdpLink,
+    finite_odometry,
     hil_to_pwm,
     mavlink,
     new_mav,
@@ -124,8 +125,7 @@ class Companion:
 
     def on_odometry(self, msg) -> None:
         t0 = self._rx_t
-        vals = (msg.x, msg.y, msg.z, msg.vx, msg.vy, msg.vz, msg.rollspeed, msg.pitchspeed, msg.yawspeed, *msg.q)
-        if self.target is None or not math.isfinite(sum(vals)):  # NaN/inf (or absurd) anywhere
+        if self.target is None or not finite_odometry(msg):  # NaN/inf anywhere
             self.stats.dropped += 1
             return
         same_step = self.last_time_usec is not None and msg.time_usec == self.last_time_usec
@@ -179,7 +179,7 @@ class Companion:
     def _send(self, time_usec: int, answer: list[float]) -> None:
         """``answer``: this step's four actions, then the plan's four."""
         self.link.send_raw(pack_fast(self.link.mav, mavlink.MAVLink_set_actuator_control_target_message,
-                                     time_usec, 0, VEHICLE_SYSID, 1, answer))
+                                     time_usec, 0, VEHICLE_SYSID, FIRMWARE_COMPID, answer))
 
     def on_message(self, msg) -> None:
         t = msg.get_type()

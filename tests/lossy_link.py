@@ -17,7 +17,7 @@ import numpy as np
 from flightsim import constants as C
 from flightsim.model import VehicleState
 from flightsim.sim_process import SimConfig, Simulator, state_fields
-from mavlink_links import HIL_ARMED_FLAG, NO_PLAN, free_udp_port, mavlink, new_mav, pack_fast, pwm_to_hil
+from mavlink_links import free_udp_port, mavlink, motor_command_fields, new_mav, pack_fast
 from policy.actor import NumpyActor
 from policy.companion import Companion
 
@@ -35,9 +35,7 @@ def _message(cls, *fields):
 
 def _motor_command(time_usec: int, pwm: list[float], plan_pwm: list[float] | None):
     """HIL_ACTUATOR_CONTROLS as the firmware sends it: PWM / 100, the plan (NaN: none), armed."""
-    plan = NO_PLAN if plan_pwm is None else pwm_to_hil(plan_pwm)
-    return _message(M.MAVLink_hil_actuator_controls_message, time_usec, pwm_to_hil(pwm) + plan + [0.0] * 8,
-                    HIL_ARMED_FLAG, 0)
+    return _message(M.MAVLink_hil_actuator_controls_message, *motor_command_fields(time_usec, pwm, plan_pwm))
 
 
 class _Companion(Companion):

@@ -151,25 +151,25 @@ def test_firmware_refuses_nan_commands_reports_them_and_lands_on_the_rule(lockst
         assert ok and fw.set_mode("OFFBOARD", announce=True)
         now = time.monotonic()
         fw.housekeeping(now)
-        assert fw.mode == "OFFBOARD"
+        assert fw.status.mode == "OFFBOARD"
         for _ in range(3):
             command([math.nan, 0.0, 0.0, 0.0])
-        assert fw.watchdog.refused == 3
+        assert fw.companion.watchdog.refused == 3
         fw.report_refusals(now + 1.0)
         assert any("refused 3 NaN/inf" in e for e in fw.events)
         fw.housekeeping(now + 0.3)  # 0.3 s of wall clock with nothing valid
         if lockstep:
-            assert fw.mode == "OFFBOARD" and not fw.failsafe_active  # the vehicle waits, frozen
+            assert fw.status.mode == "OFFBOARD" and not fw.status.failsafe  # the vehicle waits, frozen
             fw.housekeeping(now + fw.params["FS_LOCKSTEP_T"] + 0.05)
-        assert fw.mode == "AUTO.LAND" and fw.failsafe_active
+        assert fw.status.mode == "AUTO.LAND" and fw.status.failsafe
         assert any("failsafe" in e for e in fw.events)
         stranger = new_mav(1, 190)  # not the companion's identity: ignored, whatever it says
         m = stranger.decode(bytearray(M.MAVLink_set_actuator_control_target_message(
             50_000, 0, 1, 1, [0.0] * 8).pack(stranger)))
         m.src_addr = ("127.0.0.1", 9)
-        valid_before = fw.watchdog.valid
+        valid_before = fw.companion.watchdog.valid
         fw.msg_set_actuator_control_target(fw.api[0], m)
-        assert fw.watchdog.valid == valid_before
+        assert fw.companion.watchdog.valid == valid_before
     finally:
         for link in [fw.hil, *fw.clients]:
             link.close()
@@ -270,4 +270,4 @@ def offboard_setpoint(fw, position_ned) -> None:
     gcs = new_mav(255, 190)
     msg = gcs.decode(bytearray(M.MAVLink_set_position_target_local_ned_message(
         0, 1, 1, M.MAV_FRAME_LOCAL_NED, 0b110111111000, *position_ned, 0, 0, 0, 0, 0, 0, 0, 0).pack(gcs)))
-    fw.msg_set_position_target_local_ned(fw.gcs_links[0], msg)
+    fw.on_client(fw.gcs_links[0], msg)

@@ -23,9 +23,10 @@ from tests.sitl import Truth
 M = mavlink
 GROUND_Z = -0.043
 HOG = [sys.executable, "-c", "while True: pass"]
-"""A CPU-bound process: two of them keep both cores of the CI machine busy."""
-LOAD_TEST_STEPS = 100_000
-"""The CI load test's hover, in control steps (5,000 s of vehicle time)."""
+"""A CPU-bound process: beside the simulator, firmware and companion, both cores are busy."""
+LOAD_TEST_STEPS = int(os.environ.get("UAV_LOAD_TEST_STEPS", 100_000))
+"""The load test's hover, in control steps (100,000: 5,000 s of vehicle time; issue 27's acceptance
+run sets 1,000,000)."""
 
 
 def rss_mb(pid: int) -> float:
@@ -67,19 +68,24 @@ def test_lockstep_a_stalled_companion_is_no_loss_and_the_flight_goes_on(stack, r
     try:
         pump_vehicle_time(c, 2.0, 30)
         companion = stack.procs["companion"]
-        stopped_at_vehicle_s = truth.samples[-1][1]
+        t_stop = time.monotonic()
         os.kill(companion.pid, signal.SIGSTOP)
         time.sleep(0.5)  # the stall itself, not a wait for something
-        frozen_s = truth.samples[-1][1] - stopped_at_vehicle_s
+        t_cont = time.monotonic()
         os.kill(companion.pid, signal.SIGCONT)
         pump_vehicle_time(c, 5.0, 30)
-        assert not failsafes(c), c.snap.statustexts
-        assert c.armed() and c.mode() == "AUTO.LOITER"
+
+        def vehicle_time_at(wall: float) -> float:  # the truth thread has caught up 0.2 s after a state
+            return max(s[1] for s in truth.samples if s[0] < wall)
+
+        frozen_s = vehicle_time_at(t_cont) - vehicle_time_at(t_stop + 0.2)
         last = truth.samples[-1]
         error = math.dist(last[2:5], c.target_in_force())
-        print(f"lockstep stall run {run}: vehicle time moved {frozen_s * 1000:.0f} ms during the 500 ms stall; "
-              f"hover error after {error:.3f} m")
-        assert frozen_s <= 0.05 + 1e-6  # the vehicle waited for its companion (at most the step in flight)
+        print(f"lockstep stall run {run}: vehicle time moved {frozen_s * 1000:.0f} ms in the last 300 ms of the "
+              f"500 ms stall; hover error after {error:.4f} m; {failsafes(c)}")
+        assert not failsafes(c), c.snap.statustexts
+        assert c.armed() and c.mode() == "AUTO.LOITER"
+        assert frozen_s == 0.0  # the vehicle waited for its companion
         assert error < 0.05
     finally:
         os.kill(stack.procs["companion"].pid, signal.SIGCONT)
@@ -125,39 +131,45 @@ def test_lockstep_a_companion_stopped_for_good_lands_within_the_wall_limit(stack
         truth.close()
 
 
+@pytest.mark.timeout(max(300, LOAD_TEST_STEPS // 100))
 def test_lockstep_hover_beside_a_busy_host_ends_on_target_with_no_failsafe(stack):
-    """LOAD_TEST_STEPS lockstep steps at full speed with two CPU hogs beside the three processes."""
+    """LOAD_TEST_STEPS lockstep steps at full speed with a CPU hog beside the three processes (both
+    cores busy).  No ground station reads during the hover (its parsing would only slow the loop
+    down); one connects at the end and reads the vehicle's status, the truth reads where it is."""
     truth_port = free_udp_port()
     c, truth = hover(stack, "lockstep", truth_port)
     try:
         target = c.target_in_force()
-        for k in range(2):
-            stack.group.start(f"hog{k}", HOG)
+        c.close()
+        stack.group.start("hog", HOG)
         start_s = truth.samples[-1][1]
         t0 = time.monotonic()
-        pids = {name: stack.procs[name].pid for name in ("companion",)}
-        pids.update(sim_children(stack))
+        pids = {"companion": stack.procs["companion"].pid, **sim_children(stack)}
         early = None
-        while truth.samples[-1][1] - start_s < LOAD_TEST_STEPS * 0.05 and not failsafes(c):
-            c.pump(0.5)
-            if early is None and truth.samples[-1][1] - start_s > 10_000 * 0.05:
+        while (steps := round((truth.samples[-1][1] - start_s) / 0.05)) < LOAD_TEST_STEPS:
+            time.sleep(0.5)  # the truth thread counts the steps; this only looks at it
+            if early is None and steps >= 10_000:
                 early = {name: rss_mb(pid) for name, pid in pids.items()}
-            assert time.monotonic() - t0 < 1200, "the load test ran out of time"
+            assert GROUND_Z - truth.samples[-1][4] > 1.2, f"came down after {steps} steps"
+            assert stack.alive("sim") and stack.alive("companion")
         late = {name: rss_mb(pid) for name, pid in pids.items()}
         wall = time.monotonic() - t0
+        stack.kill("hog")
+        c = VehicleClient(stack.gcs, timeout_s=30)
         c.pump(0.5)
+        hb = c.latest("HEARTBEAT")
         last = truth.samples[-1]
         error = math.dist(last[2:5], target)
-        print(f"load test: {LOAD_TEST_STEPS} steps in {wall:.0f} s beside 2 hogs; error {error:.3f} m; "
-              f"RSS MB at 10k steps {early}, at the end {late}")
-        assert not failsafes(c), c.snap.statustexts
-        assert c.armed() and c.mode() == "AUTO.LOITER"
+        growth = {name: round(100 * (late[name] / early[name] - 1), 1) for name in pids}
+        print(f"load test: {LOAD_TEST_STEPS} steps in {wall:.0f} s ({LOAD_TEST_STEPS / wall:.0f}/s) beside a hog; "
+              f"error {error:.4f} m; RSS MB at 10k steps {early}, at the end {late} (growth % {growth})")
+        assert c.armed() and c.mode() == "AUTO.LOITER" and hb.system_status == M.MAV_STATE_ACTIVE
+        assert not failsafes(c)
         assert GROUND_Z - last[4] > 1.2 and error < 0.05
         for name in pids:
-            assert late[name] <= early[name] * 1.05 + 1.0, (name, early[name], late[name])
+            assert late[name] <= early[name] * 1.05, (name, early[name], late[name])
     finally:
-        for k in range(2):
-            stack.kill(f"hog{k}")
+        stack.kill("hog")
         truth.close()
 
 

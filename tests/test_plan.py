@@ -15,7 +15,7 @@ import pytest
 from flightsim import constants as C
 from flightsim.frames import quaternion_to_euler, rotation_rows_from_quaternion
 from flightsim.rigid_body import predict
-from mavlink_links import HIL_ARMED_FLAG, free_udp_port, mavlink, new_mav, pwm_to_hil
+from mavlink_links import free_udp_port, mavlink, motor_command_fields, new_mav, pwm_to_hil
 from policy.actor import load_actor
 from policy.observation import ObservationBuilder
 
@@ -149,8 +149,8 @@ def test_the_firmware_passes_the_companions_plan_and_the_baseline_sends_none():
 
 
 def _hil(t_usec: int, pwm01: float, plan01: float | None):
-    plan = [math.nan] * 4 if plan01 is None else [plan01] * 4
-    msg = M.MAVLink_hil_actuator_controls_message(t_usec, [pwm01] * 4 + plan + [0.0] * 8, HIL_ARMED_FLAG, 0)
+    plan = None if plan01 is None else [plan01 * 100] * 4
+    msg = M.MAVLink_hil_actuator_controls_message(*motor_command_fields(t_usec, [pwm01 * 100] * 4, plan))
     return VEHICLE.decode(bytearray(msg.pack(VEHICLE)))
 
 

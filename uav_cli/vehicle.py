@@ -79,10 +79,7 @@ def sim_cmd(
     """Start the sim vehicle: the simulator and the firmware, two processes over the HIL link.
 
     If either exits, the other is stopped and ``uav sim`` exits non-zero with its message."""
-    import signal
-    import time
-
-    from mavlink_links.launch import UAV, ProcessGroup
+    from mavlink_links.launch import UAV, ProcessGroup, supervise, udp_port_bound
 
     if controller not in ("companion", "pid"):
         usage_error("--controller must be companion or pid")
@@ -108,30 +105,24 @@ def sim_cmd(
         sim += ["--start", start]
     if model_options:
         sim += ["--model-options", model_options]
-    stopping = []
-    signal.signal(signal.SIGTERM, lambda *_: stopping.append(1))
-    signal.signal(signal.SIGINT, lambda *_: stopping.append(1))
     group = ProcessGroup(new_session=False)  # stopping `uav sim` (its group) stops both
-    rc = 0
-    try:
+    with group:
         group.start("firmware", fw, cpu=cpu)
-        time.sleep(0.2)  # the firmware binds the HIL port before the simulator sends to it
+        try:
+            group.wait_ready(lambda: udp_port_bound(hil_port), 10, "the firmware's HIL port bound")
+        except (RuntimeError, TimeoutError) as exc:
+            typer.secho(f"error: {exc}; stopping the sim vehicle", err=True, fg=typer.colors.RED)
+            raise typer.Exit(1) from None
         group.start("simulator", sim, cpu=cpu)
         pace = ("as fast as the loop" if factor is None else f"{factor:g}x real time") if lockstep else "wall clock"
         typer.echo(f"sim vehicle: {'lockstep' if lockstep else 'real time'} ({pace}), HIL {hil_port}, "
                    f"GCS {list(gcs_port)}, API {list(api_port)}", err=True)
-        while not stopping:
-            dead = group.dead()
-            if dead:
-                name, code = dead[0]
-                typer.secho(f"error: the {name} exited with code {code}; stopping the sim vehicle", err=True,
-                            fg=typer.colors.RED)
-                rc = 1
-                break
-            time.sleep(0.1)
-    finally:
-        group.stop()
-    raise typer.Exit(rc)
+        dead = supervise(group)
+    if dead is not None:
+        name, code = dead
+        typer.secho(f"error: the {name} exited with code {code}; stopping the sim vehicle", err=True,
+                    fg=typer.colors.RED)
+        raise typer.Exit(1)
 
 
 @app.command("companion")
