@@ -18,7 +18,7 @@ import pytest
 
 from gcs.client import VehicleClient
 from mavlink_links import free_udp_port, mavlink, new_mav
-from tests.sitl import Truth
+from tests.sitl import Truth, wait_until
 
 M = mavlink
 GROUND_Z = -0.043
@@ -131,7 +131,11 @@ def test_lockstep_a_companion_stopped_for_good_lands_within_the_wall_limit(stack
         truth.close()
 
 
-@pytest.mark.timeout(max(300, LOAD_TEST_STEPS // 100))
+LOAD_TEST_MIN_RATE = 60
+"""Steps per second below which the load test gives up (CI's 2 cores run several hundred)."""
+
+
+@pytest.mark.timeout(120 + LOAD_TEST_STEPS // LOAD_TEST_MIN_RATE)
 def test_lockstep_hover_beside_a_busy_host_ends_on_target_with_no_failsafe(stack):
     """LOAD_TEST_STEPS lockstep steps at full speed with a CPU hog beside the three processes (both
     cores busy).  No ground station reads during the hover (its parsing would only slow the loop
@@ -145,24 +149,30 @@ def test_lockstep_hover_beside_a_busy_host_ends_on_target_with_no_failsafe(stack
         start_s = truth.samples[-1][1]
         t0 = time.monotonic()
         pids = {"companion": stack.procs["companion"].pid, **sim_children(stack)}
-        early = None
-        while (steps := round((truth.samples[-1][1] - start_s) / 0.05)) < LOAD_TEST_STEPS:
-            time.sleep(0.5)  # the truth thread counts the steps; this only looks at it
-            if early is None and steps >= 10_000:
-                early = {name: rss_mb(pid) for name, pid in pids.items()}
+        early: dict[str, float] = {}
+
+        def hovered() -> bool:
+            steps = round((truth.samples[-1][1] - start_s) / 0.05)
+            if not early and steps >= 10_000:
+                early.update({name: rss_mb(pid) for name, pid in pids.items()})
             assert GROUND_Z - truth.samples[-1][4] > 1.2, f"came down after {steps} steps"
             assert stack.alive("sim") and stack.alive("companion")
+            return steps >= LOAD_TEST_STEPS
+
+        wait_until(hovered, LOAD_TEST_STEPS / LOAD_TEST_MIN_RATE, f"{LOAD_TEST_STEPS} steps of hover", poll_s=0.5)
         late = {name: rss_mb(pid) for name, pid in pids.items()}
         wall = time.monotonic() - t0
         stack.kill("hog")
         c = VehicleClient(stack.gcs, timeout_s=30)
         c.pump(0.5)
         hb = c.latest("HEARTBEAT")
+        gap = c.pump(3.0, until=lambda m: m.get_type() == "NAMED_VALUE_FLOAT" and m.name.startswith("GAP_MAX"))
         last = truth.samples[-1]
         error = math.dist(last[2:5], target)
         growth = {name: round(100 * (late[name] / early[name] - 1), 1) for name in pids}
         print(f"load test: {LOAD_TEST_STEPS} steps in {wall:.0f} s ({LOAD_TEST_STEPS / wall:.0f}/s) beside a hog; "
-              f"error {error:.4f} m; RSS MB at 10k steps {early}, at the end {late} (growth % {growth})")
+              f"error {error:.4f} m; longest wait for a command {gap.value if gap else float('nan'):.0f} ms; "
+              f"RSS MB at 10k steps {early}, at the end {late} (growth % {growth})")
         assert c.armed() and c.mode() == "AUTO.LOITER" and hb.system_status == M.MAV_STATE_ACTIVE
         assert not failsafes(c)
         assert GROUND_Z - last[4] > 1.2 and error < 0.05
