@@ -60,6 +60,18 @@ def pump_vehicle_time(c: VehicleClient, seconds: float, timeout_s: float) -> Non
     c.wait(lambda: c.sim_time_ms() >= goal or failsafes(c), timeout_s, f"{seconds:g} s of vehicle time")
 
 
+def stall_companion(stack, seconds: float) -> tuple[float, float]:
+    """SIGSTOP the companion for ``seconds`` (the sleep is the stall itself, not a wait), then
+    SIGCONT; the wall times of both."""
+    pid = stack.procs["companion"].pid
+    t_stop = time.monotonic()
+    os.kill(pid, signal.SIGSTOP)
+    time.sleep(seconds)
+    t_cont = time.monotonic()
+    os.kill(pid, signal.SIGCONT)
+    return t_stop, t_cont
+
+
 @pytest.mark.parametrize("run", range(3))
 def test_lockstep_a_stalled_companion_is_no_loss_and_the_flight_goes_on(stack, run):
     """SIGSTOP for 0.5 s (two FS_TIMEOUTs of wall clock): the rule before issue 27 landed here."""
@@ -67,12 +79,7 @@ def test_lockstep_a_stalled_companion_is_no_loss_and_the_flight_goes_on(stack, r
     c, truth = hover(stack, "lockstep", truth_port)
     try:
         pump_vehicle_time(c, 2.0, 30)
-        companion = stack.procs["companion"]
-        t_stop = time.monotonic()
-        os.kill(companion.pid, signal.SIGSTOP)
-        time.sleep(0.5)  # the stall itself, not a wait for something
-        t_cont = time.monotonic()
-        os.kill(companion.pid, signal.SIGCONT)
+        t_stop, t_cont = stall_companion(stack, 0.5)
         pump_vehicle_time(c, 5.0, 30)
 
         def vehicle_time_at(wall: float) -> float:  # the truth thread has caught up 0.2 s after a state
@@ -98,10 +105,7 @@ def test_realtime_the_same_stall_triggers_the_failsafe(stack, run):
     c, truth = hover(stack, "realtime", truth_port)
     try:
         c.pump(1.0)
-        companion = stack.procs["companion"]
-        os.kill(companion.pid, signal.SIGSTOP)
-        time.sleep(0.5)  # the stall itself
-        os.kill(companion.pid, signal.SIGCONT)
+        stall_companion(stack, 0.5)
         c.wait(lambda: failsafes(c), 5, "the failsafe after a 0.5 s companion stall in real time")
         c.wait(lambda: not c.armed(), 30, "the landing after the failsafe")
         assert GROUND_Z - truth.samples[-1][4] < 0.05, "not on the ground (truth)"
