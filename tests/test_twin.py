@@ -1,0 +1,156 @@
+"""The vectorised twin (flightsim/twin.py) against the JSBSim model it batches
+(flightsim.model.ArDroneModel): one control step over a seeded set of states across the
+envelope, a few steps with every model option and a wind that changes between steps, and
+the floor's crash outcome.
+
+``python -m tests.test_twin [N]`` prints the one-step figures over N states (default 10,000).
+"""
+
+from __future__ import annotations
+
+import sys
+
+import numpy as np
+import pytest
+
+from flightsim import constants as C
+from flightsim import frames
+from flightsim.model import ArDroneModel, ModelOptions, state_at
+from flightsim.twin import Twin
+
+
+def _random_quaternions(rng, n):
+    q = rng.normal(size=(n, 4))  # uniform over all attitudes, upside down included
+    return q / np.linalg.norm(q, axis=1, keepdims=True)
+
+
+def _attitude_error(twin_quat, euler_ref):
+    """Angle (rad) of the rotation between the twin's attitude and JSBSim's (from its Euler angles)."""
+    ref = np.array([frames.euler_to_quaternion(*e) for e in euler_ref])
+    got = np.asarray(twin_quat).T
+    vec = ref[:, :1] * got[:, 1:] - got[:, :1] * ref[:, 1:] - np.cross(ref[:, 1:], got[:, 1:])  # of conj(ref) * got
+    return 2.0 * np.arcsin(np.clip(np.linalg.norm(vec, axis=1), 0.0, 1.0))
+
+
+def one_step_errors(n: int, seed: int = 0, model: ArDroneModel | None = None) -> dict[str, np.ndarray]:
+    """Per-state error (position m, velocity m/s, attitude rad, rates rad/s; max over axes) of one
+    50 ms control step from n seeded airborne states: position +-3 m, 0.5-6 m up, any attitude,
+    velocity +-3 m/s and rates +-4 rad/s per axis, the motors' PWM and the command anywhere in
+    [0, 100]."""
+    rng = np.random.default_rng(seed)
+    pos = np.c_[rng.uniform(-3, 3, (n, 2)), -rng.uniform(0.5, 6.0, n)]
+    vel, rates = rng.uniform(-3, 3, (n, 3)), rng.uniform(-4, 4, (n, 3))
+    quat = _random_quaternions(rng, n)
+    pwm, cmd = rng.uniform(0, 100, (n, 4)), rng.uniform(0, 100, (n, 4))
+    model = model or ArDroneModel()
+    ref = np.zeros((n, 12))
+    for i in range(n):
+        model.reset(state_at(pos[i], frames.quaternion_to_euler(quat[i]), vel[i], rates[i], pwm[i]))
+        model.step_unchecked(list(cmd[i]))
+        ref[i] = model.raw_state()
+    twin = Twin(n)
+    twin.reset(np.arange(n), pos, vel, quat, rates, pwm)
+    twin.step(cmd)
+    return {"position_m": np.abs(twin.pos.T - ref[:, 0:3]).max(axis=1),
+            "velocity_mps": np.abs(twin.vel.T - ref[:, 3:6]).max(axis=1),
+            "attitude_rad": _attitude_error(twin.quat, ref[:, 6:9]),
+            "rates_radps": np.abs(twin.rates.T - ref[:, 9:12]).max(axis=1)}
+
+
+def summary(errors: dict[str, np.ndarray]) -> dict[str, dict[str, float]]:
+    return {k: {"max": float(v.max()), "p99": float(np.quantile(v, 0.99))} for k, v in errors.items()}
+
+
+# Measured over 10,000 states (python -m tests.test_twin): max / p99 position 1.5e-7 / 1.3e-7 m,
+# velocity 1.7e-7 / 1.3e-7 m/s, attitude 3.5e-8 / 3.2e-8 rad, rates 7.5e-8 / 5.8e-8 rad/s -- the
+# rounding of JSBSim's units (ft, slug, lbf) and its spherical planet.  The bounds are 2.5-4x that:
+# a changed integrator, a force one substep early or late, or a constant off by 1e-6 fails them.
+ONE_STEP_BOUNDS = {"position_m": (4e-7, 3e-7), "velocity_mps": (5e-7, 3e-7), "attitude_rad": (1.5e-7, 1e-7),
+                   "rates_radps": (3e-7, 2e-7)}
+
+
+def test_one_control_step_matches_jsbsim_across_the_envelope():
+    figures = summary(one_step_errors(400, seed=0))
+    for name, (worst, p99) in ONE_STEP_BOUNDS.items():
+        assert figures[name]["max"] < worst and figures[name]["p99"] < p99, (name, figures)
+
+
+def test_every_model_option_and_a_changing_wind_over_ten_steps():
+    """Motor lag, drag, the literature fits, per-motor thrust scales, mass and inertia, and an
+    external force set between steps (as the env's gusts are): ten steps in a row."""
+    rng = np.random.default_rng(1)
+    n, steps = 60, 10
+    model = ArDroneModel()
+    opts = [ModelOptions(
+        motor_time_constant_s=float(rng.uniform(0.0, 0.06)), linear_drag_n_per_mps=float(rng.uniform(0.0, 0.2)),
+        thrust_fits=tuple(C.PER_MOTOR_THRUST_FITS[j] for j in rng.permutation(4)) if i % 2 else None,
+        mass_scale=float(rng.uniform(0.8, 1.2)), inertia_scale=tuple(rng.uniform(0.95, 1.1, 3) * (1.0, 1.0, 0.85)),
+        thrust_scale=tuple(rng.uniform(0.85, 1.0, 4)), external_force_ned_n=tuple(rng.normal(0.0, 0.3, 3)))
+        for i in range(n)]
+    pos = np.c_[rng.uniform(-3, 3, (n, 2)), -rng.uniform(6.0, 9.0, n)]  # no floor within reach
+    vel, rates, quat = rng.uniform(-2, 2, (n, 3)), rng.uniform(-2, 2, (n, 3)), _random_quaternions(rng, n)
+    pwm0, cmd, wind = rng.uniform(20, 80, (n, 4)), rng.uniform(20, 80, (steps, n, 4)), rng.normal(0, 0.3, (steps, n, 3))
+    ref = np.zeros((steps, n, 12))
+    for i in range(n):
+        model.reset(state_at(pos[i], frames.quaternion_to_euler(quat[i]), vel[i], rates[i], pwm0[i]), opts[i])
+        for k in range(steps):
+            model.step_unchecked(list(cmd[k, i]))
+            model.set_external_force(wind[k, i])
+            ref[k, i] = model.raw_state()
+    twin = Twin(n)
+    twin.reset(np.arange(n), pos, vel, quat, rates, pwm0, opts)
+    for k in range(steps):
+        twin.step(cmd[k])
+        twin.set_external_force(wind[k])
+    # measured after ten steps: position 2.2e-6 m, velocity 2.1e-6 m/s, attitude 3.3e-7 rad, rates 1.7e-7 rad/s
+    assert np.abs(twin.pos.T - ref[-1, :, 0:3]).max() < 5e-6
+    assert np.abs(twin.vel.T - ref[-1, :, 3:6]).max() < 5e-6
+    assert _attitude_error(twin.quat, ref[-1, :, 6:9]).max() < 1e-6
+    assert np.abs(twin.rates.T - ref[-1, :, 9:12]).max() < 5e-7
+    assert np.allclose(twin.pwm[:, -1], model.motor_pwm, rtol=0, atol=1e-12)  # the lagged motors alike
+
+
+def test_the_floor_ends_the_same_landings_and_impacts():
+    """The crash rule's input: the first control step a contact point touches the floor, over
+    seeded descents (0.25-1 m up, sinking at up to 3 m/s, tilted, spinning)."""
+    rng = np.random.default_rng(2)
+    n, steps = 200, 20
+    model = ArDroneModel()
+    pos = np.c_[rng.uniform(-1, 1, (n, 2)), -rng.uniform(0.25, 1.0, n)]
+    vel = np.c_[rng.uniform(-1, 1, (n, 2)), rng.uniform(-0.5, 3.0, n)]
+    euler = np.c_[rng.uniform(-0.8, 0.8, (n, 2)), rng.uniform(-3, 3, n)]
+    rates, pwm0, cmd = rng.uniform(-1, 1, (n, 3)), rng.uniform(20, 60, (n, 4)), rng.uniform(20, 60, (steps, n, 4))
+    ref = np.zeros((steps, n), dtype=bool)
+    for i in range(n):
+        model.reset(state_at(pos[i], euler[i], vel[i], rates[i], pwm0[i]))
+        for k in range(steps):
+            model.step_unchecked(list(cmd[k, i]))
+            ref[k, i] = model.on_ground()
+    twin = Twin(n)
+    twin.reset(np.arange(n), pos, vel, [frames.euler_to_quaternion(*e) for e in euler], rates, pwm0)
+    got = np.zeros((steps, n), dtype=bool)
+    for k in range(steps):
+        twin.step(cmd[k])
+        got[k] = twin.on_ground()
+    first = lambda g: np.where(g.any(axis=0), g.argmax(axis=0), -1)  # noqa: E731
+    assert (first(ref) >= 0).mean() > 0.9  # the set is of landings and impacts
+    assert (first(ref) == first(got)).mean() >= 0.99  # measured: 1.0
+
+
+def test_reset_of_some_vehicles_leaves_the_others():
+    twin = Twin(3)
+    s = state_at((0.0, 0.0, -2.0))
+    twin.reset_states([0, 1, 2], [s] * 3)
+    twin.step(np.full((3, 4), C.HOVER_PWM + 5))
+    before = twin.pos[:, 0].copy()
+    twin.reset_states([1], [state_at((1.0, 2.0, -3.0))], ModelOptions(mass_scale=1.1))
+    assert np.array_equal(twin.pos[:, 0], before) and np.array_equal(twin.pos[:, 1], [1.0, 2.0, -3.0])
+    assert twin._mass[1] == pytest.approx(1.1 * C.MASS_KG) and twin._mass[0] == C.MASS_KG
+    twin.step(np.full((3, 4), C.HOVER_PWM))
+    assert abs(twin.pos[2, 1] + 3.0) < 0.02  # 10 % heavier, hover PWM: sinks, slowly
+
+
+if __name__ == "__main__":
+    import json
+
+    print(json.dumps(summary(one_step_errors(int(sys.argv[1]) if len(sys.argv) > 1 else 10_000))))
