@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import math
 import time
+from collections import deque
 
 from firmware_bridge.commands import MODES, command_ack, command_params, finite_or, prearm_failure
 from firmware_bridge.params import Params
@@ -19,6 +20,9 @@ from firmware_bridge.status import Outbox, VehicleState, VehicleStatus
 from mavlink_links import HOME_ALT_M, VEHICLE_SYSID, Encoded, UdpLink, mavlink, ned_to_latlon
 
 TELEMETRY_FLUSH_S = 0.01
+API_BATCH_MOST = 32
+"""Telemetry messages that ride along in a state datagram to the API links: the latest only (while
+the simulator is silent, wall-clock telemetry would otherwise pile up for the next state)."""
 MSG = mavlink  # short alias for message ids below
 DEFAULT_INTERVAL_PARAM = {
     MSG.MAVLINK_MSG_ID_ATTITUDE: "TEL_RATE_ATT",
@@ -98,7 +102,7 @@ class Telemetry:
         self.schedule = RateSchedule()  # telemetry due in sim time
         self.wall_schedule = RateSchedule()  # ... and in wall time, while sim time stalls
         self._queue: list = []
-        self._api_queue: list = []
+        self._api_queue: deque = deque(maxlen=API_BATCH_MOST)  # bounded: no state may come for a while
         self.last_flush_wall = 0.0
         self._builders = self.telemetry_builders()  # message id -> builder, built once
 
@@ -224,11 +228,12 @@ class Telemetry:
             link.send_batch(msgs)
         self._api_queue.extend(msgs)
 
-    def take_api_batch(self, most: int = 32) -> list:
+    def take_api_batch(self) -> list:
         """Telemetry for the API links, to ride along in the next state datagram."""
         if not self._api_queue:
             return []
-        batch, self._api_queue = self._api_queue[-most:], []
+        batch = list(self._api_queue)
+        self._api_queue.clear()
         return batch
 
     def broadcast(self, msg) -> None:

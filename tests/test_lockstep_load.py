@@ -232,3 +232,27 @@ def test_companion_memory_is_bounded_over_200k_steps():
         assert end - after_10k < 3.0
     finally:
         companion.link.close()
+
+
+def test_the_firmwares_queues_stay_bounded_while_the_simulator_is_silent():
+    """Telemetry keeps flowing at wall-clock rates while no state comes; what rides along to the
+    API links in the next state datagram is the latest only, not everything since."""
+    from firmware_bridge.telemetry import API_BATCH_MOST
+    from firmware_bridge.vehicle import EVENTS_KEPT, Firmware, FirmwareConfig
+
+    fw = Firmware(FirmwareConfig(hil_port=free_udp_port(), gcs_ports=[free_udp_port()], api_ports=[free_udp_port()]))
+    try:
+        sim = new_mav(1, 25)
+        fw.on_hil(sim.decode(bytearray(M.MAVLink_odometry_message(
+            50_000, 1, 1, 0, 0, -0.043, [1, 0, 0, 0], 0, 0, 0, 0, 0, 0, [math.nan] * 21, [math.nan] * 21, 0, 0, 100)
+            .pack(sim))))
+        now = time.monotonic()
+        for k in range(1, 2001):  # 100 s of wall clock without a state
+            fw.housekeeping(now + k * 0.05)
+            fw.statustext(f"event {k}")
+        assert fw.status.sim_lost
+        assert 0 < len(fw.telemetry.take_api_batch()) <= API_BATCH_MOST
+        assert len(fw.events) == EVENTS_KEPT and fw.events[-1] == "event 2000"
+    finally:
+        for link in [fw.hil, *fw.clients]:
+            link.close()
