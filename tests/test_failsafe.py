@@ -238,13 +238,13 @@ def test_a_mode_change_or_disarm_answers_the_pending_state_at_once():
 
 def test_the_simulator_applies_only_the_answer_to_its_state():
     from flightsim.sim_process import SimConfig, Simulator
-    from mavlink_links import HIL_ARMED_FLAG, free_udp_port, mavlink, new_mav
+    from mavlink_links import free_udp_port, mavlink, motor_command_fields, new_mav
 
     M = mavlink
     fw = new_mav(1, 1)
 
     def command(t_usec: int, pwm01: float):
-        msg = M.MAVLink_hil_actuator_controls_message(t_usec, [pwm01] * 4 + [0.0] * 12, HIL_ARMED_FLAG, 0)
+        msg = M.MAVLink_hil_actuator_controls_message(*motor_command_fields(t_usec, [pwm01 * 100] * 4))
         return fw.decode(bytearray(msg.pack(fw)))
 
     for lockstep in (True, False):
