@@ -1,4 +1,5 @@
-"""Environment throughput: one env, vectorised layouts, and the bare JSBSim FDM (same run).
+"""Environment throughput: one env, vectorised layouts, the bare JSBSim FDM and the vectorised
+twin (flightsim/twin.py) at several N (same run).
 
 Each figure is the median of ``repeats`` timed runs.  Random actions, resets included.
 """
@@ -64,6 +65,25 @@ def _raw_jsbsim(periods: int) -> float:
     return periods / (time.perf_counter() - t)
 
 
+TWIN_SIZES = (64, 256, 1024, 4096)
+TWIN_N = 4096
+"""The twin's recommended batch (measured: the most steps/s of TWIN_SIZES on the 2-core host)."""
+
+
+def _twin(n: int, steps: int, seed: int) -> float:
+    """Vehicle control steps per second of the twin batched over ``n`` (random PWM, high up)."""
+    from flightsim.model import state_at
+    from flightsim.twin import Twin
+
+    twin = Twin(n)
+    twin.reset_states(np.arange(n), [state_at((0, 0, -100.0))] * n)
+    pwm = np.random.default_rng(seed).uniform(40, 60, (max(2, steps // n), n, 4))
+    t = time.perf_counter()
+    for p in pwm:
+        twin.step(p)
+    return len(pwm) * n / (time.perf_counter() - t)
+
+
 def run(steps: int = 20000, repeats: int = 3, seed: int = 0) -> dict:
     from flightsim import constants as C
     from training.vec_env import SubprocVecArDrone, VecArDrone
@@ -80,6 +100,7 @@ def run(steps: int = 20000, repeats: int = 3, seed: int = 0) -> dict:
         sub.close()
     layouts["gymnasium_async_2"] = _gym_async(steps // 2, seed, 2)
     best = max(layouts, key=layouts.get)
+    twin = {n: statistics.median(_twin(n, steps * 10, seed + r) for r in range(repeats)) for n in TWIN_SIZES}
     return {
         "benchmark": "env",
         "physics_dt_s": C.PHYSICS_DT_S,
@@ -90,6 +111,10 @@ def run(steps: int = 20000, repeats: int = 3, seed: int = 0) -> dict:
         "vector_layouts_steps_per_s": {k: round(v, 1) for k, v in layouts.items()},
         "raw_jsbsim_steps_per_s": round(statistics.median(raw), 1),
         "env_vs_raw_ratio": round(statistics.median(single) / statistics.median(raw), 3),
+        "twin_steps_per_s": round(twin[TWIN_N], 1),
+        "twin_n": TWIN_N,
+        "twin_steps_per_s_by_n": {str(n): round(v, 1) for n, v in twin.items()},
+        "twin_vs_raw_ratio": round(twin[TWIN_N] / statistics.median(raw), 2),
         "repeats": repeats,
         "steps_per_repeat": steps,
     }
