@@ -18,7 +18,8 @@
   with each command: one inference and no prediction per step), the plan's cost;
 - ``inference_us_p50``: one observation through the shipped actor, in process.
 Medians over ``repeats`` timed windows (the latencies: percentiles over the firmware's window
-of recent samples).
+of recent samples).  ``policy``: the shipped policy (or weights path) the SAC companion flies and
+the inference times (any observation layout: the sample has the actor's size).
 """
 
 from __future__ import annotations
@@ -46,6 +47,7 @@ def echo_companion(port: int) -> None:
     from flightsim.constants import HOVER_PWM, pwm_to_action
 
     hover = float(pwm_to_action(HOVER_PWM))
+    print(f"echo companion: {READY} {port}", file=sys.stderr, flush=True)
     while True:
         r, _, _ = select.select([link.sock], [], [], 1.0)
         if r:
@@ -54,6 +56,10 @@ def echo_companion(port: int) -> None:
                     a = hover + 0.05 * (m.z + 1.7) + 0.05 * m.vz
                     link.send(mavlink.MAVLink_set_actuator_control_target_message(m.time_usec, 0, 1, 1,
                                                                                   [a] * 4 + [0.0] * 4))
+
+
+READY = "listening on UDP"
+"""What both companions print (``uav companion``'s ready line) once their port is bound."""
 
 
 def udp_echo(port: int) -> None:
@@ -68,7 +74,8 @@ def udp_echo(port: int) -> None:
 
 
 def pingpong_floor(duration_s: float, period_s: float = CONTROL_DT_S) -> tuple[float, float]:
-    """p50/p99 (ms) of a bare two-process UDP round trip at the control rate."""
+    """p50/p99 (ms) of a bare two-process UDP round trip at the control rate (at least one;
+    None, None if every datagram was lost)."""
     port = free_udp_port()
     group = ProcessGroup()
     echo = group.start("udp-echo", [sys.executable, "-m", "benchmarks.bench_loop", "--udp-echo", str(port)])
@@ -78,7 +85,7 @@ def pingpong_floor(duration_s: float, period_s: float = CONTROL_DT_S) -> tuple[f
         time.sleep(1.0)
         rtts = []
         deadline = time.monotonic() + period_s
-        for _ in range(int(duration_s / period_s)):
+        for _ in range(max(1, int(duration_s / period_s))):
             time.sleep(max(0.0, deadline - time.monotonic()))
             deadline += period_s
             t = time.monotonic()
@@ -92,6 +99,8 @@ def pingpong_floor(duration_s: float, period_s: float = CONTROL_DT_S) -> tuple[f
     finally:
         group.stop()
         sock.close()
+    if not rtts:
+        return None, None
     return float(np.percentile(rtts, 50)), float(np.percentile(rtts, 99))
 
 
@@ -110,7 +119,7 @@ def _fly(companion_cmd: list[str], lockstep: bool, window_s: float, repeats: int
     group.start("companion", companion_cmd + [str(api)], cpu=cpu)
     try:
         c = VehicleClient(gcs, timeout_s=30)
-        c.pump(2.0)  # let the companion process come up
+        group.wait_ready(lambda: READY in group.log("companion"), 30, "the companion listening")
         c.param_set("GF_MAX_ALT", 200)
         c.send_setpoint((0.0, 0.0, -1.7))
         c.pump(1.0)
@@ -141,10 +150,10 @@ def _fly(companion_cmd: list[str], lockstep: bool, window_s: float, repeats: int
             "companion_proc99": None if companion_loop_p99_us is None else companion_loop_p99_us / 1e3}
 
 
-def inference_us(repeats: int = 20000) -> float:
+def inference_us(repeats: int = 20000, policy: str = "default") -> float:
     from policy.actor import load_actor
 
-    actor = load_actor("default")
+    actor = load_actor(policy)
     obs = np.random.default_rng(0).normal(size=actor.obs_size).astype(np.float32) * 0.3  # the actor's layout
     for _ in range(200):
         actor.act(obs)
@@ -156,9 +165,11 @@ def inference_us(repeats: int = 20000) -> float:
     return statistics.median(samples)
 
 
-def run(window_s: float = 3.0, repeats: int = 3) -> dict:
+def run(window_s: float = 3.0, repeats: int = 3, policy: str = "default") -> dict:
+    if window_s <= 0 or repeats < 1:
+        raise ValueError(f"window_s must be > 0 and repeats >= 1 (got {window_s}, {repeats})")
     echo = [sys.executable, "-m", "benchmarks.bench_loop", "--echo-companion"]
-    sac = UAV + ["companion", "--policy", "default", "--report-every", "0", "--port"]
+    sac = UAV + ["companion", "--policy", str(policy), "--report-every", "0", "--port"]
     # the loop is a strictly sequential ping-pong: on this VM a cross-core wake-up costs ~0.1 ms,
     # so the headline layout pins simulator, firmware and companion to one core (--cpu 0);
     # the unpinned figures are reported beside it
@@ -173,11 +184,12 @@ def run(window_s: float = 3.0, repeats: int = 3) -> dict:
         proc99 = rt_sac["fw_proc99"] + rt_sac["companion_proc99"]
     bars = {
         "processing_p99_ms<=0.5": proc99 is not None and proc99 <= 0.5,
-        "latency_p50_ms<=floor_p50+0.2": rt_sac["lat50"] is not None and rt_sac["lat50"] <= floor50 + 0.2,
-        "latency_p99_ms<=floor_p99+0.5": rt_sac["lat99"] is not None and rt_sac["lat99"] <= floor99 + 0.5,
+        "latency_p50_ms<=floor_p50+0.2": None not in (rt_sac["lat50"], floor50) and rt_sac["lat50"] <= floor50 + 0.2,
+        "latency_p99_ms<=floor_p99+0.5": None not in (rt_sac["lat99"], floor99) and rt_sac["lat99"] <= floor99 + 0.5,
     }
     return {
         "benchmark": "loop",
+        "policy": str(policy),
         "layout": "simulator, firmware, companion pinned to CPU 0",
         "lockstep_steps_per_s": round(lock_echo["steps_per_s"], 1),
         "lockstep_steps_per_s_sac": round(lock_sac["steps_per_s"], 1),
@@ -197,7 +209,7 @@ def run(window_s: float = 3.0, repeats: int = 3) -> dict:
         "lockstep_latency_p50_ms": _r(lock_sac["lat50"]),
         "lockstep_latency_p99_ms": _r(lock_sac["lat99"]),
         "realtime_steps_per_s": round(rt_sac["steps_per_s"], 1),
-        "inference_us_p50": round(inference_us(), 1),
+        "inference_us_p50": round(inference_us(policy=policy), 1),
         "still_flying": bool(lock_echo["flying"] and lock_sac["flying"] and lock_sac_free["flying"]
                              and rt_sac["flying"] and rt_sac_no_plan["flying"]),
         "window_s": window_s, "repeats": repeats,

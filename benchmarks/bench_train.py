@@ -99,22 +99,22 @@ def bar_from_log(path: Path = SHIPPED_LOG) -> dict:
     return out
 
 
-def updates_per_s(threads: int, updates: int, repeats: int) -> float:
+def updates_per_s(threads: int, updates: int, repeats: int, compile: bool = True) -> float:
     """Our updates/s at the shipped sizes (a fresh process: OMP_WAIT_POLICY is read at start)."""
     from training.sac_config import SACConfig
 
     torch.set_num_threads(threads)
-    return _ours(SACConfig(), *_transitions(4_000), updates, repeats)
+    return _ours(SACConfig(compile=compile), *_transitions(4_000), updates, repeats)
 
 
-def contention(updates: int, repeats: int) -> list[dict]:
+def contention(updates: int, repeats: int, compile: bool = True) -> list[dict]:
     """Updates/s alone and beside one busy core, per torch thread count and OpenMP wait policy:
     the case a sweep (or any other work) puts the trainer in."""
     import subprocess
     import sys
 
     code = ("import sys; from benchmarks.bench_train import updates_per_s; "
-            "print(updates_per_s(int(sys.argv[1]), int(sys.argv[2]), int(sys.argv[3])))")
+            "print(updates_per_s(int(sys.argv[1]), int(sys.argv[2]), int(sys.argv[3]), sys.argv[4] == '1'))")
     root = Path(__file__).resolve().parents[1]
     rows = []
     for threads in (1, 2):
@@ -124,7 +124,8 @@ def contention(updates: int, repeats: int) -> list[dict]:
             for busy in (False, True):
                 burner = subprocess.Popen([sys.executable, "-c", "while True: pass"]) if busy else None
                 try:
-                    r = subprocess.run([sys.executable, "-c", code, str(threads), str(updates), str(repeats)],
+                    r = subprocess.run([sys.executable, "-c", code, str(threads), str(updates), str(repeats),
+                                        str(int(compile))],
                                        cwd=root, env=env, capture_output=True, text=True, timeout=600)
                 finally:
                     if burner is not None:
@@ -138,17 +139,22 @@ def contention(updates: int, repeats: int) -> list[dict]:
     return rows
 
 
-def run(updates: int = 100, repeats: int = 5, threads: int = 2, with_contention: bool = True) -> dict:
+def run(updates: int = 100, repeats: int = 5, threads: int = 2, with_contention: bool = True,
+        transitions: int = 20_000, compile: bool = True) -> dict:
+    """``compile``: our update as the recipes run it (torch.compile, ``SACConfig.compile``);
+    off, the same update eagerly (a smoke run's choice: compiling costs seconds per size)."""
     from training.sac_config import SACConfig
 
+    if updates < 1 or repeats < 1:
+        raise ValueError(f"updates and repeats must be >= 1 (got {updates}, {repeats})")
     torch.set_num_threads(threads)
-    cfg = SACConfig()  # the shipped recipe's sizes and batch
-    data = _transitions(20_000)
+    cfg = SACConfig(compile=compile)  # the shipped recipe's sizes and batch
+    data = _transitions(transitions)
     ours = _ours(cfg, *data, updates, repeats)
     sb3 = _sb3(cfg, *data, updates, repeats)
     sizes = []
     for critic, batch in (((256, 256), 512), ((128, 128), 512), ((64, 64), 256)):
-        other = SACConfig(critic_hidden=critic, batch_size=batch)
+        other = SACConfig(critic_hidden=critic, batch_size=batch, compile=compile)
         o, s = _ours(other, *data, updates, repeats), _sb3(other, *data, updates, repeats)
         sizes.append({"critic_hidden": list(critic), "batch_size": batch, "updates_per_s": round(o, 1),
                       "sb3_updates_per_s": None if s is None else round(s, 1),
@@ -156,14 +162,15 @@ def run(updates: int = 100, repeats: int = 5, threads: int = 2, with_contention:
     out = {
         "benchmark": "train",
         "critic_hidden": list(cfg.critic_hidden), "actor_hidden": list(cfg.actor_hidden),
-        "batch_size": cfg.batch_size, "torch_threads": threads,
+        "batch_size": cfg.batch_size, "torch_threads": threads, "compile": compile,
+        "transitions": len(data[0]),
         "updates_per_s": round(ours, 1), "sb3_updates_per_s": None if sb3 is None else round(sb3, 1),
         "ratio": None if not sb3 else round(ours / sb3, 2),
         "other_sizes": sizes,
     }
     out.update(bar_from_log())
     if with_contention:
-        out["contention"] = contention(updates, repeats)
+        out["contention"] = contention(updates, repeats, compile)
     return out
 
 

@@ -35,13 +35,17 @@ def bench_train(json_path: Path = typer.Option(None, "--json", help=JSON_HELP),
                 updates: int = typer.Option(100, min=1, help="updates per timed block"),
                 repeats: int = typer.Option(5, min=1, help="timed blocks (median reported)"),
                 transitions: int = typer.Option(20_000, min=1, help="environment transitions in the replay buffer"),
-                contention: bool = typer.Option(True, help="also the contention table (8 fresh processes, "
-                                                           "each compiling: minutes)")) -> None:
+                threads: int = typer.Option(2, min=1, help="torch threads"),
+                compile: bool = typer.Option(True, help="our update compiled, as the recipes run it "
+                                                        "(--no-compile: eager, no compile time; a smoke run)"),
+                contention: bool = typer.Option(True, help="also the contention table (8 fresh processes: "
+                                                           "minutes)")) -> None:
     """Gradient updates/s of our SAC vs SB3's (same sizes, batch, run); the shipped recipe's
     time to the bar as its training log recorded it (labelled so: not measured here)."""
     from benchmarks.bench_train import run
 
-    result = run(updates, repeats, with_contention=contention, transitions=transitions)
+    result = run(updates, repeats, threads=threads, with_contention=contention, transitions=transitions,
+                 compile=compile)
     typer.echo(json.dumps(result))
     write_json(json_path, result)
 
