@@ -71,15 +71,19 @@ TWIN_N = 4096
 
 
 def _twin(n: int, steps: int, seed: int) -> float:
-    """Vehicle control steps per second of the twin batched over ``n`` (random PWM, high up)."""
+    """Vehicle control steps per second of the twin batched over ``n`` (random PWM about hover, high up)."""
+    from flightsim import constants as C
     from flightsim.model import state_at
+    from flightsim.paper import EPISODE_STEPS
     from flightsim.twin import Twin
 
     twin = Twin(n)
-    twin.reset_states(np.arange(n), [state_at((0, 0, -100.0))] * n)
-    pwm = np.random.default_rng(seed).uniform(40, 60, (max(2, steps // n), n, 4))
+    start = [state_at((0, 0, -100.0))] * n
+    pwm = np.random.default_rng(seed).uniform(C.HOVER_PWM - 5, C.HOVER_PWM + 5, (max(2, steps // n), n, 4))
     t = time.perf_counter()
-    for p in pwm:
+    for k, p in enumerate(pwm):
+        if k % EPISODE_STEPS == 0:  # episodes of the paper's length, resets timed too
+            twin.reset_states(np.arange(n), start)
         twin.step(p)
     return len(pwm) * n / (time.perf_counter() - t)
 

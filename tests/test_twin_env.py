@@ -1,0 +1,94 @@
+"""The twin's vector env (training/twin_env.py) against ArDroneGoToTarget-v0: the same
+observation, reward and termination from the same state, Gymnasium 1.x's autoreset, and whole
+episodes of the shipped default policy and the PID from 8 of the paper's 216 starts
+(``python -m tests.test_twin_env`` prints the figures over 20)."""
+
+from __future__ import annotations
+
+import gymnasium as gym
+import numpy as np
+
+from firmware_bridge.pid_agents import PidAgent
+from policy.actor import load_actor
+from training.env import ArDroneGoToTargetEnv
+from training.evaluate import EpisodeSpec, PolicyAgent, run_episodes
+from training.protocols import robustness_start_states
+from training.twin_env import TwinGoToTargetVectorEnv
+
+STARTS = robustness_start_states()[::27]
+
+
+def _fly_twin(agent, layout, starts=STARTS):
+    env = TwinGoToTargetVectorEnv(len(starts), observation=layout)
+    obs, _ = env.reset(options={"start_states": starts})
+    for i in range(env.num_envs):
+        agent.reset(i, env.setpoints[i])
+    dist = np.full((250, env.num_envs), np.nan)
+    alive = np.ones(env.num_envs, dtype=bool)
+    for k in range(250):
+        obs, _, term, trunc, info = env.step(agent.act(obs, env.setpoints, list(range(env.num_envs))))
+        dist[k, alive] = info["distance_m"][alive]
+        alive &= ~(term | trunc)
+    return dist
+
+
+def _compare(agent, layout, starts=STARTS):
+    ref = run_episodes(agent, [EpisodeSpec(s) for s in starts], parallel=len(starts))
+    twin = _fly_twin(agent, layout, starts)
+    ref_mean = np.array([r.mean_distance_m for r in ref])
+    return ref_mean, np.nanmean(twin, axis=0), ref, twin
+
+
+def test_default_policy_and_pid_fly_the_same_episodes_on_the_twin():
+    actor = load_actor("default")
+    for agent, layout in ((PolicyAgent(actor), actor.observation), (PidAgent(), "paper")):
+        ref_mean, twin_mean, ref, twin = _compare(agent, layout)
+        assert all(r.survived for r in ref) and not np.isnan(twin[-1]).any()
+        # measured over 20 starts: episode means within 3e-8 m, traces within 6e-7 m (rounding,
+        # amplified over 12.5 s of closed loop)
+        assert np.abs(twin_mean - ref_mean).max() < 1e-6, (agent.name, np.abs(twin_mean - ref_mean).max())
+        trace_err = max(np.abs(twin[:, i] - r.distances).max() for i, r in enumerate(ref))
+        assert trace_err < 1e-5, (agent.name, trace_err)
+
+
+def test_observation_reward_and_termination_match_the_jsbsim_env():
+    rng = np.random.default_rng(0)
+    starts = robustness_start_states()[::27]
+    vec = TwinGoToTargetVectorEnv(len(starts), observation="general")
+    obs, _ = vec.reset(options={"start_states": starts})
+    envs = [ArDroneGoToTargetEnv(observation="general") for _ in starts]
+    ref = np.array([e.reset(options={"start_state": s})[0] for e, s in zip(envs, starts, strict=True)])
+    assert np.abs(obs - ref).max() < 1e-6
+    for _ in range(5):
+        a = rng.uniform(-0.3, 0.3, (len(starts), 4)).astype(np.float32)
+        obs, rew, term, trunc, info = vec.step(a)
+        out = [e.step(a[i]) for i, e in enumerate(envs)]
+        assert np.abs(obs - np.array([o[0] for o in out])).max() < 1e-5
+        assert np.abs(rew - np.array([o[1] for o in out])).max() < 1e-5
+        assert list(term) == [o[2] for o in out] and list(trunc) == [o[3] for o in out]
+
+
+def test_autoreset_is_next_step_and_the_id_is_registered():
+    vec = gym.make_vec("training:ArDroneGoToTargetTwin-v0", num_envs=2, vectorization_mode="vector_entry_point")
+    vec.reset(seed=0)
+    env = vec.unwrapped if hasattr(vec, "unwrapped") else vec
+    env.max_steps = 3
+    for _ in range(3):
+        obs, rew, term, trunc, _ = vec.step(np.zeros((2, 4), dtype=np.float32))
+    assert trunc.all()
+    obs, rew, term, trunc, info = vec.step(np.ones((2, 4), dtype=np.float32))
+    assert not term.any() and not trunc.any() and (rew == 0).all() and (env.steps == 0).all()
+    assert (obs[:, 18:22] == 0).all()  # a new episode: no previous action
+
+
+if __name__ == "__main__":
+    import json
+
+    actor = load_actor("default")
+    for agent, layout in ((PolicyAgent(actor), actor.observation), (PidAgent(), "paper")):
+        ref_mean, twin_mean, ref, twin = _compare(agent, layout, robustness_start_states()[::11][:20])
+        print(json.dumps({"agent": agent.name, "episodes": len(ref), "jsbsim_mean_distance_m": float(ref_mean.mean()),
+                          "twin_mean_distance_m": float(twin_mean.mean()),
+                          "max_episode_mean_diff_m": float(np.abs(twin_mean - ref_mean).max()),
+                          "max_trace_diff_m": float(max(np.abs(twin[:, i] - r.distances).max()
+                                                        for i, r in enumerate(ref)))}))
