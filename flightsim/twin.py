@@ -73,7 +73,6 @@ class Twin:
         self.external_force = f(3)
         """NED newtons per vehicle (wind, gusts); :meth:`set_external_force` changes it."""
         self.set_options(np.arange(self.n), None)
-        self._derive_all()
 
     # -- parameters ----------------------------------------------------------------
     def set_options(self, index, options: Sequence[ModelOptions | dict | None] | ModelOptions | None) -> None:
@@ -96,7 +95,11 @@ class Twin:
         self._alpha[index] = np.where(tau > 0, np.exp(-self.dt / np.where(tau > 0, tau, 1.0)), 0.0)
         self._drag[index] = [o.linear_drag_n_per_mps for o in opts]
         self.external_force[:, index] = np.array([o.external_force_ned_n for o in opts]).T
+        jx, jy, jz = self._inertia
+        self._gyro = np.stack(((jz - jy) / jx, (jx - jz) / jy, (jy - jx) / jz))
+        """Euler's equations' coupling: (omega x J omega) / J = gyro * (qr, pr, pq)."""
         self._lagged = bool(np.any(self._alpha > 0))
+        self._dragged = bool(np.any(self._drag > 0))
 
     def set_external_force(self, force_ned_n, index=None) -> None:
         """The external force (N, 3) of all vehicles, or (len(index), 3) of those ``index``."""
@@ -119,7 +122,8 @@ class Twin:
         self.rates[:, index] = np.asarray(rates, dtype=np.float64).reshape(len(index), 3).T
         self.pwm[:, index] = np.clip(np.asarray(motor_pwm, dtype=np.float64).reshape(len(index), 4).T,
                                      C.PWM_MIN, C.PWM_MAX)
-        acc, wdot = self._derivatives(index)
+        ext = self.external_force[:, index] / self._mass[index]
+        acc, wdot = self._derivatives(index, self._rotors(index), ext)
         self._acc[:, index] = self._acc1[:, index] = acc
         self._wdot[:, index] = wdot
         self._v1[:, index] = self._v2[:, index] = self.vel[:, index]
@@ -134,62 +138,71 @@ class Twin:
         """Advance every vehicle one control period holding its PWM command ((N, 4), clipped to
         [0, 100]; motor order of :mod:`flightsim.constants`)."""
         cmd = np.clip(np.asarray(pwm, dtype=np.float64).T, C.PWM_MIN, C.PWM_MAX)
+        everyone = slice(None)
         if not self._lagged:
             self.pwm[:] = cmd
+            rotors = self._rotors(everyone)
+        ext = self.external_force / self._mass
         for _ in range(self.substeps):
             if self._lagged:
                 self.pwm[:] = cmd + (self.pwm - cmd) * self._alpha
+                rotors = self._rotors(everyone)
             self._integrate()
-            self._derive_all()
+            acc, self._wdot = self._derivatives(everyone, rotors, ext)
+            self._acc1, self._acc = self._acc, acc
 
     def _integrate(self) -> None:
+        """One JSBSim substep of integration with the derivatives of the previous one."""
         h = self.dt
         w, x, y, z = self.quat
-        p, q, r = self.rates
-        hh = 0.5 * h
-        qn = np.stack((w - hh * (x * p + y * q + z * r), x + hh * (w * p + y * r - z * q),
-                       y + hh * (w * q + z * p - x * r), z + hh * (w * r + x * q - y * p)))
+        p, q, r = 0.5 * h * self.rates
+        qn = np.empty_like(self.quat)
+        qn[0] = w - (x * p + y * q + z * r)
+        qn[1] = x + (w * p + y * r - z * q)
+        qn[2] = y + (w * q + z * p - x * r)
+        qn[3] = z + (w * r + x * q - y * p)
         qn /= np.sqrt(np.einsum("ij,ij->j", qn, qn))
         self.quat = qn
         self.rates += h * self._wdot
         v = self.vel
-        self.pos += (h / 12.0) * (23.0 * v - 16.0 * self._v1 + 5.0 * self._v2)
-        self._v2, self._v1 = self._v1, v.copy()
-        v += h * (1.5 * self._acc - 0.5 * self._acc1)
+        self.pos += (23.0 * h / 12.0) * v - (16.0 * h / 12.0) * self._v1 + (5.0 * h / 12.0) * self._v2
+        self._v2, self._v1 = self._v1, v
+        self.vel = v + (1.5 * h) * self._acc - (0.5 * h) * self._acc1
 
-    def _derive_all(self) -> None:
-        acc, wdot = self._derivatives(None)
-        self._acc1, self._acc, self._wdot = self._acc, acc, wdot
-
-    def _derivatives(self, index):
-        """World acceleration (3, k) and body angular acceleration (3, k) of the vehicles
-        ``index`` (None: all) in their current state, with their current PWM and force."""
-        sel = slice(None) if index is None else index
-        pos, vel, quat, rates, pwm = self.pos[:, sel], self.vel[:, sel], self.quat[:, sel], self.rates[:, sel], \
-            self.pwm[:, sel]
-        mass, inertia = self._mass[sel], self._inertia[:, sel]
+    def _rotors(self, sel):
+        """Specific thrust (k,) and rotor moment over inertia (3, k) of the vehicles ``sel`` at their PWM."""
+        pwm = self.pwm[:, sel]
         thrust = (self._ta[:, sel] * pwm + self._tb[:, sel]) * pwm + self._tc[:, sel]
-        total = thrust.sum(axis=0)
-        moment = np.stack((-_RY @ thrust, _RX @ thrust, np.einsum("ij,ij->j", self._yaw[:, sel], pwm)))
-        w, x, y, z = quat
-        f = total / mass
-        force = self.external_force[:, sel] - self._drag[sel] * vel
-        acc = force / mass
+        moment = np.empty((3, thrust.shape[1]))
+        moment[0] = -_RY @ thrust
+        moment[1] = _RX @ thrust
+        moment[2] = np.einsum("ij,ij->j", self._yaw[:, sel], pwm)
+        return thrust.sum(axis=0) / self._mass[sel], moment / self._inertia[:, sel]
+
+    def _derivatives(self, sel, rotors, ext):
+        """World acceleration (3, k) and body angular acceleration (3, k) of the vehicles ``sel``
+        in their current state, from their rotors (:meth:`_rotors`) and external force over mass."""
+        pos, vel, rates = self.pos[:, sel], self.vel[:, sel], self.rates[:, sel]
+        w, x, y, z = self.quat[:, sel]
+        f, mj = rotors
+        acc = ext - (self._drag[sel] / self._mass[sel]) * vel if self._dragged else ext.copy()
         acc[0] -= f * 2.0 * (x * z + w * y)
         acc[1] -= f * 2.0 * (y * z - w * x)
         acc[2] -= f * (1.0 - 2.0 * (x * x + y * y))
         radius = PLANET_RADIUS_M / (PLANET_RADIUS_M - pos[2])
         acc[2] += C.GRAVITY_MPS2 * radius * radius
+        p, q, r = rates
+        kx, ky, kz = self._gyro[:, sel]
+        wdot = np.empty_like(mj)
+        wdot[0] = mj[0] - kx * q * r
+        wdot[1] = mj[1] - ky * p * r
+        wdot[2] = mj[2] - kz * p * q
         near = pos[2] > -_NEAR_GROUND_M
         if near.any():
             k = np.nonzero(near)[0]
-            f_c, m_c = _contact(pos[:, k], vel[:, k], quat[:, k], rates[:, k], self.dt)
-            acc[:, k] += f_c / mass[k]
-            moment[:, k] += m_c
-        p, q, r = rates
-        jx, jy, jz = inertia
-        wdot = np.stack((moment[0] - (jz - jy) * q * r, moment[1] - (jx - jz) * p * r,
-                         moment[2] - (jy - jx) * p * q)) / inertia
+            f_c, m_c = _contact(pos[:, k], vel[:, k], self.quat[:, sel][:, k], rates[:, k], self.dt)
+            acc[:, k] += f_c / self._mass[sel][k]
+            wdot[:, k] += m_c / self._inertia[:, sel][:, k]
         return acc, wdot
 
     # -- state ---------------------------------------------------------------------
