@@ -41,16 +41,29 @@ def failsafes(c: VehicleClient) -> list[str]:
     return [t for t in c.snap.statustexts if "failsafe" in t]
 
 
-def hover(stack, timing: str, truth_port: int) -> tuple[VehicleClient, Truth]:
-    """The sim vehicle, the companion flying it in AUTO.LOITER at 1.5 m."""
-    stack.start_sim(f"--{timing}", extra_api=[truth_port])
-    truth = Truth(truth_port)
-    stack.start_companion()
-    c = VehicleClient(stack.gcs, timeout_s=30)
-    c.arm()
-    c.takeoff(1.5)
-    assert c.mode() == "AUTO.LOITER"  # the companion flies
-    return c, truth
+@pytest.fixture
+def hovering(stack):
+    """A factory: the sim vehicle in the given timing with the companion flying it in AUTO.LOITER
+    at 1.5 m, and the truth on a second API port; (client, truth).  Afterwards a stopped
+    companion is continued (a stopped process cannot stop) and the truth closed."""
+    truths: list[Truth] = []
+
+    def start(timing: str) -> tuple[VehicleClient, Truth]:
+        truth_port = free_udp_port()
+        stack.start_sim(f"--{timing}", extra_api=[truth_port])
+        truths.append(Truth(truth_port))
+        stack.start_companion()
+        c = VehicleClient(stack.gcs, timeout_s=30)
+        c.arm()
+        c.takeoff(1.5)
+        assert c.mode() == "AUTO.LOITER"  # the companion flies
+        return c, truths[-1]
+
+    yield start
+    if stack.alive("companion"):
+        os.kill(stack.procs["companion"].pid, signal.SIGCONT)
+    for truth in truths:
+        truth.close()
 
 
 def pump_vehicle_time(c: VehicleClient, seconds: float, timeout_s: float) -> None:
@@ -73,66 +86,51 @@ def stall_companion(stack, seconds: float) -> tuple[float, float]:
 
 
 @pytest.mark.parametrize("run", range(3))
-def test_lockstep_a_stalled_companion_is_no_loss_and_the_flight_goes_on(stack, run):
+def test_lockstep_a_stalled_companion_is_no_loss_and_the_flight_goes_on(stack, hovering, run):
     """SIGSTOP for 0.5 s (two FS_TIMEOUTs of wall clock): the rule before issue 27 landed here."""
-    truth_port = free_udp_port()
-    c, truth = hover(stack, "lockstep", truth_port)
-    try:
-        pump_vehicle_time(c, 2.0, 30)
-        t_stop, t_cont = stall_companion(stack, 0.5)
-        pump_vehicle_time(c, 5.0, 30)
+    c, truth = hovering("lockstep")
+    pump_vehicle_time(c, 2.0, 30)
+    t_stop, t_cont = stall_companion(stack, 0.5)
+    pump_vehicle_time(c, 5.0, 30)
 
-        def vehicle_time_at(wall: float) -> float:  # the truth thread has caught up 0.2 s after a state
-            return max(s[1] for s in truth.samples if s[0] < wall)
+    def vehicle_time_at(wall: float) -> float:  # the truth thread has caught up 0.2 s after a state
+        return max(s[1] for s in truth.samples if s[0] < wall)
 
-        frozen_s = vehicle_time_at(t_cont) - vehicle_time_at(t_stop + 0.2)
-        last = truth.samples[-1]
-        error = math.dist(last[2:5], c.target_in_force())
-        print(f"lockstep stall run {run}: vehicle time moved {frozen_s * 1000:.0f} ms in the last 300 ms of the "
-              f"500 ms stall; hover error after {error:.4f} m; {failsafes(c)}")
-        assert not failsafes(c), c.snap.statustexts
-        assert c.armed() and c.mode() == "AUTO.LOITER"
-        assert frozen_s == 0.0  # the vehicle waited for its companion
-        assert error < 0.05
-    finally:
-        os.kill(stack.procs["companion"].pid, signal.SIGCONT)
-        truth.close()
+    frozen_s = vehicle_time_at(t_cont) - vehicle_time_at(t_stop + 0.2)
+    last = truth.samples[-1]
+    error = math.dist(last[2:5], c.target_in_force())
+    print(f"lockstep stall run {run}: vehicle time moved {frozen_s * 1000:.0f} ms in the last 300 ms of the "
+          f"500 ms stall; hover error after {error:.4f} m; {failsafes(c)}")
+    assert not failsafes(c), c.snap.statustexts
+    assert c.armed() and c.mode() == "AUTO.LOITER"
+    assert frozen_s == 0.0  # the vehicle waited for its companion
+    assert error < 0.05
 
 
 @pytest.mark.parametrize("run", range(3))
-def test_realtime_the_same_stall_triggers_the_failsafe(stack, run):
-    truth_port = free_udp_port()
-    c, truth = hover(stack, "realtime", truth_port)
-    try:
-        c.pump(1.0)
-        stall_companion(stack, 0.5)
-        c.wait(lambda: failsafes(c), 5, "the failsafe after a 0.5 s companion stall in real time")
-        c.wait(lambda: not c.armed(), 30, "the landing after the failsafe")
-        assert GROUND_Z - truth.samples[-1][4] < 0.05, "not on the ground (truth)"
-    finally:
-        os.kill(stack.procs["companion"].pid, signal.SIGCONT)
-        truth.close()
+def test_realtime_the_same_stall_triggers_the_failsafe(stack, hovering, run):
+    c, truth = hovering("realtime")
+    c.pump(1.0)
+    stall_companion(stack, 0.5)
+    c.wait(lambda: failsafes(c), 5, "the failsafe after a 0.5 s companion stall in real time")
+    c.wait(lambda: not c.armed(), 30, "the landing after the failsafe")
+    assert GROUND_Z - truth.samples[-1][4] < 0.05, "not on the ground (truth)"
 
 
 @pytest.mark.parametrize("run", range(3))
-def test_lockstep_a_companion_stopped_for_good_lands_within_the_wall_limit(stack, run):
-    truth_port = free_udp_port()
-    c, truth = hover(stack, "lockstep", truth_port)
-    try:
-        limit_s = c.param_get("FS_LOCKSTEP_T")
-        pump_vehicle_time(c, 1.0, 30)
-        os.kill(stack.procs["companion"].pid, signal.SIGSTOP)
-        t_stop = time.monotonic()
-        c.wait(lambda: failsafes(c), limit_s + 3.0, "the failsafe of a companion stopped for good")
-        t_failsafe = time.monotonic() - t_stop
-        c.wait(lambda: not c.armed(), 30, "the landing after the failsafe")
-        print(f"lockstep run {run}: failsafe {t_failsafe:.2f} s after SIGSTOP (FS_LOCKSTEP_T {limit_s:g} s), "
-              f"on the ground {time.monotonic() - t_stop:.2f} s after the stop")
-        assert limit_s - 0.1 <= t_failsafe <= limit_s + 1.0
-        assert GROUND_Z - truth.samples[-1][4] < 0.05, "not on the ground (truth)"
-    finally:
-        stack.kill("companion")  # a stopped process takes SIGKILL, not SIGTERM
-        truth.close()
+def test_lockstep_a_companion_stopped_for_good_lands_within_the_wall_limit(stack, hovering, run):
+    c, truth = hovering("lockstep")
+    limit_s = c.param_get("FS_LOCKSTEP_T")
+    pump_vehicle_time(c, 1.0, 30)
+    os.kill(stack.procs["companion"].pid, signal.SIGSTOP)
+    t_stop = time.monotonic()
+    c.wait(lambda: failsafes(c), limit_s + 3.0, "the failsafe of a companion stopped for good")
+    t_failsafe = time.monotonic() - t_stop
+    c.wait(lambda: not c.armed(), 30, "the landing after the failsafe")
+    print(f"lockstep run {run}: failsafe {t_failsafe:.2f} s after SIGSTOP (FS_LOCKSTEP_T {limit_s:g} s), "
+          f"on the ground {time.monotonic() - t_stop:.2f} s after the stop")
+    assert limit_s - 0.1 <= t_failsafe <= limit_s + 1.0
+    assert GROUND_Z - truth.samples[-1][4] < 0.05, "not on the ground (truth)"
 
 
 LOAD_TEST_MIN_RATE = 60
@@ -140,51 +138,47 @@ LOAD_TEST_MIN_RATE = 60
 
 
 @pytest.mark.timeout(120 + LOAD_TEST_STEPS // LOAD_TEST_MIN_RATE)
-def test_lockstep_hover_beside_a_busy_host_ends_on_target_with_no_failsafe(stack):
+def test_lockstep_hover_beside_a_busy_host_ends_on_target_with_no_failsafe(stack, hovering):
     """LOAD_TEST_STEPS lockstep steps at full speed with a CPU hog beside the three processes (both
     cores busy).  No ground station reads during the hover (its parsing would only slow the loop
     down); one connects at the end and reads the vehicle's status, the truth reads where it is."""
-    truth_port = free_udp_port()
-    c, truth = hover(stack, "lockstep", truth_port)
-    try:
-        target = c.target_in_force()
-        c.close()
-        stack.group.start("hog", HOG)
-        start_s = truth.samples[-1][1]
-        t0 = time.monotonic()
-        pids = {"companion": stack.procs["companion"].pid, **sim_children(stack)}
-        early: dict[str, float] = {}
+    c, truth = hovering("lockstep")
+    target = c.target_in_force()
+    c.close()
+    stack.group.start("hog", HOG)
+    start_s = truth.samples[-1][1]
+    t0 = time.monotonic()
+    pids = {"companion": stack.procs["companion"].pid, **sim_children(stack)}
+    early: dict[str, float] = {}
 
-        def hovered() -> bool:
-            steps = round((truth.samples[-1][1] - start_s) / 0.05)
-            if not early and steps >= 10_000:
-                early.update({name: rss_mb(pid) for name, pid in pids.items()})
-            assert GROUND_Z - truth.samples[-1][4] > 1.2, f"came down after {steps} steps"
-            assert stack.alive("sim") and stack.alive("companion")
-            return steps >= LOAD_TEST_STEPS
+    def hovered() -> bool:
+        steps = round((truth.samples[-1][1] - start_s) / 0.05)
+        if not early and steps >= min(10_000, LOAD_TEST_STEPS // 10):  # past the warm-up
+            early.update({name: rss_mb(pid) for name, pid in pids.items()})
+        assert GROUND_Z - truth.samples[-1][4] > 1.2, f"came down after {steps} steps"
+        assert stack.alive("sim") and stack.alive("companion")
+        return steps >= LOAD_TEST_STEPS
 
-        wait_until(hovered, LOAD_TEST_STEPS / LOAD_TEST_MIN_RATE, f"{LOAD_TEST_STEPS} steps of hover", poll_s=0.5)
-        late = {name: rss_mb(pid) for name, pid in pids.items()}
-        wall = time.monotonic() - t0
-        stack.kill("hog")
-        c = VehicleClient(stack.gcs, timeout_s=30)
-        c.pump(0.5)
-        hb = c.latest("HEARTBEAT")
-        gap = c.pump(3.0, until=lambda m: m.get_type() == "NAMED_VALUE_FLOAT" and m.name.startswith("GAP_MAX"))
-        last = truth.samples[-1]
-        error = math.dist(last[2:5], target)
-        growth = {name: round(100 * (late[name] / early[name] - 1), 1) for name in pids}
-        print(f"load test: {LOAD_TEST_STEPS} steps in {wall:.0f} s ({LOAD_TEST_STEPS / wall:.0f}/s) beside a hog; "
-              f"error {error:.4f} m; longest wait for a command {gap.value if gap else float('nan'):.0f} ms; "
-              f"RSS MB at 10k steps {early}, at the end {late} (growth % {growth})")
-        assert c.armed() and c.mode() == "AUTO.LOITER" and hb.system_status == M.MAV_STATE_ACTIVE
-        assert not failsafes(c)
-        assert GROUND_Z - last[4] > 1.2 and error < 0.05
-        for name in pids:
-            assert late[name] <= early[name] * 1.05, (name, early[name], late[name])
-    finally:
-        stack.kill("hog")
-        truth.close()
+    wait_until(hovered, LOAD_TEST_STEPS / LOAD_TEST_MIN_RATE, f"{LOAD_TEST_STEPS} steps of hover", poll_s=0.5)
+    late = {name: rss_mb(pid) for name, pid in pids.items()}
+    wall = time.monotonic() - t0
+    stack.kill("hog")
+    c = VehicleClient(stack.gcs, timeout_s=30)
+    c.pump(0.5)
+    hb = c.latest("HEARTBEAT")
+    gap = c.pump(3.0, until=lambda m: m.get_type() == "NAMED_VALUE_FLOAT" and m.name.startswith("GAP_MAX"))
+    last = truth.samples[-1]
+    error = math.dist(last[2:5], target)
+    growth = {name: round(100 * (late[name] / early[name] - 1), 1) for name in pids}
+    print(f"load test: {LOAD_TEST_STEPS} steps in {wall:.0f} s ({LOAD_TEST_STEPS / wall:.0f}/s) beside a hog; "
+          f"error {error:.4f} m; longest wait for a command {gap.value if gap else float('nan'):.0f} ms; "
+          f"RSS MB after the warm-up {early}, at the end {late} (growth % {growth})")
+    assert c.armed() and c.mode() == "AUTO.LOITER" and hb.system_status == M.MAV_STATE_ACTIVE
+    assert not failsafes(c)
+    assert GROUND_Z - last[4] > 1.2 and error < 0.05
+    for name in pids:
+        assert late[name] <= early[name] * 1.05, (name, early[name], late[name])
+    c.close()
 
 
 def sim_children(stack) -> dict[str, int]:
