@@ -20,6 +20,7 @@ the env's seed), ``target_yaw_rad`` (default: the start heading, held),
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 from typing import Any
 
 import gymnasium as gym
@@ -31,7 +32,7 @@ from flightsim.model import ArDroneModel, ModelOptions, VehicleState, euler_to_q
 from flightsim.paper import EPISODE_STEPS, PATHS, TERMINATION_DISTANCE_M, trajectory
 from flightsim.paper import TARGET_NED as PAPER_TARGET_NED
 from policy.observation import ObservationBuilder
-from training.perturbations import DomainRandomization, Gusts, Perturbations
+from training.perturbations import CommandLink, DomainRandomization, Gusts, Perturbations, observed_state, wind_force
 from training.rewards import REWARDS, RewardWeights
 
 START_XY_VALUES = tuple(np.round(np.arange(-1.5, 1.5001, 0.5), 6))
@@ -168,7 +169,97 @@ def sample_general_task(rng: np.random.Generator, steps: int, dt: float = C.CONT
 TASKS = ("paper", "general")
 
 
-class ArDroneGoToTargetEnv(gym.Env):
+@dataclass
+class Episode:
+    """One episode drawn from reset options (:meth:`EpisodeDraws.draw_episode`)."""
+
+    start: VehicleState
+    target: np.ndarray
+    path: np.ndarray | None
+    path_velocity: np.ndarray | None
+    max_steps: int
+    termination_distance_m: float
+    perturbations: Perturbations
+    model_options: ModelOptions
+    target_yaw_rad: float | None  # None: the start's heading
+    gusts: Gusts | None
+
+
+class EpisodeDraws:
+    """The episode distribution of ArDroneGoToTarget-v0 and its reset options, one definition
+    for it and its twin (training/twin_env.py)."""
+
+    RESET_OPTIONS = frozenset({"start_state", "target_ned", "target_path_ned", "target_velocity_ned", "target_yaw_rad",
+                               "model_options", "perturbations", "max_steps", "termination_distance_m"})
+
+    def _configure_episodes(self, target_ned, max_steps, termination_distance_m, model_options, perturbations,
+                            domain_randomization, start_distribution, task) -> None:
+        self._default_perturbations = Perturbations.from_dict(perturbations)
+        self._dr = DomainRandomization.from_dict(domain_randomization)
+        if start_distribution not in START_DISTRIBUTIONS:
+            raise ValueError(f"unknown start_distribution {start_distribution!r}; valid: {sorted(START_DISTRIBUTIONS)}")
+        self._sample_start = START_DISTRIBUTIONS[start_distribution]
+        if task not in TASKS:
+            raise ValueError(f"unknown task {task!r}; valid: {list(TASKS)}")
+        self._task = task
+        self.general_task_share = 1.0
+        """task 'general': the probability that a reset draws the general task rather than the
+        paper's (its starts around its target): a training curriculum sets it."""
+        self._default_target = self._check_target(target_ned)
+        self._default_max_steps, self._default_term = int(max_steps), float(termination_distance_m)
+        self._default_model_options = ModelOptions.from_dict(model_options)
+
+    @staticmethod
+    def _check_target(t) -> np.ndarray:
+        arr = np.asarray(t, dtype=np.float64)
+        if arr.shape != (3,) or not np.all(np.isfinite(arr)):
+            raise ValueError(f"target must be 3 finite NED values, got {t}")
+        return arr
+
+    def draw_episode(self, rng: np.random.Generator, options: dict[str, Any] | None) -> Episode:
+        options = dict(options or {})
+        if self._task == "general" and "start_state" not in options and (
+                self.general_task_share >= 1.0 or rng.random() < self.general_task_share):
+            options = {**sample_general_task(rng, self._default_max_steps), **options}
+        unknown = set(options) - self.RESET_OPTIONS
+        if unknown:
+            raise ValueError(f"unknown reset option(s) {sorted(unknown)}; valid: {sorted(self.RESET_OPTIONS)}")
+        model_opts = options.get("model_options", self._default_model_options)
+        path = path_vel = None
+        if options.get("target_path_ned") is not None:
+            path = np.asarray(options["target_path_ned"], dtype=np.float64)
+            if path.ndim != 2 or path.shape[1] != 3 or len(path) < 2 or not np.all(np.isfinite(path)):
+                raise ValueError("target_path_ned must be a (T>=2, 3) finite array")
+            if options.get("target_velocity_ned") is not None:
+                vel = np.asarray(options["target_velocity_ned"], dtype=np.float64)
+                if vel.shape != path.shape or not np.all(np.isfinite(vel)):
+                    raise ValueError("target_velocity_ned must match target_path_ned's shape and be finite")
+                path_vel = vel
+            target = path[0].copy()
+            max_steps = int(options.get("max_steps", len(path) - 1))
+        else:
+            target = self._check_target(options.get("target_ned", self._default_target))
+            max_steps = int(options.get("max_steps", self._default_max_steps))
+        term = float(options.get("termination_distance_m", self._default_term))
+        start = options.get("start_state")
+        if start is None:
+            start = self._sample_start(rng, target)
+        elif not isinstance(start, VehicleState):
+            raise ValueError("start_state must be a flightsim.model.VehicleState")
+        if "perturbations" in options:
+            pert = Perturbations.from_dict(options["perturbations"])
+        else:
+            pert = self._dr.sample(rng) if self._dr is not None else self._default_perturbations
+        if not pert.model_options == ModelOptions():
+            model_opts = pert.model_options
+        gusts = Gusts(pert.gust_std_n, pert.gust_time_constant_s, rng) if pert.gust_std_n > 0 else None
+        yaw = options.get("target_yaw_rad")
+        if yaw is not None and not math.isfinite(yaw):
+            raise ValueError("target_yaw_rad must be finite")
+        return Episode(start, target, path, path_vel, max_steps, term, pert, model_opts, yaw, gusts)
+
+
+class ArDroneGoToTargetEnv(gym.Env, EpisodeDraws):
     """Fly the AR.Drone to a target with per-motor PWM.  See module docstring.
 
     reset options (all optional): ``start_state`` (VehicleState), ``target_ned`` (3,),
@@ -197,23 +288,9 @@ class ArDroneGoToTargetEnv(gym.Env):
     ):
         self.builder = ObservationBuilder(observation)
         self.observation_space = gym.spaces.Box(-np.inf, np.inf, (self.builder.size,), np.float32)
-        self._default_perturbations = Perturbations.from_dict(perturbations)
-        self._dr = DomainRandomization.from_dict(domain_randomization)
-        if start_distribution not in START_DISTRIBUTIONS:
-            raise ValueError(f"unknown start_distribution {start_distribution!r}; valid: {sorted(START_DISTRIBUTIONS)}")
-        self._sample_start = START_DISTRIBUTIONS[start_distribution]
-        if task not in TASKS:
-            raise ValueError(f"unknown task {task!r}; valid: {list(TASKS)}")
-        self._task = task
-        self.general_task_share = 1.0
-        """task 'general': the probability that a reset draws the general task rather than the
-        paper's (its starts around its target): a training curriculum sets it."""
         self.action_space = gym.spaces.Box(-1.0, 1.0, (4,), np.float32)
-        self._default_target = self._check_target(target_ned)
-        self._default_max_steps = int(max_steps)
-        self._default_term = float(termination_distance_m)
-        self._default_model_options = ModelOptions.from_dict(model_options) if not isinstance(
-            model_options, ModelOptions) else model_options
+        self._configure_episodes(target_ned, max_steps, termination_distance_m, model_options, perturbations,
+                                 domain_randomization, start_distribution, task)
         if reward_fn not in REWARDS:
             raise ValueError(f"unknown reward_fn {reward_fn!r}; valid: {sorted(REWARDS)}")
         self._reward = REWARDS[reward_fn]
@@ -223,111 +300,40 @@ class ArDroneGoToTargetEnv(gym.Env):
         self.model = ArDroneModel()
         self._prev_action = self.builder.previous_action  # the action last flown (shared with the builder)
         self.perturbations = self._default_perturbations
-        self._delayed: list[list[float]] = []
-        self._last_flown: list[float] = [0.0] * 4
-        self._gusts: Gusts | None = None
-        self._target_yaw = 0.0
+        self._link, self._gusts, self._target_yaw = CommandLink(Perturbations(), None), None, 0.0
         self._target = np.array(self._default_target)
-        self._path: np.ndarray | None = None
-        self._path_vel: np.ndarray | None = None
+        self._path = self._path_vel = None
         self._steps = 0
-        self._max_steps = self._default_max_steps
-        self._term = self._default_term
-        self._airborne = True
-        self._raw: tuple = ()
+        self._max_steps, self._term = self._default_max_steps, self._default_term
+        self._airborne, self._raw = True, ()
 
-    @staticmethod
-    def _check_target(t) -> np.ndarray:
-        arr = np.asarray(t, dtype=np.float64)
-        if arr.shape != (3,) or not np.all(np.isfinite(arr)):
-            raise ValueError(f"target must be 3 finite NED values, got {t}")
-        return arr
-
-    # ------------------------------------------------------------------
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
         super().reset(seed=seed)
-        options = dict(options or {})
-        if self._task == "general" and "start_state" not in options and (
-                self.general_task_share >= 1.0 or self.np_random.random() < self.general_task_share):
-            options = {**sample_general_task(self.np_random, self._default_max_steps), **options}
-        known = {"start_state", "target_ned", "target_path_ned", "target_velocity_ned", "target_yaw_rad",
-                 "model_options", "perturbations", "max_steps", "termination_distance_m"}
-        unknown = set(options) - known
-        if unknown:
-            raise ValueError(f"unknown reset option(s) {sorted(unknown)}; valid: {sorted(known)}")
-        model_opts = options.get("model_options", self._default_model_options)
-        self._path = None
-        self._path_vel = None
-        if options.get("target_path_ned") is not None:
-            path = np.asarray(options["target_path_ned"], dtype=np.float64)
-            if path.ndim != 2 or path.shape[1] != 3 or len(path) < 2 or not np.all(np.isfinite(path)):
-                raise ValueError("target_path_ned must be a (T>=2, 3) finite array")
-            self._path = path
-            if options.get("target_velocity_ned") is not None:
-                vel = np.asarray(options["target_velocity_ned"], dtype=np.float64)
-                if vel.shape != path.shape or not np.all(np.isfinite(vel)):
-                    raise ValueError("target_velocity_ned must match target_path_ned's shape and be finite")
-                self._path_vel = vel
-            self._target = path[0].copy()
-            self._max_steps = int(options.get("max_steps", len(path) - 1))
-        else:
-            self._target = self._check_target(options.get("target_ned", self._default_target))
-            self._max_steps = int(options.get("max_steps", self._default_max_steps))
-        self._term = float(options.get("termination_distance_m", self._default_term))
-        start = options.get("start_state")
-        if start is None:
-            start = self._sample_start(self.np_random, self._target)
-        elif not isinstance(start, VehicleState):
-            raise ValueError("start_state must be a flightsim.model.VehicleState")
-        if "perturbations" in options:
-            pert = Perturbations.from_dict(options["perturbations"])
-        elif self._dr is not None:
-            pert = self._dr.sample(self.np_random)
-        else:
-            pert = self._default_perturbations
-        self.perturbations = pert
-        if not pert.model_options == ModelOptions():
-            model_opts = pert.model_options
-        self.model.reset(start, model_opts)
+        ep = self.draw_episode(self.np_random, options)
+        self._target, self._path, self._path_vel = ep.target, ep.path, ep.path_velocity
+        self._max_steps, self._term = ep.max_steps, ep.termination_distance_m
+        self.perturbations = pert = ep.perturbations
+        self.model.reset(ep.start, ep.model_options)
         self._airborne = not self.model.on_ground()
         self._steps = 0
         self.builder.reset()
-        hover = [0.0] * 4
-        self._delayed = [hover] * pert.action_delay_steps
-        self._last_flown = hover
-        self._gusts = Gusts(pert.gust_std_n, pert.gust_time_constant_s, self.np_random) if pert.gust_std_n > 0 \
-            else None
+        self._link = CommandLink(pert, self.np_random)
+        self._gusts = ep.gusts
         self._apply_wind()
         self._raw = self.model.raw_state()
-        yaw0 = self._raw[8]
-        self._target_yaw = float(options.get("target_yaw_rad", yaw0))
-        if not math.isfinite(self._target_yaw):
-            raise ValueError("target_yaw_rad must be finite")
+        self._target_yaw = float(self._raw[8] if ep.target_yaw_rad is None else ep.target_yaw_rad)
         obs = self._observe()
         return obs.copy(), {"distance_m": self._distance()}
 
     def _apply_wind(self) -> None:
-        pert = self.perturbations
-        if self._gusts is None and pert.wind_force_ned_n == (0.0, 0.0, 0.0):
-            return
-        force = np.asarray(pert.wind_force_ned_n, dtype=np.float64)
-        if self._gusts is not None:
-            force = force + self._gusts.step()
-        self.model.set_external_force(force)
+        force = wind_force(self.perturbations, self._gusts)
+        if force is not None:
+            self.model.set_external_force(force)
 
     def _observe(self) -> np.ndarray:
         s = self._raw
-        noise = self.perturbations.observation_noise
-        pos, vel, rates = s[0:3], s[3:6], s[9:12]
-        roll, pitch, yaw = s[6], s[7], s[8]
-        if noise:
-            rng = self.np_random
-            pos = np.asarray(pos) + rng.normal(0.0, noise.get("position_m", 0.0), 3)
-            vel = np.asarray(vel) + rng.normal(0.0, noise.get("velocity_mps", 0.0), 3)
-            rates = np.asarray(rates) + rng.normal(0.0, noise.get("rates_radps", 0.0), 3)
-            att = noise.get("attitude_rad", 0.0)
-            if att > 0:
-                roll, pitch, yaw = (a + rng.normal(0.0, att) for a in (roll, pitch, yaw))
+        pos, vel, rates, (roll, pitch, yaw) = observed_state(self.perturbations.observation_noise, self.np_random,
+                                                             s[0:3], s[3:6], s[9:12], s[6:9])
         return self.builder.observe(pos, self._target, rotation_rows_from_euler(roll, pitch, yaw), rates, vel,
                                     yaw, self.target_velocity_ned, self._target_yaw)
 
@@ -344,14 +350,7 @@ class ArDroneGoToTargetEnv(gym.Env):
             if not math.isfinite(v):
                 raise ValueError(f"action contains NaN or infinity: {a}")
         a = [min(max(v, -1.0), 1.0) for v in a]
-        flown = a
-        if self._delayed:  # latency: this step's motors get the action of delay steps ago
-            self._delayed.append(a)
-            flown = self._delayed.pop(0)
-        loss = self.perturbations.command_loss_probability
-        if loss > 0 and self.np_random.random() < loss:  # lost on the way: the motors hold the last command
-            flown = self._last_flown
-        self._last_flown = flown
+        flown = self._link.send(a)
         self.model.step_unchecked(C.action_to_pwm_values(flown))
         self.builder.applied(a)  # the controller's previous action: what it sent (it cannot see the delay)
         self._steps += 1

@@ -198,6 +198,54 @@ class Gusts:
         return self.force
 
 
+class CommandLink:
+    """One episode's link from the controller to the motors (:class:`Perturbations`' action
+    delay and lost commands): :meth:`send` takes the action sent and returns the one flown."""
+
+    def __init__(self, perturbations: Perturbations, rng: np.random.Generator):
+        hover = [0.0] * 4
+        self._delayed = [hover] * perturbations.action_delay_steps
+        self._last_flown = hover
+        self._loss = perturbations.command_loss_probability
+        self._rng = rng
+        self.active = bool(self._delayed) or self._loss > 0
+        """False: every action flies as sent (send is the identity)."""
+
+    def send(self, action):
+        flown = action
+        if self._delayed:  # latency: this step's motors get the action of delay steps ago
+            self._delayed.append(action)
+            flown = self._delayed.pop(0)
+        if self._loss > 0 and self._rng.random() < self._loss:  # lost: the motors hold the last command
+            flown = self._last_flown
+        self._last_flown = flown
+        return flown
+
+
+def wind_force(perturbations: Perturbations, gusts: Gusts | None) -> np.ndarray | None:
+    """This step's external force (NED N) of the steady wind and the gusts (stepping them);
+    None where there is neither (the model options' own force stays)."""
+    if gusts is None and perturbations.wind_force_ned_n == (0.0, 0.0, 0.0):
+        return None
+    force = np.asarray(perturbations.wind_force_ned_n, dtype=np.float64)
+    return force + gusts.step() if gusts is not None else force
+
+
+def observed_state(noise: dict, rng: np.random.Generator, pos, vel, rates, euler):
+    """What the controller sees of (position, velocity, rates, (roll, pitch, yaw)): the state
+    with :class:`Perturbations`' observation noise added per group (none drawn when ``noise``
+    is empty)."""
+    if not noise:
+        return pos, vel, rates, euler
+    pos = np.asarray(pos) + rng.normal(0.0, noise.get("position_m", 0.0), 3)
+    vel = np.asarray(vel) + rng.normal(0.0, noise.get("velocity_mps", 0.0), 3)
+    rates = np.asarray(rates) + rng.normal(0.0, noise.get("rates_radps", 0.0), 3)
+    att = noise.get("attitude_rad", 0.0)
+    if att > 0:
+        euler = tuple(a + rng.normal(0.0, att) for a in euler)
+    return pos, vel, rates, euler
+
+
 DR_PRESETS: dict[str, DomainRandomization | None] = {
     "none": None,
     # the model errors and latencies a controller must fly through (issue #11's): mass and
