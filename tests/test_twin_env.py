@@ -7,11 +7,13 @@ from __future__ import annotations
 
 import gymnasium as gym
 import numpy as np
+import pytest
 
 from firmware_bridge.pid_agents import PidAgent
 from policy.actor import load_actor
 from training.env import ArDroneGoToTargetEnv
 from training.evaluate import EpisodeSpec, PolicyAgent, run_episodes
+from training.perturbations import DR_PRESETS
 from training.protocols import robustness_start_states
 from training.twin_env import TwinGoToTargetVectorEnv
 
@@ -68,11 +70,65 @@ def test_observation_reward_and_termination_match_the_jsbsim_env():
         assert list(term) == [o[2] for o in out] and list(trunc) == [o[3] for o in out]
 
 
+PERTURBATIONS = {  # each drawn per vehicle and per episode (a DomainRandomization), or fixed for all
+    "action_delay": {"domain_randomization": {"action_delay_steps": (1, 3)}},
+    "lost_commands": {"domain_randomization": {"command_loss_probability": (0.1, 0.4)}},
+    "observation_noise": {"domain_randomization": {
+        "position_noise_m": (0.0, 0.02), "velocity_noise_mps": (0.0, 0.05), "attitude_noise_rad": (0.0, 0.02),
+        "rates_noise_radps": (0.0, 0.1)}},
+    "wind_and_gusts": {"domain_randomization": {"wind_force_n": (0.1, 0.4), "gust_std_n": (0.02, 0.1)}},
+    "model_error": {"domain_randomization": {
+        "mass_scale": (0.8, 1.2), "inertia_scale": (0.8, 1.2), "motor_thrust_scale": (0.85, 1.0),
+        "literature_fits_probability": 0.5, "motor_time_constant_s": (0.01, 0.05)}},
+    "drag_and_fixed_force": {"model_options": {"linear_drag_n_per_mps": 0.2,
+                                               "external_force_ned_n": (0.1, -0.1, 0.05)}},
+    "everything_fixed": {"perturbations": {
+        "action_delay_steps": 1, "command_loss_probability": 0.2, "observation_noise": {"position_m": 0.01},
+        "wind_force_ned_n": (0.2, 0.0, 0.0), "gust_std_n": 0.05,
+        "model_options": {"mass_scale": 1.1, "thrust_scale": (1.0, 0.9, 0.95, 1.0), "motor_time_constant_s": 0.03,
+                          "linear_drag_n_per_mps": 0.1}}},
+    "general_preset": {"domain_randomization": DR_PRESETS["general"]},
+}
+
+
+def lockstep(n: int = 4, steps: int = 80, seed: int = 3, vehicles=None, **env_kwargs):
+    """n ArDroneGoToTarget-v0 envs (env i reset with seed + i) and the twin (reset with seed) in
+    lockstep under the default policy's actions on the JSBSim envs' observations, each JSBSim env
+    reset where its episode ended (the twin's autoreset): the largest observation and reward
+    differences (but on a crash's last step), and the number of episodes begun."""
+    actor = load_actor("default")
+    kw = {"observation": actor.observation, "max_steps": 40, **env_kwargs}
+    envs = [ArDroneGoToTargetEnv(**kw) for _ in range(n)]
+    vec = TwinGoToTargetVectorEnv(n, **kw)
+    ref = np.array([e.reset(seed=seed + i, options=vehicles and vehicles[i])[0] for i, e in enumerate(envs)])
+    obs, _ = vec.reset(seed=seed, options=vehicles and {"vehicles": vehicles})
+    obs_err, rew_err, episodes, done = float(np.abs(obs - ref).max()), 0.0, n, np.zeros(n, dtype=bool)
+    for _ in range(steps):
+        a = actor.act_batch(ref)
+        obs, rew, term, trunc, info = vec.step(a)
+        out = [(e.reset()[0], 0.0, False, False) if done[i] else e.step(a[i])[:4] for i, e in enumerate(envs)]
+        episodes += int(done.sum())
+        ref = np.array([o[0] for o in out])
+        assert list(term) == [o[2] for o in out] and list(trunc) == [o[3] for o in out]
+        flying = ~info["crashed"]  # a floor strike's last step: the floor's friction is not matched
+        obs_err = max(obs_err, float(np.abs(obs - ref)[flying].max(initial=0.0)))
+        rew_err = max(rew_err, float(np.abs(rew - np.array([o[1] for o in out]))[flying].max(initial=0.0)))
+        done = term | trunc
+    return obs_err, rew_err, episodes
+
+
+@pytest.mark.parametrize("name", sorted(PERTURBATIONS))
+def test_each_perturbation_flies_the_same_on_the_twin(name):
+    obs_err, rew_err, episodes = lockstep(**PERTURBATIONS[name])
+    assert episodes > 4  # an autoreset: a second draw per vehicle
+    assert obs_err < 1e-5 and rew_err < 1e-5, (name, obs_err, rew_err)
+
+
 def test_autoreset_is_next_step_and_the_id_is_registered():
     vec = gym.make_vec("training:ArDroneGoToTargetTwin-v0", num_envs=2, vectorization_mode="vector_entry_point")
     vec.reset(seed=0)
     env = vec.unwrapped if hasattr(vec, "unwrapped") else vec
-    env.max_steps = 3
+    env.max_steps[:] = 3
     for _ in range(3):
         obs, rew, term, trunc, _ = vec.step(np.zeros((2, 4), dtype=np.float32))
     assert trunc.all()
@@ -83,6 +139,10 @@ def test_autoreset_is_next_step_and_the_id_is_registered():
 
 if __name__ == "__main__":
     import json
+
+    for name, kwargs in sorted(PERTURBATIONS.items()):
+        o, r, k = lockstep(steps=250, **kwargs)
+        print(json.dumps({"perturbation": name, "episodes": k, "max_obs_diff": o, "max_reward_diff": r}))
 
     actor = load_actor("default")
     for agent, layout in ((PolicyAgent(actor), actor.observation), (PidAgent(), "paper")):

@@ -1,18 +1,25 @@
-"""``ArDroneGoToTarget-v0``'s paper task on the vectorised twin (flightsim/twin.py): a
+"""``ArDroneGoToTarget-v0`` on the vectorised twin (flightsim/twin.py): a
 ``gymnasium.vector.VectorEnv`` (arrays in, arrays out), registered as ``ArDroneGoToTargetTwin-v0``
 (``gymnasium.make_vec("training:ArDroneGoToTargetTwin-v0", num_envs=N)``).
 
-What it shares with training/env.py, from the same definitions: the start distribution
-(``sample_paper_start``), the target, episode and termination distance (flightsim.paper), the
-action->PWM map, the observation (one policy.observation.ObservationBuilder per vehicle, either
-layout), the rewards (training.rewards), the crash rule (a floor strike after being airborne) and
-``info``'s distance and evaluation return.  Autoreset is Gymnasium 1.x's default, NEXT_STEP: the
-step after an episode ended resets that vehicle, ignores its action and returns its first
-observation with reward 0 and neither flag.
+What it shares with training/env.py, from the same definitions: the episode draw
+(training.env.EpisodeDraws: both tasks, the start distributions, moving targets, target yaw,
+the reset options, the perturbations and their domain randomisation, drawn per vehicle), the
+command link (action delay, lost commands), the wind and gusts and the observation noise of
+training.perturbations, the action->PWM map, the observation (one
+policy.observation.ObservationBuilder per vehicle, either layout), the rewards
+(training.rewards), the crash rule (a floor strike after being airborne) and ``info``'s distance
+and evaluation return.  Vehicle i draws from its own generator, seeded ``seed + i`` by
+``reset(seed=seed)`` (a SyncVectorEnv of ArDroneGoToTarget-v0's seeding), so vehicle i flies the
+episodes of that env reset with ``seed + i``.  Autoreset is Gymnasium 1.x's default, NEXT_STEP:
+the step after an episode ended resets that vehicle (a fresh draw), ignores its action and
+returns its first observation with reward 0 and neither flag.
 
-Not yet here (the next step of issue 24): the general task, the perturbations (the twin takes
-model options per vehicle; delay, lost commands, noise and gusts are not wired), moving targets,
-and a batched observation (the builders are stepped in a loop over vehicles; the physics is not).
+reset options: ArDroneGoToTarget-v0's reset options (for every vehicle), ``start_states`` (one
+VehicleState per vehicle) and ``vehicles`` (one dict of reset options per vehicle).
+
+Per vehicle in Python (not batched): the observation builders, the perturbations' draws (each
+vehicle's own generator) and the non-paper rewards; the physics is batched.
 """
 
 from __future__ import annotations
@@ -22,11 +29,14 @@ import numpy as np
 from gymnasium.vector import AutoresetMode
 
 from flightsim import constants as C
+from flightsim.frames import rotation_rows_from_euler
+from flightsim.model import ModelOptions
 from flightsim.paper import EPISODE_STEPS, TERMINATION_DISTANCE_M
 from flightsim.paper import TARGET_NED as PAPER_TARGET_NED
 from flightsim.twin import Twin
 from policy.observation import ObservationBuilder
-from training.env import eval_return_step, sample_paper_start
+from training.env import EpisodeDraws, eval_return_step
+from training.perturbations import CommandLink, DomainRandomization, Perturbations, observed_state, wind_force
 from training.rewards import REWARDS, RewardWeights
 
 
@@ -44,17 +54,25 @@ class _Setpoint:
     def target_yaw_rad(self) -> float:
         return float(self._env.target_yaw_rad[self._i])
 
-    target_velocity_ned = None
+    @property
+    def target_velocity_ned(self) -> np.ndarray | None:
+        return self._env.target_velocity_ned(self._i)
 
 
-class TwinGoToTargetVectorEnv(gym.vector.VectorEnv):
+class TwinGoToTargetVectorEnv(gym.vector.VectorEnv, EpisodeDraws):
     metadata = {"autoreset_mode": AutoresetMode.NEXT_STEP}
 
     def __init__(self, num_envs: int = 64, target_ned=PAPER_TARGET_NED, max_steps: int = EPISODE_STEPS,
-                 termination_distance_m: float = TERMINATION_DISTANCE_M, reward_fn: str = "paper",
-                 reward_weights: dict | RewardWeights | None = None, observation: str = "paper"):
+                 termination_distance_m: float = TERMINATION_DISTANCE_M,
+                 model_options: dict | ModelOptions | None = None, reward_fn: str = "paper",
+                 reward_weights: dict | RewardWeights | None = None, observation: str = "paper",
+                 perturbations: dict | Perturbations | None = None,
+                 domain_randomization: dict | DomainRandomization | None = None, start_distribution: str = "paper",
+                 task: str = "paper"):
         if reward_fn not in REWARDS:
             raise ValueError(f"unknown reward_fn {reward_fn!r}; valid: {sorted(REWARDS)}")
+        self._configure_episodes(target_ned, max_steps, termination_distance_m, model_options, perturbations,
+                                 domain_randomization, start_distribution, task)
         self.num_envs = n = int(num_envs)
         self.builders = [ObservationBuilder(observation) for _ in range(n)]
         size = self.builders[0].size
@@ -66,47 +84,87 @@ class TwinGoToTargetVectorEnv(gym.vector.VectorEnv):
         self._weights = reward_weights if isinstance(reward_weights, RewardWeights) else \
             RewardWeights(**(reward_weights or {}))
         self._heading_term = reward_fn == "general"
-        self._default_target = np.asarray(target_ned, dtype=np.float64)
-        self.max_steps, self.termination_distance_m = int(max_steps), float(termination_distance_m)
         self.twin = Twin(n)
         self.target_ned = np.tile(self._default_target, (n, 1))
         self.target_yaw_rad = np.zeros(n)
+        self.max_steps = np.full(n, self._default_max_steps)
+        self.termination_distance_m = np.full(n, self._default_term)
         self.steps = np.zeros(n, dtype=np.int64)
         self.airborne = np.ones(n, dtype=bool)
         self._autoreset = np.zeros(n, dtype=bool)
         self.obs = np.zeros((n, size), dtype=np.float32)
+        self.perturbations = [self._default_perturbations] * n
+        """Per vehicle, its episode's training.perturbations.Perturbations."""
+        self._rngs: list[np.random.Generator] = []
+        self._links = [CommandLink(Perturbations(), None)] * n
+        self._gusts: list = [None] * n
+        self._paths: list = [None] * n
+        self._path_vels: list = [None] * n
+        self._linked = np.zeros(n, dtype=bool)  # a delay or lost commands
+        self._windy = np.zeros(n, dtype=bool)  # wind or gusts
+        self._noisy = np.zeros(n, dtype=bool)
+        self._moving = np.zeros(n, dtype=bool)
         self.setpoints = [_Setpoint(self, i) for i in range(n)]
         """Per vehicle, what an agent reads from ``env.unwrapped`` (PidAgent.act's ``envs``)."""
 
+    def target_velocity_ned(self, i: int) -> np.ndarray | None:
+        """Vehicle i's moving target's velocity where its path gave one (the PID's feed-forward)."""
+        vel = self._path_vels[i]
+        return None if vel is None else vel[min(self.steps[i], len(vel) - 1)]
+
     def reset(self, *, seed: int | None = None, options: dict | None = None):
-        """``options["start_states"]``: one flightsim.model.VehicleState per vehicle (default:
-        the paper's start distribution, drawn per vehicle)."""
-        if seed is not None:
-            self._np_random, self._np_random_seed = gym.utils.seeding.np_random(seed)
-        starts = (options or {}).get("start_states")
-        self._reset(np.arange(self.num_envs), starts)
+        """See the module docstring for the options."""
+        if seed is not None or not self._rngs:
+            self._rngs = [gym.utils.seeding.np_random(None if seed is None else seed + i)[0]
+                          for i in range(self.num_envs)]
+        common = dict(options or {})
+        starts, each = common.pop("start_states", None), common.pop("vehicles", None)
+        per = [dict(common) for _ in range(self.num_envs)]
+        for i, opts in enumerate(per):
+            if starts is not None:
+                opts["start_state"] = starts[i]
+            if each is not None:
+                opts.update(each[i])
+        self._reset(np.arange(self.num_envs), per)
         self._autoreset[:] = False
         return self.obs.copy(), {"distance_m": self._distance()}
 
-    def _reset(self, index: np.ndarray, starts=None) -> None:
-        if starts is None:
-            starts = [sample_paper_start(self.np_random) for _ in index]
-        self.twin.reset_states(index, starts)
-        self.target_ned[index] = self._default_target
+    def _reset(self, index: np.ndarray, options: list | None = None) -> None:
+        eps = [self.draw_episode(self._rngs[i], None if options is None else options[k]) for k, i in enumerate(index)]
+        self.twin.reset_states(index, [e.start for e in eps], [e.model_options for e in eps])
+        for e, i in zip(eps, index, strict=True):
+            pert = e.perturbations
+            self.target_ned[i], self._paths[i], self._path_vels[i] = e.target, e.path, e.path_velocity
+            self.max_steps[i], self.termination_distance_m[i] = e.max_steps, e.termination_distance_m
+            self.perturbations[i], self._gusts[i] = pert, e.gusts
+            self._links[i] = CommandLink(pert, self._rngs[i])
+            self._linked[i], self._noisy[i] = self._links[i].active, bool(pert.observation_noise)
+            self._windy[i] = e.gusts is not None or pert.wind_force_ned_n != (0.0, 0.0, 0.0)
+            self._moving[i] = e.path is not None
+            self.builders[i].reset()
+        self._apply_wind(index[self._windy[index]])
         self.steps[index] = 0
         self.airborne[index] = self.twin.ground_clearance_m()[index] > 0.0
-        self.target_yaw_rad[index] = self.twin.euler()[index, 2]
-        for i in index:
-            self.builders[i].reset()
+        yaw = self.twin.euler()[index, 2]
+        self.target_yaw_rad[index] = [y if e.target_yaw_rad is None else e.target_yaw_rad
+                                      for y, e in zip(yaw, eps, strict=True)]
         self._observe(index)
+
+    def _apply_wind(self, index) -> None:
+        for i in index:
+            self.twin.external_force[:, i] = wind_force(self.perturbations[i], self._gusts[i])
 
     def _observe(self, index) -> None:
         t = self.twin
         rot, euler = t.rotation(), t.euler()
         pos, vel, rates = t.pos.T, t.vel.T, t.rates.T
         for i in index:
-            self.obs[i] = self.builders[i].observe(pos[i], self.target_ned[i], rot[i], rates[i], vel[i], euler[i, 2],
-                                                   None, self.target_yaw_rad[i])
+            p, v, w, e, r = pos[i], vel[i], rates[i], euler[i], rot[i]
+            if self._noisy[i]:
+                p, v, w, e = observed_state(self.perturbations[i].observation_noise, self._rngs[i], p, v, w, tuple(e))
+                r = rotation_rows_from_euler(*e)
+            self.obs[i] = self.builders[i].observe(p, self.target_ned[i], r, w, v, e[2], self.target_velocity_ned(i),
+                                                   self.target_yaw_rad[i])
 
     def _distance(self) -> np.ndarray:
         return np.linalg.norm(self.twin.pos.T - self.target_ned, axis=1)
@@ -118,12 +176,18 @@ class TwinGoToTargetVectorEnv(gym.vector.VectorEnv):
         a = np.clip(a, -1.0, 1.0)
         restart = np.nonzero(self._autoreset)[0]
         live = np.nonzero(~self._autoreset)[0]
-        pwm = C.action_to_pwm(a)
+        flown = a.copy()
+        for i in np.nonzero(self._linked & ~self._autoreset)[0]:
+            flown[i] = self._links[i].send(a[i].copy())
+        pwm = C.action_to_pwm(flown)
         pwm[restart] = self.twin.pwm.T[restart]  # ignored: these vehicles are reset below
         self.twin.step(pwm)
         self.steps += 1
         for i in live:
             self.builders[i].applied(a[i])
+        self._apply_wind(np.nonzero(self._windy & ~self._autoreset)[0])
+        for i in np.nonzero(self._moving & ~self._autoreset)[0]:
+            self.target_ned[i] = self._paths[i][min(self.steps[i], len(self._paths[i]) - 1)]
         d = self._distance()
         on_ground = self.twin.on_ground()
         crashed = on_ground & self.airborne
