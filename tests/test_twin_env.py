@@ -1,7 +1,9 @@
 """The twin's vector env (training/twin_env.py) against ArDroneGoToTarget-v0: the same
-observation, reward and termination from the same state, Gymnasium 1.x's autoreset, and whole
-episodes of the shipped default policy and the PID from 8 of the paper's 216 starts
-(``python -m tests.test_twin_env`` prints the figures over 20)."""
+observation, reward and termination from the same state, Gymnasium 1.x's autoreset, whole
+episodes of the shipped default policy and the PID from 8 of the paper's 216 starts, and, in
+lockstep from the same seeds and options across an autoreset, each perturbation (drawn per
+vehicle) and the general task (moving targets, target yaw, its curriculum and randomisation)
+(``python -m tests.test_twin_env`` prints the figures over 20 starts and 250 steps)."""
 
 from __future__ import annotations
 
@@ -11,7 +13,7 @@ import pytest
 
 from firmware_bridge.pid_agents import PidAgent
 from policy.actor import load_actor
-from training.env import ArDroneGoToTargetEnv
+from training.env import ArDroneGoToTargetEnv, paper_shape_path
 from training.evaluate import EpisodeSpec, PolicyAgent, run_episodes
 from training.perturbations import DR_PRESETS
 from training.protocols import robustness_start_states
@@ -91,7 +93,8 @@ PERTURBATIONS = {  # each drawn per vehicle and per episode (a DomainRandomizati
 }
 
 
-def lockstep(n: int = 4, steps: int = 80, seed: int = 3, vehicles=None, **env_kwargs):
+def lockstep(n: int = 4, steps: int = 80, seed: int = 3, vehicles=None, general_task_share: float = 1.0,
+             **env_kwargs):
     """n ArDroneGoToTarget-v0 envs (env i reset with seed + i) and the twin (reset with seed) in
     lockstep under the default policy's actions on the JSBSim envs' observations, each JSBSim env
     reset where its episode ended (the twin's autoreset): the largest observation and reward
@@ -100,10 +103,14 @@ def lockstep(n: int = 4, steps: int = 80, seed: int = 3, vehicles=None, **env_kw
     kw = {"observation": actor.observation, "max_steps": 40, **env_kwargs}
     envs = [ArDroneGoToTargetEnv(**kw) for _ in range(n)]
     vec = TwinGoToTargetVectorEnv(n, **kw)
+    for e in (*envs, vec):
+        e.general_task_share = general_task_share
     ref = np.array([e.reset(seed=seed + i, options=vehicles and vehicles[i])[0] for i, e in enumerate(envs)])
     obs, _ = vec.reset(seed=seed, options=vehicles and {"vehicles": vehicles})
     obs_err, rew_err, episodes, done = float(np.abs(obs - ref).max()), 0.0, n, np.zeros(n, dtype=bool)
+    moving = 0
     for _ in range(steps):
+        moving += sum(p is not None for p in vec._paths)
         a = actor.act_batch(ref)
         obs, rew, term, trunc, info = vec.step(a)
         out = [(e.reset()[0], 0.0, False, False) if done[i] else e.step(a[i])[:4] for i, e in enumerate(envs)]
@@ -114,6 +121,7 @@ def lockstep(n: int = 4, steps: int = 80, seed: int = 3, vehicles=None, **env_kw
         obs_err = max(obs_err, float(np.abs(obs - ref)[flying].max(initial=0.0)))
         rew_err = max(rew_err, float(np.abs(rew - np.array([o[1] for o in out]))[flying].max(initial=0.0)))
         done = term | trunc
+    lockstep.moving_vehicle_steps = moving
     return obs_err, rew_err, episodes
 
 
@@ -122,6 +130,34 @@ def test_each_perturbation_flies_the_same_on_the_twin(name):
     obs_err, rew_err, episodes = lockstep(**PERTURBATIONS[name])
     assert episodes > 4  # an autoreset: a second draw per vehicle
     assert obs_err < 1e-5 and rew_err < 1e-5, (name, obs_err, rew_err)
+
+
+GENERAL = {"task": "general", "reward_fn": "general"}
+GENERAL_REWARD_TOLERANCE = 5e-5
+"""The general reward's precision bonus (0.5 exp(-(d / 0.1 m)^2)) turns a distance error into up
+to 4.3 x the reward error; the twin's positions drift from JSBSim's by up to ~4e-6 m over the
+40-step episodes here (a vertical acceleration ~2e-7 m/s^2 apart at the general task's far
+targets): measured 1.6e-5 at most."""
+
+
+@pytest.mark.parametrize("case", [{}, {"general_task_share": 0.5}, {"domain_randomization": DR_PRESETS["general"]}],
+                         ids=["general", "curriculum", "randomised"])
+def test_the_general_task_flies_the_same_on_the_twin(case):
+    obs_err, rew_err, episodes = lockstep(n=6, **GENERAL, **case)
+    assert episodes > 6 and lockstep.moving_vehicle_steps > 0  # moving targets among the draws
+    assert obs_err < 1e-5 and rew_err < GENERAL_REWARD_TOLERANCE, (case, obs_err, rew_err)
+
+
+def test_reset_options_per_vehicle_a_moving_target_and_a_target_yaw():
+    rng = np.random.default_rng(1)
+    vehicles = []
+    for s in STARTS[:4]:
+        pos, vel = paper_shape_path(rng, s.position_ned_m + (0.3, 0.0, -0.2), 60)
+        vehicles.append({"start_state": s, "target_path_ned": pos, "target_velocity_ned": vel,
+                         "target_yaw_rad": float(rng.uniform(-3, 3))})
+    obs_err, rew_err, _ = lockstep(steps=50, vehicles=vehicles, **GENERAL)
+    assert lockstep.moving_vehicle_steps == 4 * 50
+    assert obs_err < 1e-5 and rew_err < GENERAL_REWARD_TOLERANCE, (obs_err, rew_err)
 
 
 def test_autoreset_is_next_step_and_the_id_is_registered():
@@ -140,7 +176,7 @@ def test_autoreset_is_next_step_and_the_id_is_registered():
 if __name__ == "__main__":
     import json
 
-    for name, kwargs in sorted(PERTURBATIONS.items()):
+    for name, kwargs in sorted({**PERTURBATIONS, "general_task": GENERAL}.items()):
         o, r, k = lockstep(steps=250, **kwargs)
         print(json.dumps({"perturbation": name, "episodes": k, "max_obs_diff": o, "max_reward_diff": r}))
 
