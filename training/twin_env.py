@@ -158,12 +158,14 @@ class TwinGoToTargetVectorEnv(gym.vector.VectorEnv, EpisodeDraws):
         t = self.twin
         rot, euler = t.rotation(), t.euler()
         pos, vel, rates = t.pos.T, t.vel.T, t.rates.T
+        noisy, moving = self._noisy.tolist(), self._moving.tolist()
         for i in index:
             p, v, w, e, r = pos[i], vel[i], rates[i], euler[i], rot[i]
-            if self._noisy[i]:
+            if noisy[i]:
                 p, v, w, e = observed_state(self.perturbations[i].observation_noise, self._rngs[i], p, v, w, tuple(e))
                 r = rotation_rows_from_euler(*e)
-            self.obs[i] = self.builders[i].observe(p, self.target_ned[i], r, w, v, e[2], self.target_velocity_ned(i),
+            self.obs[i] = self.builders[i].observe(p, self.target_ned[i], r, w, v, e[2],
+                                                   self.target_velocity_ned(i) if moving[i] else None,
                                                    self.target_yaw_rad[i])
 
     def _distance(self) -> np.ndarray:
