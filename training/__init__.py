@@ -12,7 +12,7 @@ if ENV_ID not in registry:
     register(id=ENV_ID, entry_point="training.env:ArDroneGoToTargetEnv")
 
 TWIN_ENV_ID = "ArDroneGoToTargetTwin-v0"
-"""The paper task on the vectorised twin (training/twin_env.py): ``gymnasium.make_vec``."""
+"""The same tasks on the vectorised twin (training/twin_env.py): ``gymnasium.make_vec``."""
 
 if TWIN_ENV_ID not in registry:
     register(id=TWIN_ENV_ID, vector_entry_point="training.twin_env:TwinGoToTargetVectorEnv")
