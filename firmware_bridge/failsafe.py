@@ -62,7 +62,7 @@ class CompanionWatchdog:
     """Commands refused as non-finite (NaN/inf): counted, reported, and no sign of life."""
     longest_gap_s: float = 0.0
     """The longest wall-clock wait for a valid command while in control: what a live companion on
-    this host needs from the lockstep wall limit (reported as CMD_GAP_MAX_MS)."""
+    this host needs from the lockstep wall limit (reported as GAP_MAX_MS)."""
 
     def command(self, now: Clock, controls) -> bool:
         """A motor command arrived; True if it is valid (all finite).  Only a valid one counts."""

@@ -102,7 +102,6 @@ class Firmware:
         self.gcs_links = [UdpLink.send_to(f"gcs:{p}", p, new_mav(VEHICLE_SYSID, FIRMWARE_COMPID, key))
                           for p in cfg.gcs_ports]
         self.api = [UdpLink.send_to(f"api:{p}", p, new_mav(VEHICLE_SYSID, FIRMWARE_COMPID, key)) for p in cfg.api_ports]
-        self.clients = [*self.gcs_links, *self.api]
         # the topics and the parts
         self.state = VehicleState()
         self.status = VehicleStatus()
@@ -111,6 +110,7 @@ class Firmware:
         self.lander = LandingController(controller=CascadedController(gains=cfg.gains))
         self.commander = Commander(self.params, self.state, self.status, self.setpoints, self.pid, self.lander)
         self.telemetry = Telemetry(self.params, self.state, self.status, self.setpoints, self.gcs_links, self.api)
+        self.clients = self.telemetry.clients  # ground stations, then API links: one list
         self.companion = CompanionLink(self.params, self.state, cfg.lockstep)
         # the loop's own: the state awaiting the companion's answer, who answered, the reports
         self.pending_time_usec: int | None = None

@@ -35,13 +35,6 @@ class Window:
     def __len__(self) -> int:
         return min(self.count, len(self._ring))
 
-    def values(self) -> np.ndarray:
-        """The samples held (a copy, oldest first)."""
-        n = len(self)
-        if n < len(self._ring):
-            return self._ring[:n].copy()
-        return np.concatenate([self._ring[self._next:], self._ring[:self._next]])
-
     def percentile(self, q: float) -> float | None:
         """The ``q``-th percentile of the samples held (None: none yet)."""
         n = len(self)
