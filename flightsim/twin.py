@@ -20,8 +20,10 @@ Not matched (said where it matters): the contacts' friction (JSBSim's friction s
 vehicle sliding or resting on the floor differs; the planet's curvature (below 1e-7 m over a
 step at these distances); ``stopped`` motors.
 
-Arrays are stored component-major, ``(3, N)`` and ``(4, N)`` (each component contiguous); the
-accessors hand out ``(N, k)`` views.  NED world, FRD body, Hamilton quaternions scalar first.
+Each quantity is a ``(3, N)`` or ``(4, N)`` view (component first) of one ``(N, 64)`` block, a
+row per vehicle; the accessors hand out ``(N, k)`` views.  The physics runs in compiled kernels
+(numba), one vehicle at a time: numpy over the batch pays ~1 us per operation whatever N is, and
+a substep is ~100 of them.  NED world, FRD body, Hamilton quaternions scalar first.
 """
 
 from __future__ import annotations
@@ -29,6 +31,7 @@ from __future__ import annotations
 from collections.abc import Sequence
 
 import numpy as np
+from numba import njit
 
 from flightsim import constants as C
 from flightsim.aircraft import CONTACT_DAMPING_LBF_PER_FPS, CONTACT_SPRING_LBF_PER_FT, PLANET_RADIUS_M
@@ -49,6 +52,10 @@ _NEAR_GROUND_M = float(np.abs(CONTACTS_FRD_M).max() * np.sqrt(3.0))
 """A vehicle whose CG is higher than this cannot touch the floor."""
 
 
+_ROW_WIDTH = 64
+"""Values per vehicle in :attr:`Twin._block` (60 used: state, histories, parameters)."""
+
+
 class Twin:
     """N AR.Drones.  :meth:`reset` puts chosen vehicles in a state with their model options;
     :meth:`step` holds one PWM command per vehicle for one control period."""
@@ -61,7 +68,17 @@ class Twin:
         self.dt = float(physics_dt_s)
         self.substeps = int(round(substeps))
         self.control_dt_s = control_dt_s
-        f = lambda k: np.zeros((k, self.n))  # noqa: E731
+        self._block = np.zeros((self.n, _ROW_WIDTH))
+        """Every vehicle's state, histories and parameters in one row of its own (512 bytes): the
+        kernels read one vehicle at a time, and separate (k, N) arrays at a page-multiple stride
+        put all of a vehicle's values in the same L1 cache set (measured 3x slower at N = 4096)."""
+        used = [0]
+
+        def f(k: int) -> np.ndarray:  # a (k, N) view of the block's next k columns
+            first = used[0]
+            used[0] += k
+            return self._block[:, first:first + k].T
+
         self.pos, self.vel, self.quat, self.rates = f(3), f(3), f(4), f(3)
         self.quat[0] = 1.0
         self.pos[2] = -1.0
@@ -70,6 +87,7 @@ class Twin:
         """Effective PWM of each motor (the command, or its lagged value)."""
         self._ta, self._tb, self._tc, self._yaw = f(4), f(4), f(4), f(4)
         self._mass, self._inertia, self._alpha, self._drag = f(1)[0], f(3), f(1)[0], f(1)[0]
+        self._gyro = f(3)
         self.external_force = f(3)
         """NED newtons per vehicle (wind, gusts); :meth:`set_external_force` changes it."""
         self.set_options(np.arange(self.n), None)
@@ -96,10 +114,8 @@ class Twin:
         self._drag[index] = [o.linear_drag_n_per_mps for o in opts]
         self.external_force[:, index] = np.array([o.external_force_ned_n for o in opts]).T
         jx, jy, jz = self._inertia
-        self._gyro = np.stack(((jz - jy) / jx, (jx - jz) / jy, (jy - jx) / jz))
+        self._gyro[:] = np.stack(((jz - jy) / jx, (jx - jz) / jy, (jy - jx) / jz))
         """Euler's equations' coupling: (omega x J omega) / J = gyro * (qr, pr, pq)."""
-        self._lagged = bool(np.any(self._alpha > 0))
-        self._dragged = bool(np.any(self._drag > 0))
 
     def set_external_force(self, force_ned_n, index=None) -> None:
         """The external force (N, 3) of all vehicles, or (len(index), 3) of those ``index``."""
@@ -122,11 +138,7 @@ class Twin:
         self.rates[:, index] = np.asarray(rates, dtype=np.float64).reshape(len(index), 3).T
         self.pwm[:, index] = np.clip(np.asarray(motor_pwm, dtype=np.float64).reshape(len(index), 4).T,
                                      C.PWM_MIN, C.PWM_MAX)
-        ext = self.external_force[:, index] / self._mass[index]
-        acc, wdot = self._derivatives(index, self._rotors(index), ext)
-        self._acc[:, index] = self._acc1[:, index] = acc
-        self._wdot[:, index] = wdot
-        self._v1[:, index] = self._v2[:, index] = self.vel[:, index]
+        _start_histories(index, self.dt, *self._arrays())
 
     def reset_states(self, index, states, options=None) -> None:
         """:meth:`reset` from :class:`flightsim.model.VehicleState` objects."""
@@ -138,124 +150,155 @@ class Twin:
         """Advance every vehicle one control period holding its PWM command ((N, 4), clipped to
         [0, 100]; motor order of :mod:`flightsim.constants`)."""
         cmd = np.clip(np.asarray(pwm, dtype=np.float64).T, C.PWM_MIN, C.PWM_MAX)
-        everyone = slice(None)
-        if not self._lagged:
-            self.pwm[:] = cmd
-            rotors = self._rotors(everyone)
-        ext = self.external_force / self._mass
-        for _ in range(self.substeps):
-            if self._lagged:
-                self.pwm[:] = cmd + (self.pwm - cmd) * self._alpha
-                rotors = self._rotors(everyone)
-            self._integrate()
-            acc, self._wdot = self._derivatives(everyone, rotors, ext)
-            self._acc1, self._acc = self._acc, acc
+        _step(np.ascontiguousarray(cmd), self.substeps, self.dt, *self._arrays())
 
-    def _integrate(self) -> None:
-        """One JSBSim substep of integration with the derivatives of the previous one."""
-        h = self.dt
-        w, x, y, z = self.quat
-        p, q, r = 0.5 * h * self.rates
-        qn = np.empty_like(self.quat)
-        qn[0] = w - (x * p + y * q + z * r)
-        qn[1] = x + (w * p + y * r - z * q)
-        qn[2] = y + (w * q + z * p - x * r)
-        qn[3] = z + (w * r + x * q - y * p)
-        qn /= np.sqrt(np.einsum("ij,ij->j", qn, qn))
-        self.quat = qn
-        self.rates += h * self._wdot
-        v = self.vel
-        self.pos += (23.0 * h / 12.0) * v - (16.0 * h / 12.0) * self._v1 + (5.0 * h / 12.0) * self._v2
-        self._v2, self._v1 = self._v1, v
-        self.vel = v + (1.5 * h) * self._acc - (0.5 * h) * self._acc1
-
-    def _rotors(self, sel):
-        """Specific thrust (k,) and rotor moment over inertia (3, k) of the vehicles ``sel`` at their PWM."""
-        pwm = self.pwm[:, sel]
-        thrust = (self._ta[:, sel] * pwm + self._tb[:, sel]) * pwm + self._tc[:, sel]
-        moment = np.empty((3, thrust.shape[1]))
-        moment[0] = -_RY @ thrust
-        moment[1] = _RX @ thrust
-        moment[2] = np.einsum("ij,ij->j", self._yaw[:, sel], pwm)
-        return thrust.sum(axis=0) / self._mass[sel], moment / self._inertia[:, sel]
-
-    def _derivatives(self, sel, rotors, ext):
-        """World acceleration (3, k) and body angular acceleration (3, k) of the vehicles ``sel``
-        in their current state, from their rotors (:meth:`_rotors`) and external force over mass."""
-        pos, vel, rates = self.pos[:, sel], self.vel[:, sel], self.rates[:, sel]
-        w, x, y, z = self.quat[:, sel]
-        f, mj = rotors
-        acc = ext - (self._drag[sel] / self._mass[sel]) * vel if self._dragged else ext.copy()
-        acc[0] -= f * 2.0 * (x * z + w * y)
-        acc[1] -= f * 2.0 * (y * z - w * x)
-        acc[2] -= f * (1.0 - 2.0 * (x * x + y * y))
-        radius = PLANET_RADIUS_M / (PLANET_RADIUS_M - pos[2])
-        acc[2] += C.GRAVITY_MPS2 * radius * radius
-        p, q, r = rates
-        kx, ky, kz = self._gyro[:, sel]
-        wdot = np.empty_like(mj)
-        wdot[0] = mj[0] - kx * q * r
-        wdot[1] = mj[1] - ky * p * r
-        wdot[2] = mj[2] - kz * p * q
-        near = pos[2] > -_NEAR_GROUND_M
-        if near.any():
-            k = np.nonzero(near)[0]
-            f_c, m_c = _contact(pos[:, k], vel[:, k], self.quat[:, sel][:, k], rates[:, k], self.dt)
-            acc[:, k] += f_c / self._mass[sel][k]
-            wdot[:, k] += m_c / self._inertia[:, sel][:, k]
-        return acc, wdot
+    def _arrays(self) -> tuple:
+        """The state, history and parameter arrays, in the kernels' argument order."""
+        return (self.pos, self.vel, self.quat, self.rates, self._v1, self._v2, self._acc, self._acc1, self._wdot,
+                self.pwm, self._ta, self._tb, self._tc, self._yaw, self._mass, self._inertia, self._gyro,
+                self._alpha, self._drag, self.external_force)
 
     # -- state ---------------------------------------------------------------------
+    def attitude(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(N, 9) row-major body->world matrices, (N, 3) roll, pitch, yaw (ZYX, as JSBSim reports
+        them) and (N,) ground clearance (:meth:`ground_clearance_m`), in one pass."""
+        rot, euler, clearance = np.empty((self.n, 9)), np.empty((self.n, 3)), np.empty(self.n)
+        _attitudes(self.quat, self.pos, rot, euler, clearance)
+        return rot, euler, clearance
+
     def rotation(self) -> np.ndarray:
         """(N, 9) row-major body->world matrices."""
-        return rotation_rows(self.quat).T
+        return self.attitude()[0]
 
     def euler(self) -> np.ndarray:
         """(N, 3) roll, pitch, yaw (ZYX), as JSBSim reports them."""
-        w, x, y, z = self.quat
-        return np.stack((np.arctan2(2 * (w * x + y * z), 1 - 2 * (x * x + y * y)),
-                         np.arcsin(np.clip(2 * (w * y - z * x), -1.0, 1.0)),
-                         np.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))), axis=1)
+        return self.attitude()[1]
 
     def ground_clearance_m(self) -> np.ndarray:
         """(N,) height of the lowest contact point above the floor; <= 0 touches (the
         geometry of :meth:`flightsim.model.ArDroneModel.ground_clearance_m`)."""
-        w, x, y, z = self.quat
-        return -(self.pos[2] + np.max(rotation_row_z(w, x, y, z).T @ CONTACTS_FRD_M, axis=1))
+        return self.attitude()[2]
 
     def on_ground(self) -> np.ndarray:
         return self.ground_clearance_m() <= 0.0
 
 
-def rotation_rows(quat: np.ndarray) -> np.ndarray:
-    """(9, k) row-major body->world matrices of (4, k) quaternions."""
-    w, x, y, z = quat
-    return np.stack((1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
-                     2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
-                     2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)))
+# -- the kernels: scalar code over one vehicle, compiled; the batch is a loop in machine code -----
+
+_CONTACTS = np.ascontiguousarray(CONTACTS_FRD_M)
 
 
-def rotation_row_z(w, x, y, z) -> np.ndarray:
-    """(3, k): the world-down row of the body->world matrix."""
-    return np.stack((2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)))
+@njit(cache=True, inline="always", error_model="numpy")
+def _derivatives(i, dt, pos, vel, quat, rates, acc, wdot, pwm, ta, tb, tc, yaw, mass, inertia, gyro, drag, force):
+    """Vehicle i's world acceleration and body angular acceleration in its current state, written
+    into ``acc[:, i]`` and ``wdot[:, i]``: the rotors at its PWM (thrust law, reaction torques),
+    the external force, linear drag, gravity with the planet's radius, the floor's contacts."""
+    w, x, y, z = quat[0, i], quat[1, i], quat[2, i], quat[3, i]
+    thrust = 0.0
+    mx = my = mz = 0.0
+    for k in range(4):
+        u = pwm[k, i]
+        t = (ta[k, i] * u + tb[k, i]) * u + tc[k, i]
+        thrust += t
+        mx -= _RY[k] * t
+        my += _RX[k] * t
+        mz += yaw[k, i] * u
+    m = mass[i]
+    f = thrust / m
+    kd = drag[i] / m
+    ax = force[0, i] / m - kd * vel[0, i] - f * 2.0 * (x * z + w * y)
+    ay = force[1, i] / m - kd * vel[1, i] - f * 2.0 * (y * z - w * x)
+    az = force[2, i] / m - kd * vel[2, i] - f * (1.0 - 2.0 * (x * x + y * y))
+    radius = PLANET_RADIUS_M / (PLANET_RADIUS_M - pos[2, i])
+    az += C.GRAVITY_MPS2 * radius * radius
+    p, q, r = rates[0, i], rates[1, i], rates[2, i]
+    jx, jy, jz = inertia[0, i], inertia[1, i], inertia[2, i]
+    wx = mx / jx - gyro[0, i] * q * r
+    wy = my / jy - gyro[1, i] * p * r
+    wz = mz / jz - gyro[2, i] * p * q
+    if pos[2, i] > -_NEAR_GROUND_M:  # the floor: each contact point below z = 0 a vertical spring-damper
+        dx, dy, dz = 2.0 * (x * z - w * y), 2.0 * (y * z + w * x), 1.0 - 2.0 * (x * x + y * y)  # world down, body axes
+        push_sum = cx_sum = cy_sum = cz_sum = 0.0
+        for c in range(_CONTACTS.shape[1]):
+            bx, by, bz = _CONTACTS[0, c], _CONTACTS[1, c], _CONTACTS[2, c]
+            depth = pos[2, i] + dx * bx + dy * by + dz * bz
+            if depth <= 0.0:
+                continue
+            sx, sy, sz = q * bz - r * by, r * bx - p * bz, p * by - q * bx  # rates x point (body)
+            speed = vel[2, i] + dx * sx + dy * sy + dz * sz
+            limit = depth / dt  # JSBSim's STRUCTURE contact limits the compression speed
+            speed = min(max(speed, -limit), limit)
+            push = max(SPRING_N_PER_M * depth + DAMPING_N_PER_MPS * speed, 0.0)
+            push_sum += push
+            # moment of (0, 0, -push) world at the point, body axes: -push * (b x down)
+            cx_sum -= push * (by * dz - bz * dy)
+            cy_sum -= push * (bz * dx - bx * dz)
+            cz_sum -= push * (bx * dy - by * dx)
+        az -= push_sum / m
+        wx += cx_sum / jx
+        wy += cy_sum / jy
+        wz += cz_sum / jz
+    acc[0, i], acc[1, i], acc[2, i] = ax, ay, az
+    wdot[0, i], wdot[1, i], wdot[2, i] = wx, wy, wz
 
 
-def _contact(pos, vel, quat, rates, dt):
-    """The floor's force (NED, (3, k)) and moment (FRD, (3, k)) on k vehicles: each contact point
-    below z = 0 a spring-damper along the vertical (JSBSim's STRUCTURE contact, its compression
-    speed limited to compression / dt), no friction."""
-    rot = rotation_rows(quat).T.reshape(-1, 3, 3)
-    arm = rot @ CONTACTS_FRD_M  # (k, 3, 8) world offsets of the contact points
-    depth = pos[2][:, None] + arm[:, 2, :]  # below the floor when > 0
-    spin = np.cross(rates.T[:, None, :], CONTACTS_FRD_M.T[None, :, :])  # (k, 8, 3) body
-    speed = vel[2][:, None] + np.einsum("kj,kpj->kp", rot[:, 2, :], spin)  # down speed of each point
-    touching = depth > 0.0
-    limit = np.where(touching, depth / dt, 0.0)
-    speed = np.clip(speed, -limit, limit)
-    push = np.where(touching, np.maximum(SPRING_N_PER_M * depth + DAMPING_N_PER_MPS * speed, 0.0), 0.0)
-    force = np.zeros_like(pos)
-    force[2] = -push.sum(axis=1)
-    down_body = rot[:, 2, :]  # the world's down in body axes (row 3 of body->world)
-    # moment of (0, 0, -push) at each contact, in body axes: r x (R^T (0, 0, -push))
-    moment = -np.einsum("kp,kpj->jk", push, np.cross(CONTACTS_FRD_M.T[None, :, :], down_body[:, None, :]))
-    return force, moment
+@njit(cache=True, error_model="numpy")
+def _step(cmd, substeps, dt, pos, vel, quat, rates, v1, v2, acc, acc1, wdot, pwm, ta, tb, tc, yaw, mass, inertia,
+          gyro, alpha, drag, force):
+    """One control period of every vehicle: ``substeps`` JSBSim substeps each (see the module
+    docstring), the motors lagging toward ``cmd`` ((4, N)) where ``alpha`` > 0."""
+    h = dt
+    for i in range(pos.shape[1]):
+        for _ in range(substeps):
+            a = alpha[i]
+            for k in range(4):
+                pwm[k, i] = cmd[k, i] + (pwm[k, i] - cmd[k, i]) * a
+            # integrate with the derivatives of the previous substep (JSBSim's FGPropagate first)
+            w, x, y, z = quat[0, i], quat[1, i], quat[2, i], quat[3, i]
+            p, q, r = 0.5 * h * rates[0, i], 0.5 * h * rates[1, i], 0.5 * h * rates[2, i]
+            qw = w - (x * p + y * q + z * r)
+            qx = x + (w * p + y * r - z * q)
+            qy = y + (w * q + z * p - x * r)
+            qz = z + (w * r + x * q - y * p)
+            norm = np.sqrt(qw * qw + qx * qx + qy * qy + qz * qz)
+            quat[0, i], quat[1, i], quat[2, i], quat[3, i] = qw / norm, qx / norm, qy / norm, qz / norm
+            for k in range(3):
+                rates[k, i] += h * wdot[k, i]
+                v = vel[k, i]
+                pos[k, i] += (23.0 * h / 12.0) * v - (16.0 * h / 12.0) * v1[k, i] + (5.0 * h / 12.0) * v2[k, i]
+                v2[k, i] = v1[k, i]
+                v1[k, i] = v
+                vel[k, i] = v + (1.5 * h) * acc[k, i] - (0.5 * h) * acc1[k, i]
+                acc1[k, i] = acc[k, i]
+            _derivatives(i, dt, pos, vel, quat, rates, acc, wdot, pwm, ta, tb, tc, yaw, mass, inertia, gyro, drag,
+                         force)
+
+
+@njit(cache=True, error_model="numpy")
+def _start_histories(index, dt, pos, vel, quat, rates, v1, v2, acc, acc1, wdot, pwm, ta, tb, tc, yaw, mass, inertia,
+                     gyro, alpha, drag, force):
+    """JSBSim's ``run_ic``: the integrators' histories of the vehicles ``index`` start from the
+    derivatives of their new state."""
+    for i in index:
+        _derivatives(i, dt, pos, vel, quat, rates, acc, wdot, pwm, ta, tb, tc, yaw, mass, inertia, gyro, drag, force)
+        for k in range(3):
+            acc1[k, i] = acc[k, i]
+            v1[k, i] = v2[k, i] = vel[k, i]
+
+
+@njit(cache=True, error_model="numpy")
+def _attitudes(quat, pos, rot, euler, clearance):
+    """Each vehicle's rotation rows, Euler angles and ground clearance (Twin.attitude)."""
+    for i in range(quat.shape[1]):
+        w, x, y, z = quat[0, i], quat[1, i], quat[2, i], quat[3, i]
+        rot[i, 0], rot[i, 1], rot[i, 2] = 1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)
+        rot[i, 3], rot[i, 4], rot[i, 5] = 2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)
+        rot[i, 6], rot[i, 7], rot[i, 8] = 2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)
+        euler[i, 0] = np.arctan2(2 * (w * x + y * z), 1 - 2 * (x * x + y * y))
+        euler[i, 1] = np.arcsin(min(max(2 * (w * y - z * x), -1.0), 1.0))
+        euler[i, 2] = np.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
+        lowest = -np.inf
+        for c in range(_CONTACTS.shape[1]):
+            down = rot[i, 6] * _CONTACTS[0, c] + rot[i, 7] * _CONTACTS[1, c] + rot[i, 8] * _CONTACTS[2, c]
+            lowest = max(lowest, down)
+        clearance[i] = -(pos[2, i] + lowest)

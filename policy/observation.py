@@ -135,6 +135,7 @@ class ObservationBuilder:
             else:
                 np.multiply(self.integral, INTEGRAL_DECAY, out=self._pending_integral)
             obs[_L["position_error_integral"]] = self._pending_integral
+            # BatchObservationBuilder.observe computes the same, row by row (tests pin the two)
         return obs
 
     def applied(self, action) -> None:
@@ -147,3 +148,58 @@ class ObservationBuilder:
         one-step prediction), leaving ``other`` as it is."""
         self.previous_action[:] = action
         self.integral[:] = other._pending_integral
+
+
+class BatchObservationBuilder:
+    """:class:`ObservationBuilder` for N vehicles at once (the vectorised training twin): the same
+    layout and state (previous action, integral) per row, computed as arrays.  Its float32 values
+    equal N single builders' fed the same float64 states (tests/test_observation.py)."""
+
+    def __init__(self, name: str, n: int):
+        self.name = name
+        self.size = observation_size(name)
+        self.previous_action = np.zeros((n, 4), dtype=np.float32)
+        self.integral = np.zeros((n, 3))
+        self._pending_integral = np.zeros((n, 3))
+
+    def reset(self, index) -> None:
+        """New episodes of the vehicles ``index``: no previous action, no integral."""
+        self.previous_action[index] = 0.0
+        self.integral[index] = 0.0
+        self._pending_integral[index] = 0.0
+
+    def observe(self, index, position_ned, target_ned, rotation_rows, body_rates, velocity_ned, yaw_rad=None,
+                target_velocity_ned=None, target_yaw_rad=None) -> np.ndarray:
+        """(k, size) observations of the vehicles ``index`` from (k, 3) positions, targets, rates
+        and velocities, (k, 9) row-major rotations, (k,) yaws and target yaws (None: the vehicle's
+        yaw) and (k, 3) target velocities (None: fixed targets)."""
+        k = len(index)
+        obs = np.empty((k, self.size), dtype=np.float32)
+        target = np.asarray(target_ned, dtype=np.float64)
+        err32 = np.empty((k, 3), dtype=np.float32)
+        err32[:] = np.asarray(position_ned, dtype=np.float64) - target  # float64 difference, then rounded
+        obs[:, _L["relative_position_ned"]] = err32
+        obs[:, _L["rotation_matrix"]] = rotation_rows
+        obs[:, _L["body_rates"]] = body_rates
+        obs[:, _L["velocity_ned"]] = velocity_ned
+        obs[:, _L["previous_action"]] = self.previous_action[index]
+        if self.size > OBSERVATION_SIZE:
+            obs[:, _L["target_velocity_ned"]] = 0.0 if target_velocity_ned is None else target_velocity_ned
+            yaw = np.asarray(yaw_rad, dtype=np.float64)
+            e = np.zeros(k) if target_yaw_rad is None else np.asarray(target_yaw_rad, dtype=np.float64) - yaw
+            obs[:, _L["heading_error_sin_cos"].start] = np.sin(e)
+            obs[:, _L["heading_error_sin_cos"].start + 1] = np.cos(e)
+            err = err32.astype(np.float64)
+            near = np.einsum("ij,ij->i", err, err) < INTEGRAL_ZONE_M * INTEGRAL_ZONE_M
+            integral = self.integral[index]
+            pending = np.where(near[:, None],
+                               np.clip(integral + CONTROL_DT_S * err, -INTEGRAL_LIMIT_M_S, INTEGRAL_LIMIT_M_S),
+                               integral * INTEGRAL_DECAY)
+            self._pending_integral[index] = pending
+            obs[:, _L["position_error_integral"]] = pending
+        return obs
+
+    def applied(self, index, actions) -> None:
+        """The actions flown this step by the vehicles ``index``."""
+        self.previous_action[index] = actions
+        self.integral[index] = self._pending_integral[index]

@@ -16,3 +16,7 @@ TWIN_ENV_ID = "ArDroneGoToTargetTwin-v0"
 
 if TWIN_ENV_ID not in registry:
     register(id=TWIN_ENV_ID, vector_entry_point="training.twin_env:TwinGoToTargetVectorEnv")
+
+SIMULATORS = {"jsbsim": ENV_ID, "twin": TWIN_ENV_ID}
+"""Where training and evaluation episodes may fly (``SACConfig.simulator``, ``uav eval
+--simulator``): JSBSim, the reference model, or its vectorised twin; each name's env id."""

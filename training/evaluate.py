@@ -18,6 +18,7 @@ from flightsim import constants as C
 from flightsim.frames import quaternion_to_euler
 from flightsim.model import VehicleState
 from flightsim.paper import EPISODE_STEPS, PATHS, SPEEDS, TARGET_NED, TERMINATION_DISTANCE_M, trajectory
+from training import SIMULATORS
 from training import protocols as P
 from training.env import ArDroneGoToTargetEnv
 from training.perturbations import Perturbations
@@ -81,10 +82,17 @@ def make_env(agent, **kwargs) -> ArDroneGoToTargetEnv:
 
 
 def run_episodes(agent, specs: list[EpisodeSpec], parallel: int = 24, record: bool = False,
-                 env_pool: list | None = None, make=None) -> list[EpisodeResult]:
+                 env_pool: list | None = None, make=None, simulator: str = "jsbsim") -> list[EpisodeResult]:
     """Run every spec to its end (termination or truncation), ``parallel`` at a time.
 
-    ``make``: a factory of (possibly wrapped) Gymnasium envs; default :func:`make_env`."""
+    ``make``: a factory of (possibly wrapped) Gymnasium envs; default :func:`make_env`.
+    ``simulator`` 'twin': all specs at once on the twin (no ``record``: a trace reads JSBSim)."""
+    if simulator not in SIMULATORS:
+        raise ValueError(f"unknown simulator {simulator!r}; valid: {list(SIMULATORS)}")
+    if simulator == "twin":
+        if record:
+            raise ValueError("record=True needs the JSBSim simulator (a trace reads its model)")
+        return run_episodes_on_twin(agent, specs)
     results: list[EpisodeResult | None] = [None] * len(specs)
     n = min(parallel, len(specs))
     layout = getattr(agent, "observation", "paper")
@@ -134,6 +142,36 @@ def run_episodes(agent, specs: list[EpisodeSpec], parallel: int = 24, record: bo
     return results  # type: ignore[return-value]
 
 
+def run_episodes_on_twin(agent, specs: list[EpisodeSpec]) -> list[EpisodeResult]:
+    """:func:`run_episodes` on the twin: one vehicle per spec, stepped together; a vehicle's
+    result is its first episode (the vector env's autoreset after it is ignored)."""
+    from training.twin_env import TwinGoToTargetVectorEnv
+
+    n = len(specs)
+    env = TwinGoToTargetVectorEnv(n, observation=getattr(agent, "observation", "paper"))
+    obs, _ = env.reset(options={"start_states": [s.start for s in specs],
+                                "vehicles": [dict(s.options) for s in specs]})
+    for i in range(n):
+        agent.reset(i, env.setpoints[i])
+    dists: list[list[float]] = [[] for _ in range(n)]
+    rets = np.zeros(n)
+    results: list[EpisodeResult | None] = [None] * n
+    live = np.arange(n)
+    actions = np.zeros((n, 4), dtype=np.float32)
+    while len(live):
+        actions[:] = 0.0
+        actions[live] = agent.act(obs[live], [env.setpoints[i] for i in live], live.tolist())
+        obs, _, term, trunc, info = env.step(actions)
+        rets[live] += info["eval_return"][live]
+        for i in live:
+            dists[i].append(float(info["distance_m"][i]))
+            if term[i] or trunc[i]:
+                results[i] = EpisodeResult(survived=not term[i], steps=len(dists[i]), distances=np.array(dists[i]),
+                                           eval_return=float(rets[i]))
+        live = live[~(term[live] | trunc[live])]
+    return results  # type: ignore[return-value]
+
+
 def _new_trace(env) -> dict:
     t = {k: [] for k in ("time_s", "position_ned", "target_ned", "euler_rad", "body_rates", "pwm")}
     _append_trace(t, env, initial=True)
@@ -156,9 +194,10 @@ def _finish_trace(t: dict) -> dict:
 
 # --- protocols ---------------------------------------------------------------------
 
-def robustness(agent, record: bool = False, parallel: int = 24, env_pool=None) -> tuple[dict, list[EpisodeResult]]:
+def robustness(agent, record: bool = False, parallel: int = 24, env_pool=None,
+               simulator: str = "jsbsim") -> tuple[dict, list[EpisodeResult]]:
     specs = [EpisodeSpec(s, dict(PAPER_EPISODE)) for s in P.robustness_start_states()]
-    res = run_episodes(agent, specs, parallel=parallel, record=record, env_pool=env_pool)
+    res = run_episodes(agent, specs, parallel=parallel, record=record, env_pool=env_pool, simulator=simulator)
     rets = np.array([r.eval_return for r in res])
     summary = {
         "episodes": len(res),
@@ -173,7 +212,8 @@ def robustness(agent, record: bool = False, parallel: int = 24, env_pool=None) -
     return summary, res
 
 
-def trajectories(agent, record: bool = False, speeds=SPEEDS, paths=PATHS) -> tuple[list[dict], list[EpisodeResult]]:
+def trajectories(agent, record: bool = False, speeds=SPEEDS, paths=PATHS,
+                 simulator: str = "jsbsim") -> tuple[list[dict], list[EpisodeResult]]:
     trajs = [trajectory(p, v) for p in paths for v in speeds]
     specs = [
         EpisodeSpec(P.trajectory_start_state(t), {
@@ -181,7 +221,7 @@ def trajectories(agent, record: bool = False, speeds=SPEEDS, paths=PATHS) -> tup
             "max_steps": t.steps, "termination_distance_m": P.TRAJECTORY_ABORT_DISTANCE_M})
         for t in trajs
     ]
-    res = run_episodes(agent, specs, parallel=len(specs), record=record)
+    res = run_episodes(agent, specs, parallel=len(specs), record=record, simulator=simulator)
     out = [
         {"path": t.path, "speed_mps": t.speed_mps, "steps": t.steps, "survived": r.survived,
          "steps_flown": r.steps, "mean_distance_m": r.mean_distance_m,
@@ -233,7 +273,8 @@ def _summary(res: list[EpisodeResult]) -> dict:
             "median_final_distance_m": float(np.median([r.final_distance_m for r in res]))}
 
 
-def model_error(agent, parallel: int = 27, names: list[str] | None = None) -> dict[str, dict]:
+def model_error(agent, parallel: int = 27, names: list[str] | None = None,
+                simulator: str = "jsbsim") -> dict[str, dict]:
     """The 216 robustness starts under each perturbation alone."""
     out = {}
     for name, pert in model_errors().items():
@@ -241,7 +282,7 @@ def model_error(agent, parallel: int = 27, names: list[str] | None = None) -> di
             continue
         specs = [EpisodeSpec(s, {**PAPER_EPISODE, "perturbations": pert})
                  for s in P.robustness_start_states()]
-        out[name] = _summary(run_episodes(agent, specs, parallel=parallel))
+        out[name] = _summary(run_episodes(agent, specs, parallel=parallel, simulator=simulator))
     return out
 
 
@@ -256,10 +297,11 @@ def envelope_specs(n: int = 1000, seed: int = 0) -> list[EpisodeSpec]:
             for _ in range(n)]
 
 
-def envelope(agent, n: int = 1000, seed: int = 0, parallel: int = 32) -> tuple[dict, list[dict]]:
+def envelope(agent, n: int = 1000, seed: int = 0, parallel: int = 32,
+             simulator: str = "jsbsim") -> tuple[dict, list[dict]]:
     """Survival over the envelope, binned by start |heading| and tilt."""
     specs = envelope_specs(n, seed)
-    res = run_episodes(agent, specs, parallel=parallel)
+    res = run_episodes(agent, specs, parallel=parallel, simulator=simulator)
     rows = []
     for spec, r in zip(specs, res, strict=True):
         roll, pitch, yaw = (float(a) for a in quaternion_to_euler(spec.start.quaternion_wxyz))

@@ -7,6 +7,8 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, fields
 
+import numpy as np
+
 
 @dataclass(frozen=True)
 class RewardWeights:
@@ -36,6 +38,12 @@ class RewardWeights:
 DEFAULT_REWARD_WEIGHTS = RewardWeights()
 
 
+def _exp(x):
+    """math.exp for a number (the JSBSim env's floats, as its policies were trained), numpy's for
+    arrays (the twin's batch): the rewards below take either."""
+    return np.exp(x) if isinstance(x, np.ndarray) else math.exp(x)
+
+
 def paper_reward(distance: float, p: float, q: float, r: float, w: RewardWeights = DEFAULT_REWARD_WEIGHTS) -> float:
     # term by term, as the shipped policies were trained (the same floats with the default weights)
     return 1.5 - w.distance * distance - w.rates * 0.05 * abs(p) - w.rates * 0.05 * abs(q) - w.rates * 0.1 * abs(r)
@@ -44,7 +52,7 @@ def paper_reward(distance: float, p: float, q: float, r: float, w: RewardWeights
 def precision_reward(distance: float, p: float, q: float, r: float,
                      w: RewardWeights = DEFAULT_REWARD_WEIGHTS) -> float:
     """The paper's reward plus a bonus that peaks at the target (sharpens the last 10 cm)."""
-    return paper_reward(distance, p, q, r, w) + w.precision_bonus * math.exp(-((distance / w.precision_scale_m) ** 2))
+    return paper_reward(distance, p, q, r, w) + w.precision_bonus * _exp(-((distance / w.precision_scale_m) ** 2))
 
 
 def general_reward(distance: float, p: float, q: float, r: float, w: RewardWeights = DEFAULT_REWARD_WEIGHTS) -> float:
@@ -55,9 +63,9 @@ def general_reward(distance: float, p: float, q: float, r: float, w: RewardWeigh
     distance and rate terms are capped, so a step alive is always positive; the precision bonus
     still peaks at the target.  The env subtracts ``w.heading * (1 - cos(heading error))``.
     """
-    rates = min(w.rates * (0.05 * abs(p) + 0.05 * abs(q) + 0.1 * abs(r)), 0.4)
-    return (2.5 - w.distance * min(distance, 1.5) - rates
-            + w.precision_bonus * math.exp(-((distance / w.precision_scale_m) ** 2)))
+    rates = np.minimum(w.rates * (0.05 * abs(p) + 0.05 * abs(q) + 0.1 * abs(r)), 0.4)
+    return (2.5 - w.distance * np.minimum(distance, 1.5) - rates
+            + w.precision_bonus * _exp(-((distance / w.precision_scale_m) ** 2)))
 
 
 REWARDS = {"paper": paper_reward, "precision": precision_reward, "general": general_reward}

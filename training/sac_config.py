@@ -28,6 +28,7 @@ import typing
 from dataclasses import dataclass, field, fields
 
 from policy.observation import OBSERVATION_SIZES
+from training import SIMULATORS
 from training.config_types import check_fields, jsonable, typed
 from training.rewards import REWARDS, RewardWeights
 
@@ -211,6 +212,12 @@ class SACConfig:
     """Its width (m)."""
     reward_heading: float = RewardWeights.heading
     """'general': the weight of (1 - cos(heading error to the target yaw))."""
+    simulator: str = "jsbsim"
+    """Where the training episodes and the periodic evaluation fly: 'jsbsim' (training.env's
+    ArDroneGoToTarget-v0, the reference model, one JSBSim per env) or 'twin' (training.twin_env,
+    the vectorised twin of the same model: one batched step for all ``num_envs``, the same episode
+    draws from the same seeds, figures within rounding of JSBSim's).  `uav eval` judges either on
+    JSBSim; the twin run's best actor is also evaluated there at the end (``jsbsim_eval``)."""
     observation: str = "paper"
     """The actor's observation layout (policy.observation): 'paper' (22 values) or 'general' (30:
     + target velocity, heading error, error integral)."""
@@ -259,7 +266,8 @@ class SACConfig:
         from training.perturbations import DR_PRESETS
 
         check_fields(self, "", {"variant": VARIANTS, "reward": tuple(REWARDS), "observation": tuple(OBSERVATION_SIZES),
-                          "task": TASKS, "domain_randomization": tuple(DR_PRESETS), "validation": VALIDATIONS},
+                          "task": TASKS, "domain_randomization": tuple(DR_PRESETS), "validation": VALIDATIONS,
+                          "simulator": tuple(SIMULATORS)},
                counts=("total_env_steps", "num_envs", "batch_size", "buffer_size", "eval_every_env_steps",
                        "checkpoint_every_env_steps", "torch_threads", "policy_frequency"),
                positive=("actor_lr", "critic_lr", "alpha_lr", "alpha", "updates_per_env_step"),

@@ -48,6 +48,8 @@ class RunState:
     last_eval: dict = field(default_factory=dict)
     imitation_env_steps: int | None = None
     """Env steps when the imitation ended (None: not done, or no demonstrations)."""
+    jsbsim_eval: dict = field(default_factory=dict)
+    """A twin run's best actor evaluated on JSBSim at the end (:func:`judge_on_jsbsim`)."""
 
 
 def _atomic_torch_save(obj, path: Path) -> None:
@@ -75,10 +77,10 @@ VALIDATION_ENVELOPE_STARTS, VALIDATION_ENVELOPE_SEED = 216, 1001
 is not chosen on the starts it is judged on."""
 
 
-def evaluate_actor(actor, pool=None, validation: str = "paper") -> dict:
+def evaluate_actor(actor, pool=None, validation: str = "paper", simulator: str = "jsbsim") -> dict:
     """The periodic evaluation: the 216 robustness starts; with 'general' validation also the
     216 starts each under one of VALIDATION_ERRORS in turn (``perturbed_*`` keys); with
-    'envelope' those and the envelope starts (``envelope_*`` keys)."""
+    'envelope' those and the envelope starts (``envelope_*`` keys); on ``simulator``."""
     from training.evaluate import (
         PAPER_EPISODE,
         EpisodeSpec,
@@ -91,10 +93,10 @@ def evaluate_actor(actor, pool=None, validation: str = "paper") -> dict:
     from training.protocols import robustness_start_states
 
     agent = PolicyAgent(actor)
-    summary, _ = robustness(agent, parallel=EVAL_ENVS, env_pool=pool)
+    summary, _ = robustness(agent, parallel=EVAL_ENVS, env_pool=pool, simulator=simulator)
     if validation == "envelope":
         res = run_episodes(agent, envelope_specs(VALIDATION_ENVELOPE_STARTS, VALIDATION_ENVELOPE_SEED),
-                           parallel=EVAL_ENVS, env_pool=pool)
+                           parallel=EVAL_ENVS, env_pool=pool, simulator=simulator)
         summary["envelope_survived"] = int(sum(r.survived for r in res))
         summary["envelope_mean_distance_m"] = float(np.mean([r.mean_distance_m for r in res]))
     if validation in ("general", "envelope"):
@@ -102,7 +104,7 @@ def evaluate_actor(actor, pool=None, validation: str = "paper") -> dict:
         specs = [EpisodeSpec(s, {**PAPER_EPISODE,
                                  "perturbations": errors[VALIDATION_ERRORS[i % len(VALIDATION_ERRORS)]]})
                  for i, s in enumerate(robustness_start_states())]
-        res = run_episodes(agent, specs, parallel=EVAL_ENVS, env_pool=pool)
+        res = run_episodes(agent, specs, parallel=EVAL_ENVS, env_pool=pool, simulator=simulator)
         summary["perturbed_survived"] = int(sum(r.survived for r in res))
         summary["perturbed_mean_distance_m"] = float(np.mean([r.mean_distance_m for r in res]))
         summary["perturbed_median_final_distance_m"] = float(np.median([r.final_distance_m for r in res]))
@@ -126,7 +128,6 @@ def train(cfg: SACConfig, run_dir: Path, resume: bool = False, progress: bool = 
     from tqdm import tqdm
 
     from training.env import ArDroneGoToTargetEnv
-    from training.vec_env import VecArDrone
 
     cfg.validate()
     run_dir = Path(run_dir)
@@ -162,11 +163,10 @@ def train(cfg: SACConfig, run_dir: Path, resume: bool = False, progress: bool = 
             csv.writer(fh).writerow(CSV_FIELDS)
     # in-flight episodes restart on resume (JSBSim state is not picklable); a seed offset by the
     # env-step count keeps the resumed start states fresh
-    vec = VecArDrone(cfg.num_envs, seed=cfg.seed * 1000 + state.env_steps, env_kwargs={
-        "reward_fn": cfg.reward, "reward_weights": cfg.reward_weights(), "observation": cfg.observation,
-        "task": cfg.task, "domain_randomization": cfg.domain_randomization_config()})
+    vec = make_training_envs(cfg, seed=cfg.seed * 1000 + state.env_steps)
     obs = vec.reset()
-    eval_pool = [ArDroneGoToTargetEnv(observation=cfg.observation) for _ in range(EVAL_ENVS)]
+    eval_pool = [ArDroneGoToTargetEnv(observation=cfg.observation) for _ in range(EVAL_ENVS)] \
+        if cfg.simulator == "jsbsim" else None
     im = cfg.imitation
     expert = ExpertLabels(vec, cfg) if im.demonstrator != "none" else None
     ep_ret = np.zeros(cfg.num_envs)
@@ -196,7 +196,7 @@ def train(cfg: SACConfig, run_dir: Path, resume: bool = False, progress: bool = 
     def periodic_evaluation() -> bool:
         """Evaluate the actor (deterministic), keep it if best, log; True when the bar is met."""
         state.wallclock_s = time.perf_counter() - t0
-        ev = evaluate_actor(agent.numpy_actor(), eval_pool, cfg.validation)
+        ev = evaluate_actor(agent.numpy_actor(), eval_pool, cfg.validation, cfg.simulator)
         score = validation_score(ev)
         best = score > tuple(state.best_score)
         bar_met = ev["survived"] == ev["episodes"] and ev["mean_distance_m"] <= BAR_MEAN_DISTANCE_M
@@ -268,9 +268,7 @@ def train(cfg: SACConfig, run_dir: Path, resume: bool = False, progress: bool = 
             state.env_steps += cfg.num_envs
             bar.update(cfg.num_envs)
             if cfg.curriculum_env_steps:
-                share = min(1.0, state.env_steps / cfg.curriculum_env_steps)
-                for env in vec.envs:
-                    env.general_task_share = share
+                vec.general_task_share = min(1.0, state.env_steps / cfg.curriculum_env_steps)
             if state.env_steps >= cfg.learning_starts:
                 if cfg.final_target_entropy is not None and cfg.autotune_alpha:
                     frac = min(1.0, state.env_steps / cfg.total_env_steps)
@@ -295,7 +293,60 @@ def train(cfg: SACConfig, run_dir: Path, resume: bool = False, progress: bool = 
         if in_main:
             signal.signal(signal.SIGTERM, old)
     save_checkpoint()
+    if cfg.simulator != "jsbsim" and (run_dir / "best_actor.npz").exists():
+        judge_on_jsbsim(cfg, run_dir, state, log_fn or print)
     return state
+
+
+def make_training_envs(cfg: SACConfig, seed: int):
+    """The ``num_envs`` training environments on ``cfg.simulator``, seeded ``seed + i`` each:
+    training.vec_env.VecArDrone over JSBSim, or the twin's vector env in Gymnasium's same-step
+    autoreset (the shape training.vec_env.step_and_store stores)."""
+    kwargs = {"reward_fn": cfg.reward, "reward_weights": cfg.reward_weights(), "observation": cfg.observation,
+              "task": cfg.task, "domain_randomization": cfg.domain_randomization_config()}
+    if cfg.simulator == "jsbsim":
+        from training.vec_env import VecArDrone
+
+        return VecArDrone(cfg.num_envs, seed=seed, env_kwargs=kwargs)
+    from gymnasium.vector import AutoresetMode
+
+    from training.twin_env import TwinGoToTargetVectorEnv
+
+    return _SeededTwin(TwinGoToTargetVectorEnv(cfg.num_envs, autoreset_mode=AutoresetMode.SAME_STEP, **kwargs), seed)
+
+
+class _SeededTwin:
+    """The twin's vector env with VecArDrone's ``reset()`` (seeded once, at construction)."""
+
+    def __init__(self, env, seed: int):
+        self.env, self._seed, self.num_envs, self.envs = env, seed, env.num_envs, env.envs
+
+    def reset(self) -> np.ndarray:
+        return self.env.reset(seed=self._seed)[0]
+
+    def step(self, actions: np.ndarray):
+        return self.env.step(actions)
+
+    @property
+    def general_task_share(self) -> float:
+        return self.env.general_task_share
+
+    @general_task_share.setter
+    def general_task_share(self, share: float) -> None:
+        self.env.general_task_share = share
+
+
+def judge_on_jsbsim(cfg: SACConfig, run_dir: Path, state: RunState, log) -> dict:
+    """A twin run's best actor on JSBSim, the reference (the same evaluation as its periodic
+    one): into jsbsim_eval.json, the RunState and the log, beside the twin's figures."""
+    from policy.actor import load_actor
+
+    ev = evaluate_actor(load_actor(str(run_dir / "best_actor.npz")), None, cfg.validation, "jsbsim")
+    state.jsbsim_eval = ev
+    log(f"best actor on JSBSim: survived {ev['survived']}/{ev['episodes']} mean dist "
+        f"{ev['mean_distance_m']:.4f} m median final {ev['median_final_distance_m']:.4f} m")
+    (run_dir / "jsbsim_eval.json").write_text(json.dumps(ev, indent=2))
+    return ev
 
 
 def _num(x) -> float | None:

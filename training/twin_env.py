@@ -11,15 +11,20 @@ policy.observation.ObservationBuilder per vehicle, either layout), the rewards
 (training.rewards), the crash rule (a floor strike after being airborne) and ``info``'s distance
 and evaluation return.  Vehicle i draws from its own generator, seeded ``seed + i`` by
 ``reset(seed=seed)`` (a SyncVectorEnv of ArDroneGoToTarget-v0's seeding), so vehicle i flies the
-episodes of that env reset with ``seed + i``.  Autoreset is Gymnasium 1.x's default, NEXT_STEP:
-the step after an episode ended resets that vehicle (a fresh draw), ignores its action and
-returns its first observation with reward 0 and neither flag.
+episodes of that env reset with ``seed + i``.  Autoreset as Gymnasium 1.x defines it, either mode
+(``autoreset_mode``): NEXT_STEP (the default) -- the step after an episode ended resets that
+vehicle (a fresh draw), ignores its action and returns its first observation with reward 0 and
+neither flag; SAME_STEP (what training stores: training.vec_env.step_and_store) -- the step that
+ends an episode returns the next episode's first observation, the last one in
+``info["final_obs"]`` (rows of the vehicles that ended, ``info["_final_obs"]`` true there).
 
 reset options: ArDroneGoToTarget-v0's reset options (for every vehicle), ``start_states`` (one
 VehicleState per vehicle) and ``vehicles`` (one dict of reset options per vehicle).
 
-Per vehicle in Python (not batched): the observation builders, the perturbations' draws (each
-vehicle's own generator) and the non-paper rewards; the physics is batched.
+Batched: the physics (compiled kernels), the observations (policy.observation's
+BatchObservationBuilder), the rewards and the termination.  Per vehicle in Python: what draws from
+a vehicle's own generator (a new episode, the command link's delay and losses, observation
+noise, gusts) and a moving target's next point.
 """
 
 from __future__ import annotations
@@ -34,7 +39,7 @@ from flightsim.model import ModelOptions
 from flightsim.paper import EPISODE_STEPS, TERMINATION_DISTANCE_M
 from flightsim.paper import TARGET_NED as PAPER_TARGET_NED
 from flightsim.twin import Twin
-from policy.observation import ObservationBuilder
+from policy.observation import BatchObservationBuilder
 from training.env import EpisodeDraws, eval_return_step
 from training.perturbations import CommandLink, DomainRandomization, Perturbations, observed_state, wind_force
 from training.rewards import REWARDS, RewardWeights
@@ -68,14 +73,19 @@ class TwinGoToTargetVectorEnv(gym.vector.VectorEnv, EpisodeDraws):
                  reward_weights: dict | RewardWeights | None = None, observation: str = "paper",
                  perturbations: dict | Perturbations | None = None,
                  domain_randomization: dict | DomainRandomization | None = None, start_distribution: str = "paper",
-                 task: str = "paper"):
+                 task: str = "paper", autoreset_mode: AutoresetMode | str = AutoresetMode.NEXT_STEP):
+        mode = AutoresetMode(autoreset_mode)
+        if mode not in (AutoresetMode.NEXT_STEP, AutoresetMode.SAME_STEP):
+            raise ValueError(f"autoreset_mode must be NEXT_STEP or SAME_STEP, got {mode}")
+        self.metadata = {**self.metadata, "autoreset_mode": mode}
+        self._same_step = mode is AutoresetMode.SAME_STEP
         if reward_fn not in REWARDS:
             raise ValueError(f"unknown reward_fn {reward_fn!r}; valid: {sorted(REWARDS)}")
         self._configure_episodes(target_ned, max_steps, termination_distance_m, model_options, perturbations,
                                  domain_randomization, start_distribution, task)
         self.num_envs = n = int(num_envs)
-        self.builders = [ObservationBuilder(observation) for _ in range(n)]
-        size = self.builders[0].size
+        self.builder = BatchObservationBuilder(observation, n)
+        size = self.builder.size
         self.single_observation_space = gym.spaces.Box(-np.inf, np.inf, (size,), np.float32)
         self.single_action_space = gym.spaces.Box(-1.0, 1.0, (4,), np.float32)
         self.observation_space = gym.vector.utils.batch_space(self.single_observation_space, n)
@@ -106,6 +116,11 @@ class TwinGoToTargetVectorEnv(gym.vector.VectorEnv, EpisodeDraws):
         self._moving = np.zeros(n, dtype=bool)
         self.setpoints = [_Setpoint(self, i) for i in range(n)]
         """Per vehicle, what an agent reads from ``env.unwrapped`` (PidAgent.act's ``envs``)."""
+
+    @property
+    def envs(self) -> list[_Setpoint]:
+        """:attr:`setpoints` under training.vec_env.VecArDrone's name (the demonstrator reads them)."""
+        return self.setpoints
 
     def target_velocity_ned(self, i: int) -> np.ndarray | None:
         """Vehicle i's moving target's velocity where its path gave one (the PID's feed-forward)."""
@@ -141,11 +156,12 @@ class TwinGoToTargetVectorEnv(gym.vector.VectorEnv, EpisodeDraws):
             self._linked[i], self._noisy[i] = self._links[i].active, bool(pert.observation_noise)
             self._windy[i] = e.gusts is not None or pert.wind_force_ned_n != (0.0, 0.0, 0.0)
             self._moving[i] = e.path is not None
-            self.builders[i].reset()
+        self.builder.reset(index)
         self._apply_wind(index[self._windy[index]])
         self.steps[index] = 0
-        self.airborne[index] = self.twin.ground_clearance_m()[index] > 0.0
-        yaw = self.twin.euler()[index, 2]
+        _, euler, clearance = self.twin.attitude()
+        self.airborne[index] = clearance[index] > 0.0
+        yaw = euler[index, 2]
         self.target_yaw_rad[index] = [y if e.target_yaw_rad is None else e.target_yaw_rad
                                       for y, e in zip(yaw, eps, strict=True)]
         self._observe(index)
@@ -154,19 +170,29 @@ class TwinGoToTargetVectorEnv(gym.vector.VectorEnv, EpisodeDraws):
         for i in index:
             self.twin.external_force[:, i] = wind_force(self.perturbations[i], self._gusts[i])
 
-    def _observe(self, index) -> None:
+    def _observe(self, index, attitude=None) -> None:
+        """The observations of the vehicles ``index`` (what each sees: with its noise, if any);
+        ``attitude``: the twin's :meth:`~flightsim.twin.Twin.attitude` of this state, if computed."""
         t = self.twin
-        rot, euler = t.rotation(), t.euler()
-        pos, vel, rates = t.pos.T, t.vel.T, t.rates.T
-        noisy, moving = self._noisy.tolist(), self._moving.tolist()
-        for i in index:
-            p, v, w, e, r = pos[i], vel[i], rates[i], euler[i], rot[i]
-            if noisy[i]:
-                p, v, w, e = observed_state(self.perturbations[i].observation_noise, self._rngs[i], p, v, w, tuple(e))
-                r = rotation_rows_from_euler(*e)
-            self.obs[i] = self.builders[i].observe(p, self.target_ned[i], r, w, v, e[2],
-                                                   self.target_velocity_ned(i) if moving[i] else None,
-                                                   self.target_yaw_rad[i])
+        pos, vel, rates = t.pos.T[index], t.vel.T[index], t.rates.T[index]
+        rot, euler, _ = attitude or t.attitude()
+        euler, rot = euler[index], rot[index]
+        for j in np.nonzero(self._noisy[index])[0]:
+            i = index[j]
+            p, v, w, e = observed_state(self.perturbations[i].observation_noise, self._rngs[i], pos[j], vel[j],
+                                        rates[j], tuple(euler[j]))
+            pos[j], vel[j], rates[j], euler[j] = p, v, w, e
+            rot[j] = rotation_rows_from_euler(*e)
+        target_vel = None
+        moving = np.nonzero(self._moving[index])[0]
+        if len(moving):
+            target_vel = np.zeros((len(index), 3))
+            for j in moving:
+                v = self.target_velocity_ned(index[j])
+                if v is not None:
+                    target_vel[j] = v
+        self.obs[index] = self.builder.observe(index, pos, self.target_ned[index], rot, rates, vel, euler[:, 2],
+                                               target_vel, self.target_yaw_rad[index])
 
     def _distance(self) -> np.ndarray:
         return np.linalg.norm(self.twin.pos.T - self.target_ned, axis=1)
@@ -185,30 +211,34 @@ class TwinGoToTargetVectorEnv(gym.vector.VectorEnv, EpisodeDraws):
         pwm[restart] = self.twin.pwm.T[restart]  # ignored: these vehicles are reset below
         self.twin.step(pwm)
         self.steps += 1
-        for i in live:
-            self.builders[i].applied(a[i])
+        self.builder.applied(live, a[live])
         self._apply_wind(np.nonzero(self._windy & ~self._autoreset)[0])
         for i in np.nonzero(self._moving & ~self._autoreset)[0]:
             self.target_ned[i] = self._paths[i][min(self.steps[i], len(self._paths[i]) - 1)]
         d = self._distance()
-        on_ground = self.twin.on_ground()
+        attitude = self.twin.attitude()
+        on_ground = attitude[2] <= 0.0
         crashed = on_ground & self.airborne
         self.airborne |= ~on_ground
         terminated = (d > self.termination_distance_m) | crashed
         truncated = ~terminated & (self.steps >= self.max_steps)
         rates = self.twin.rates
-        if self._reward is REWARDS["paper"]:  # plain arithmetic: it takes arrays
-            reward = self._reward(d, rates[0], rates[1], rates[2], self._weights)
-        else:
-            reward = np.array([self._reward(d[i], *rates[:, i], self._weights) for i in range(self.num_envs)])
+        reward = self._reward(d, rates[0], rates[1], rates[2], self._weights)  # every reward takes arrays
         if self._heading_term:
-            reward = reward - self._weights.heading * (1.0 - np.cos(self.target_yaw_rad - self.twin.euler()[:, 2]))
-        self._observe(live)
+            reward = reward - self._weights.heading * (1.0 - np.cos(self.target_yaw_rad - attitude[1][:, 2]))
+        self._observe(live, attitude)
         if len(restart):
             self._reset(restart)
             d[restart] = self._distance()[restart]
         reward = np.asarray(reward, dtype=np.float64)
         reward[restart], terminated[restart], truncated[restart], crashed[restart] = 0.0, False, False, False
-        self._autoreset = terminated | truncated
+        ended = terminated | truncated
         info = {"distance_m": d, "eval_return": eval_return_step(d), "crashed": crashed}
+        if self._same_step:
+            info["final_obs"] = np.where(ended[:, None], self.obs, 0.0).astype(np.float32)
+            info["_final_obs"] = ended
+            if ended.any():
+                self._reset(np.nonzero(ended)[0])
+        else:
+            self._autoreset = ended
         return self.obs.copy(), reward, terminated, truncated, info

@@ -26,6 +26,16 @@ class VecArDrone:
         self.obs_size = self.envs[0].observation_space.shape[0]
         self.obs = np.zeros((num_envs, self.obs_size), dtype=np.float32)
 
+    @property
+    def general_task_share(self) -> float:
+        """The curriculum's share of general-task episodes (training.env.EpisodeDraws), every env's."""
+        return self.envs[0].general_task_share
+
+    @general_task_share.setter
+    def general_task_share(self, share: float) -> None:
+        for e in self.envs:
+            e.general_task_share = share
+
     def reset(self) -> np.ndarray:
         for i, e in enumerate(self.envs):
             self.obs[i], _ = e.reset(seed=self._seed + i)

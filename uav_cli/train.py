@@ -20,6 +20,8 @@ def train_cmd(
     config: Path = typer.Option(None, "--config", help="JSON file of config overrides"),
     seed: int = typer.Option(None, help="seed (overrides the recipe's)"),
     total_env_steps: int = typer.Option(None, help="env steps (overrides the recipe's)"),
+    simulator: str = typer.Option(None, help="where episodes fly: jsbsim (the reference) or twin (its vectorised "
+                                             "twin; the best actor is judged on JSBSim at the end)"),
     resume: bool = typer.Option(False, "--resume", help="continue from run-dir/checkpoint.pt"),
     progress: bool = typer.Option(True, help="show the progress bar"),
 ) -> None:
@@ -42,6 +44,8 @@ def train_cmd(
         overrides["seed"] = seed
     if total_env_steps is not None:
         overrides["total_env_steps"] = total_env_steps
+    if simulator is not None:
+        overrides["simulator"] = simulator
     values: dict = {"recipe": "fast"}
     if resume:  # the saved run's config, with any option given here (which must not change it)
         saved = run_dir / "config.json"
