@@ -1,0 +1,140 @@
+"""Training and evaluation on the twin (issue #24): the batched observation and rewards equal
+the per-vehicle definitions, Gymnasium's same-step autoreset stores the true last observation,
+a protocol flown on the twin gives JSBSim's figures, and a twin training run is the JSBSim run's
+transitions (same seeds, same episode draws) and judges its best actor on JSBSim."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from gymnasium.vector import AutoresetMode
+
+from firmware_bridge.pid_agents import PidAgent
+from policy.actor import load_actor
+from policy.observation import BatchObservationBuilder, ObservationBuilder
+from training import evaluate as E
+from training.protocols import robustness_start_states
+from training.rewards import REWARDS, RewardWeights
+from training.sac_config import SACConfig
+from training.trainer import make_training_envs, train
+from training.twin_env import TwinGoToTargetVectorEnv
+from training.vec_env import step_and_store
+
+TINY = {"total_env_steps": 1600, "learning_starts": 800, "num_envs": 8, "batch_size": 64,
+        "critic_hidden": [32, 32], "actor_hidden": [16, 16], "eval_every_env_steps": 800,
+        "checkpoint_every_env_steps": 800, "buffer_size": 5000, "compile": False}
+
+
+@pytest.mark.parametrize("layout", ["paper", "general"])
+def test_the_batched_observation_is_the_single_builders_row_by_row(layout):
+    rng = np.random.default_rng(4)
+    n, steps = 12, 40
+    batch, singles = BatchObservationBuilder(layout, n), [ObservationBuilder(layout) for _ in range(n)]
+    target = rng.uniform(-1, 1, (n, 3))
+    for k in range(steps):
+        pos = target + rng.normal(0, 0.3 if k % 2 else 1.0, (n, 3))  # inside and outside the integral's zone
+        rot, rates, vel = rng.normal(size=(n, 9)), rng.normal(size=(n, 3)), rng.normal(size=(n, 3))
+        yaw, target_yaw, target_vel = rng.uniform(-3, 3, n), rng.uniform(-3, 3, n), rng.normal(size=(n, 3))
+        index = np.arange(n) if k % 3 else np.arange(0, n, 2)  # some steps only some vehicles
+        got = batch.observe(index, pos[index], target[index], rot[index], rates[index], vel[index], yaw[index],
+                            target_vel[index], target_yaw[index])
+        want = np.array([singles[i].observe(pos[i], target[i], rot[i], rates[i], vel[i], yaw[i], target_vel[i],
+                                            target_yaw[i]).copy() for i in index])
+        assert np.array_equal(got, want), np.abs(got - want).max()
+        action = rng.uniform(-1, 1, (n, 4))
+        batch.applied(index, action[index])
+        for i in index:
+            singles[i].applied(action[i])
+        if k == 20:
+            batch.reset([1, 5])
+            singles[1].reset()
+            singles[5].reset()
+
+
+def test_every_reward_takes_arrays_and_gives_the_scalar_figures():
+    rng = np.random.default_rng(0)
+    d, p, q, r = rng.uniform(0, 3, 50), *rng.normal(size=(3, 50))
+    w = RewardWeights()
+    for name, fn in REWARDS.items():
+        batch = fn(d, p, q, r, w)
+        single = np.array([fn(float(d[i]), float(p[i]), float(q[i]), float(r[i]), w) for i in range(50)])
+        assert np.allclose(batch, single, rtol=0, atol=1e-12), name
+
+
+def test_same_step_autoreset_is_next_step_one_step_sooner():
+    """SAME_STEP's final_obs is NEXT_STEP's last observation, and its returned observation the one
+    NEXT_STEP returns a step later (the same episode draws)."""
+    same = TwinGoToTargetVectorEnv(3, autoreset_mode=AutoresetMode.SAME_STEP)
+    nxt = TwinGoToTargetVectorEnv(3)
+    for env in (same, nxt):
+        env.reset(seed=0)
+        env.max_steps[:] = [2, 3, 3]
+    act = np.full((3, 4), 0.1, dtype=np.float32)
+    for _ in range(2):
+        same.step(act)
+        nxt.step(act)
+    assert same.steps[0] == 0 and nxt.steps[0] == 2  # vehicle 0 ended: restarted at once vs next step
+    obs, rew, term, trunc, info = same.step(act)
+    last, _, _, trunc_n, _ = nxt.step(act)  # vehicles 1, 2 end here; vehicle 0 restarts
+    assert trunc.tolist() == trunc_n.tolist() == [False, True, True]
+    assert info["_final_obs"].tolist() == [False, True, True]
+    assert np.array_equal(info["final_obs"][1:], last[1:]) and (info["final_obs"][0] == 0).all()
+    assert np.allclose(last[1:, 18:22], 0.1) and (obs[1:, 18:22] == 0).all()  # the new episodes' start
+    first, rew_n, _, _, _ = nxt.step(act)  # NEXT_STEP's restart of vehicles 1, 2
+    assert np.array_equal(obs[1:], first[1:]) and (rew_n[1:] == 0).all()
+
+
+def test_a_protocol_on_the_twin_gives_jsbsims_figures():
+    specs = [E.EpisodeSpec(s, dict(E.PAPER_EPISODE)) for s in robustness_start_states()[::24]]
+    for agent in (E.PolicyAgent(load_actor("default")), PidAgent()):
+        ref = E.run_episodes(agent, specs, parallel=len(specs))
+        twin = E.run_episodes(agent, specs, simulator="twin")
+        for a, b in zip(ref, twin, strict=True):
+            assert a.survived == b.survived and a.steps == b.steps
+            # measured: 1e-7 m (the twin's one-step parity, over 10 s of closed loop)
+            assert abs(a.mean_distance_m - b.mean_distance_m) < 1e-5 and abs(a.eval_return - b.eval_return) < 1e-3
+    with pytest.raises(ValueError, match="unknown simulator"):
+        E.run_episodes(agent, specs, simulator="gazebo")
+    with pytest.raises(ValueError, match="record=True needs the JSBSim"):
+        E.run_episodes(agent, specs, record=True, simulator="twin")
+
+
+@pytest.mark.parametrize("task", ["paper", "general"])
+def test_the_twin_trains_on_the_transitions_jsbsim_gives(task):
+    """Same config and seed on both simulators: the stored transitions agree to the twin's
+    rounding (the same episode draws, the same autoreset)."""
+    from training.sac import ReplayBuffer
+
+    extra = {} if task == "paper" else {"task": "general", "observation": "general", "reward": "general",
+                                        "domain_randomization": "general"}
+    bufs = {}
+    for sim in ("jsbsim", "twin"):
+        cfg = SACConfig.from_dict({**TINY, **extra, "simulator": sim})
+        vec = make_training_envs(cfg, seed=7)
+        obs = vec.reset()
+        buf = ReplayBuffer(2000, obs.shape[1])
+        acts = np.random.default_rng(0).uniform(-0.3, 0.1, (120, cfg.num_envs, 4)).astype(np.float32)
+        for a in acts:
+            obs = step_and_store(vec, obs, a, buf)[0]
+        bufs[sim] = buf.state()
+    a, b = ({k: v.numpy() for k, v in bufs[sim].items() if k != "pos"} for sim in ("jsbsim", "twin"))
+    assert a["done"].sum() > 0 and np.array_equal(a["done"], b["done"]), "episodes end on the same steps"
+    # a crash's last step is the floor's impact, where the twin has no friction: its rates and
+    # their reward terms differ there (SAC's target ignores the next observation of a terminal
+    # step, not its reward); every other transition agrees
+    live = a["done"] == 0
+    assert np.abs(a["obs"] - b["obs"]).max() < 1e-4
+    assert np.abs(a["next_obs"][live] - b["next_obs"][live]).max() < 1e-4
+    assert np.abs(a["rew"][live] - b["rew"][live]).max() < 1e-3
+
+
+def test_a_twin_run_is_judged_on_jsbsim(tmp_path):
+    cfg = SACConfig.from_dict({**TINY, "simulator": "twin"})
+    state = train(cfg, tmp_path, progress=False)
+    judged = json.loads((tmp_path / "jsbsim_eval.json").read_text())
+    assert state.jsbsim_eval == judged and judged["episodes"] == 216
+    assert json.loads((tmp_path / "config.json").read_text())["simulator"] == "twin"
+    with pytest.raises(ValueError, match="simulator"):
+        SACConfig.from_dict({"simulator": "gazebo"})
