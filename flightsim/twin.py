@@ -6,7 +6,9 @@ The vehicle is the one of :mod:`flightsim.constants` (the rigid body :mod:`fligh
 predicts from): mass, inertia, rotor positions, the thrust law per motor (fits and scales of
 :class:`flightsim.model.ModelOptions`), the reaction torques, the first-order motor lag, the
 linear drag, the external (wind) force, gravity from :mod:`flightsim.aircraft`'s planet, and a
-floor: the aircraft's eight contact points as the same spring-dampers (normal force only).
+floor: the aircraft's eight contact points as the same spring-dampers, with JSBSim's friction
+(its solver for the multipliers that stop the contact points sliding, static or dynamic, warm-
+started from their last values: ``_floor``).
 
 It integrates as JSBSim does, so one control step agrees to rounding (tests/test_twin.py):
 each physics substep (``PHYSICS_DT_S``) first integrates with the derivatives computed at the
@@ -14,11 +16,16 @@ end of the previous substep (JSBSim's FGPropagate runs before the forces: a comm
 from the second substep), the attitude quaternion and the body rates by forward Euler (the
 quaternion renormalised), the position by Adams-Bashforth 3 on the velocity, the velocity by
 Adams-Bashforth 2 on the acceleration; then it computes the new derivatives.  A reset starts
-the histories from the start state's derivatives (``run_ic``).
+the histories from the start state's derivatives (``run_ic``: two runs at dt = 0).  On the
+floor a step agrees to ~1e-6 (tests/test_twin_floor.py): resting, sliding and take-off stay at the
+air's parity, crashes that bounce and tumble for a second reach 1e-4 m/s and 1e-3 rad/s.
 
-Not matched (said where it matters): the contacts' friction (JSBSim's friction solver) -- a
-vehicle sliding or resting on the floor differs; the planet's curvature (below 1e-7 m over a
-step at these distances); ``stopped`` motors.
+Not matched (said where it matters): where the twin's rounding (1e-7) puts a contact across one of
+JSBSim's thresholds in the friction solver (its stop at a sweep's change below 1e-5 lbf; static
+below 1e-3 ft/s of sliding) or moves the stopping point of four legs' redundant static friction,
+the friction differs by about the solver's tolerance (measured: up to 8e-6 rad/s and 3e-6 m/s in
+a step, p99 1.4e-6 rad/s); the planet's curvature (below 1e-7 m over a step at these distances,
+the floor flat); ``stopped`` motors.
 
 Each quantity is a ``(3, N)`` or ``(4, N)`` view (component first) of one ``(N, 64)`` block, a
 row per vehicle; the accessors hand out ``(N, k)`` views.  The physics runs in compiled kernels
@@ -45,9 +52,17 @@ DAMPING_N_PER_MPS = CONTACT_DAMPING_LBF_PER_FPS * _LBF_TO_N * C.M_TO_FT
 _GUARD = (C.ARM_LENGTH_M + C.ROTOR_GUARD_MARGIN_M) / C.ARM_LENGTH_M
 _S = C.LEG_OFFSET_M
 CONTACTS_FRD_M = np.array(
-    [[x, y, C.LANDING_LEG_DROP_M] for x, y in ((_S, _S), (_S, -_S), (-_S, -_S), (-_S, _S))]
+    [[-x, y, C.LANDING_LEG_DROP_M] for x, y in ((_S, _S), (_S, -_S), (-_S, -_S), (-_S, _S))]
     + [[x * _GUARD, y * _GUARD, 0.0] for x, y, _ in C.MOTOR_POSITIONS_FRD_M]).T.copy()
-"""(3, 8) FRD positions of the aircraft's contact points (legs, then rotor guards), as aircraft.py places them."""
+"""(3, 8) FRD positions of the aircraft's contact points (legs, then rotor guards), as aircraft.py
+places them and in its order (its structural x is aft): the friction solver's order is theirs."""
+MU_STATIC, MU_DYNAMIC = 0.8, 0.5
+"""aircraft.py's contacts' static and dynamic friction coefficients."""
+_SLIP_MPS = 1e-3 * C.FT_TO_M
+"""JSBSim's STRUCTURE contact slides (dynamic friction) above 1e-3 ft/s."""
+_PGS_ITERATIONS, _PGS_TOLERANCE_N = 50, 1e-5 * _LBF_TO_N
+"""JSBSim's friction solver stops after 50 sweeps or when a sweep changes the multipliers by < 1e-5 lbf."""
+_CONTACTS = np.ascontiguousarray(CONTACTS_FRD_M)
 _NEAR_GROUND_M = float(np.abs(CONTACTS_FRD_M).max() * np.sqrt(3.0))
 """A vehicle whose CG is higher than this cannot touch the floor."""
 
@@ -90,6 +105,12 @@ class Twin:
         self._gyro = f(3)
         self.external_force = f(3)
         """NED newtons per vehicle (wind, gusts); :meth:`set_external_force` changes it."""
+        self._friction = np.zeros((self.n, 3 * _CONTACTS.shape[1]))
+        """Each contact's last friction multipliers (static along the floor frame's two axes,
+        dynamic), N: JSBSim warm-starts its solver from them.  Apart from the block: only
+        vehicles on the floor touch them."""
+        self._work = np.zeros((2 * _CONTACTS.shape[1], 16 + 2 * _CONTACTS.shape[1]))
+        """The friction solver's scratch (one vehicle at a time)."""
         self.set_options(np.arange(self.n), None)
 
     # -- parameters ----------------------------------------------------------------
@@ -156,7 +177,7 @@ class Twin:
         """The state, history and parameter arrays, in the kernels' argument order."""
         return (self.pos, self.vel, self.quat, self.rates, self._v1, self._v2, self._acc, self._acc1, self._wdot,
                 self.pwm, self._ta, self._tb, self._tc, self._yaw, self._mass, self._inertia, self._gyro,
-                self._alpha, self._drag, self.external_force)
+                self._alpha, self._drag, self.external_force, self._friction, self._work)
 
     # -- state ---------------------------------------------------------------------
     def attitude(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -185,14 +206,13 @@ class Twin:
 
 # -- the kernels: scalar code over one vehicle, compiled; the batch is a loop in machine code -----
 
-_CONTACTS = np.ascontiguousarray(CONTACTS_FRD_M)
-
-
 @njit(cache=True, inline="always", error_model="numpy")
-def _derivatives(i, dt, pos, vel, quat, rates, acc, wdot, pwm, ta, tb, tc, yaw, mass, inertia, gyro, drag, force):
+def _derivatives(i, dt, pos, vel, quat, rates, acc, wdot, pwm, ta, tb, tc, yaw, mass, inertia, gyro, drag, force,
+                 lam, work):
     """Vehicle i's world acceleration and body angular acceleration in its current state, written
     into ``acc[:, i]`` and ``wdot[:, i]``: the rotors at its PWM (thrust law, reaction torques),
-    the external force, linear drag, gravity with the planet's radius, the floor's contacts."""
+    the external force, linear drag, gravity with the planet's radius, the floor (:func:`_floor`;
+    ``dt`` is JSBSim's step, 0 at ``run_ic``)."""
     w, x, y, z = quat[0, i], quat[1, i], quat[2, i], quat[3, i]
     thrust = 0.0
     mx = my = mz = 0.0
@@ -216,35 +236,146 @@ def _derivatives(i, dt, pos, vel, quat, rates, acc, wdot, pwm, ta, tb, tc, yaw, 
     wx = mx / jx - gyro[0, i] * q * r
     wy = my / jy - gyro[1, i] * p * r
     wz = mz / jz - gyro[2, i] * p * q
-    if pos[2, i] > -_NEAR_GROUND_M:  # the floor: each contact point below z = 0 a vertical spring-damper
-        dx, dy, dz = 2.0 * (x * z - w * y), 2.0 * (y * z + w * x), 1.0 - 2.0 * (x * x + y * y)  # world down, body axes
-        push_sum = cx_sum = cy_sum = cz_sum = 0.0
-        for c in range(_CONTACTS.shape[1]):
-            bx, by, bz = _CONTACTS[0, c], _CONTACTS[1, c], _CONTACTS[2, c]
-            depth = pos[2, i] + dx * bx + dy * by + dz * bz
-            if depth <= 0.0:
-                continue
-            sx, sy, sz = q * bz - r * by, r * bx - p * bz, p * by - q * bx  # rates x point (body)
-            speed = vel[2, i] + dx * sx + dy * sy + dz * sz
-            limit = depth / dt  # JSBSim's STRUCTURE contact limits the compression speed
-            speed = min(max(speed, -limit), limit)
-            push = max(SPRING_N_PER_M * depth + DAMPING_N_PER_MPS * speed, 0.0)
-            push_sum += push
-            # moment of (0, 0, -push) world at the point, body axes: -push * (b x down)
-            cx_sum -= push * (by * dz - bz * dy)
-            cy_sum -= push * (bz * dx - bx * dz)
-            cz_sum -= push * (bx * dy - by * dx)
-        az -= push_sum / m
-        wx += cx_sum / jx
-        wy += cy_sum / jy
-        wz += cz_sum / jz
+    if pos[2, i] > -_NEAR_GROUND_M:
+        ax, ay, az, wx, wy, wz = _floor(dt, ax, ay, az, wx, wy, wz, pos[2, i], vel[0, i], vel[1, i], vel[2, i],
+                                        w, x, y, z, p, q, r, m, jx, jy, jz, lam[i], work)
     acc[0, i], acc[1, i], acc[2, i] = ax, ay, az
     wdot[0, i], wdot[1, i], wdot[2, i] = wx, wy, wz
 
 
 @njit(cache=True, error_model="numpy")
+def _floor(dt, ax, ay, az, wx, wy, wz, height, vx, vy, vz, w, x, y, z, p, q, r, m, jx, jy, jz, lam, work):
+    """The accelerations ``(ax, ay, az)`` (world) and ``(wx, wy, wz)`` (body) of one vehicle (CG
+    height, world velocity, attitude, body rates, mass, inertia) plus the floor's, as JSBSim's
+    STRUCTURE contacts give them.  Normal: each contact point below z = 0 a spring-damper along the
+    floor's normal (FGLGear::ComputeVerticalStrutForce), its compression speed limited to what one
+    step can give, 0 at ``run_ic`` (``dt`` = 0).  Friction (FGLGear::ComputeJacobian,
+    FGAccelerations::CalculateFrictionForces), at the point on the floor under each contact: one
+    sliding faster than 1e-3 ft/s gets a multiplier along its sliding direction in
+    [-mu_dynamic N, 0], one at rest two along the floor frame's axes (the body x axis projected on
+    the floor, normal x body x) in [-mu_static N, mu_static N]; projected Gauss-Seidel, warm-started
+    from ``lam`` (the vehicle's last values: JSBSim keeps them), solves for the forces that stop the
+    points' floor velocities within the step (their accelerations only, at ``run_ic``).  In
+    aircraft.py's contact order, so the sweeps' order and stopping point are JSBSim's."""
+    r00, r01, r02 = 1.0 - 2.0 * (y * y + z * z), 2.0 * (x * y - w * z), 2.0 * (x * z + w * y)
+    r10, r11, r12 = 2.0 * (x * y + w * z), 1.0 - 2.0 * (x * x + z * z), 2.0 * (y * z - w * x)
+    dx, dy, dz = 2.0 * (x * z - w * y), 2.0 * (y * z + w * x), 1.0 - 2.0 * (x * x + y * y)  # world down, body axes
+    ub = r00 * vx + r10 * vy + dx * vz  # body velocity
+    vb = r01 * vx + r11 * vy + dy * vz
+    wb = r02 * vx + r12 * vy + dz * vz
+    # the floor frame (FGLGear::ComputeGroundFrame, no steering): roll, side, normal (up = -down)
+    ex, ey, ez = 1.0 - dx * dx, -dx * dy, -dx * dz
+    norm = np.sqrt(ex * ex + ey * ey + ez * ez)
+    if norm != 0.0:
+        ex, ey, ez = ex * (1.0 / norm), ey * (1.0 / norm), ez * (1.0 / norm)
+    sx, sy, sz = 0.0, -dz, dy
+    norm = np.sqrt(sy * sy + sz * sz)
+    if norm != 0.0:
+        sy, sz = sy * (1.0 / norm), sz * (1.0 / norm)
+    n = 0
+    push_sum = cx_sum = cy_sum = cz_sum = 0.0
+    for c in range(_CONTACTS.shape[1]):
+        bx, by, bz = _CONTACTS[0, c], _CONTACTS[1, c], _CONTACTS[2, c]
+        depth = height + dx * bx + dy * by + dz * bz
+        if depth <= 0.0:
+            lam[3 * c] = lam[3 * c + 1] = lam[3 * c + 2] = 0.0
+            continue
+        # the point on the floor under it: its velocity and the friction's lever arm
+        cx, cy, cz = bx - depth * dx, by - depth * dy, bz - depth * dz
+        pu, pv, pw = ub + q * cz - r * cy, vb + r * cx - p * cz, wb + p * cy - q * cx
+        speed = 0.0
+        if dt > 0.0:
+            speed = min(max(dx * pu + dy * pv + dz * pw, -depth / dt), depth / dt)
+        push = max(SPRING_N_PER_M * depth + DAMPING_N_PER_MPS * speed, 0.0)
+        push_sum += push
+        # moment of (0, 0, -push) world at the point, body axes: -push * (b x down)
+        cx_sum -= push * (by * dz - bz * dy)
+        cy_sum -= push * (bz * dx - bx * dz)
+        cz_sum -= push * (bx * dy - by * dx)
+        vr = ex * pu + ey * pv + ez * pw
+        vs = sy * pv + sz * pw
+        slip = np.sqrt(vr * vr + vs * vs)
+        if slip > _SLIP_MPS:  # dynamic friction along the sliding direction
+            vr, vs = vr * (1.0 / slip), vs * (1.0 / slip)
+            n = _entry(work, n, 3 * c + 2, ex * vr, ey * vr + sy * vs, ez * vr + sz * vs, cx, cy, cz,
+                       -MU_DYNAMIC * push, 0.0, lam[3 * c + 2])
+        else:
+            n = _entry(work, n, 3 * c, ex, ey, ez, cx, cy, cz, -MU_STATIC * push, MU_STATIC * push, lam[3 * c])
+            n = _entry(work, n, 3 * c + 1, sx, sy, sz, cx, cy, cz, -MU_STATIC * push, MU_STATIC * push,
+                       lam[3 * c + 1])
+    az -= push_sum / m
+    wx += cx_sum / jx
+    wy += cy_sum / jy
+    wz += cz_sum / jz
+    if n == 0:
+        return ax, ay, az, wx, wy, wz
+    # the accelerations without friction in body axes (FGAccelerations' vUVWdot, vPQRdot), plus
+    # the velocities they are to cancel within the step
+    au = r00 * ax + r10 * ay + dx * az - (q * wb - r * vb)
+    av = r01 * ax + r11 * ay + dy * az - (r * ub - p * wb)
+    aw = r02 * ax + r12 * ay + dz * az - (p * vb - q * ub)
+    gx, gy, gz = wx, wy, wz
+    if dt > 0.0:
+        au, av, aw = au + ub / dt, av + vb / dt, aw + wb / dt
+        gx, gy, gz = gx + p / dt, gy + q / dt, gz + r / dt
+    # Jac M^-1 Jac^T, each row divided by its diagonal; work[k]: U 0-2, lever 3-5, J^-1 (lever x U)
+    # 10-12, bounds 6-7, value 8, slot 9, rhs 13, the row from 16
+    for k in range(n):
+        ux, uy, uz, lx, ly, lz = work[k, 0], work[k, 1], work[k, 2], work[k, 3], work[k, 4], work[k, 5]
+        v1x, v1y, v1z = ux / m, uy / m, uz / m
+        v2x, v2y, v2z = (ly * uz - lz * uy) / jx, (lz * ux - lx * uz) / jy, (lx * uy - ly * ux) / jz
+        for j in range(k):
+            work[k, 16 + j] = work[j, 16 + k]
+        for j in range(k, n):
+            lx, ly, lz = work[j, 3], work[j, 4], work[j, 5]
+            work[k, 16 + j] = (work[j, 0] * (v1x + (v2y * lz - v2z * ly)) + work[j, 1] * (v1y + (v2z * lx - v2x * lz))
+                               + work[j, 2] * (v1z + (v2x * ly - v2y * lx)))
+    for k in range(n):
+        d = work[k, 16 + k]
+        ux, uy, uz, lx, ly, lz = work[k, 0], work[k, 1], work[k, 2], work[k, 3], work[k, 4], work[k, 5]
+        work[k, 13] = -(ux * (au + (gy * lz - gz * ly)) + uy * (av + (gz * lx - gx * lz))
+                        + uz * (aw + (gx * ly - gy * lx))) / d
+        for j in range(n):
+            work[k, 16 + j] /= d
+    for _ in range(_PGS_ITERATIONS):
+        change = 0.0
+        for k in range(n):
+            before = work[k, 8]
+            step = work[k, 13]
+            for j in range(n):
+                step -= work[k, 16 + j] * work[j, 8]
+            value = min(max(before + step, work[k, 6]), work[k, 7])
+            work[k, 8] = value
+            change += abs(value - before)
+        if change < _PGS_TOLERANCE_N:
+            break
+    fu = fv = fw = mu_ = mv = mw = 0.0
+    for k in range(n):
+        value = work[k, 8]
+        lam[int(work[k, 9])] = value
+        fx, fy, fz = value * work[k, 0], value * work[k, 1], value * work[k, 2]
+        lx, ly, lz = work[k, 3], work[k, 4], work[k, 5]
+        fu, fv, fw = fu + fx, fv + fy, fw + fz
+        mu_, mv, mw = mu_ + (ly * fz - lz * fy), mv + (lz * fx - lx * fz), mw + (lx * fy - ly * fx)
+    fu, fv, fw = fu / m, fv / m, fw / m
+    ax += r00 * fu + r01 * fv + r02 * fw
+    ay += r10 * fu + r11 * fv + r12 * fw
+    az += dx * fu + dy * fv + dz * fw
+    return ax, ay, az, wx + mu_ / jx, wy + mv / jy, wz + mw / jz
+
+
+@njit(cache=True, inline="always")
+def _entry(work, n, slot, ux, uy, uz, lx, ly, lz, lo, hi, value):
+    """Register friction multiplier n (FGGroundReactions::RegisterLagrangeMultiplier): its force
+    direction and lever arm (body), bounds, and last value clamped to them; returns n + 1."""
+    work[n, 0], work[n, 1], work[n, 2], work[n, 3], work[n, 4], work[n, 5] = ux, uy, uz, lx, ly, lz
+    work[n, 6], work[n, 7], work[n, 8], work[n, 9] = lo, hi, min(max(value, lo), hi), slot
+    return n + 1
+
+
+@njit(cache=True, error_model="numpy")
 def _step(cmd, substeps, dt, pos, vel, quat, rates, v1, v2, acc, acc1, wdot, pwm, ta, tb, tc, yaw, mass, inertia,
-          gyro, alpha, drag, force):
+          gyro, alpha, drag, force, lam, work):
     """One control period of every vehicle: ``substeps`` JSBSim substeps each (see the module
     docstring), the motors lagging toward ``cmd`` ((4, N)) where ``alpha`` > 0."""
     h = dt
@@ -271,19 +402,24 @@ def _step(cmd, substeps, dt, pos, vel, quat, rates, v1, v2, acc, acc1, wdot, pwm
                 vel[k, i] = v + (1.5 * h) * acc[k, i] - (0.5 * h) * acc1[k, i]
                 acc1[k, i] = acc[k, i]
             _derivatives(i, dt, pos, vel, quat, rates, acc, wdot, pwm, ta, tb, tc, yaw, mass, inertia, gyro, drag,
-                         force)
+                         force, lam, work)
 
 
 @njit(cache=True, error_model="numpy")
 def _start_histories(index, dt, pos, vel, quat, rates, v1, v2, acc, acc1, wdot, pwm, ta, tb, tc, yaw, mass, inertia,
-                     gyro, alpha, drag, force):
-    """JSBSim's ``run_ic``: the integrators' histories of the vehicles ``index`` start from the
-    derivatives of their new state."""
+                     gyro, alpha, drag, force, lam, work):
+    """JSBSim's ``run_ic`` for the vehicles ``index``: its two runs at dt = 0 from the new state
+    (the friction multipliers from 0, then from the first run's); the integrators' histories
+    start from the first run's derivatives, the first step integrates the second's."""
     for i in index:
-        _derivatives(i, dt, pos, vel, quat, rates, acc, wdot, pwm, ta, tb, tc, yaw, mass, inertia, gyro, drag, force)
+        lam[i, :] = 0.0
+        _derivatives(i, 0.0, pos, vel, quat, rates, acc, wdot, pwm, ta, tb, tc, yaw, mass, inertia, gyro, drag, force,
+                     lam, work)
         for k in range(3):
             acc1[k, i] = acc[k, i]
             v1[k, i] = v2[k, i] = vel[k, i]
+        _derivatives(i, 0.0, pos, vel, quat, rates, acc, wdot, pwm, ta, tb, tc, yaw, mass, inertia, gyro, drag, force,
+                     lam, work)
 
 
 @njit(cache=True, error_model="numpy")

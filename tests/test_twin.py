@@ -1,7 +1,7 @@
 """The vectorised twin (flightsim/twin.py) against the JSBSim model it batches
 (flightsim.model.ArDroneModel): one control step over a seeded set of states across the
 envelope, a few steps with every model option and a wind that changes between steps, and
-the floor's crash outcome.
+landings and impacts on the floor (more of the floor: tests/test_twin_floor.py).
 
 ``python -m tests.test_twin [N]`` prints the one-step figures over N states (default 10,000).
 """
@@ -110,31 +110,79 @@ def test_every_model_option_and_a_changing_wind_over_ten_steps():
     assert np.allclose(twin.pwm[:, -1], model.motor_pwm, rtol=0, atol=1e-12)  # the lagged motors alike
 
 
-def test_the_floor_ends_the_same_landings_and_impacts():
-    """The crash rule's input: the first control step a contact point touches the floor, over
-    seeded descents (0.25-1 m up, sinking at up to 3 m/s, tilted, spinning)."""
-    rng = np.random.default_rng(2)
-    n, steps = 200, 20
+def fly_both(pos, euler, vel, rates, pwm0, cmd) -> tuple[dict[str, np.ndarray], np.ndarray, np.ndarray]:
+    """JSBSim and the twin from the same n starts ((n, 3) each, Euler angles, (n, 4) PWM) under the
+    same (steps, n, 4) commands: per control step and vehicle the state errors (as
+    :func:`one_step_errors`, (steps, n) each) and both models' ground contact ((steps, n) bools)."""
+    steps, n = cmd.shape[:2]
     model = ArDroneModel()
-    pos = np.c_[rng.uniform(-1, 1, (n, 2)), -rng.uniform(0.25, 1.0, n)]
-    vel = np.c_[rng.uniform(-1, 1, (n, 2)), rng.uniform(-0.5, 3.0, n)]
-    euler = np.c_[rng.uniform(-0.8, 0.8, (n, 2)), rng.uniform(-3, 3, n)]
-    rates, pwm0, cmd = rng.uniform(-1, 1, (n, 3)), rng.uniform(20, 60, (n, 4)), rng.uniform(20, 60, (steps, n, 4))
-    ref = np.zeros((steps, n), dtype=bool)
+    ref = np.zeros((steps, n, 12))
+    ground_ref = np.zeros((steps, n), dtype=bool)
     for i in range(n):
         model.reset(state_at(pos[i], euler[i], vel[i], rates[i], pwm0[i]))
         for k in range(steps):
             model.step_unchecked(list(cmd[k, i]))
-            ref[k, i] = model.on_ground()
+            ref[k, i] = model.raw_state()
+            ground_ref[k, i] = model.on_ground()
     twin = Twin(n)
     twin.reset(np.arange(n), pos, vel, [frames.euler_to_quaternion(*e) for e in euler], rates, pwm0)
-    got = np.zeros((steps, n), dtype=bool)
+    errors = {name: np.zeros((steps, n)) for name in ONE_STEP_BOUNDS}
+    ground = np.zeros((steps, n), dtype=bool)
     for k in range(steps):
         twin.step(cmd[k])
-        got[k] = twin.on_ground()
+        ground[k] = twin.on_ground()
+        errors["position_m"][k] = np.abs(twin.pos.T - ref[k, :, 0:3]).max(axis=1)
+        errors["velocity_mps"][k] = np.abs(twin.vel.T - ref[k, :, 3:6]).max(axis=1)
+        errors["attitude_rad"][k] = _attitude_error(twin.quat, ref[k, :, 6:9])
+        errors["rates_radps"][k] = np.abs(twin.rates.T - ref[k, :, 9:12]).max(axis=1)
+    return errors, ground_ref, ground
+
+
+def first_contact(ground: np.ndarray) -> np.ndarray:
+    """(steps, n) True on each vehicle's first control step that ends in contact."""
+    return ground & (np.cumsum(ground, axis=0) == 1)
+
+
+def check(errors: dict[str, np.ndarray], mask: np.ndarray, bounds: dict[str, tuple[float, float]]) -> None:
+    """Max and p99 of each error over the (step, vehicle) pairs of ``mask`` below ``bounds``."""
+    figures = summary({k: v[mask] for k, v in errors.items()})
+    for name, (worst, p99) in bounds.items():
+        assert figures[name]["max"] < worst and figures[name]["p99"] < p99, (name, figures)
+
+
+# Figures (max / p99) over the control steps that end in contact, either model's, of the seeded
+# landings below, each vehicle flown 20 steps (1 s) on both from the same start:
+#   without friction (the twin before it had JSBSim's):  position 2.2 / 1.6 m, velocity 6.2 / 4.3
+#     m/s, attitude 3.1 / 3.1 rad, rates 21 / 16 rad/s; the impact step alone: 0.04 / 0.03 m,
+#     1.6 / 1.4 m/s, 0.21 / 0.18 rad, 8.2 / 7.6 rad/s; contact agreed on 87 % of the steps.
+#   with it: position 4.5e-6 / 5.7e-7 m, velocity 9.8e-5 / 6.3e-6 m/s, attitude 9.0e-5 / 4.1e-6
+#     rad, rates 5.7e-4 / 4.3e-5 rad/s; the impact step alone 2.3e-7 / 1.4e-7 m, 4.8e-6 / 3.7e-6
+#     m/s, 1.0e-6 / 6.6e-7 rad, 1.8e-5 / 1.3e-5 rad/s; contact agreed on every step.
+# A step's own error is ~1e-6 (tests/test_twin_floor.py); a vehicle that bounces and tumbles for a
+# second amplifies it (the worst grows ~1.5x a step).  The bounds are ~2x the figures.
+LANDING_BOUNDS = {"position_m": (1e-5, 1.5e-6), "velocity_mps": (2e-4, 1.5e-5), "attitude_rad": (2e-4, 1e-5),
+                  "rates_radps": (1.2e-3, 1e-4)}
+LANDING_IMPACT_BOUNDS = {"position_m": (5e-7, 3e-7), "velocity_mps": (1e-5, 8e-6), "attitude_rad": (2e-6, 1.5e-6),
+                         "rates_radps": (4e-5, 3e-5)}
+
+
+def test_the_floor_ends_the_same_landings_and_impacts():
+    """The crash rule's input, the first control step a contact point touches the floor, and the
+    states through contact (friction included), over seeded descents (0.25-1 m up, sinking at up
+    to 3 m/s, tilted, spinning)."""
+    rng = np.random.default_rng(2)
+    n, steps = 200, 20
+    pos = np.c_[rng.uniform(-1, 1, (n, 2)), -rng.uniform(0.25, 1.0, n)]
+    vel = np.c_[rng.uniform(-1, 1, (n, 2)), rng.uniform(-0.5, 3.0, n)]
+    euler = np.c_[rng.uniform(-0.8, 0.8, (n, 2)), rng.uniform(-3, 3, n)]
+    rates, pwm0, cmd = rng.uniform(-1, 1, (n, 3)), rng.uniform(20, 60, (n, 4)), rng.uniform(20, 60, (steps, n, 4))
+    errors, ref, got = fly_both(pos, euler, vel, rates, pwm0, cmd)
     first = lambda g: np.where(g.any(axis=0), g.argmax(axis=0), -1)  # noqa: E731
     assert (first(ref) >= 0).mean() > 0.9  # the set is of landings and impacts
     assert (first(ref) == first(got)).mean() >= 0.99  # measured: 1.0
+    assert (ref == got).mean() >= 0.999  # measured: 1.0 (0.87 without friction)
+    check(errors, ref | got, LANDING_BOUNDS)
+    check(errors, first_contact(ref), LANDING_IMPACT_BOUNDS)
 
 
 def test_reset_of_some_vehicles_leaves_the_others():
