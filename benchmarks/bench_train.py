@@ -1,7 +1,9 @@
 """SAC gradient updates/s: ours vs stable-baselines3's SAC at the same network sizes and batch,
 in the same run; the same beside one busy core, per torch thread count and OpenMP wait policy
-(``contention``); and the shipped recipe's time to the bar as its training log recorded it
-(``logged_*``: read, not measured).
+(``contention``); the shipped recipe's time to the bar as its training log recorded it
+(``logged_*``: read, not measured); and named recipes trained on the twin to their bar, timed
+(``twin_recipes``: the wall clock from the start of the run, torch's compile included, and the
+best actor judged on JSBSim).
 
 Both agents train on buffers filled with the same environment's transitions; each figure is
 the median of ``repeats`` timed blocks of ``updates`` updates (after a warm-up).
@@ -139,8 +141,35 @@ def contention(updates: int, repeats: int, compile: bool = True) -> list[dict]:
     return rows
 
 
+def recipe_on_twin(recipe: str, total_env_steps: int | None = None, compile: bool = True) -> dict:
+    """A named recipe trained on the twin until its bar (``stop_at_bar``), timed in this process;
+    ``total_env_steps`` shortens it (a smoke run: learning and evaluation start within it)."""
+    import tempfile
+
+    from training.sac_config import SACConfig
+    from training.trainer import train
+
+    over: dict = {"recipe": recipe, "simulator": "twin", "stop_at_bar": True, "compile": compile}
+    if total_env_steps is not None:
+        base = SACConfig.from_dict({"recipe": recipe})
+        over.update(total_env_steps=total_env_steps, learning_starts=min(base.learning_starts, total_env_steps // 2),
+                    eval_every_env_steps=min(base.eval_every_env_steps, total_env_steps))
+    cfg = SACConfig.from_dict(over)
+    with tempfile.TemporaryDirectory() as run_dir:
+        t = time.perf_counter()
+        state = train(cfg, Path(run_dir), progress=False, log_fn=lambda _msg: None)
+        wall = time.perf_counter() - t
+    judged = state.jsbsim_eval
+    return {"recipe": recipe, "total_env_steps": cfg.total_env_steps, "env_steps": state.env_steps,
+            "wallclock_s": round(wall, 1), "bar_env_steps": state.bar_env_steps,
+            "bar_wallclock_s": None if state.bar_wallclock_s is None else round(state.bar_wallclock_s, 1),
+            "jsbsim_survived": judged.get("survived"), "jsbsim_mean_distance_m": judged.get("mean_distance_m"),
+            "jsbsim_median_final_distance_m": judged.get("median_final_distance_m")}
+
+
 def run(updates: int = 100, repeats: int = 5, threads: int = 2, with_contention: bool = True,
-        transitions: int = 20_000, compile: bool = True) -> dict:
+        transitions: int = 20_000, compile: bool = True, twin_recipes: tuple[str, ...] = ("fast",),
+        twin_steps: int | None = None) -> dict:
     """``compile``: our update as the recipes run it (torch.compile, ``SACConfig.compile``);
     off, the same update eagerly (a smoke run's choice: compiling costs seconds per size)."""
     from training.sac_config import SACConfig
@@ -169,6 +198,7 @@ def run(updates: int = 100, repeats: int = 5, threads: int = 2, with_contention:
         "other_sizes": sizes,
     }
     out.update(bar_from_log())
+    out["twin_recipes"] = [recipe_on_twin(r, twin_steps, compile) for r in twin_recipes]
     if with_contention:
         out["contention"] = contention(updates, repeats, compile)
     return out

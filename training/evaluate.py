@@ -231,11 +231,11 @@ def trajectories(agent, record: bool = False, speeds=SPEEDS, paths=PATHS,
     return out, res
 
 
-def recovery(agent, record: bool = False) -> tuple[dict, list[EpisodeResult]]:
+def recovery(agent, record: bool = False, simulator: str = "jsbsim") -> tuple[dict, list[EpisodeResult]]:
     """The paper's recovery start (pitch 90 deg), and beside it the upside-down one (roll 180 deg)."""
     specs = [EpisodeSpec(P.recovery_start_state(upside_down), dict(PAPER_EPISODE))
              for upside_down in (False, True)]
-    res = run_episodes(agent, specs, parallel=2, record=record)
+    res = run_episodes(agent, specs, parallel=2, record=record, simulator=simulator)
 
     def one(r):
         return {"survived": r.survived, "final_distance_m": r.final_distance_m,

@@ -8,7 +8,7 @@ from pathlib import Path
 
 import typer
 
-from uav_cli.common import write_json
+from uav_cli.common import usage_error, write_json
 
 app = typer.Typer(help="Benchmarks (each prints one JSON line on stdout).", no_args_is_help=True)
 JSON_HELP = "also write the result to this JSON file"
@@ -39,13 +39,24 @@ def bench_train(json_path: Path = typer.Option(None, "--json", help=JSON_HELP),
                 compile: bool = typer.Option(True, help="our update compiled, as the recipes run it "
                                                         "(--no-compile: eager, no compile time; a smoke run)"),
                 contention: bool = typer.Option(True, help="also the contention table (8 fresh processes: "
-                                                           "minutes)")) -> None:
+                                                           "minutes)"),
+                twin_recipe: list[str] = typer.Option(["fast"], "--twin-recipe",
+                                                      help="a named recipe to train on the twin to its bar, "
+                                                           "timed (repeatable; 'none' for none)"),
+                twin_steps: int = typer.Option(None, min=2, help="shorten the twin recipes to this many env steps "
+                                                                 "(a smoke run)")) -> None:
     """Gradient updates/s of our SAC vs SB3's (same sizes, batch, run); the shipped recipe's
-    time to the bar as its training log recorded it (labelled so: not measured here)."""
+    time to the bar as its training log recorded it (labelled so: not measured here); the named
+    recipes trained on the twin to their bar, timed here."""
     from benchmarks.bench_train import run
+    from training.sac_config import RECIPES
 
+    recipes = tuple(r for r in twin_recipe if r != "none")
+    unknown = [r for r in recipes if r not in RECIPES]
+    if unknown:
+        usage_error(f"unknown recipe(s) {unknown}; valid: {sorted(RECIPES)} or none")
     result = run(updates, repeats, threads=threads, with_contention=contention, transitions=transitions,
-                 compile=compile)
+                 compile=compile, twin_recipes=recipes, twin_steps=twin_steps)
     typer.echo(json.dumps(result))
     write_json(json_path, result)
 

@@ -49,8 +49,10 @@ def _protocol_command(protocol: Protocol):
         compare: bool = typer.Option(True, help="also run the PID baseline (and, beside another policy, the "
                                                 "paper's policy) beside a policy"),
         episodes: int = typer.Option(1000, help="envelope: seeded random starts"),
+        simulator: str = typer.Option("jsbsim", help="where the episodes fly: jsbsim (the reference) or twin "
+                                                     "(the vectorised twin: figures within rounding, no plots)"),
     ) -> None:
-        run_protocol(protocol, policy, controller, json_path, plots, compare, episodes)
+        run_protocol(protocol, policy, controller, json_path, plots, compare, episodes, simulator)
 
     command.__doc__ = f"Run the {protocol.value} protocol; ours beside the PID and the paper's numbers (or policy)."
     return command
@@ -60,12 +62,33 @@ for _p in Protocol:
     app.command(_p.value)(_protocol_command(_p))
 
 
+def _on_twin(protocol: Protocol, agent, episodes: int):
+    """A protocol's summary flown on the twin (no traces, so no plots)."""
+    from training import evaluate as E
+
+    if protocol is Protocol.robustness:
+        return E.robustness(agent, simulator="twin")[0]
+    if protocol is Protocol.trajectories:
+        return E.trajectories(agent, simulator="twin")[0]
+    if protocol is Protocol.recovery:
+        return E.recovery(agent, simulator="twin")[0]
+    if protocol is Protocol.envelope:
+        return E.envelope(agent, n=episodes, simulator="twin")[0]
+    return E.model_error(agent, simulator="twin")
+
+
 def run_protocol(protocol: Protocol, policy: str | None, controller: str | None, json_path: Path | None,
-                 plots: Path, compare: bool, episodes: int) -> None:
+                 plots: Path, compare: bool, episodes: int, simulator: str = "jsbsim") -> None:
     """Run a protocol: the paper's three, or envelope / model-error; ours beside the PID and the
-    paper's numbers (or the paper's policy); write JSON and PNGs."""
+    paper's numbers (or the paper's policy); write JSON and PNGs (JSBSim only: a plot reads the
+    episode's trace)."""
+    from training import SIMULATORS
     from training import evaluate as E
     from training import report as R
+
+    if simulator not in SIMULATORS:
+        usage_error(f"unknown simulator {simulator!r}; valid: {', '.join(SIMULATORS)}")
+    on_jsbsim = simulator == "jsbsim"
 
     agents = {}
     if policy is None and controller is None:
@@ -83,7 +106,9 @@ def run_protocol(protocol: Protocol, policy: str | None, controller: str | None,
     primary = next(iter(agents))
     results = {}
     for name, agent in agents.items():
-        if protocol is Protocol.robustness:
+        if not on_jsbsim:
+            summary = _on_twin(protocol, agent, episodes)
+        elif protocol is Protocol.robustness:
             summary, res = E.robustness(agent, record=True)
             R.plot_robustness(res, f"{name}: 216 robustness starts", plots / f"robustness_{name}.png")
             worst = max(range(len(res)), key=lambda i: res[i].mean_distance_m)
@@ -102,17 +127,18 @@ def run_protocol(protocol: Protocol, policy: str | None, controller: str | None,
         else:
             summary = E.model_error(agent)
         results[name] = summary
-    if protocol is Protocol.envelope:
+    if protocol is Protocol.envelope and on_jsbsim:
         R.plot_envelope(results, plots / "envelope.png")
-    elif protocol is Protocol.model_error:
+    elif protocol is Protocol.model_error and on_jsbsim:
         R.plot_model_error(results, plots / "model_error.png")
     table = {Protocol.robustness: R.robustness_table, Protocol.trajectories: R.trajectories_table,
              Protocol.recovery: R.recovery_table, Protocol.envelope: R.envelope_table,
              Protocol.model_error: R.model_error_table}[protocol](results)
     typer.echo(table)
-    typer.echo(f"figures: {plots}/")
+    if on_jsbsim:
+        typer.echo(f"figures: {plots}/")
     if json_path is not None:
-        payload = {protocol.value: results[primary], "agent": primary,
+        payload = {protocol.value: results[primary], "agent": primary, "simulator": simulator,
                    "others": {k: v for k, v in results.items() if k != primary}}
         write_json(json_path, payload)
 
