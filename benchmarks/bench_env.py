@@ -88,6 +88,28 @@ def _twin(n: int, steps: int, seed: int) -> float:
     return len(pwm) * n / (time.perf_counter() - t)
 
 
+TWIN_ENV_SIZES = (16, 256)
+"""The twin's vector env at the fast recipe's 16 environments and at a wide batch."""
+
+
+def _twin_env(n: int, steps: int, seed: int) -> float:
+    """Env steps per second of ``ArDroneGoToTargetTwin-v0`` at ``n`` (random actions about hover,
+    the training reward, Gymnasium's same-step autoreset as training uses it; resets timed too)."""
+    from gymnasium.vector import AutoresetMode
+
+    from flightsim import constants as C
+    from training.twin_env import TwinGoToTargetVectorEnv
+
+    env = TwinGoToTargetVectorEnv(n, reward_fn="precision", autoreset_mode=AutoresetMode.SAME_STEP)
+    env.reset(seed=seed)
+    hover = C.pwm_to_action(C.HOVER_PWM)
+    acts = (hover + np.random.default_rng(seed).uniform(-0.05, 0.05, (max(2, steps // n), n, 4))).astype(np.float32)
+    t = time.perf_counter()
+    for a in acts:
+        env.step(a)
+    return len(acts) * n / (time.perf_counter() - t)
+
+
 def run(steps: int = 20000, repeats: int = 3, seed: int = 0) -> dict:
     from flightsim import constants as C
     from training.vec_env import SubprocVecArDrone, VecArDrone
@@ -105,6 +127,7 @@ def run(steps: int = 20000, repeats: int = 3, seed: int = 0) -> dict:
     layouts["gymnasium_async_2"] = _gym_async(steps // 2, seed, 2)
     best = max(layouts, key=layouts.get)
     twin = {n: statistics.median(_twin(n, steps * 10, seed + r) for r in range(repeats)) for n in TWIN_SIZES}
+    twin_env = {n: statistics.median(_twin_env(n, steps, seed + r) for r in range(repeats)) for n in TWIN_ENV_SIZES}
     return {
         "benchmark": "env",
         "physics_dt_s": C.PHYSICS_DT_S,
@@ -119,6 +142,7 @@ def run(steps: int = 20000, repeats: int = 3, seed: int = 0) -> dict:
         "twin_n": TWIN_N,
         "twin_steps_per_s_by_n": {str(n): round(v, 1) for n, v in twin.items()},
         "twin_vs_raw_ratio": round(twin[TWIN_N] / statistics.median(raw), 2),
+        "twin_env_steps_per_s_by_n": {str(n): round(v, 1) for n, v in twin_env.items()},
         "repeats": repeats,
         "steps_per_repeat": steps,
     }

@@ -121,13 +121,13 @@ def test_the_twin_trains_on_the_transitions_jsbsim_gives(task):
         bufs[sim] = buf.state()
     a, b = ({k: v.numpy() for k, v in bufs[sim].items() if k != "pos"} for sim in ("jsbsim", "twin"))
     assert a["done"].sum() > 0 and np.array_equal(a["done"], b["done"]), "episodes end on the same steps"
-    # a crash's last step is the floor's impact, where the twin has no friction: its rates and
-    # their reward terms differ there (SAC's target ignores the next observation of a terminal
-    # step, not its reward); every other transition agrees
     live = a["done"] == 0
     assert np.abs(a["obs"] - b["obs"]).max() < 1e-4
     assert np.abs(a["next_obs"][live] - b["next_obs"][live]).max() < 1e-4
-    assert np.abs(a["rew"][live] - b["rew"][live]).max() < 1e-3
+    # a crash's last observation is the floor's impact (with JSBSim's friction solver on the
+    # twin): measured 2.7e-4 on rates of ~13 rad/s, its rewards within 3e-5
+    assert np.abs(a["next_obs"] - b["next_obs"]).max() < 1e-3
+    assert np.abs(a["rew"] - b["rew"]).max() < 1e-4
 
 
 def test_a_twin_run_is_judged_on_jsbsim(tmp_path):
