@@ -40,7 +40,7 @@ DEADLINE_S = 300
 
 ENV_KEYS = {"benchmark", "physics_dt_s", "control_dt_s", "env_steps_per_s", "vector_env_steps_per_s",
             "vector_env_layout", "vector_layouts_steps_per_s", "raw_jsbsim_steps_per_s", "env_vs_raw_ratio",
-            "twin_steps_per_s", "twin_n", "twin_steps_per_s_by_n", "twin_vs_raw_ratio",
+            "twin_steps_per_s", "twin_n", "twin_steps_per_s_by_n", "twin_vs_raw_ratio", "twin_env_steps_per_s_by_n",
             "repeats", "steps_per_repeat"}
 ENV_LAYOUTS = {"inprocess_8", "subproc_2x32", "gymnasium_async_2"}
 TRAIN_KEYS = {"benchmark", "critic_hidden", "actor_hidden", "batch_size", "torch_threads", "compile",
@@ -110,10 +110,11 @@ def test_bench_env(runs):
     assert set(r) == ENV_KEYS and r["benchmark"] == "env"
     assert set(r["vector_layouts_steps_per_s"]) == ENV_LAYOUTS and r["vector_env_layout"] in ENV_LAYOUTS
     _positive(r, ENV_KEYS - {"benchmark", "vector_env_layout", "vector_layouts_steps_per_s",
-                             "twin_steps_per_s_by_n"})
+                             "twin_steps_per_s_by_n", "twin_env_steps_per_s_by_n"})
     _positive(r["vector_layouts_steps_per_s"], ENV_LAYOUTS)
     assert str(r["twin_n"]) in r["twin_steps_per_s_by_n"]
     _positive(r["twin_steps_per_s_by_n"], r["twin_steps_per_s_by_n"])
+    _positive(r["twin_env_steps_per_s_by_n"], {"16", "256"})
     assert (r["repeats"], r["steps_per_repeat"]) == (1, 64)
 
 
