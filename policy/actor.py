@@ -94,12 +94,17 @@ paper-observation policy of the 'wide' recipe."""
 
 
 def load_actor(spec: str | Path) -> NumpyActor:
-    """A shipped policy by name (``SHIPPED``), a weights ``.npz``, or a training checkpoint ``.pt``."""
+    """A shipped policy by name (``SHIPPED``), a weights ``.npz``, a training checkpoint ``.pt``, or
+    an actor exported by ``uav export`` as ``.onnx`` (run by onnxruntime, the same interface)."""
     path = SHIPPED.get(str(spec), Path(spec))
     if not path.exists():
         raise FileNotFoundError(f"policy not found: {path}")
     if path.suffix == ".pt":
         return _load_checkpoint(path)
+    if path.suffix == ".onnx":
+        from policy.export import load_onnx_actor
+
+        return load_onnx_actor(path)
     import zipfile
 
     try:

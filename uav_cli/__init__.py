@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import typer
 
-from uav_cli import bench, demo, evaluation, gcs, sweep, train, vehicle, view
+from uav_cli import bench, demo, evaluation, export, gcs, sweep, train, vehicle, view
 
 app = typer.Typer(help="SAC low-level control of a JSBSim AR.Drone 2.0 over MAVLink.", no_args_is_help=True,
                   add_completion=False)
@@ -28,7 +28,7 @@ def main_options(version: bool = typer.Option(False, "--version", callback=_vers
     """SAC low-level control of a JSBSim AR.Drone 2.0 over MAVLink."""
 
 
-for sub in (vehicle, train, sweep, view, demo):
+for sub in (vehicle, train, sweep, view, demo, export):
     app.registered_commands.extend(sub.app.registered_commands)
 app.add_typer(gcs.app, name="gcs")
 app.add_typer(evaluation.app, name="eval")
