@@ -128,7 +128,8 @@ def sim_cmd(
 @app.command("companion")
 def companion_cmd(
     policy: str = typer.Option("default", "--policy",
-                               help="a shipped policy (default = general, paper, wide) or a weights/checkpoint path"),
+                               help="a shipped policy (default = general, paper, wide), a weights/checkpoint path, "
+                                    "or an actor exported by `uav export` (FILE.onnx)"),
     port: int = typer.Option(DEFAULT_API_PORT, help="the API port the vehicle sends to (the companion listens)"),
     signing_key: str = typer.Option(None, "--signing-key", help="MAVLink 2 signing passphrase"),
     report_every: float = typer.Option(10.0, help="print latency stats every N s (0 = only at exit)"),
@@ -151,6 +152,8 @@ def companion_cmd(
         actor = load_actor(policy)
     except (FileNotFoundError, ValueError) as exc:
         usage_error(str(exc))
+    except ModuleNotFoundError as exc:  # an exported .onnx policy without onnxruntime installed
+        refuse(str(exc))
     try:
         main(actor, port, derive(signing_key) if signing_key else None, report_every,
              on_ready=lambda: typer.echo(f"companion: policy {policy}, listening on UDP {port}", err=True), plan=plan)
