@@ -27,6 +27,7 @@ import math
 import typing
 from dataclasses import dataclass, field, fields
 
+from firmware_bridge.pid_agents import BEST_CLASSICAL_COLLECTIVE_I, BEST_CLASSICAL_GAINS, BEST_CLASSICAL_POSITION_I
 from policy.observation import OBSERVATION_SIZES
 from training import SIMULATORS
 from training.config_types import check_fields, jsonable, typed
@@ -392,7 +393,8 @@ RECIPES: dict[str, SACConfig] = {
         imitation=ImitationConfig(
             demonstrator="observation_pid", rounds=8, updates_per_round=4000, final_lr=1e-5, inverted_weight=10.0,
             bc_weight=10.0, bc_decay_env_steps=1_500_000,
-            expert_gains={"pos_p": [2.3, 2.3, 2.5], "vel_p": [3.75, 3.75, 9.0], "max_tilt_rad": math.radians(50.0)},
+            expert_gains={k: list(v) if isinstance(v, tuple) else v for k, v in BEST_CLASSICAL_GAINS.items()},
+            expert_position_i=BEST_CLASSICAL_POSITION_I, expert_collective_i=BEST_CLASSICAL_COLLECTIVE_I,
         ),
     ),
 }

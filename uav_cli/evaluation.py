@@ -24,8 +24,13 @@ class Protocol(str, Enum):
     model_error = "model-error"
 
 
+CONTROLLERS = ("best-classical", "pid")
+"""The classical controllers by name: the best one this project has (the observation PID with its
+feed-forward and the general recipe's teacher gains) and the firmware's cascaded PID."""
+
+
 def _agent(name: str):
-    """'pid' (the firmware's cascaded PID) or a policy: a shipped name or a weights/checkpoint path."""
+    """A controller of CONTROLLERS or a policy: a shipped name or a weights/checkpoint path."""
     from policy.actor import load_actor
     from training import evaluate as E
 
@@ -33,6 +38,10 @@ def _agent(name: str):
         from firmware_bridge.pid_agents import PidAgent
 
         return PidAgent()
+    if name == "best-classical":
+        from firmware_bridge.pid_agents import best_classical_agent
+
+        return best_classical_agent()
     try:
         return E.PolicyAgent(load_actor(name))
     except (FileNotFoundError, ValueError) as exc:
@@ -43,11 +52,12 @@ def _protocol_command(protocol: Protocol):
     def command(
         policy: str = typer.Option(None, "--policy", help="a shipped policy (default = general, paper, wide) "
                                                            "or a checkpoint/weights path"),
-        controller: str = typer.Option(None, "--controller", help="'pid' for the classical baseline"),
+        controller: str = typer.Option(None, "--controller", help="a classical controller alone: best-classical "
+                                                                   "(the best we have) or pid (the firmware's)"),
         json_path: Path = typer.Option(None, "--json", help="write the results as JSON here"),
         plots: Path = typer.Option(Path("eval_plots"), "--plots", help="folder for the PNG figures"),
-        compare: bool = typer.Option(True, help="also run the PID baseline (and, beside another policy, the "
-                                                "paper's policy) beside a policy"),
+        compare: bool = typer.Option(True, help="also run the best classical controller and the firmware PID "
+                                                "(and, beside another policy, the paper's policy) beside a policy"),
         episodes: int = typer.Option(1000, help="envelope: seeded random starts"),
         simulator: str = typer.Option("jsbsim", help="where the episodes fly: jsbsim (the reference) or twin "
                                                      "(the vectorised twin: figures within rounding, no plots)"),
@@ -92,15 +102,15 @@ def run_protocol(protocol: Protocol, policy: str | None, controller: str | None,
 
     agents = {}
     if policy is None and controller is None:
-        usage_error("give --policy default|PATH or --controller pid")
+        usage_error(f"give --policy default|PATH or --controller {'|'.join(CONTROLLERS)}")
     if controller is not None:
-        if controller != "pid":
-            usage_error(f"unknown controller {controller!r}; valid: pid")
-        agents["pid"] = _agent("pid")
+        if controller not in CONTROLLERS:
+            usage_error(f"unknown controller {controller!r}; valid: {', '.join(CONTROLLERS)}")
+        agents[controller] = _agent(controller)
     if policy is not None:
         agents = {"sac": _agent(policy), **agents}
-        if compare and "pid" not in agents:
-            agents["pid"] = _agent("pid")
+        for name in CONTROLLERS if compare else ():
+            agents.setdefault(name, _agent(name))
         if compare and protocol in (Protocol.envelope, Protocol.model_error) and policy != "paper":
             agents["paper policy"] = _agent("paper")
     primary = next(iter(agents))
@@ -146,8 +156,9 @@ def run_protocol(protocol: Protocol, policy: str | None, controller: str | None,
 @app.command("all")
 def all_cmd(
     out: Path = typer.Argument(..., help="the JSON file to write: one entry per policy, every protocol's summary"),
-    policies: list[str] = typer.Argument(None, help="shipped names, weights/checkpoint paths, or 'pid' "
-                                                    "(the firmware's cascaded PID) [default: general pid]"),
+    policies: list[str] = typer.Argument(None, help="shipped names, weights/checkpoint paths, 'best-classical' "
+                                                    "(the best classical controller) or 'pid' (the firmware's "
+                                                    "cascaded PID) [default: general best-classical pid]"),
     only: list[str] = typer.Option(None, "--only", help="run only this protocol (repeatable): robustness, "
                                                         "envelope, model-error, trajectories, yaw-step, recovery"),
     episodes: int = typer.Option(1000, help="envelope: seeded random starts"),
@@ -164,7 +175,7 @@ def all_cmd(
         usage_error(f"unknown protocol {unknown[0]!r}; valid: " + ", ".join(p.replace("_", "-") for p in PROTOCOLS))
     if episodes < 1:
         usage_error(f"--episodes must be >= 1, got {episodes}")
-    names = list(dict.fromkeys(policies or ["general", "pid"]))
+    names = list(dict.fromkeys(policies or ["general", "best-classical", "pid"]))
     agents = {name: _agent(name) for name in names}  # every name checked before anything flies
     from training.evaluate import every_protocol
 
