@@ -21,6 +21,9 @@ _M_PER_RAD = PLANET_RADIUS_M  # at the equator, 1 rad of latitude/longitude is R
 _FT = C.M_TO_FT
 _CANONICAL_IC = ("ic/lat-geod-rad", "ic/long-gc-rad", "ic/phi-rad", "ic/theta-rad", "ic/psi-true-rad",
                  "ic/vn-fps", "ic/ve-fps", "ic/vd-fps", "ic/p-rad_sec", "ic/q-rad_sec", "ic/r-rad_sec")
+_START_IC = ("ic/lat-geod-rad", "ic/long-gc-rad", "ic/h-sl-ft", "ic/phi-rad", "ic/theta-rad", "ic/psi-true-rad",
+             "ic/vn-fps", "ic/ve-fps", "ic/vd-fps", "ic/p-rad_sec", "ic/q-rad_sec", "ic/r-rad_sec")
+"""The initial conditions a reset sets, in the order it sets them."""
 
 
 @dataclass(frozen=True)
@@ -47,7 +50,7 @@ class ModelOptions:
     def from_dict(cls, values: dict | None) -> ModelOptions:
         """Build from a plain dict, refusing unknown names with the list of valid ones."""
         if values is None:
-            return cls()
+            return _DEFAULT_OPTIONS
         if isinstance(values, ModelOptions):
             return values
         known = {f.name for f in fields(cls)}
@@ -60,11 +63,12 @@ class ModelOptions:
         return replace(cls(), **conv).validated()
 
     def validated(self) -> ModelOptions:
+        """Check every field (in plain Python where it can: a reset validates its options)."""
         def finite(name, vals, positive=False):
-            arr = np.asarray(vals, dtype=np.float64)
-            if not np.all(np.isfinite(arr)):
+            flat = _floats(vals)
+            if not all(map(math.isfinite, flat)):
                 raise ValueError(f"model option {name} must be finite, got {vals}")
-            if positive and np.any(arr <= 0):
+            if positive and any(v <= 0 for v in flat):
                 raise ValueError(f"model option {name} must be > 0, got {vals}")
 
         finite("motor_time_constant_s", self.motor_time_constant_s)
@@ -90,6 +94,24 @@ class ModelOptions:
         return self
 
 
+_DEFAULT_OPTIONS = ModelOptions()
+"""What ``from_dict(None)`` gives: one object, so a model can tell it applied them already."""
+
+
+def _floats(vals) -> list[float]:
+    """``vals`` (a number or numbers, possibly nested) as a flat list of floats: plain Python
+    for a number or a flat sequence of numbers, numpy's conversion (and its errors) otherwise."""
+    if isinstance(vals, int | float):
+        return [float(vals)]
+    if isinstance(vals, tuple | list) and all(isinstance(v, int | float) for v in vals):
+        return [float(v) for v in vals]
+    return np.asarray(vals, dtype=np.float64).ravel().tolist()
+
+
+_IDENTITY = np.eye(3)
+_IDENTITY.flags.writeable = False
+
+
 @dataclass
 class VehicleState:
     """Full vehicle state in NED (world) / FRD (body), SI units."""
@@ -98,7 +120,7 @@ class VehicleState:
     velocity_ned_mps: np.ndarray = field(default_factory=lambda: np.zeros(3))
     quaternion_wxyz: np.ndarray = field(default_factory=lambda: np.array([1.0, 0.0, 0.0, 0.0]))
     """Body (FRD) -> world (NED) rotation, Hamilton, scalar first (MAVLink's order)."""
-    rotation_matrix: np.ndarray = field(default_factory=lambda: np.eye(3))
+    rotation_matrix: np.ndarray = field(default_factory=lambda: _IDENTITY.copy())  # np.eye(3), a quarter of its cost
     """Body -> world: v_ned = R @ v_frd."""
     body_rates_radps: np.ndarray = field(default_factory=lambda: np.zeros(3))
     """p, q, r about FRD x, y, z."""
@@ -169,6 +191,9 @@ class ArDroneModel:
         self._v = [n(f"velocities/v-{a}-fps") for a in ("north", "east", "down")]
         self._pqr = [n(f"velocities/{a}-rad_sec") for a in ("p", "q", "r")]
         self._euler = [n(f"attitude/{a}-rad") for a in ("phi", "theta", "psi")]
+        # the initial conditions as nodes: fdm[name] = v looks the path up on every write
+        self._ic_canonical = [n(name) for name in _CANONICAL_IC]
+        self._ic_start = [n(name) for name in _START_IC]
         guard = (C.ARM_LENGTH_M + C.ROTOR_GUARD_MARGIN_M) / C.ARM_LENGTH_M * C.ROTOR_OFFSET_M
         self._leg_xy, self._leg_drop, self._guard_xy = C.LEG_OFFSET_M, C.LANDING_LEG_DROP_M, guard
         self._pm_w = [n("inertia/pointmass-weight-lbs" + (f"[{i}]" if i else "")) for i in range(6)]
@@ -179,12 +204,21 @@ class ArDroneModel:
         self._time_s = 0.0
         self._stopped = False
         self._pwm_eff = [0.0] * 4
-        self.options = ModelOptions()
+        self._applied: ModelOptions | None = None
+        self.options = _DEFAULT_OPTIONS
         self._apply_options(self.options)
         self.reset(VehicleState(position_ned_m=np.array([0.0, 0.0, -1.0])))
 
     # -- options -------------------------------------------------------------------
     def _apply_options(self, opts: ModelOptions) -> None:
+        """Write ``opts`` into the FDM.  Where ``opts`` is the object applied last (frozen), only
+        the drag and the external force again: a reset to the initial conditions zeroes those
+        two interface properties; the point masses and the thrust law (ours) it leaves."""
+        if opts is self._applied:
+            self._drag.set_double_value(self._drag_lbf_per_fps)
+            self._set_external_force(opts.external_force_ned_n)
+            return
+        self._applied = None  # until written in full
         self.options = opts
         fits = opts.thrust_fits or (C.THRUST_COEFFS,) * 4
         scale = np.asarray(opts.thrust_scale, dtype=np.float64)
@@ -197,7 +231,8 @@ class ArDroneModel:
         self._coef_c_f, self._yaw_coef_f = self._coef_c.tolist(), self._yaw_coef.tolist()
         self._tau = float(opts.motor_time_constant_s)
         self._lag_alpha = math.exp(-self.physics_dt_s / self._tau) if self._tau > 0 else 0.0
-        self._drag.set_double_value(opts.linear_drag_n_per_mps * C.N_TO_LBF * C.FT_TO_M)
+        self._drag_lbf_per_fps = opts.linear_drag_n_per_mps * C.N_TO_LBF * C.FT_TO_M
+        self._drag.set_double_value(self._drag_lbf_per_fps)
         self.set_external_force(opts.external_force_ned_n)
         inertia = tuple(i * s for i, s in zip(C.INERTIA_KGM2, opts.inertia_scale, strict=True))
         mass = C.MASS_KG * opts.mass_scale
@@ -206,18 +241,33 @@ class ArDroneModel:
             for k in range(3):
                 self._pm_loc[i][k].set_double_value(loc[k] * 39.37007874015748)
         self.mass_kg = mass
+        self._applied = opts
 
     def set_external_force(self, force_ned_n) -> None:
         f = np.asarray(force_ned_n, dtype=np.float64)
         if f.shape != (3,) or not np.all(np.isfinite(f)):
             raise ValueError(f"external force must be 3 finite values, got {force_ned_n}")
-        for k in range(3):
-            self._ext[k].set_double_value(float(f[k]) * C.N_TO_LBF)
+        self._set_external_force(f.tolist())
+
+    def _set_external_force(self, force) -> None:
+        """:meth:`set_external_force` of 3 finite numbers, unchecked."""
+        e = self._ext
+        e[0].set_double_value(float(force[0]) * C.N_TO_LBF)
+        e[1].set_double_value(float(force[1]) * C.N_TO_LBF)
+        e[2].set_double_value(float(force[2]) * C.N_TO_LBF)
 
     # -- reset / step --------------------------------------------------------------
     def reset(self, state: VehicleState, options: ModelOptions | dict | None = None) -> VehicleState:
         """Put the vehicle in ``state`` (position, attitude, velocity, rates, motor PWM)."""
-        opts = ModelOptions.from_dict(options) if not isinstance(options, ModelOptions) else options.validated()
+        self.reset_fast(state, options)
+        return self.state()
+
+    def reset_fast(self, state: VehicleState, options: ModelOptions | dict | None = None) -> None:
+        """:meth:`reset` without building a :class:`VehicleState` (the environment's path)."""
+        if options is not None and options is self._applied:  # validated when they were applied
+            opts = options
+        else:
+            opts = ModelOptions.from_dict(options) if not isinstance(options, ModelOptions) else options.validated()
         pos = np.asarray(state.position_ned_m, dtype=np.float64)
         vel = np.asarray(state.velocity_ned_mps, dtype=np.float64)
         rates = np.asarray(state.body_rates_radps, dtype=np.float64)
@@ -225,45 +275,38 @@ class ArDroneModel:
         motor = np.asarray(state.motor_pwm, dtype=np.float64)
         for name, arr, n in (("position", pos, 3), ("velocity", vel, 3), ("body rates", rates, 3),
                              ("quaternion", q, 4), ("motor_pwm", motor, 4)):
-            if arr.shape != (n,) or not np.all(np.isfinite(arr)):
+            if arr.shape != (n,) or not all(map(math.isfinite, arr.tolist())):
                 raise ValueError(f"invalid start state: {name} must be {n} finite values, got {arr}")
-        qn = float(np.linalg.norm(q))
+        qn = math.sqrt(float(q.dot(q)))  # np.linalg.norm's arithmetic, without its overhead
         if abs(qn - 1.0) > 1e-3:
             raise ValueError(f"invalid start state: quaternion norm {qn:.4f} is not 1")
-        if pos[2] > 0.0:
-            raise ValueError(f"invalid start state: z = {pos[2]:.3f} m NED is below the ground (z > 0)")
-        if np.any(np.abs(pos[:2]) > 1e4) or pos[2] < -1e4:
+        x, y, z = pos.tolist()
+        if z > 0.0:
+            raise ValueError(f"invalid start state: z = {z:.3f} m NED is below the ground (z > 0)")
+        if abs(x) > 1e4 or abs(y) > 1e4 or z < -1e4:
             raise ValueError("invalid start state: position beyond 10 km")
-        if np.any(motor < C.PWM_MIN) or np.any(motor > C.PWM_MAX):
+        pwm = motor.tolist()
+        if min(pwm) < C.PWM_MIN or max(pwm) > C.PWM_MAX:
             raise ValueError("invalid start state: motor_pwm outside [0, 100]")
-        q = q / qn
-        roll, pitch, yaw = quaternion_to_euler(q)
+        roll, pitch, yaw = quaternion_to_euler([v / qn for v in q.tolist()])  # q / qn's floats, without numpy
         fdm = self._fdm
         fdm.reset_to_initial_conditions(2)
         self._apply_options(opts)
         # JSBSim's IC keeps orientation relative to the previous IC position, so rounding
         # depends on history; start every reset from the same canonical IC to stay
         # bit-reproducible.
-        for name in _CANONICAL_IC:
-            fdm[name] = 0.0
-        fdm["ic/lat-geod-rad"] = pos[0] / _M_PER_RAD
-        fdm["ic/long-gc-rad"] = pos[1] / _M_PER_RAD
-        fdm["ic/h-sl-ft"] = -pos[2] * _FT
-        fdm["ic/phi-rad"] = roll
-        fdm["ic/theta-rad"] = pitch
-        fdm["ic/psi-true-rad"] = yaw
-        fdm["ic/vn-fps"] = vel[0] * _FT
-        fdm["ic/ve-fps"] = vel[1] * _FT
-        fdm["ic/vd-fps"] = vel[2] * _FT
-        fdm["ic/p-rad_sec"] = rates[0]
-        fdm["ic/q-rad_sec"] = rates[1]
-        fdm["ic/r-rad_sec"] = rates[2]
+        for nd in self._ic_canonical:
+            nd.set_double_value(0.0)
+        vn, ve, vd = vel.tolist()
+        p, q_, r = rates.tolist()
+        for nd, v in zip(self._ic_start, (x / _M_PER_RAD, y / _M_PER_RAD, -z * _FT, roll, pitch, yaw,
+                                          vn * _FT, ve * _FT, vd * _FT, p, q_, r), strict=True):
+            nd.set_double_value(v)
         self._stopped = False
-        self._pwm_eff = motor.tolist()
-        self._set_forces(self._pwm_eff)
+        self._pwm_eff = pwm
+        self._set_forces(pwm)
         fdm.run_ic()
         self._time_s = 0.0
-        return self.state()
 
     def _set_forces(self, pwm) -> None:
         """Rotor thrusts (lbf) and the summed reaction torque (lbf*ft) for 4 PWM floats."""

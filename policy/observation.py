@@ -57,6 +57,9 @@ OBSERVATION_VERSIONS = {"paper": 1, "general": 2}
 """Layout name -> version of its definition; an actor records the version it was trained on."""
 OBSERVATION_SIZE = OBSERVATION_SIZES["paper"]
 """Size of the paper's layout (kept for the paper-only callers)."""
+_PAPER_PARTS = ("relative_position_ned", "rotation_matrix", "body_rates", "velocity_ned", "previous_action")
+if [i for k in _PAPER_PARTS for i in range(_L[k].start, _L[k].stop)] != list(range(OBSERVATION_SIZE)):
+    raise AssertionError("build_observation writes the paper's parts in one run: keep them in this order")
 
 
 def observation_size(name: str) -> int:
@@ -77,14 +80,16 @@ def build_observation(
     """Assemble the paper's layout (OBSERVATION_SIZE values); ``rotation_matrix`` is 3x3 or 9
     row-major values.  With a longer ``out`` only its first OBSERVATION_SIZE values are written."""
     obs = np.empty(OBSERVATION_SIZE, dtype=np.float32) if out is None else out
-    r = _L["relative_position_ned"].start
-    obs[r] = position_ned[0] - target_ned[0]
-    obs[r + 1] = position_ned[1] - target_ned[1]
-    obs[r + 2] = position_ned[2] - target_ned[2]
-    obs[_L["rotation_matrix"]] = rotation_matrix if len(rotation_matrix) == 9 else np.ravel(rotation_matrix)
-    obs[_L["body_rates"]] = body_rates
-    obs[_L["velocity_ned"]] = velocity_ned
-    obs[_L["previous_action"]] = previous_action
+    rot = rotation_matrix if len(rotation_matrix) == 9 else np.ravel(rotation_matrix)
+    if len(rot) != 9 or len(body_rates) != 3 or len(velocity_ned) != 3 or len(previous_action) != 4:
+        raise ValueError("observation parts: 9 rotation, 3 rate, 3 velocity and 4 action values expected")
+    # one write of the parts in _PAPER_PARTS order (a write per part cost as much as the rest of a step)
+    values = [position_ned[0] - target_ned[0], position_ned[1] - target_ned[1], position_ned[2] - target_ned[2]]
+    values.extend(rot)  # extend, not +=: list += ndarray is numpy's elementwise add
+    values.extend(body_rates)
+    values.extend(velocity_ned)
+    values.extend(previous_action.tolist() if isinstance(previous_action, np.ndarray) else previous_action)
+    obs[:OBSERVATION_SIZE] = values
     return obs
 
 

@@ -109,6 +109,25 @@ def test_start_distribution_is_the_papers():
     assert angles == {round(a, 6) for a in START_ANGLE_VALUES}  # every listed angle is drawn, nothing else
 
 
+def test_paper_start_draws_what_rng_choice_drew():
+    """sample_paper_start draws its six indices in one rng.integers call (cheap); the starts and the
+    generator's stream must stay those of the rng.choice draws the policies were trained on."""
+    from training.env import START_XY_VALUES, START_Z_UP_VALUES, sample_paper_start, start_state_zup
+
+    for seed in range(50):
+        fast, ref = np.random.default_rng(seed), np.random.default_rng(seed)
+        for k in range(40):
+            if k % 3 == 0:  # an odd 32-bit draw before: the buffered half-word must carry over alike
+                fast.random(), ref.random()
+            got = sample_paper_start(fast)
+            x, y = ref.choice(START_XY_VALUES, size=2)
+            z = ref.choice(START_Z_UP_VALUES)
+            want = start_state_zup((x, y, z), ref.choice(START_ANGLE_VALUES, size=3))
+            for f in ("position_ned_m", "quaternion_wxyz", "motor_pwm"):
+                assert getattr(got, f).tobytes() == getattr(want, f).tobytes()
+        assert fast.bit_generator.state == ref.bit_generator.state
+
+
 def test_seed_reproduces():
     a, b = ArDroneGoToTargetEnv(), ArDroneGoToTargetEnv()
     oa, _ = a.reset(seed=7)

@@ -148,6 +148,26 @@ def test_reset_to_full_state(model):
     assert np.allclose(s.rotation_matrix @ s.rotation_matrix.T, np.eye(3), atol=1e-12)
 
 
+def test_options_applied_again_fly_as_when_first_applied():
+    """A reset with the options object applied last rewrites only what a JSBSim reset zeroes (drag,
+    external force): it must fly bit for bit as a reset with an equal, new object."""
+    opts = {"mass_scale": 1.15, "inertia_scale": (1.1, 1.0, 0.95), "thrust_scale": (0.9, 1.0, 0.95, 1.0),
+            "motor_time_constant_s": 0.03, "linear_drag_n_per_mps": 0.2, "external_force_ned_n": (0.2, -0.1, 0.05)}
+    shared = ModelOptions.from_dict(opts)
+    cmds = np.random.default_rng(4).uniform(40, 60, (30, 4))
+    start = state_at((0.3, -0.2, -2.0), euler=(0.1, -0.2, 0.4), velocity_ned=(0.5, 0, -0.2))
+    reused, fresh = ArDroneModel(), ArDroneModel()
+    runs = {id(reused): [], id(fresh): []}
+    for _ in range(3):
+        for m, o in ((reused, shared), (fresh, ModelOptions.from_dict(opts))):
+            m.reset(start, o)
+            m.set_external_force((1.0, 1.0, 0.0))  # a gust mid-episode: the next reset restores the options'
+            runs[id(m)].append(np.array([m.step(c).position_ned_m for c in cmds]))
+    for a, b in zip(runs[id(reused)], runs[id(fresh)], strict=True):
+        assert a.tobytes() == b.tobytes()
+    assert runs[id(reused)][0].tobytes() == runs[id(reused)][2].tobytes()
+
+
 def test_model_options_change_the_physics(model):
     def climb(opts):
         model.reset(state_at((0, 0, -2.0)), opts)

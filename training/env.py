@@ -38,6 +38,8 @@ from training.rewards import REWARDS, RewardWeights
 START_XY_VALUES = tuple(np.round(np.arange(-1.5, 1.5001, 0.5), 6))
 START_Z_UP_VALUES = tuple(np.round(np.arange(1.2, 2.2001, 0.1), 6))
 START_ANGLE_VALUES = (0.0, 0.16, -0.16, 0.31, -0.31, 0.47, -0.47, 0.63, -0.63, 0.78, -0.78)
+_PAPER_START_CHOICES = np.array([len(START_XY_VALUES)] * 2 + [len(START_Z_UP_VALUES)] + [len(START_ANGLE_VALUES)] * 3)
+"""How many values each of a paper start's draws (x, y, z, roll, pitch, yaw) picks from."""
 
 
 def eval_return_step(distance: float) -> float:
@@ -57,10 +59,11 @@ def start_state_zup(xyz_up, rpy_up) -> VehicleState:
 
 def sample_paper_start(rng: np.random.Generator, target_ned=None) -> VehicleState:
     """The paper's training start distribution (SPEC §3); its target is fixed (``target_ned`` unused)."""
-    x, y = rng.choice(START_XY_VALUES, size=2)
-    z = rng.choice(START_Z_UP_VALUES)
-    rpy = rng.choice(START_ANGLE_VALUES, size=3)
-    return start_state_zup((x, y, z), rpy)
+    # rng.choice(values, size=k) draws rng.integers(0, len(values), k) and indexes; the six
+    # draws in one call are the same stream (tests/test_env.py pins it) at a fifth of the cost.
+    i = rng.integers(0, _PAPER_START_CHOICES).tolist()
+    xy, z_up, angles = START_XY_VALUES, START_Z_UP_VALUES, START_ANGLE_VALUES
+    return start_state_zup((xy[i[0]], xy[i[1]], z_up[i[2]]), (angles[i[3]], angles[i[4]], angles[i[5]]))
 
 
 def sample_envelope_start(rng: np.random.Generator, target_ned=PAPER_TARGET_NED, position_m: float = 2.0,
@@ -167,6 +170,7 @@ def sample_general_task(rng: np.random.Generator, steps: int, dt: float = C.CONT
 
 
 TASKS = ("paper", "general")
+_NOMINAL_MODEL = ModelOptions()
 
 
 @dataclass
@@ -238,7 +242,7 @@ class EpisodeDraws:
             target = path[0].copy()
             max_steps = int(options.get("max_steps", len(path) - 1))
         else:
-            target = self._check_target(options.get("target_ned", self._default_target))
+            target = self._check_target(options["target_ned"]) if "target_ned" in options else self._default_target
             max_steps = int(options.get("max_steps", self._default_max_steps))
         term = float(options.get("termination_distance_m", self._default_term))
         start = options.get("start_state")
@@ -250,7 +254,7 @@ class EpisodeDraws:
             pert = Perturbations.from_dict(options["perturbations"])
         else:
             pert = self._dr.sample(rng) if self._dr is not None else self._default_perturbations
-        if not pert.model_options == ModelOptions():
+        if not pert.model_options == _NOMINAL_MODEL:
             model_opts = pert.model_options
         gusts = Gusts(pert.gust_std_n, pert.gust_time_constant_s, rng) if pert.gust_std_n > 0 else None
         yaw = options.get("target_yaw_rad")
@@ -302,6 +306,7 @@ class ArDroneGoToTargetEnv(gym.Env, EpisodeDraws):
         self.perturbations = self._default_perturbations
         self._link, self._gusts, self._target_yaw = CommandLink(Perturbations(), None), None, 0.0
         self._target = np.array(self._default_target)
+        self._target_xyz = tuple(self._target.tolist())  # the observation's copy: float arithmetic, no numpy
         self._path = self._path_vel = None
         self._steps = 0
         self._max_steps, self._term = self._default_max_steps, self._default_term
@@ -311,16 +316,17 @@ class ArDroneGoToTargetEnv(gym.Env, EpisodeDraws):
         super().reset(seed=seed)
         ep = self.draw_episode(self.np_random, options)
         self._target, self._path, self._path_vel = ep.target, ep.path, ep.path_velocity
+        self._target_xyz = tuple(self._target.tolist())
         self._max_steps, self._term = ep.max_steps, ep.termination_distance_m
         self.perturbations = pert = ep.perturbations
-        self.model.reset(ep.start, ep.model_options)
-        self._airborne = not self.model.on_ground()
+        self.model.reset_fast(ep.start, ep.model_options)
+        self._raw = self.model.raw_state()  # the wind set below moves nothing before the next step
+        self._airborne = not self.model.on_ground(self._raw)
         self._steps = 0
         self.builder.reset()
         self._link = CommandLink(pert, self.np_random)
         self._gusts = ep.gusts
         self._apply_wind()
-        self._raw = self.model.raw_state()
         self._target_yaw = float(self._raw[8] if ep.target_yaw_rad is None else ep.target_yaw_rad)
         obs = self._observe()
         return obs.copy(), {"distance_m": self._distance()}
@@ -334,7 +340,7 @@ class ArDroneGoToTargetEnv(gym.Env, EpisodeDraws):
         s = self._raw
         pos, vel, rates, (roll, pitch, yaw) = observed_state(self.perturbations.observation_noise, self.np_random,
                                                              s[0:3], s[3:6], s[9:12], s[6:9])
-        return self.builder.observe(pos, self._target, rotation_rows_from_euler(roll, pitch, yaw), rates, vel,
+        return self.builder.observe(pos, self._target_xyz, rotation_rows_from_euler(roll, pitch, yaw), rates, vel,
                                     yaw, self.target_velocity_ned, self._target_yaw)
 
     def _distance(self) -> float:
@@ -346,10 +352,9 @@ class ArDroneGoToTargetEnv(gym.Env, EpisodeDraws):
         a = action.tolist() if isinstance(action, np.ndarray) else list(action)
         if len(a) != 4 or isinstance(a[0], list):
             raise ValueError(f"action must have shape (4,), got {np.shape(action)}")
-        for v in a:
-            if not math.isfinite(v):
-                raise ValueError(f"action contains NaN or infinity: {a}")
-        a = [min(max(v, -1.0), 1.0) for v in a]
+        if not all(map(math.isfinite, a)):
+            raise ValueError(f"action contains NaN or infinity: {a}")
+        a = [-1.0 if v < -1.0 else 1.0 if v > 1.0 else v for v in a]  # min(max(v, -1), 1), without the calls
         flown = self._link.send(a)
         self.model.step_unchecked(C.action_to_pwm_values(flown))
         self.builder.applied(a)  # the controller's previous action: what it sent (it cannot see the delay)
@@ -357,6 +362,7 @@ class ArDroneGoToTargetEnv(gym.Env, EpisodeDraws):
         self._apply_wind()
         if self._path is not None:
             self._target = self._path[min(self._steps, len(self._path) - 1)]
+            self._target_xyz = tuple(self._target.tolist())
         self._raw = s = self.model.raw_state()
         d = self._distance()
         on_ground = self.model.on_ground(s)
