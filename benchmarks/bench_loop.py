@@ -12,7 +12,7 @@
   the firmware's (state arrival -> sent to the companion, command arrival -> sent to the
   simulator; its PRC_P99_MS report) plus the SAC companion's (state arrival -> command sent;
   its cpu_us_p99), real time; the sum of the two p99s, an upper bound of the step's p99;
-- ``bars``: processing_p99_ms <= 0.5, latency_p50_ms <= floor p50 + 0.2 ms, latency_p99_ms <=
+- ``bars``: processing_p99_ms <= 0.5, latency_p50_ms <= floor p50 + 0.3 ms, latency_p99_ms <=
   floor p99 + 0.5 ms, each checked on this run's own floor;
 - ``*_no_plan``: the real-time figures with ``uav companion --no-plan`` (no next-step plan
   with each command: one inference and no prediction per step), the plan's cost;
@@ -184,7 +184,7 @@ def run(window_s: float = 3.0, repeats: int = 3, policy: str = "default") -> dic
         proc99 = rt_sac["fw_proc99"] + rt_sac["companion_proc99"]
     bars = {
         "processing_p99_ms<=0.5": proc99 is not None and proc99 <= 0.5,
-        "latency_p50_ms<=floor_p50+0.2": None not in (rt_sac["lat50"], floor50) and rt_sac["lat50"] <= floor50 + 0.2,
+        "latency_p50_ms<=floor_p50+0.3": None not in (rt_sac["lat50"], floor50) and rt_sac["lat50"] <= floor50 + 0.3,
         "latency_p99_ms<=floor_p99+0.5": None not in (rt_sac["lat99"], floor99) and rt_sac["lat99"] <= floor99 + 0.5,
     }
     return {

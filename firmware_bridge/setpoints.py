@@ -22,6 +22,14 @@ IGNORE_VELOCITY = M.POSITION_TARGET_TYPEMASK_VX_IGNORE | M.POSITION_TARGET_TYPEM
     M.POSITION_TARGET_TYPEMASK_VZ_IGNORE
 
 
+def _close(x: float, y: float) -> bool:
+    """``np.isclose(x, y)`` (rtol 1e-5, atol 1e-8; NaN never close; infinities only to themselves)."""
+    if x == y:
+        return True
+    d = abs(x - y)
+    return d <= 1e-8 + 1e-5 * abs(y) and d != math.inf
+
+
 class Refused(str):
     """Why a setpoint was refused (the limit it broke), for a STATUSTEXT."""
 
@@ -68,8 +76,12 @@ class Setpoints:
         return self.setpoint + self.setpoint_vel * max(0.0, self.state.sim_time_s - self.setpoint_time)
 
     def on_track(self) -> bool:
-        """The target in force is on the desired target (not still ramping toward a new one)."""
-        return bool(np.allclose(self.target, self.desired_target()))
+        """The target in force is on the desired target (not still ramping toward a new one):
+        ``np.allclose(target, desired_target())`` on plain floats, as numpy computes it, without
+        its ~40 us per call (it runs with every state)."""
+        dt = max(0.0, self.state.sim_time_s - self.setpoint_time)
+        return all(_close(t, s + v * dt) for t, s, v in
+                   zip(self.target.tolist(), self.setpoint.tolist(), self.setpoint_vel.tolist(), strict=True))
 
     def target_velocity(self) -> np.ndarray:
         """The velocity of the target in force: the setpoint's while on track, else 0."""
@@ -81,13 +93,18 @@ class Setpoints:
         now = self.state.sim_time_s
         dt = now - self._prev_sim_time
         self._prev_sim_time = now
-        if dt <= 0:
+        if dt <= 0 or self._at_rest():
             return
         desired = self.desired_target()
         delta = desired - self.target
         dist = math.sqrt(float(delta @ delta))
         step = (self.params["TGT_SPEED_MAX"] + math.sqrt(float(self.setpoint_vel @ self.setpoint_vel))) * dt
         self.target = desired if dist <= step else self.target + delta * (step / dist)
+
+    def _at_rest(self) -> bool:
+        """On a fixed setpoint, and there: the step would leave the target as it is (a hover's
+        every step; no numpy on the state's path)."""
+        return not any(self.setpoint_vel.tolist()) and self.target.tolist() == self.setpoint.tolist()
 
     def check(self, frame: int, type_mask: int, x: float, y: float, z: float, yaw: float,
               velocity=(0.0, 0.0, 0.0)) -> tuple[np.ndarray, np.ndarray] | Refused:

@@ -52,6 +52,9 @@ HEALTH_BITS = (MSG.MAV_SYS_STATUS_SENSOR_3D_GYRO | MSG.MAV_SYS_STATUS_SENSOR_3D_
 BATTERY_VOLTAGE_V = 12.6
 """An honest constant: the simulation models no battery, so a full 3S pack (the AR.Drone 2.0's
 11.1 V, 1000 mAh) at a fixed voltage, current and charge unknown (-1), as MAVLink allows."""
+TARGET_TYPE_MASK = (MSG.POSITION_TARGET_TYPEMASK_AX_IGNORE | MSG.POSITION_TARGET_TYPEMASK_AY_IGNORE |
+                    MSG.POSITION_TARGET_TYPEMASK_AZ_IGNORE | MSG.POSITION_TARGET_TYPEMASK_YAW_RATE_IGNORE)
+"""POSITION_TARGET_LOCAL_NED's type mask: position, velocity and yaw in force."""
 GPS_FIX_3D, GPS_SATELLITES, GPS_HDOP = 3, 12, 0.8
 """The fixed-home GPS's fix: 3D, from the simulator's position (no GPS error is modelled)."""
 
@@ -342,18 +345,16 @@ class Telemetry:
                                                      float(home[2]), [1.0, 0, 0, 0], 0, 0, 0, 0)
 
     def position_target_msg(self):
-        """The target in force: position, velocity (a moving target's feed-forward) and yaw."""
-        M = mavlink
-        mask = (M.POSITION_TARGET_TYPEMASK_AX_IGNORE | M.POSITION_TARGET_TYPEMASK_AY_IGNORE |
-                M.POSITION_TARGET_TYPEMASK_AZ_IGNORE | M.POSITION_TARGET_TYPEMASK_YAW_RATE_IGNORE)
+        """The target in force: position, velocity (a moving target's feed-forward) and yaw (it
+        goes with every state, so plain floats: no numpy scalar per field)."""
         sp = self.setpoints
         if self.status.mode == "AUTO.LAND":
-            t, v = sp.lander_target(), (0.0, 0.0, self.params["LND_SPEED"])
+            t, v = sp.lander_target().tolist(), (0.0, 0.0, self.params["LND_SPEED"])
         else:
-            t, v = sp.target, sp.target_velocity()
-        return Encoded(M.MAVLink_position_target_local_ned_message, self.state.time_boot_ms(), M.MAV_FRAME_LOCAL_NED,
-                       mask, float(t[0]), float(t[1]), float(t[2]), float(v[0]), float(v[1]), float(v[2]), 0, 0, 0,
-                       float(sp.yaw), 0)
+            t, v = sp.target.tolist(), sp.target_velocity().tolist()
+        return Encoded(mavlink.MAVLink_position_target_local_ned_message, self.state.time_boot_ms(),
+                       mavlink.MAV_FRAME_LOCAL_NED, TARGET_TYPE_MASK, float(t[0]), float(t[1]), float(t[2]),
+                       float(v[0]), float(v[1]), float(v[2]), 0, 0, 0, float(sp.yaw), 0)
 
     def servo_output(self):
         us = [int(1000 + 10 * p) if self.status.armed else 0 for p in self.status.pwm] + [0] * 12

@@ -73,6 +73,10 @@ STALL_S = 0.1
 COMMAND_WAIT_S = 0.05
 """A state's command is expected within this: until then only the failsafe check runs between
 them; after it, telemetry goes out without waiting for the command."""
+PER_PASS = 1
+"""Datagrams read from a readable socket per pass of the loop: the next select finds any other
+at once, and a second read would mostly find the socket empty, an EAGAIN exception costing as
+much as the read itself, on the state's path and the command's."""
 EVENTS_KEPT = 256
 """STATUSTEXTs kept in memory (``events``, for in-process tests and logs): the latest only."""
 
@@ -199,7 +203,7 @@ class Firmware:
             for sock in readable:
                 link = by_fd[sock.fileno()]
                 self._rx_cpu = time.thread_time()  # arrival: decoding is part of the processing
-                for msg in link.receive(only=HIL_INPUT_IDS if link is self.hil else None):
+                for msg in link.receive(PER_PASS, only=HIL_INPUT_IDS if link is self.hil else None):
                     if link is self.hil:
                         self.on_hil(msg)
                     else:
@@ -271,12 +275,12 @@ class Firmware:
             self.setpoints.restart()
             self.telemetry.restart()
         s.time_usec = msg.time_usec
-        s.position = np.array([msg.x, msg.y, msg.z], dtype=np.float64)
-        s.velocity = np.array([msg.vx, msg.vy, msg.vz], dtype=np.float64)
-        s.quaternion = np.array(msg.q, dtype=np.float64)
-        s.euler = np.array(quaternion_to_euler(s.quaternion))
-        s.rates = np.array([msg.rollspeed, msg.pitchspeed, msg.yawspeed], dtype=np.float64)
         now = s.wall = time.monotonic()
+        # the rest of the state waits until the state is on its way to the companion, unless
+        # something reads it first: connecting (rare) or the landing target (the position)
+        early = not status.sim_ever or restarted or status.sim_lost or status.mode == "AUTO.LAND"
+        if early:
+            self._take_state(msg)
         if not status.sim_ever or restarted:
             status.sim_ever = True
             status.sim_lost = False
@@ -304,6 +308,8 @@ class Firmware:
             else:
                 link.send_batch(batch)
         self._state_proc_s = time.thread_time() - self._rx_cpu
+        if not early:
+            self._take_state(msg)
         self.companion.state_sent(s.time_usec, now)
         if new_step:
             out = Outbox()
@@ -315,6 +321,15 @@ class Firmware:
             self.pending_wall = now
         else:
             self.answer_state()
+
+    def _take_state(self, msg) -> None:
+        """The state's position, velocity, attitude and rates, as the parts read them (numpy)."""
+        s = self.state
+        s.position = np.array((msg.x, msg.y, msg.z), dtype=np.float64)
+        s.velocity = np.array((msg.vx, msg.vy, msg.vz), dtype=np.float64)
+        s.quaternion = np.array(msg.q, dtype=np.float64)
+        s.euler = np.array(quaternion_to_euler(msg.q))
+        s.rates = np.array((msg.rollspeed, msg.pitchspeed, msg.yawspeed), dtype=np.float64)
 
     def _after_command(self) -> None:
         """Work off the control path, done once the simulator has its command: this step's
@@ -341,7 +356,7 @@ class Firmware:
         if not status.armed:
             pwm = np.zeros(4)
         elif companion_controls is not None:
-            pwm = C.action_to_pwm(np.asarray(companion_controls, dtype=np.float64))
+            pwm = action_pwm(companion_controls)
         elif status.mode == "AUTO.LAND":
             pwm, cut = self.lander.update(s.position, s.velocity, s.euler, s.rates)
             if cut:
@@ -353,12 +368,12 @@ class Firmware:
         else:
             pwm = self.pid.update(s.position, s.velocity, s.euler, s.rates, sp.target,
                                   sp.setpoint_vel if sp.on_track() else None, target_yaw_rad=sp.yaw)
-        status.pwm = pwm
         planned = plan is not None and status.armed  # a plan comes only with the companion's command
-        plan_pwm = C.action_to_pwm(np.asarray(plan, dtype=np.float64)) if planned else None
+        plan_pwm = action_pwm(plan) if planned else None
         fields = motor_command_fields(s.time_usec, pwm, plan_pwm, armed=status.armed)
         self.hil.send_raw(pack_fast(self.hil.mav, mavlink.MAVLink_hil_actuator_controls_message, *fields))
         self._cmd_sent_cpu = time.thread_time()
+        status.pwm = np.asarray(pwm, dtype=np.float64)
         self.last_answer_companion = companion_controls is not None
         # the next state tells the companion what flew this step when it was not its own command;
         # a disarmed step flew nothing (the companion starts afresh, as an episode does)
@@ -373,6 +388,12 @@ class Firmware:
         if controls is not None and self.pending_time_usec is not None and msg.time_usec == self.pending_time_usec:
             self.answer_state(companion_controls=controls, plan=finite_plan(msg.controls))
             self.companion.processing_s.add(self._state_proc_s + self._cmd_sent_cpu - self._rx_cpu)
+
+
+def action_pwm(action) -> list[float]:
+    """:func:`flightsim.constants.action_to_pwm` (clipped to [-1, 1]) on plain floats, the same
+    values without numpy's ~7 us for four of them (the command's path)."""
+    return C.action_to_pwm_values([min(max(float(a), -1.0), 1.0) for a in action])
 
 
 def main(cfg: FirmwareConfig) -> None:

@@ -154,13 +154,14 @@ class Companion:
         answer = [float(a) for a in action]
         answer += self.next_action(msg, answer) if self.plan else NO_PLAN
         self._send(msg.time_usec, answer)
+        sent_cpu, sent_t = time.thread_time(), time.perf_counter()  # the command is out: the rest is bookkeeping
         b.applied(action)
         self.last_time_usec = msg.time_usec
         self.last_answer = answer
         self.stats.answered += 1
         self.stats.inference_us.add((t2 - t1) * 1e6)
-        self.stats.loop_us.add((time.perf_counter() - t0) * 1e6)
-        self.stats.cpu_us.add((time.thread_time() - self._rx_cpu) * 1e6)
+        self.stats.loop_us.add((sent_t - t0) * 1e6)
+        self.stats.cpu_us.add((sent_cpu - self._rx_cpu) * 1e6)
 
     def next_action(self, msg, action: list[float]) -> list[float]:
         """The plan: the action for the state predicted one step after ``msg`` with ``action``
@@ -209,7 +210,7 @@ class Companion:
             if r:
                 self._rx_t = time.perf_counter()  # arrival: decoding is part of the processing
                 self._rx_cpu = time.thread_time()
-                for msg in self.link.receive(only=COMPANION_INPUT_IDS):
+                for msg in self.link.receive(1, only=COMPANION_INPUT_IDS):  # a second read: an EAGAIN exception
                     self.on_message(msg)
             now = time.monotonic()
             if now - self._last_hb > 1.0 and self.link.peer is not None:

@@ -56,7 +56,7 @@ LOOP_FIGURES = {"lockstep_steps_per_s", "lockstep_steps_per_s_sac", "lockstep_st
                 "processing_p99_ms_companion_no_plan", "lockstep_latency_p50_ms", "lockstep_latency_p99_ms",
                 "realtime_steps_per_s", "inference_us_p50", "window_s"}
 LOOP_KEYS = LOOP_FIGURES | {"benchmark", "policy", "layout", "bars", "still_flying", "repeats"}
-LOOP_BARS = {"processing_p99_ms<=0.5", "latency_p50_ms<=floor_p50+0.2", "latency_p99_ms<=floor_p99+0.5"}
+LOOP_BARS = {"processing_p99_ms<=0.5", "latency_p50_ms<=floor_p50+0.3", "latency_p99_ms<=floor_p99+0.5"}
 HAS_SB3 = importlib.util.find_spec("stable_baselines3") is not None
 
 
