@@ -56,3 +56,18 @@ def test_wrong_arguments_are_one_line_errors_with_exit_2(tmp_path):
     (tmp_path / "list.json").write_text("[1, 2]")
     _usage_error(_uav("bars", str(tmp_path / "list.json")), "not `uav eval all` output")
     _usage_error(_uav("robustness"), "give --policy")
+
+
+def test_a_protocol_shows_the_best_classical_controller_beside_the_firmware_pid_and_flies_on_the_twin(tmp_path):
+    out = tmp_path / "robustness.json"
+    r = _uav("robustness", "--policy", "paper", "--simulator", "twin", "--json", str(out))
+    assert r.returncode == 0, r.stderr[-2000:]
+    head = next(line for line in r.stdout.splitlines() if line.startswith("robustness"))
+    assert head.split()[-4:] == ["sac", "best-classical", "pid", "paper"], head
+    data = json.loads(out.read_text())
+    assert data["simulator"] == "twin" and set(data["others"]) == {"best-classical", "pid"}
+    best, pid = data["others"]["best-classical"], data["others"]["pid"]
+    # the best classical controller is the better one (JSBSim: 0.140 m against 0.164 m)
+    assert best["survived"] == pid["survived"] == 216 and best["mean_distance_m"] < pid["mean_distance_m"]
+    _usage_error(_uav("robustness", "--controller", "lqr"), "unknown controller 'lqr'; valid: best-classical, pid")
+    _usage_error(_uav("robustness", "--controller", "pid", "--simulator", "gazebo"), "unknown simulator 'gazebo'")

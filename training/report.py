@@ -16,13 +16,13 @@ from training import protocols as P
 def robustness_table(rows: dict[str, dict]) -> str:
     """rows: agent name -> robustness summary."""
     paper = P.PAPER_ROBUSTNESS
-    head = f"{'robustness (216 starts)':<26}" + "".join(f"{n:>12}" for n in rows) + f"{'paper':>12}"
+    head = f"{'robustness (216 starts)':<26}" + "".join(f"{n:>16}" for n in rows) + f"{'paper':>12}"
     lines = [head, "-" * len(head)]
     for key, label in (("survived", "survived"), ("mean_distance_m", "mean dist [m]"),
                        ("median_final_distance_m", "median final [m]"), ("mean_eval_return", "mean eval return"),
                        ("median_eval_return", "median eval return"), ("std_eval_return", "std eval return"),
                        ("min_eval_return", "min eval return")):
-        vals = "".join(f"{_fmt(r.get(key)):>12}" for r in rows.values())
+        vals = "".join(f"{_fmt(r.get(key)):>16}" for r in rows.values())
         pv = paper.get(key, None)
         pv_s = f"~{pv:.2f}" if key == "mean_distance_m" else ("n/a" if pv is None else _fmt(pv))  # read off its plot
         lines.append(f"{label:<26}{vals}{pv_s:>12}")
@@ -31,7 +31,7 @@ def robustness_table(rows: dict[str, dict]) -> str:
 
 def trajectories_table(rows: dict[str, list[dict]]) -> str:
     names = list(rows)
-    head = f"{'trajectory':<16}{'speed':>6}" + "".join(f"{n + ' [m]':>14}" for n in names) + f"{'paper [m]':>12}"
+    head = f"{'trajectory':<16}{'speed':>6}" + "".join(f"{n + ' [m]':>20}" for n in names) + f"{'paper [m]':>12}"
     lines = [head, "-" * len(head)]
     first = rows[names[0]]
     for i, t in enumerate(first):
@@ -39,7 +39,7 @@ def trajectories_table(rows: dict[str, list[dict]]) -> str:
         for n in names:
             r = rows[n][i]
             mark = "" if r["survived"] else " x"
-            vals += f"{r['mean_distance_m']:>12.3f}{mark:<2}"
+            vals += f"{r['mean_distance_m']:>18.3f}{mark:<2}"
         lines.append(f"{t['path']:<16}{t['speed_mps']:>6.1f}{vals}{t['paper_mean_distance_m']:>12.2f}")
     lines.append("(x: aborted beyond 3.2 m)")
     return "\n".join(lines)
@@ -141,13 +141,13 @@ def model_error_table(rows: dict[str, dict[str, dict]]) -> str:
     """rows: agent -> perturbation -> summary (216 starts each)."""
     names = list(rows)
     perts = list(next(iter(rows.values())))
-    head = f"{'model error (216 starts)':<26}" + "".join(f"{n + ' surv / mean / med fin':>30}" for n in names)
+    head = f"{'model error (216 starts)':<26}" + "".join(f"{n + ' surv/mean/med':>30}" for n in names)
     lines = [head, "-" * len(head)]
     for p in perts:
         cells = ""
         for n in names:
             r = rows[n][p]
-            cells += f"{r['survived']:>10d} / {r['mean_distance_m']:6.3f} / {r['median_final_distance_m']:6.3f}"
+            cells += f"{r['survived']:>12d} / {r['mean_distance_m']:6.3f} / {r['median_final_distance_m']:6.3f}"
         lines.append(f"{p:<26}{cells}")
     lines.append("(survived of 216; mean distance [m]; median final distance [m])")
     return "\n".join(lines)
@@ -157,18 +157,18 @@ def envelope_table(rows: dict[str, dict]) -> str:
     """rows: agent -> envelope summary (with by_heading_deg / by_tilt_deg bins)."""
     names = list(rows)
     first = rows[names[0]]
-    head = f"{'envelope':<26}" + "".join(f"{n:>14}" for n in names)
+    head = f"{'envelope':<26}" + "".join(f"{n:>16}" for n in names)
     lines = [head, "-" * len(head)]
-    lines.append(f"{'survived':<26}" + "".join(f"{r['survived']:>9d}/{r['episodes']:<4d}" for r in rows.values()))
-    lines.append(f"{'survival rate':<26}" + "".join(f"{100 * r['survival_rate']:>13.1f}%" for r in rows.values()))
-    lines.append(f"{'median final dist [m]':<26}" + "".join(f"{r['median_final_distance_m']:>14.3f}"
+    lines.append(f"{'survived':<26}" + "".join(f"{r['survived']:>11d}/{r['episodes']:<4d}" for r in rows.values()))
+    lines.append(f"{'survival rate':<26}" + "".join(f"{100 * r['survival_rate']:>15.1f}%" for r in rows.values()))
+    lines.append(f"{'median final dist [m]':<26}" + "".join(f"{r['median_final_distance_m']:>16.3f}"
                                                            for r in rows.values()))
     for key, label in (("by_heading_deg", "|heading|"), ("by_tilt_deg", "tilt")):
         for i, b in enumerate(first[key]):
             cells = ""
             for r in rows.values():
                 bb = r[key][i]
-                cells += f"{bb['survived']:>9d}/{bb['episodes']:<4d}"
+                cells += f"{bb['survived']:>11d}/{bb['episodes']:<4d}"
             lines.append(f"{label + ' ' + str(b['from']) + '-' + str(b['to']) + ' deg':<26}{cells}")
     return "\n".join(lines)
 
