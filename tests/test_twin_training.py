@@ -138,3 +138,21 @@ def test_a_twin_run_is_judged_on_jsbsim(tmp_path):
     assert json.loads((tmp_path / "config.json").read_text())["simulator"] == "twin"
     with pytest.raises(ValueError, match="simulator"):
         SACConfig.from_dict({"simulator": "gazebo"})
+
+
+def test_noisy_and_lossy_protocols_are_seeded_and_the_same_on_both_simulators():
+    """Spec i draws its noise and lost commands from seed i: a protocol's figures repeat from run
+    to run (they did not before: one rerun of 'command loss 20%' survived 214 of 216) and the twin
+    draws the same as JSBSim."""
+    errors = E.model_errors()
+    agent = E.PolicyAgent(load_actor("paper"))
+    for name in ("noise 1 cm, 0.05 rad/s", "command loss 20%"):
+        specs = [E.EpisodeSpec(s, {**E.PAPER_EPISODE, "perturbations": errors[name]})
+                 for s in robustness_start_states()[::27]]
+        first, again = (E.run_episodes(agent, specs, parallel=len(specs)) for _ in range(2))
+        twin = E.run_episodes(agent, specs, simulator="twin")
+        for a, b, c in zip(first, again, twin, strict=True):
+            assert np.array_equal(a.distances, b.distances), name
+            assert a.steps == c.steps and np.abs(a.distances - c.distances).max() < 1e-5, name
+        other = E.run_episodes(agent, specs, parallel=len(specs), seed=100)
+        assert any(not np.array_equal(a.distances, b.distances) for a, b in zip(first, other, strict=True))

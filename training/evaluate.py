@@ -82,17 +82,20 @@ def make_env(agent, **kwargs) -> ArDroneGoToTargetEnv:
 
 
 def run_episodes(agent, specs: list[EpisodeSpec], parallel: int = 24, record: bool = False,
-                 env_pool: list | None = None, make=None, simulator: str = "jsbsim") -> list[EpisodeResult]:
+                 env_pool: list | None = None, make=None, simulator: str = "jsbsim",
+                 seed: int = 0) -> list[EpisodeResult]:
     """Run every spec to its end (termination or truncation), ``parallel`` at a time.
 
     ``make``: a factory of (possibly wrapped) Gymnasium envs; default :func:`make_env`.
-    ``simulator`` 'twin': all specs at once on the twin (no ``record``: a trace reads JSBSim)."""
+    ``simulator`` 'twin': all specs at once on the twin (no ``record``: a trace reads JSBSim).
+    Spec i's episode is reset with seed ``seed + i`` (on either simulator), so what it draws --
+    observation noise, lost commands -- is the same in every run."""
     if simulator not in SIMULATORS:
         raise ValueError(f"unknown simulator {simulator!r}; valid: {list(SIMULATORS)}")
     if simulator == "twin":
         if record:
             raise ValueError("record=True needs the JSBSim simulator (a trace reads its model)")
-        return run_episodes_on_twin(agent, specs)
+        return run_episodes_on_twin(agent, specs, seed)
     results: list[EpisodeResult | None] = [None] * len(specs)
     n = min(parallel, len(specs))
     layout = getattr(agent, "observation", "paper")
@@ -113,7 +116,7 @@ def run_episodes(agent, specs: list[EpisodeSpec], parallel: int = 24, record: bo
         spec = specs[idx]
         opts = dict(spec.options)
         opts["start_state"] = spec.start
-        obs[slot], info = envs[slot].reset(options=opts)
+        obs[slot], info = envs[slot].reset(seed=seed + idx, options=opts)
         agent.reset(slot, envs[slot])
         dists[slot] = []
         rets[slot] = 0.0
@@ -142,14 +145,15 @@ def run_episodes(agent, specs: list[EpisodeSpec], parallel: int = 24, record: bo
     return results  # type: ignore[return-value]
 
 
-def run_episodes_on_twin(agent, specs: list[EpisodeSpec]) -> list[EpisodeResult]:
-    """:func:`run_episodes` on the twin: one vehicle per spec, stepped together; a vehicle's
-    result is its first episode (the vector env's autoreset after it is ignored)."""
+def run_episodes_on_twin(agent, specs: list[EpisodeSpec], seed: int = 0) -> list[EpisodeResult]:
+    """:func:`run_episodes` on the twin: one vehicle per spec, stepped together (vehicle i seeded
+    ``seed + i``, as JSBSim's episode i); a vehicle's result is its first episode (the vector
+    env's autoreset after it is ignored)."""
     from training.twin_env import TwinGoToTargetVectorEnv
 
     n = len(specs)
     env = TwinGoToTargetVectorEnv(n, observation=getattr(agent, "observation", "paper"))
-    obs, _ = env.reset(options={"start_states": [s.start for s in specs],
+    obs, _ = env.reset(seed=seed, options={"start_states": [s.start for s in specs],
                                 "vehicles": [dict(s.options) for s in specs]})
     for i in range(n):
         agent.reset(i, env.setpoints[i])
