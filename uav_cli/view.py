@@ -22,6 +22,8 @@ def view_cmd(
     save: Path = typer.Option(None, "--save", help="write the recording to FILE.rrd (also with --web/--spawn)"),
     tlog: Path = typer.Option(None, "--tlog", help="convert this recorded tlog instead of listening"),
     tlog_out: Path = typer.Option(None, "--tlog-out", help="also record the raw telemetry as a tlog"),
+    ulog: Path = typer.Option(None, "--ulog", help="also write the flight as a PX4 ULog FILE.ulg (Flight Review, "
+                                                   "PlotJuggler, pyulog); with --tlog alone, only that"),
     duration: float = typer.Option(None, help="stop after N seconds (default: until Ctrl-C); with --tlog --web, "
                                              "how long to keep serving"),
     plot_window: float = typer.Option(None, "--plot-window", help="live: the plots scroll, showing the last S "
@@ -31,6 +33,7 @@ def view_cmd(
                                                                  "links (as given to `uav sim`)"),
 ) -> None:
     """Rerun telemetry: the drone, target, trail, motor PWM, rates, position, distance, events on sim time."""
+    import os
     import signal
     import time
 
@@ -38,12 +41,15 @@ def view_cmd(
     from mavlink_links import signing_key as derive
     from mavlink_links.launch import ProcessGroup
 
-    if not (spawn or web or save):
-        usage_error("choose at least one of --spawn, --web, --save FILE.rrd")
+    if not (spawn or web or save or ulog):
+        usage_error("choose at least one of --spawn, --web, --save FILE.rrd, --ulog FILE.ulg")
     if plot_window is not None and not (plot_window >= 0.0):
         usage_error(f"--plot-window must be >= 0 s, got {plot_window}")
     if tlog is not None and not tlog.is_file():
         usage_error(f"tlog not found: {tlog}")  # before any .rrd is created
+    if tlog is not None and not (spawn or web or save):  # a tlog to a .ulg: no Rerun recording
+        _write_ulog(tlog, ulog)
+        return
     if web:
         check_tcp_ports_free([web_port, grpc_port])
     group = ProcessGroup(new_session=False)  # in our process group: whoever kills `uav view` kills the viewer too
@@ -51,7 +57,9 @@ def view_cmd(
     signal.signal(signal.SIGTERM, lambda *_: stop.append(1))
     try:
         server = sources.WebViewer(web_port, grpc_port, group) if web else None
-        rec = sources.new_recording(spawn=spawn, save=save, grpc_url=server.grpc_url if server else None)
+        # --ulog alone: the Rerun recording goes nowhere (not into memory for the whole flight)
+        sink = save if (save or spawn or web) else Path(os.devnull)
+        rec = sources.new_recording(spawn=spawn, save=sink, grpc_url=server.grpc_url if server else None)
         if server is not None:
             typer.echo(f"Rerun web viewer: {server.url}", err=True)
         if tlog is not None:
@@ -63,13 +71,18 @@ def view_cmd(
                 usage_error(f"cannot read tlog {tlog}: {exc}")
             rec.flush()
             typer.echo(f"{n} messages from {tlog}" + (f" -> {save}" if save else ""))
+            if ulog is not None:
+                _write_ulog(tlog, ulog)
             if server is not None:  # keep serving what was converted
                 deadline = None if duration is None else time.monotonic() + duration
                 while not stop and (deadline is None or time.monotonic() < deadline) and group.alive("rerun-web"):
                     time.sleep(0.2)
             return
         window_s = recording.PLOT_WINDOW_S if plot_window is None else plot_window or None
-        live = sources.LiveRecorder(port, rec, tlog_out, derive(signing_key) if signing_key else None,
+        raw = tlog_out
+        if ulog is not None and raw is None:  # the .ulg is written from a tlog: record one beside it, then drop it
+            raw = ulog.with_name(ulog.name + ".tlog")
+        live = sources.LiveRecorder(port, rec, raw, derive(signing_key) if signing_key else None,
                                     plot_window_s=window_s)
         signal.signal(signal.SIGTERM, lambda *_: live._stop.set())
         try:
@@ -77,6 +90,10 @@ def view_cmd(
         finally:
             live.stop()
             rec.flush()
+            if ulog is not None:  # also after Ctrl-C, the usual end of a live view
+                _write_ulog(raw, ulog)
+                if tlog_out is None:
+                    raw.unlink(missing_ok=True)
         typer.echo(f"recorded {live.recorder.rows} positions" + (f" -> {save}" if save else ""))
     except KeyboardInterrupt:
         pass
@@ -84,3 +101,15 @@ def view_cmd(
         refuse(str(exc))
     finally:
         group.stop()
+
+
+def _write_ulog(tlog: Path, ulg: Path) -> None:
+    """The tlog's flight as a ULog (:func:`gcs.ulog.tlog_to_ulog`), one line saying what it holds."""
+    from gcs.ulog import tlog_to_ulog
+
+    try:
+        counts = tlog_to_ulog(tlog, ulg)
+    except Exception as exc:
+        ulg.unlink(missing_ok=True)
+        usage_error(f"cannot convert tlog {tlog} to ULog: {exc}")
+    typer.echo(f"{tlog} -> {ulg}: " + ", ".join(f"{k} {v}" for k, v in counts.items()))
