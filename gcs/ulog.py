@@ -255,8 +255,11 @@ def read_tlog(tlog: Path) -> list:
 def tlog_to_ulog(tlog: Path, ulg: Path) -> dict[str, int]:
     """Write ``tlog``'s flight as the ULog ``ulg``; returns the rows written per topic (and
     'logged' for the STATUSTEXTs).  A topic's samples whose vehicle time goes back (a vehicle
-    that restarted within the tlog) are left out, so each topic's timestamps are monotonic."""
+    that restarted within the tlog) are left out, so each topic's timestamps are monotonic.
+    ValueError if the tlog holds nothing from the vehicle."""
     msgs = read_tlog(tlog)
+    if not msgs:  # an empty .ulg would open as a flight of nothing
+        raise ValueError(f"no messages from the vehicle (system {VEHICLE_SYSID}) in {tlog}")
     conv = _Converter()
     rows: list[tuple[str, int, list]] = []
     events: list[tuple[int, int, str]] = []

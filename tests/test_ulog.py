@@ -156,6 +156,16 @@ def test_a_tlog_converts_by_the_cli_to_the_same_bytes(flight, tmp_path):
     assert out.read_bytes() == ulg.read_bytes()  # live and replayed: one conversion, deterministic
 
 
+def test_a_tlog_without_the_vehicle_is_refused_and_leaves_no_ulog(tmp_path):
+    junk = tmp_path / "junk.tlog"
+    junk.write_bytes(bytes(range(256)) * 8)
+    out = tmp_path / "junk.ulg"
+    r = subprocess.run(UAV + ["view", "--tlog", str(junk), "--ulog", str(out)], cwd=ROOT, capture_output=True,
+                       text=True, timeout=60)
+    assert r.returncode == 2 and "no messages from the vehicle" in r.stderr, r.stderr
+    assert not out.exists()
+
+
 def test_the_writer_round_trips_through_pyulog(tmp_path):
     """The format's parts by hand: header, flag bits, formats with arrays, info, a parameter in each
     section, data, a logged message; pyulog reads back what was written."""
