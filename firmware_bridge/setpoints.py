@@ -1,6 +1,13 @@
 """The firmware's setpoints: validation (finite, geofence, floor), frames, and the target in
 force, which moves toward the last accepted setpoint at a limited speed.
 
+A streamed path is a moving target: each setpoint is a position and velocity stamped with the
+vehicle time (``time_boot_ms``) the position is for, and the target is ``p + v * (now - stamp)``
+at every control step.  A ground station streams ahead of the vehicle's clock (it cannot keep
+up with a lockstep vehicle otherwise): a setpoint stamped in the future waits in a queue and
+takes over at its stamp, so the target moves on without a jump when the next one arrives, and
+keeps extrapolating the last one if the stream lags.
+
 A part with its own state: it reads the vehicle's state, home and the parameters it is given,
 and answers a refused setpoint with the reason (the loop tells the ground station).
 """
@@ -20,6 +27,13 @@ IGNORE_POSITION = M.POSITION_TARGET_TYPEMASK_X_IGNORE | M.POSITION_TARGET_TYPEMA
     M.POSITION_TARGET_TYPEMASK_Z_IGNORE
 IGNORE_VELOCITY = M.POSITION_TARGET_TYPEMASK_VX_IGNORE | M.POSITION_TARGET_TYPEMASK_VY_IGNORE | \
     M.POSITION_TARGET_TYPEMASK_VZ_IGNORE
+
+
+SETPOINT_AHEAD_MAX_S = 2.0
+"""How far ahead of the vehicle's clock a setpoint may be stamped and still wait for its time
+(a ground station streams ~1 s ahead); beyond that it is flown at once, as an unstamped one."""
+SETPOINT_QUEUE_MAX = 256
+"""Future setpoints kept at most (a stream at 200 Hz, 1 s ahead, fits); the latest stamped are kept."""
 
 
 def _close(x: float, y: float) -> bool:
@@ -55,13 +69,18 @@ class Setpoints:
         self.has_yaw = False
         """The heading came with a setpoint; else hold the one the controller in charge took over."""
         self._prev_sim_time = 0.0
+        self.queued: list[tuple[float, np.ndarray, np.ndarray, float | None]] = []
+        """Setpoints stamped ahead of the vehicle's clock, by stamp: (stamp s, position, velocity,
+        yaw or None); each takes over at its stamp."""
 
     def restart(self) -> None:
         """A new vehicle (the simulator restarted): its clock begins again."""
         self._prev_sim_time = 0.0
+        self.queued.clear()
 
     def hold_at(self, position) -> None:
-        """A fixed setpoint (no velocity), from now."""
+        """A fixed setpoint (no velocity), from now (a stream's queued setpoints are dropped)."""
+        self.queued.clear()
         self.setpoint = np.asarray(position, dtype=np.float64).copy()
         self.setpoint_vel = np.zeros(3)
         self.setpoint_time = self.state.sim_time_s
@@ -93,6 +112,8 @@ class Setpoints:
         now = self.state.sim_time_s
         dt = now - self._prev_sim_time
         self._prev_sim_time = now
+        if self.queued and self.queued[0][0] <= now:
+            self._take_queued(now)
         if dt <= 0 or self._at_rest():
             return
         desired = self.desired_target()
@@ -100,6 +121,26 @@ class Setpoints:
         dist = math.sqrt(float(delta @ delta))
         step = (self.params["TGT_SPEED_MAX"] + math.sqrt(float(self.setpoint_vel @ self.setpoint_vel))) * dt
         self.target = desired if dist <= step else self.target + delta * (step / dist)
+
+    def _take_queued(self, now: float) -> None:
+        """The latest queued setpoint whose stamp has come is the one in force (the earlier are past)."""
+        i = 0
+        while i < len(self.queued) and self.queued[i][0] <= now:
+            i += 1
+        stamp, tgt, vel, yaw = self.queued[i - 1]
+        del self.queued[:i]
+        self._fly(tgt, vel, stamp, yaw)
+
+    def _fly(self, tgt: np.ndarray, vel: np.ndarray, stamp: float, yaw: float | None) -> None:
+        """The setpoint in force from now: ``tgt`` at vehicle time ``stamp``, moving at ``vel``."""
+        self.setpoint = tgt
+        self.setpoint_vel = vel
+        self.setpoint_time = stamp
+        if not self.status.armed:
+            self.target = tgt.copy()
+        if yaw is not None:
+            self.yaw = yaw
+            self.has_yaw = True
 
     def _at_rest(self) -> bool:
         """On a fixed setpoint, and there: the step would leave the target as it is (a hover's
@@ -150,17 +191,30 @@ class Setpoints:
         if isinstance(checked, Refused):
             return checked
         tgt, vel = checked
-        self.setpoint = tgt
-        self.setpoint_vel = vel
+        heading = None
+        if math.isfinite(yaw) and not type_mask & M.POSITION_TARGET_TYPEMASK_YAW_IGNORE:
+            heading = math.atan2(math.sin(yaw), math.cos(yaw))
+        self.since_arm = True
         now = self.state.sim_time_s
         stamp = time_boot_ms / 1000.0
-        self.setpoint_time = stamp if 0 < stamp <= now + 1.0 else now
-        self.since_arm = True
-        if not self.status.armed:
-            self.target = tgt.copy()
-        if math.isfinite(yaw) and not type_mask & M.POSITION_TARGET_TYPEMASK_YAW_IGNORE:
-            self.yaw = math.atan2(math.sin(yaw), math.cos(yaw))
-            self.has_yaw = True
+        if now < stamp <= now + SETPOINT_AHEAD_MAX_S:  # a stream ahead of the clock: wait for its time
+            q = self.queued
+            i = len(q)
+            while i and q[i - 1][0] >= stamp:  # in stamp order (a stream's come in order: no search)
+                i -= 1
+            if i < len(q) and q[i][0] == stamp:
+                q[i] = (stamp, tgt, vel, heading)  # the same instant again: the newer one
+            else:
+                q.insert(i, (stamp, tgt, vel, heading))
+            del q[:max(0, len(q) - SETPOINT_QUEUE_MAX)]
+            return None
+        if 0 < stamp <= now:  # for a time that has come: extrapolated from then, later ones still wait
+            while self.queued and self.queued[0][0] <= stamp:
+                del self.queued[0]
+        else:  # unstamped (or too far ahead): from now, and a stream's queue is over
+            stamp = now
+            self.queued.clear()
+        self._fly(tgt, vel, stamp, heading)
         return None
 
     def lander_target(self) -> np.ndarray:

@@ -31,6 +31,14 @@ VEHICLE = (VEHICLE_SYSID, FIRMWARE_COMPID)
 SETPOINT_STREAM_S = 0.1
 """A held OFFBOARD setpoint is re-sent this often (wall clock): well inside COM_OF_LOSS_T."""
 
+TRACK_AHEAD_S = 1.0
+"""A streamed path is sent this far ahead of the vehicle's clock (vehicle time): each setpoint
+waits on the vehicle for its stamp, so a ground station that falls behind a lockstep vehicle
+(up to ~1 s at its fastest) still hands over every setpoint before its time."""
+TRACK_TOLERANCE_M = 0.001
+"""A streamed path includes, besides one point per stream period, each point where the last
+one's extrapolation would be further off than this: a corner is streamed where it is."""
+
 RESULT_NAMES = {v: k.replace("MAV_RESULT_", "") for k, v in vars(mavlink).items() if k.startswith("MAV_RESULT_")
                 and isinstance(v, int)}
 
@@ -265,25 +273,41 @@ class VehicleClient:
         self.command(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, msg_id, 1e6 / hz if hz > 0 else -1)
 
     def track(self, positions: np.ndarray, velocities: np.ndarray, dt: float = CONTROL_DT_S, tolerance_m: float = 0.1,
-              timeout_s: float = 300.0) -> dict:
+              timeout_s: float = 300.0, period_s: float | None = None) -> dict:
         """Go to the path's start, then stream it in the vehicle's time; returns tracking figures.
 
-        Setpoints carry the path velocity so the vehicle extrapolates between them; distances are
-        sampled from LOCAL_POSITION_NED (asked at the control rate) against the path at that time.
+        Each setpoint is a path point's position and velocity stamped with the vehicle time it is
+        for, sent ``TRACK_AHEAD_S`` ahead: the vehicle flies ``p + v * (now - stamp)`` from each
+        stamp to the next, the environment's moving target at every control step, whatever the
+        stream's period (``period_s``, default every point) and however far behind the vehicle
+        this client reads.  Distances are sampled from LOCAL_POSITION_NED (asked at the control
+        rate) against the path at that time (``distances_m``, one per step, NaN where missed).
         """
+        sent_at = stream_points(positions, velocities, dt, period_s or dt)
         self.set_message_interval(mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED, 1.0 / dt)
+        # the target in force at the same rate: held between 2 Hz reports, a moving one would
+        # look to lag the drone by up to speed / 2 Hz (a saw-tooth in a recording's distance)
+        self.set_message_interval(mavlink.MAVLINK_MSG_ID_POSITION_TARGET_LOCAL_NED, 1.0 / dt)
         self.goto(positions[0], tolerance_m=tolerance_m, settle_s=1.0)
         before = self.mode()
         if before not in ("OFFBOARD", "POSCTL"):  # a setpoint stream is OFFBOARD's (PX4), begun with one
             self.send_setpoint(positions[0])
             self.set_mode("OFFBOARD")
         self.pump(0.05)
-        t0 = self.sim_time_ms()
+        ahead = int(round(TRACK_AHEAD_S / dt))
+        # the path begins ahead of the clock too, on a vehicle holding its start: not in the past
+        # of a vehicle this client reads late, where its first setpoint would jump the target on
+        t0 = self.sim_time_ms() + int(round(ahead * dt * 1000))
         steps = len(positions) - 1
-        dists: dict[int, float] = {}
+        dists = np.full(steps, np.nan)
         deadline = time.monotonic() + timeout_s
-        last_sent = -1
+        n_sent = 0
+        k = 0
         while time.monotonic() < deadline:
+            while n_sent < len(sent_at) and sent_at[n_sent] <= k + ahead:
+                i = sent_at[n_sent]
+                self.send_setpoint(positions[i], velocities[i], t0 + int(round(i * dt * 1000)))
+                n_sent += 1
             m = self.pump(0.002, until=lambda m: m.get_type() == "LOCAL_POSITION_NED")
             if m is None:
                 continue
@@ -292,21 +316,19 @@ class VehicleClient:
             k = int(round((m.time_boot_ms - t0) / (dt * 1000)))
             if 0 < k <= steps:
                 pos = np.array([m.x, m.y, m.z])
-                dists[k] = float(np.linalg.norm(pos - positions[k]))
+                dists[k - 1] = float(np.linalg.norm(pos - positions[k]))
             if k >= steps:
                 break
-            nxt = max(0, k)
-            if nxt != last_sent:
-                self.send_setpoint(positions[nxt], velocities[nxt], t0 + int(round(nxt * dt * 1000)))
-                last_sent = nxt
         else:
             raise GcsError("timeout while tracking")
         self.send_setpoint(positions[-1])
         if before == "AUTO.LOITER":  # back to holding (where the stream ended), as it was
             self.set_mode(before)
-        vals = np.array(list(dists.values()))
-        return {"steps": steps, "samples": len(vals), "mean_distance_m": float(vals.mean()) if len(vals) else math.nan,
-                "max_distance_m": float(vals.max()) if len(vals) else math.nan}
+        vals = dists[np.isfinite(dists)]
+        return {"steps": steps, "samples": len(vals), "setpoints": len(sent_at),
+                "mean_distance_m": float(vals.mean()) if len(vals) else math.nan,
+                "max_distance_m": float(vals.max()) if len(vals) else math.nan,
+                "distances_m": [None if math.isnan(d) else d for d in dists.tolist()]}
 
     # ------------------------------------------------------------------ parameters
     def params_list(self, timeout_s: float = 5.0) -> dict[str, float]:
@@ -375,6 +397,21 @@ class VehicleClient:
         if self.snap.statustexts:
             lines.append("events    " + " | ".join(self.snap.statustexts[-4:]))
         return lines
+
+
+def stream_points(positions: np.ndarray, velocities: np.ndarray, dt: float, period_s: float) -> list[int]:
+    """The path points a stream sends: one per ``period_s``, and each point where extrapolating
+    the last one sent (``p + v * t``, as the vehicle does) would miss it by more than
+    ``TRACK_TOLERANCE_M`` (a corner, a curve): between them the vehicle's target stays within
+    that of the path at every step."""
+    every = max(1, int(round(period_s / dt)))
+    out = [0]
+    for i in range(1, len(positions)):
+        j = out[-1]
+        off = positions[j] + velocities[j] * ((i - j) * dt) - positions[i]
+        if i - j >= every or float(np.sqrt(off @ off)) > TRACK_TOLERANCE_M:
+            out.append(i)
+    return out
 
 
 def _state_name(s: int) -> str:

@@ -103,6 +103,34 @@ def _ned(p) -> str:
     return "(" + ", ".join(f"{float(v):+.2f}" for v in p) + ")"
 
 
+def read_tlog(tlog: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A flight's (t, position), (t, target in force) per LOCAL_POSITION_NED and (t, PWM x4), from its tlog.
+
+    The target is the last POSITION_TARGET_LOCAL_NED (held): a streamed path asks for it at the
+    control rate (``VehicleClient.track``), else at 2 Hz (TEL_RATE_TGT) a moving target would
+    lag by up to half a second, a saw-tooth of speed / rate in the distance that no vehicle flew."""
+    from mavlink_links import mavutil
+
+    log = mavutil.mavlink_connection(str(tlog), dialect="common")
+    pos, tgt, pwm = [], [], []
+    while True:
+        m = log.recv_match(type=["LOCAL_POSITION_NED", "POSITION_TARGET_LOCAL_NED", "ACTUATOR_OUTPUT_STATUS"])
+        if m is None:
+            break
+        if m.get_type() == "LOCAL_POSITION_NED":
+            pos.append((m.time_boot_ms / 1000, m.x, m.y, m.z))
+        elif m.get_type() == "POSITION_TARGET_LOCAL_NED":
+            tgt.append((m.time_boot_ms / 1000, m.x, m.y, m.z))
+        else:
+            pwm.append((m.time_usec / 1e6, *m.actuator[:4]))
+    pos_a, tgt_a = np.array(pos).reshape(-1, 4), np.array(tgt).reshape(-1, 4)
+    # by vehicle time, not arrival: a step's target may come after its position in the log
+    i = np.searchsorted(tgt_a[:, 0], pos_a[:, 0], side="right") - 1
+    has = i >= 0
+    at = np.column_stack([pos_a[has, 0], tgt_a[i[has], 1:]])
+    return pos_a, at, np.array(pwm)
+
+
 def summarise_tlog(tlog: Path, png: Path) -> None:
     """A PNG of the flight from the tlog: position vs target, distance, motor PWM."""
     import matplotlib
@@ -110,24 +138,7 @@ def summarise_tlog(tlog: Path, png: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from mavlink_links import mavutil
-
-    log = mavutil.mavlink_connection(str(tlog), dialect="common")
-    pos, tgt, pwm = [], [], []
-    last_tgt = None
-    while True:
-        m = log.recv_match(type=["LOCAL_POSITION_NED", "POSITION_TARGET_LOCAL_NED", "ACTUATOR_OUTPUT_STATUS"])
-        if m is None:
-            break
-        if m.get_type() == "LOCAL_POSITION_NED":
-            pos.append((m.time_boot_ms / 1000, m.x, m.y, m.z))
-            if last_tgt is not None:
-                tgt.append((m.time_boot_ms / 1000, *last_tgt))
-        elif m.get_type() == "POSITION_TARGET_LOCAL_NED":
-            last_tgt = (m.x, m.y, m.z)
-        else:
-            pwm.append((m.time_usec / 1e6, *m.actuator[:4]))
-    pos_a, tgt_a, pwm_a = np.array(pos), np.array(tgt), np.array(pwm)
+    pos_a, tgt_a, pwm_a = read_tlog(tlog)
     fig, axes = plt.subplots(2, 2, figsize=(12, 7))
     ax = axes[0, 0]
     if len(pos_a):
