@@ -15,6 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from flightsim import constants as C
+from gcs.ulog import tlog_to_ulog
 from mavlink_links import free_udp_port
 from mavlink_links.launch import UAV, ProcessGroup
 
@@ -94,8 +95,10 @@ def run_demo(out: Path, policy: str = "default", spawn: bool = False, lockstep: 
     result["wall_s"] = round(time.monotonic() - t0, 1)
     png = out / "flight.png"
     summarise_tlog(tlog, png)
-    result.update(rrd=str(rrd), tlog=str(tlog), png=str(png))
-    echo(f"wrote {rrd}, {tlog}, {png}")
+    ulg = out / "flight.ulg"
+    tlog_to_ulog(tlog, ulg)  # the same flight for PX4's tools (Flight Review, PlotJuggler, pyulog)
+    result.update(rrd=str(rrd), tlog=str(tlog), png=str(png), ulg=str(ulg))
+    echo(f"wrote {rrd}, {tlog}, {ulg}, {png}")
     return result
 
 

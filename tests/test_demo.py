@@ -31,8 +31,13 @@ def test_demo_flies_with_the_companion_and_writes_a_recording_that_reads_back(de
     assert result["landed"] and result["goto_error_m"] < 0.1
     assert result["controller"] == "sac" and result["mode_after_takeoff"] == "AUTO.LOITER"
     assert result["companion_alive"] and not result["failsafe"]
-    for name in ("flight.rrd", "flight.tlog", "flight.png"):
+    for name in ("flight.rrd", "flight.tlog", "flight.png", "flight.ulg"):
         assert (out / name).stat().st_size > 1000
+    from pyulog import ULog  # the demo's flight as PX4's tools read it
+
+    topics = {d.name for d in ULog(str(out / "flight.ulg")).data_list}
+    assert {"vehicle_local_position", "vehicle_attitude", "vehicle_angular_velocity", "actuator_motors",
+            "vehicle_status", "trajectory_setpoint"} <= topics
     counts = rrd_row_counts(out / "flight.rrd")
     log = mavutil.mavlink_connection(str(out / "flight.tlog"), dialect="common")
     n_pos = n_act = 0
