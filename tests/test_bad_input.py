@@ -74,6 +74,7 @@ def test_a_torch_file_that_runs_code_is_refused(tmp_path):
 def test_track_speed_must_be_finite():
     _one_line_error(_uav("gcs", "track", "square", "--speed", "inf"), 2, "--speed must be a finite number")
     _one_line_error(_uav("gcs", "track", "square", "--speed", "nan"), 2, "--speed must be a finite number")
+    _one_line_error(_uav("gcs", "track", "square", "--period", "0"), 2, "--period must be a finite number > 0")
 
 
 def test_sim_start_must_be_finite_and_is_checked_before_anything_starts():

@@ -175,7 +175,8 @@ def test_gcs_track_square_matches_the_in_process_evaluation(stack, tmp_path):
     stack.start_companion("paper")
     _takeoff(stack)
     out = tmp_path / "track.json"
-    r = stack.gcs_cli("track", "square", "--speed", "0.2", "--json", str(out), timeout=300)
+    # a setpoint every 0.5 s of vehicle time (and at each corner): the vehicle extrapolates between
+    r = stack.gcs_cli("track", "square", "--speed", "0.2", "--period", "0.5", "--json", str(out), timeout=300)
     assert r.returncode == 0, r.stderr + r.stdout
     res = json.loads(out.read_text())
     c = VehicleClient(stack.gcs)

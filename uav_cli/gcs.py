@@ -122,6 +122,10 @@ def gcs_goto(x: float, y: float, z: float,
 @command("track")
 def gcs_track(path: str = typer.Argument(..., help="line | square | sine (the paper's paths)"),
               speed: float = typer.Option(0.2, help="m/s"),
+              period: float = typer.Option(None, "--period", help="s of vehicle time between streamed setpoints "
+                                                                   "(default: every control step; the vehicle "
+                                                                   "extrapolates between them, corners are "
+                                                                   "always sent)"),
               json_path: Path = typer.Option(None, "--json", help="write the tracking figures here")) -> None:
     """Stream a paper path as a moving target in the vehicle's time; print the tracking error."""
     from flightsim.constants import CONTROL_DT_S
@@ -131,12 +135,14 @@ def gcs_track(path: str = typer.Argument(..., help="line | square | sine (the pa
         usage_error(f"unknown path {path!r}; valid: {list(PATHS)}")
     if not (math.isfinite(speed) and speed > 0):
         usage_error(f"--speed must be a finite number > 0 m/s, got {speed}")
+    if period is not None and not (math.isfinite(period) and period > 0):
+        usage_error(f"--period must be a finite number > 0 s, got {period}")
     # the paper's horizon at its two speeds, else one pass along the path
     steps = TRAJECTORY_STEPS.get((path, speed)) or int(path_length_m(path) / (speed * CONTROL_DT_S))
     traj = trajectory(path, speed, steps)
 
     def go(c):
-        res = c.track(traj.positions_ned, traj.velocities_ned)
+        res = c.track(traj.positions_ned, traj.velocities_ned, period_s=period)
         res.update(path=path, speed_mps=speed)
         write_json(json_path, res)
         return (f"{path} at {speed} m/s: mean distance {res['mean_distance_m']:.3f} m, max "
