@@ -19,14 +19,7 @@ import numpy as np
 
 from flightsim.constants import ACTION_SIZE, MOTOR_NAMES, PWM_MAX, PWM_MIN, PWM_PER_ACTION
 from policy.actor import NumpyActor
-from policy.observation import (
-    INTEGRAL_DECAY,
-    INTEGRAL_LIMIT_M_S,
-    INTEGRAL_ZONE_M,
-    OBSERVATION_LAYOUT,
-    OBSERVATION_VERSIONS,
-    observation_size,
-)
+from policy.observation import OBSERVATION_LAYOUT, OBSERVATION_MEANINGS, OBSERVATION_VERSIONS, observation_size
 
 FORMATS = {"onnx": ".onnx", "c": ".c"}
 """Export format -> the suffix its file must have (``load_actor`` recognises an ONNX actor by it)."""
@@ -39,21 +32,6 @@ EXPORT_VERSION = 1
 MARKER_KEY = "uav_actor_export_version"
 """The metadata key that says an ONNX file is an actor exported here."""
 
-PART_MEANINGS = {
-    "relative_position_ned": "drone position minus target position, NED, m",
-    "rotation_matrix": "body(FRD)->world(NED) rotation matrix, row-major: R[i][j] at start + 3*i + j",
-    "body_rates": "body rates p, q, r, FRD, rad/s",
-    "velocity_ned": "velocity, NED, m/s",
-    "previous_action": "the action flown the previous control step, in [-1, 1], motor order",
-    "target_velocity_ned": "target velocity, NED, m/s (0 for a fixed target)",
-    "heading_error_sin_cos": "(sin, cos) of (target yaw - yaw)",
-    "position_error_integral": (f"integral of (drone - target) position, m*s, per axis clipped to "
-                                f"+-{INTEGRAL_LIMIT_M_S:g}; accumulates only within {INTEGRAL_ZONE_M:g} m of the "
-                                f"target, shrinks by x{INTEGRAL_DECAY:g} per step outside; 0 when this controller "
-                                f"takes over"),
-}
-"""What each part of ``policy.observation.OBSERVATION_LAYOUT`` holds, written into exported files
-(a test pins that every part has one)."""
 ACTION_MAP = (f"pwm = (action + 1) * {PWM_PER_ACTION:g}{f' + {PWM_MIN:g}' if PWM_MIN else ''}, action clipped "
               f"to [-1, 1] (PWM {PWM_MIN:g}..{PWM_MAX:g} %; flightsim.constants.action_to_pwm)")
 MOTOR_ORDER = ", ".join(f"{i} {name}" for i, name in enumerate(MOTOR_NAMES))
@@ -105,7 +83,7 @@ def describe(actor: NumpyActor, source: str) -> dict[str, str]:
         "observation_version": str(meta["observation_version"]),
         "observation_size": str(actor.obs_size),
         "observation_parts": json.dumps({name: list(span) for name, span in parts.items()}),
-        "observation_meanings": json.dumps({name: PART_MEANINGS.get(name, "see policy/observation.py")
+        "observation_meanings": json.dumps({name: OBSERVATION_MEANINGS[name]
                                             for name in parts}),
         "action_map": ACTION_MAP,
         "motor_order": MOTOR_ORDER,

@@ -50,6 +50,21 @@ OBSERVATION_LAYOUT = {
 }
 """Part name -> its values: the paper's layout is the parts up to ``previous_action``, the
 general one all of them (the slices every reader and the builder below use)."""
+OBSERVATION_MEANINGS = {
+    "relative_position_ned": "drone position minus target position, NED, m",
+    "rotation_matrix": "body(FRD)->world(NED) rotation matrix, row-major: R[i][j] at start + 3*i + j",
+    "body_rates": "body rates p, q, r, FRD, rad/s",
+    "velocity_ned": "velocity, NED, m/s",
+    "previous_action": "the action flown the previous control step, in [-1, 1], motor order",
+    "target_velocity_ned": "target velocity, NED, m/s (0 for a fixed target)",
+    "heading_error_sin_cos": "(sin, cos) of (target yaw - yaw)",
+    "position_error_integral": (f"integral of (drone - target) position, m*s, per axis clipped to "
+                                f"+-{INTEGRAL_LIMIT_M_S:g}; accumulates only within {INTEGRAL_ZONE_M:g} m of the "
+                                f"target, shrinks by x{INTEGRAL_DECAY:g} per step outside; 0 when this controller "
+                                f"takes over"),
+}
+"""What each part of OBSERVATION_LAYOUT holds, in words (policy.export writes it into exported
+files; a test pins that every part has one)."""
 _L = OBSERVATION_LAYOUT
 OBSERVATION_SIZES = {"paper": _L["previous_action"].stop, "general": _L["position_error_integral"].stop}
 """Layout name -> size.  "paper" is the paper's reference-code observation."""

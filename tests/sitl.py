@@ -13,7 +13,10 @@ from mavlink_links import free_udp_port
 from mavlink_links.launch import UAV, ProcessGroup
 
 ROOT = Path(__file__).resolve().parents[1]
-__all__ = ["ROOT", "UAV", "Stack", "holds", "wait_until"]
+__all__ = ["ROOT", "UAV", "Stack", "env_rollout", "holds", "offboard_flight", "wait_until"]
+
+PARITY_STEPS = 250
+"""The parity flights' length: 12.5 s of vehicle time from a tilted start to the target."""
 
 
 def wait_until(cond: Callable, timeout_s: float, what: str | Callable[[], str], poll_s: float = 0.05):
@@ -232,3 +235,49 @@ def _as_fast_as_it_answers(args) -> list[str]:
     if "--realtime" not in args and "--speed-factor" not in args:
         args += ["--speed-factor", "max"]
     return args
+
+
+def env_rollout(actor, start, target, steps: int = PARITY_STEPS):
+    """(steps, 3) NED positions of ``actor`` flying ArDroneGoToTarget-v0 in process from ``start``
+    (x, y, z, roll, pitch, yaw) to ``target``: the reference a MAVLink parity flight must match."""
+    import numpy as np
+
+    from flightsim.model import state_at
+    from training.env import ArDroneGoToTargetEnv
+
+    env = ArDroneGoToTargetEnv(observation=actor.observation)
+    obs, _ = env.reset(options={"start_state": state_at(start[:3], euler=start[3:]), "target_ned": target})
+    ref = []
+    for _ in range(steps):
+        obs, _, term, _, _ = env.step(actor.act(obs))
+        ref.append(env.model.raw_state()[0:3])
+        assert not term
+    return np.array(ref)
+
+
+def offboard_flight(stack: Stack, policy: str, start, target, steps: int = PARITY_STEPS):
+    """The same flight over MAVLink: the lockstep simulator held at ``start``, the companion flying
+    ``policy`` in OFFBOARD to ``target``; its (steps, 3) positions, one per control step of vehicle
+    time, and the ground-station client (still connected)."""
+    import numpy as np
+
+    from gcs.client import VehicleClient
+    from mavlink_links import mavlink
+
+    stack.start_sim("--start", ",".join(str(v) for v in start))
+    stack.start_companion(policy)
+    c = VehicleClient(stack.gcs, timeout_s=20)
+    c.set_message_interval(mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED, 20.0)  # every control step
+    c.send_setpoint(target)
+    c.pump(1.5)  # the companion is up and answering the held start state
+    c.set_mode("OFFBOARD")
+    samples: dict = {}
+
+    def take(m):
+        if m.get_type() == "LOCAL_POSITION_NED" and m.time_boot_ms > 0:
+            samples[int(round(m.time_boot_ms / 50))] = np.array([m.x, m.y, m.z])
+        return len(samples) >= steps and max(samples) >= steps
+
+    c.arm()
+    c.pump(60.0, until=take)
+    return np.array([samples[k] for k in range(1, steps + 1)]), c

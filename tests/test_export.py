@@ -17,9 +17,15 @@ import pytest
 from flightsim.constants import MOTOR_NAMES
 from flightsim.frames import rotation_rows_from_euler
 from policy.actor import SHIPPED, load_actor
-from policy.export import PART_MEANINGS, observation_parts, weights_digest, write_c, write_onnx
-from policy.observation import INTEGRAL_LIMIT_M_S, OBSERVATION_LAYOUT, OBSERVATION_VERSIONS, observation_size
-from tests.sitl import ROOT, UAV
+from policy.export import observation_parts, weights_digest, write_c, write_onnx
+from policy.observation import (
+    INTEGRAL_LIMIT_M_S,
+    OBSERVATION_LAYOUT,
+    OBSERVATION_MEANINGS,
+    OBSERVATION_VERSIONS,
+    observation_size,
+)
+from tests.sitl import ROOT, UAV, env_rollout, offboard_flight
 
 POLICIES = ("default", "paper", "wide")
 PARITY_TOL = 1e-5
@@ -189,7 +195,7 @@ def test_c_header_documents_every_part_the_action_map_and_the_motors(exports):
 
 
 def test_every_observation_part_has_a_meaning_for_the_exports():
-    assert set(PART_MEANINGS) == set(OBSERVATION_LAYOUT)
+    assert set(OBSERVATION_MEANINGS) == set(OBSERVATION_LAYOUT)
 
 
 @needs_ort
@@ -270,38 +276,12 @@ def test_an_onnx_companion_flies_the_mavlink_flight_of_the_numpy_actor_within_1m
     """``uav companion --policy FILE.onnx`` in the lockstep SITL loop: 250 steps from a tilted
     start to the target, beside the in-process rollout of the numpy actor (tests/test_sitl.py's
     parity flight, the policy swapped for its export)."""
-    from flightsim.model import state_at
-    from gcs.client import VehicleClient
-    from mavlink_links import mavlink
-    from training.env import ArDroneGoToTargetEnv
-
     start, target = (0.6, -0.4, -1.2, 0.15, -0.1, 0.3), (0.0, 0.0, -1.7)
     actor, onnx_path, _ = exports["default"]
-    env = ArDroneGoToTargetEnv(observation=actor.observation)
-    obs, _ = env.reset(options={"start_state": state_at(start[:3], euler=start[3:]), "target_ned": target})
-    ref = []
-    for _ in range(250):
-        obs, _, term, _, _ = env.step(actor.act(obs))
-        ref.append(env.model.raw_state()[0:3])
-        assert not term
-    stack.start_sim("--start", ",".join(str(v) for v in start))
-    stack.start_companion(str(onnx_path))
-    c = VehicleClient(stack.gcs, timeout_s=20)
-    c.set_message_interval(mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED, 20.0)  # every control step
-    c.send_setpoint(target)
-    c.pump(1.5)
-    c.set_mode("OFFBOARD")
-    samples: dict[int, np.ndarray] = {}
-
-    def take(m):
-        if m.get_type() == "LOCAL_POSITION_NED" and m.time_boot_ms > 0:
-            samples[int(round(m.time_boot_ms / 50))] = np.array([m.x, m.y, m.z])
-        return len(samples) >= 250 and max(samples) >= 250
-
-    c.arm()
-    c.pump(60.0, until=take)
+    ref = env_rollout(actor, start, target)
+    got, _ = offboard_flight(stack, str(onnx_path), start, target)
     assert stack.alive("companion") and "policy " + str(onnx_path) in stack.log("companion"), stack.log("companion")
-    err = np.linalg.norm(np.array([samples[k] for k in range(1, 251)]) - np.array(ref), axis=1)
+    err = np.linalg.norm(got - ref, axis=1)
     print(f"onnx companion vs numpy rollout: max deviation {err.max() * 1000:.4f} mm", file=sys.stderr)
     assert err.max() < 1e-3, f"max deviation {err.max() * 1000:.3f} mm at step {int(err.argmax()) + 1}"
     assert np.linalg.norm(ref[-1] - np.array(target)) < 0.2

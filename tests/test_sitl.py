@@ -11,7 +11,7 @@ import pytest
 
 from gcs.client import VehicleClient
 from mavlink_links import mavlink
-from tests.sitl import ROOT, UAV
+from tests.sitl import ROOT, UAV, env_rollout, offboard_flight
 
 START = (0.6, -0.4, -1.2, 0.15, -0.1, 0.3)  # NED m, roll/pitch/yaw rad
 TARGET = (0.0, 0.0, -1.7)
@@ -22,38 +22,11 @@ def test_parity_mavlink_flight_matches_the_environment_within_1mm(stack, policy)
     """Same policy, same start: the lockstep MAVLink flight and the in-process rollout agree, for
     each observation layout (the general one adds target velocity, heading error and the error
     integral, built by the companion from the vehicle's messages)."""
-    from flightsim.model import state_at
     from policy.actor import load_actor
-    from training.env import ArDroneGoToTargetEnv
 
-    actor = load_actor(policy)
-    env = ArDroneGoToTargetEnv(observation=actor.observation)
-    obs, _ = env.reset(options={"start_state": state_at(START[:3], euler=START[3:]), "target_ned": TARGET})
-    ref = []
-    for _ in range(250):
-        obs, _, term, _, _ = env.step(actor.act(obs))
-        ref.append(env.model.raw_state()[0:3])
-        assert not term
-    ref = np.array(ref)
-
-    stack.start_sim("--start", ",".join(str(v) for v in START))
-    stack.start_companion(policy)
-    c = VehicleClient(stack.gcs, timeout_s=20)
-    c.set_message_interval(mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED, 20.0)  # every control step
-    c.send_setpoint(TARGET)
-    c.pump(1.5)  # the companion is up and answering the held start state
-    c.set_mode("OFFBOARD")
-    samples: dict[int, np.ndarray] = {}
-
-    def take(m):
-        if m.get_type() == "LOCAL_POSITION_NED" and m.time_boot_ms > 0:
-            samples[int(round(m.time_boot_ms / 50))] = np.array([m.x, m.y, m.z])
-        return len(samples) >= 250 and max(samples) >= 250
-
-    c.arm()
-    c.pump(60.0, until=take)
+    ref = env_rollout(load_actor(policy), START, TARGET)
+    got, c = offboard_flight(stack, policy, START, TARGET)
     _companion_flew(stack, c)
-    got = np.array([samples[k] for k in range(1, 251)])
     err = np.linalg.norm(got - ref, axis=1)
     assert err.max() < 1e-3, f"max deviation {err.max() * 1000:.3f} mm at step {int(err.argmax()) + 1}"
     assert np.linalg.norm(ref[-1] - TARGET) < 0.2  # and it flew to the target
