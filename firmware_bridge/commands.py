@@ -16,6 +16,7 @@ import time
 import numpy as np
 
 from firmware_bridge.controller import CascadedController, LandingController
+from firmware_bridge.mission import Mission, takeoff_done
 from firmware_bridge.params import Params
 from firmware_bridge.setpoints import Setpoints
 from firmware_bridge.status import Outbox, VehicleState, VehicleStatus
@@ -46,8 +47,20 @@ def prearm_failure(state: VehicleState, status: VehicleStatus, params: Params, n
 
 
 def companion_flies(status: VehicleStatus, params: Params) -> bool:
-    """The companion's motor commands fly the vehicle (its modes, CTRL_SRC 0, armed)."""
-    return status.armed and status.mode in COMPANION_MODES and params["CTRL_SRC"] == 0
+    """The companion's motor commands fly the vehicle (its modes and a mission between takeoff and
+    landing, CTRL_SRC 0, armed)."""
+    return status.armed and params["CTRL_SRC"] == 0 and (
+        status.mode in COMPANION_MODES or (status.mode == "AUTO.MISSION" and status.mission_phase == "fly"))
+
+
+def baseline_lands(status: VehicleStatus) -> bool:
+    """The baseline's lander flies: AUTO.LAND, or a mission's land item."""
+    return status.mode == "AUTO.LAND" or (status.mode == "AUTO.MISSION" and status.mission_phase == "land")
+
+
+def baseline_takes_off(status: VehicleStatus) -> bool:
+    """The baseline climbs from the ground: AUTO.TAKEOFF, or a mission's takeoff item."""
+    return status.mode == "AUTO.TAKEOFF" or (status.mode == "AUTO.MISSION" and status.mission_phase == "takeoff")
 
 
 def command_ack(msg, result: int):
@@ -56,8 +69,9 @@ def command_ack(msg, result: int):
 
 class Commander:
     def __init__(self, params: Params, state: VehicleState, status: VehicleStatus, setpoints: Setpoints,
-                 pid: CascadedController, lander: LandingController):
+                 pid: CascadedController, lander: LandingController, mission: Mission | None = None):
         self.params = params
+        self.mission = mission if mission is not None else Mission(params, state, status, setpoints, pid, lander)
         self.state = state
         self.status = status
         self.setpoints = setpoints
@@ -200,6 +214,13 @@ class Commander:
             self.reposition(msg, p, ack, companion_alive, out)
         elif cmd == M.MAV_CMD_NAV_RETURN_TO_LAUNCH:
             ack(self.set_mode("AUTO.RTL", True, companion_alive, out))
+        elif cmd == M.MAV_CMD_MISSION_START:  # param1: the first item (PX4's), else the one in force
+            first = p[0]
+            if math.isfinite(first) and 0 < first < len(self.mission.items) and self.status.mode != "AUTO.MISSION":
+                self.mission.current = int(first)
+            ack(self.set_mode("AUTO.MISSION", True, companion_alive, out))
+        elif cmd == M.MAV_CMD_DO_SET_MISSION_CURRENT:
+            ack(self.mission.set_current(int(finite_or(p[0], -1)), out))
         else:
             out.reply(command_ack(msg, M.MAV_RESULT_UNSUPPORTED))
 
@@ -281,7 +302,9 @@ class Commander:
         self.offboard_pending = None
         if status.landed:  # the target in force is where it landed, not the last airborne setpoint
             self.setpoints.hold_here(np.array([self.state.position[0], self.state.position[1], status.home[2]]))
-        if status.mode in ("AUTO.LAND", "AUTO.TAKEOFF"):
+        if status.mode == "AUTO.MISSION":
+            self.mission.disarmed(out)
+        if status.mode in ("AUTO.LAND", "AUTO.TAKEOFF", "AUTO.MISSION"):
             status.mode = "POSCTL"
         out.text(f"disarmed ({why})")
         out.status_changed()  # motors off now, not at the simulator's re-publish
@@ -292,6 +315,11 @@ class Commander:
             return False
         if mode == status.mode:
             return True
+        if mode == "AUTO.MISSION":
+            refused = self.mission.refusal(companion_alive)
+            if refused is not None:
+                out.warn(refused)
+                return False
         if mode in COMPANION_MODES and status.armed and self.params["CTRL_SRC"] == 0 and not companion_alive:
             if not status.landed:
                 out.warn(f"{mode} refused: no companion")
@@ -309,17 +337,19 @@ class Commander:
             height = max(status.height(self.state), self.params["RTL_RETURN_ALT"])
             sp.hold_at(np.array([self.state.position[0], self.state.position[1], status.home[2] - height]))
         if mode == "AUTO.LAND":
-            self.lander.reset()
-            self.lander.ground_z_ned = status.home[2]
-            self.lander.descent_speed_mps = self.params["LND_SPEED"]
+            self.lander.begin(status.home[2], self.params["LND_SPEED"])
         if mode == "AUTO.TAKEOFF" and status.mode != "AUTO.TAKEOFF":
             self.pid.reset()
-        if mode in COMPANION_MODES or mode == "POSCTL":
+        if mode in COMPANION_MODES or mode in ("POSCTL", "AUTO.MISSION"):
             status.failsafe = False  # a ground station took control back
-            if status.mode in BASELINE_MODES:
-                sp.hold_here(sp.target.copy() if status.mode == "AUTO.TAKEOFF" else self.state.position.copy())
-        if (mode in COMPANION_MODES) != (status.mode in COMPANION_MODES) and not sp.has_yaw:
+            if status.mode in BASELINE_MODES or baseline_lands(status) or baseline_takes_off(status):
+                climbing = baseline_takes_off(status)
+                sp.hold_here(sp.target.copy() if climbing else self.state.position.copy())
+        was_companion = status.mode in COMPANION_MODES or status.mode == "AUTO.MISSION"
+        if (mode in COMPANION_MODES or mode == "AUTO.MISSION") != was_companion and not sp.has_yaw:
             sp.yaw = float(self.state.euler[2])  # PX4: hold the heading the new controller found
+        if status.mode == "AUTO.MISSION":
+            self.mission.leave(out)
         status.mode = mode
         self._pending_told = False
         if mode == "OFFBOARD" and self.offboard_pending is not None:  # the stream's latest: flown from now
@@ -328,6 +358,10 @@ class Commander:
         if announce:
             out.text(f"mode {mode}")
         out.status_changed()  # clients see the change now, not at the next 1 Hz beat
+        if mode == "AUTO.MISSION":
+            then = self.mission.begin(out)
+            if then is not None:
+                self.set_mode(then, True, companion_alive, out)
         return True
 
     def failsafe(self, out: Outbox) -> None:
@@ -346,14 +380,17 @@ class Commander:
         if status.height(s) > 0.15 and status.armed:
             status.landed = False
         if status.mode == "AUTO.TAKEOFF" and status.armed:
-            goal = status.home[2] - self.takeoff_alt
-            if abs(s.position[2] - goal) < 0.1 and np.linalg.norm(s.velocity) < 0.3:
+            if takeoff_done(s, status.home[2] - self.takeoff_alt):
                 out.text("takeoff complete")
                 nxt = "AUTO.LOITER" if (self.params["CTRL_SRC"] == 1 or companion_alive) else "POSCTL"
                 self.setpoints.hold_at(self.setpoints.target.copy())
                 self.set_mode(nxt, True, companion_alive, out)
         if status.mode == "AUTO.RTL" and status.armed:
             self.return_to_launch_step(out)
+        if status.mode == "AUTO.MISSION" and status.armed:
+            then = self.mission.step(companion_alive, out)
+            if then is not None:
+                self.set_mode(then, True, companion_alive, out)
 
     def return_to_launch_step(self, out: Outbox) -> None:
         """AUTO.RTL, flown by the baseline as PX4's navigator does: climb to RTL_RETURN_ALT (or

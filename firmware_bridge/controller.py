@@ -239,6 +239,15 @@ class LandingController:
         self._still_s = 0.0
         self.landed = False
 
+    def begin(self, ground_z_ned: float, descent_speed_mps: float, hold_xy=None) -> None:
+        """A landing begins (AUTO.LAND, a mission's land item): onto ``ground_z_ned`` at this speed,
+        over ``hold_xy`` (north, east; default: where the vehicle is at the first update)."""
+        self.reset()
+        self.ground_z_ned = ground_z_ned
+        self.descent_speed_mps = descent_speed_mps
+        if hold_xy is not None:
+            self._hold_xy = np.asarray(hold_xy, dtype=np.float64).copy()
+
     def update(self, position_ned, velocity_ned, euler_rad, body_rates) -> tuple[np.ndarray, bool]:
         """Returns (pwm, cut): cut once touchdown is detected (the firmware then disarms)."""
         if self.landed:

@@ -44,6 +44,20 @@ def _close(x: float, y: float) -> bool:
     return d <= 1e-8 + 1e-5 * abs(y) and d != math.inf
 
 
+def geofence_breach(params: Params, home: np.ndarray, position: np.ndarray, floor: bool = True) -> str | None:
+    """The geofence limit a NED position breaks, named (``12.0 m > GF_MAX_ALT 10 m``), or None:
+    the one check for setpoints and mission items (``floor=False``: a landing point, on the ground)."""
+    height = float(home[2] - position[2])
+    radius = math.hypot(position[0] - home[0], position[1] - home[1])
+    if floor and height < params["GF_FLOOR"]:
+        return f"{height:.2f} m below GF_FLOOR {params['GF_FLOOR']:g} m"
+    if height > params["GF_MAX_ALT"]:
+        return f"{height:.1f} m > GF_MAX_ALT {params['GF_MAX_ALT']:g} m"
+    if radius > params["GF_RADIUS"]:
+        return f"{radius:.1f} m > GF_RADIUS {params['GF_RADIUS']:g} m"
+    return None
+
+
 class Refused(str):
     """Why a setpoint was refused (the limit it broke), for a STATUSTEXT."""
 
@@ -89,6 +103,25 @@ class Setpoints:
         """Hold at ``position`` with the target in force there at once (no ramp)."""
         self.hold_at(position)
         self.target = self.setpoint.copy()
+
+    def fly_leg(self, end, speed_mps: float) -> float:
+        """A mission leg: the target in force moves from where it is to ``end`` in a straight line
+        at ``speed_mps`` and stops there, as a streamed path does (a moving setpoint from now, the
+        end queued at its arrival): the companion sees the leg's velocity, not a jump.  Returns
+        the leg's duration (s of vehicle time)."""
+        end = np.asarray(end, dtype=np.float64).copy()
+        start = self.target.copy()
+        length = float(np.linalg.norm(end - start))
+        self.since_arm = True
+        if length < 1e-6 or speed_mps <= 0:
+            self.hold_at(end)
+            return 0.0
+        duration = length / speed_mps
+        now = self.state.sim_time_s
+        self.queued.clear()
+        self._fly(start, (end - start) / duration, now, None)
+        self.queued.append((now + duration, end, np.zeros(3), None))
+        return duration
 
     def desired_target(self) -> np.ndarray:
         """The setpoint extrapolated to now with its velocity (a moving target streamed by a GCS)."""
@@ -166,16 +199,9 @@ class Setpoints:
             tgt = p + np.array([c * x - s * y, s * x + c * y, z])
         else:
             return Refused(f"setpoint refused: frame {frame} unsupported")
-        home = self.status.home
-        height = home[2] - tgt[2]
-        radius = math.hypot(tgt[0] - home[0], tgt[1] - home[1])
-        limits = self.params
-        if height < limits["GF_FLOOR"]:
-            return Refused(f"refused: {height:.2f} m below GF_FLOOR {limits['GF_FLOOR']:g} m")
-        if height > limits["GF_MAX_ALT"]:
-            return Refused(f"refused: {height:.1f} m > GF_MAX_ALT {limits['GF_MAX_ALT']:g} m")
-        if radius > limits["GF_RADIUS"]:
-            return Refused(f"outside geofence: {radius:.1f} m > GF_RADIUS {limits['GF_RADIUS']:g} m")
+        breach = geofence_breach(self.params, self.status.home, tgt)
+        if breach is not None:
+            return Refused(("outside geofence: " if "GF_RADIUS" in breach else "refused: ") + breach)
         vel = np.zeros(3)
         if frame == M.MAV_FRAME_LOCAL_NED and type_mask & IGNORE_VELOCITY != IGNORE_VELOCITY:
             if not all(math.isfinite(v) for v in velocity):

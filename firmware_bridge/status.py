@@ -50,6 +50,10 @@ class VehicleStatus:
     failsafe: bool = False
     """The companion-loss failsafe is flying the vehicle (until a ground station takes over)."""
     home: np.ndarray = field(default_factory=lambda: np.array([0.0, 0.0, GROUND_REST_Z_NED]))
+    mission_phase: str = ""
+    """In AUTO.MISSION, who flies the item in force (written by the mission,
+    :mod:`firmware_bridge.mission`): "takeoff" and "land" the baseline, "fly" the companion; ""
+    outside a mission."""
     sim_ever: bool = False
     sim_lost: bool = False
     pwm: np.ndarray = field(default_factory=lambda: np.zeros(4))
@@ -66,13 +70,17 @@ class Outbox:
     Entries: ``("reply", msg)`` to the link the request came on, ``("text", text, severity)``
     a STATUSTEXT to every client, ``("broadcast", msg)`` to every client, ``("status",)`` the
     status changed (a heartbeat now, and a state the companion no longer flies is answered),
-    ``("param", name)`` a parameter changed (the parts that read it are told).
+    ``("param", name)`` a parameter changed (the parts that read it are told), ``("to", peer, msg)``
+    to one client (``peer``: the link a transfer began on, an opaque token to the part).
     """
 
     entries: list[tuple] = field(default_factory=list)
 
     def reply(self, msg) -> None:
         self.entries.append(("reply", msg))
+
+    def to(self, peer, msg) -> None:
+        self.entries.append(("to", peer, msg))
 
     def text(self, text: str, severity: int = mavlink.MAV_SEVERITY_INFO) -> None:
         self.entries.append(("text", text, severity))

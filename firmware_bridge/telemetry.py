@@ -1,6 +1,7 @@
 """The firmware's telemetry: what ground stations and the API link read, at rates set by
 parameters or MAV_CMD_SET_MESSAGE_INTERVAL, batched into few datagrams; and the requests that
-only read (message intervals, REQUEST_MESSAGE, home, capabilities, TIMESYNC, the mission list).
+only read (message intervals, REQUEST_MESSAGE, home, capabilities, TIMESYNC); the mission protocol is the
+mission's (:mod:`firmware_bridge.mission`), MISSION_CURRENT goes out with the telemetry.
 
 A part (:mod:`firmware_bridge.status`): it reads the vehicle's state and status, the setpoints
 and the parameters it is given, owns its schedules and queues, and sends on the client links it
@@ -13,7 +14,16 @@ import math
 import time
 from collections import deque
 
-from firmware_bridge.commands import MODES, command_ack, command_params, finite_or, prearm_failure
+from firmware_bridge.commands import (
+    MODES,
+    baseline_lands,
+    baseline_takes_off,
+    command_ack,
+    command_params,
+    finite_or,
+    prearm_failure,
+)
+from firmware_bridge.mission import Mission
 from firmware_bridge.params import Params
 from firmware_bridge.setpoints import Setpoints
 from firmware_bridge.status import Outbox, VehicleState, VehicleStatus
@@ -39,6 +49,7 @@ DEFAULT_INTERVAL_PARAM = {
     MSG.MAVLINK_MSG_ID_SYS_STATUS: "TEL_RATE_SYS",
     MSG.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: "TEL_RATE_SYS",
     MSG.MAVLINK_MSG_ID_HOME_POSITION: "TEL_RATE_SYS",
+    MSG.MAVLINK_MSG_ID_MISSION_CURRENT: "TEL_RATE_SYS",
 }
 """Message id -> the parameter holding its rate (None: a fixed rate, :data:`FIXED_INTERVAL_S`)."""
 FIXED_INTERVAL_S = {MSG.MAVLINK_MSG_ID_HEARTBEAT: 1.0}
@@ -93,8 +104,9 @@ class RateSchedule:
 
 class Telemetry:
     def __init__(self, params: Params, state: VehicleState, status: VehicleStatus, setpoints: Setpoints,
-                 gcs_links: list[UdpLink], api_links: list[UdpLink]):
+                 gcs_links: list[UdpLink], api_links: list[UdpLink], mission: Mission | None = None):
         self.params = params
+        self.mission = mission
         self.state = state
         self.status = status
         self.setpoints = setpoints
@@ -116,9 +128,6 @@ class Telemetry:
         if t == "TIMESYNC":
             if msg.tc1 == 0:
                 out.reply(mavlink.MAVLink_timesync_message(int(time.monotonic() * 1e9), msg.ts1))
-        elif t == "MISSION_REQUEST_LIST":
-            mtype = getattr(msg, "mission_type", 0)
-            out.reply(mavlink.MAVLink_mission_count_message(msg.get_srcSystem(), msg.get_srcComponent(), 0, mtype))
         elif t in ("COMMAND_LONG", "COMMAND_INT") and msg.command in TELEMETRY_COMMANDS:
             if msg.target_system in (0, VEHICLE_SYSID):
                 self.command(msg, command_params(msg), out)
@@ -264,11 +273,17 @@ class Telemetry:
             M.MAVLINK_MSG_ID_GPS_RAW_INT: self.gps_raw,
             M.MAVLINK_MSG_ID_VFR_HUD: self.vfr_hud,
             M.MAVLINK_MSG_ID_BATTERY_STATUS: self.battery_status,
+            M.MAVLINK_MSG_ID_MISSION_CURRENT: self.mission_current,
         }
 
     def build_message(self, mid: int):
         b = self._builders.get(mid)
         return None if b is None else b()
+
+    def mission_current(self):
+        if self.mission is None:
+            return mavlink.MAVLink_mission_current_message(0, 65535, mavlink.MISSION_STATE_NO_MISSION, 2)
+        return self.mission.mission_current_msg()
 
     def sys_status(self):
         """Sensor health, the geofence (healthy: inside it) and the pre-arm check (healthy: armable),
@@ -348,7 +363,7 @@ class Telemetry:
         """The target in force: position, velocity (a moving target's feed-forward) and yaw (it
         goes with every state, so plain floats: no numpy scalar per field)."""
         sp = self.setpoints
-        if self.status.mode == "AUTO.LAND":
+        if baseline_lands(self.status):
             t, v = sp.lander_target().tolist(), (0.0, 0.0, self.params["LND_SPEED"])
         else:
             t, v = sp.target.tolist(), sp.target_velocity().tolist()
@@ -369,9 +384,9 @@ class Telemetry:
         st = self.status
         if st.landed or not st.armed:
             ls = M.MAV_LANDED_STATE_ON_GROUND
-        elif st.mode == "AUTO.TAKEOFF":
+        elif baseline_takes_off(st):
             ls = M.MAV_LANDED_STATE_TAKEOFF
-        elif st.mode == "AUTO.LAND":
+        elif baseline_lands(st):
             ls = M.MAV_LANDED_STATE_LANDING
         else:
             ls = M.MAV_LANDED_STATE_IN_AIR
@@ -380,7 +395,8 @@ class Telemetry:
     def autopilot_version(self):
         M = mavlink
         caps = (M.MAV_PROTOCOL_CAPABILITY_MAVLINK2 | M.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED |
-                M.MAV_PROTOCOL_CAPABILITY_COMMAND_INT | M.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT)
+                M.MAV_PROTOCOL_CAPABILITY_COMMAND_INT | M.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT |
+                M.MAV_PROTOCOL_CAPABILITY_MISSION_INT | M.MAV_PROTOCOL_CAPABILITY_MISSION_FLOAT)
         return M.MAVLink_autopilot_version_message(caps, 0x01000000, 0, 0, 0, [0] * 8, [0] * 8, [0] * 8, 0, 0, 1,
                                                    [0] * 18)
 

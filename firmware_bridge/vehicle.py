@@ -38,9 +38,18 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from firmware_bridge.commands import COMPANION_MODES, MODE_BY_CUSTOM, MODES, Commander, companion_flies
+from firmware_bridge.commands import (
+    COMPANION_MODES,
+    MODE_BY_CUSTOM,
+    MODES,
+    Commander,
+    baseline_lands,
+    baseline_takes_off,
+    companion_flies,
+)
 from firmware_bridge.companion_link import CompanionLink, finite_plan
 from firmware_bridge.controller import CascadedController, Gains, LandingController
+from firmware_bridge.mission import Mission
 from firmware_bridge.params import Params
 from firmware_bridge.setpoints import Setpoints
 from firmware_bridge.status import Outbox, VehicleState, VehicleStatus
@@ -112,8 +121,11 @@ class Firmware:
         self.setpoints = Setpoints(self.params, self.state, self.status)
         self.pid = CascadedController(gains=cfg.gains)
         self.lander = LandingController(controller=CascadedController(gains=cfg.gains))
-        self.commander = Commander(self.params, self.state, self.status, self.setpoints, self.pid, self.lander)
-        self.telemetry = Telemetry(self.params, self.state, self.status, self.setpoints, self.gcs_links, self.api)
+        self.mission = Mission(self.params, self.state, self.status, self.setpoints, self.pid, self.lander)
+        self.commander = Commander(self.params, self.state, self.status, self.setpoints, self.pid, self.lander,
+                                   self.mission)
+        self.telemetry = Telemetry(self.params, self.state, self.status, self.setpoints, self.gcs_links, self.api,
+                                   self.mission)
         self.clients = self.telemetry.clients  # ground stations, then API links: one list
         self.companion = CompanionLink(self.params, self.state, cfg.lockstep)
         # the loop's own: the state awaiting the companion's answer, who answered, the reports
@@ -139,6 +151,8 @@ class Firmware:
             if kind == "reply":
                 if link is not None:
                     link.send(entry[1])
+            elif kind == "to":
+                entry[1].send(entry[2])
             elif kind == "text":
                 self.statustext(entry[1], entry[2])
             elif kind == "broadcast":
@@ -159,7 +173,7 @@ class Firmware:
         try:
             if msg.get_type() == "SET_ACTUATOR_CONTROL_TARGET":
                 self.msg_set_actuator_control_target(link, msg)
-            elif not self.telemetry.handle(msg, out):
+            elif not (self.telemetry.handle(msg, out) or self.mission.handle(msg, out, link, time.monotonic())):
                 self.commander.handle(msg, self.companion_alive(), out)
         except (ValueError, TypeError, OverflowError) as exc:  # malformed fields: drop, keep flying
             self.events.append(f"dropped {msg.get_type()}: {exc}")
@@ -225,6 +239,7 @@ class Firmware:
                 now - self.commander.last_setpoint_wall > self.params["COM_OF_LOSS_T"]:
             out.warn("offboard setpoints lost: holding (AUTO.LOITER)")
             self.commander.set_mode("AUTO.LOITER", True, self.companion_alive(), out)
+        self.mission.tick(now, out)  # a stalled upload asks again
         self.route(out)
         if waiting:
             return
@@ -278,7 +293,7 @@ class Firmware:
         now = s.wall = time.monotonic()
         # the rest of the state waits until the state is on its way to the companion, unless
         # something reads it first: connecting (rare) or the landing target (the position)
-        early = not status.sim_ever or restarted or status.sim_lost or status.mode == "AUTO.LAND"
+        early = not status.sim_ever or restarted or status.sim_lost or baseline_lands(status)
         if early:
             self._take_state(msg)
         if not status.sim_ever or restarted:
@@ -357,13 +372,13 @@ class Firmware:
             pwm = np.zeros(4)
         elif companion_controls is not None:
             pwm = action_pwm(companion_controls)
-        elif status.mode == "AUTO.LAND":
+        elif baseline_lands(status):
             pwm, cut = self.lander.update(s.position, s.velocity, s.euler, s.rates)
             if cut:
                 status.landed = True
                 self.disarm("landed")
                 pwm = np.zeros(4)
-        elif status.landed and status.mode != "AUTO.TAKEOFF":
+        elif status.landed and not baseline_takes_off(status):
             pwm = np.zeros(4)  # armed on the ground: idle (Tr(0) per rotor, no lift)
         else:
             pwm = self.pid.update(s.position, s.velocity, s.euler, s.rates, sp.target,

@@ -39,8 +39,8 @@ def latlon_to_ned(lat_deg: float, lon_deg: float) -> tuple[float, float]:
 # Flight modes, PX4's encoding (MAVProxy and MAVSDK decode modes only for PX4 and ArduPilot):
 # custom_mode = main mode << 16 | sub mode << 24.  The one table for firmware and clients.
 PX4_MODES = {
-    "POSCTL": (3, 0), "OFFBOARD": (6, 0), "AUTO.TAKEOFF": (4, 2), "AUTO.LOITER": (4, 3), "AUTO.RTL": (4, 5),
-    "AUTO.LAND": (4, 6),
+    "POSCTL": (3, 0), "OFFBOARD": (6, 0), "AUTO.TAKEOFF": (4, 2), "AUTO.LOITER": (4, 3), "AUTO.MISSION": (4, 4),
+    "AUTO.RTL": (4, 5), "AUTO.LAND": (4, 6),
 }
 PX4_MAIN_AUTO = 4
 
