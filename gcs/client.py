@@ -13,6 +13,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from flightsim.constants import CONTROL_DT_S, MOTOR_NAMES
+from gcs.plan import PlanItem
 from mavlink_links import (
     DEFAULT_GCS_PORT,
     FIRMWARE_COMPID,
@@ -41,6 +42,12 @@ one's extrapolation would be further off than this: a corner is streamed where i
 
 RESULT_NAMES = {v: k.replace("MAV_RESULT_", "") for k, v in vars(mavlink).items() if k.startswith("MAV_RESULT_")
                 and isinstance(v, int)}
+MISSION_RESULT_NAMES = {e: v.name.replace("MAV_MISSION_", "") for e, v in mavlink.enums["MAV_MISSION_RESULT"].items()}
+MISSION_COUNT_RETRY_S = 1.0
+"""An upload's MISSION_COUNT is sent again after this long without a request (then the vehicle
+asks again for any item it is missing)."""
+MISSION_END_MODES = ("AUTO.LOITER", "AUTO.RTL")
+"""Modes a mission hands over to by itself: its end (holding), an RTL item."""
 
 
 class GcsError(RuntimeError):
@@ -329,6 +336,121 @@ class VehicleClient:
                 "mean_distance_m": float(vals.mean()) if len(vals) else math.nan,
                 "max_distance_m": float(vals.max()) if len(vals) else math.nan,
                 "distances_m": [None if math.isnan(d) else d for d in dists.tolist()]}
+
+    # ------------------------------------------------------------------ missions
+    def upload_mission(self, items: list[PlanItem], timeout_s: float = 15.0) -> None:
+        """The mission protocol's upload: MISSION_COUNT, then each item the vehicle asks for
+        (MISSION_ITEM_INT, or MISSION_ITEM for a legacy MISSION_REQUEST) until its MISSION_ACK; a
+        refusal raises with the vehicle's reason (the item and the limit)."""
+        n_text = len(self.snap.statustexts)
+        mav = self.conn.mav
+
+        def for_us(m) -> bool:
+            return m.get_type() in ("MISSION_REQUEST_INT", "MISSION_REQUEST", "MISSION_ACK") and \
+                getattr(m, "mission_type", 0) == mavlink.MAV_MISSION_TYPE_MISSION
+
+        mav.mission_count_send(*VEHICLE, len(items), mavlink.MAV_MISSION_TYPE_MISSION)
+        deadline = time.monotonic() + timeout_s
+        last_heard, asked = time.monotonic(), False
+        while time.monotonic() < deadline:
+            m = self.pump(0.2, until=for_us)
+            if m is None:
+                if not asked and time.monotonic() - last_heard > MISSION_COUNT_RETRY_S:
+                    mav.mission_count_send(*VEHICLE, len(items), mavlink.MAV_MISSION_TYPE_MISSION)
+                    last_heard = time.monotonic()
+                continue
+            last_heard = time.monotonic()
+            if m.get_type() == "MISSION_ACK":
+                if m.type == mavlink.MAV_MISSION_ACCEPTED:
+                    return
+                self.pump(0.2)  # the reason, in a STATUSTEXT, may follow the ACK
+                reason = "; ".join(self.snap.statustexts[n_text:]) or "no reason given"
+                raise GcsError(f"mission upload refused ({MISSION_RESULT_NAMES.get(m.type, m.type)}): {reason}")
+            asked = True
+            if not 0 <= m.seq < len(items):
+                continue
+            it = items[m.seq]
+            head = (*VEHICLE, m.seq, it.frame, it.command, int(m.seq == 0), it.autocontinue, *it.params)
+            if m.get_type() == "MISSION_REQUEST_INT":
+                mav.mission_item_int_send(*head, *it.wire_xy(), it.z, mavlink.MAV_MISSION_TYPE_MISSION)
+            else:
+                mav.mission_item_send(*head, it.x, it.y, it.z, mavlink.MAV_MISSION_TYPE_MISSION)
+        raise GcsError(f"mission upload: no MISSION_ACK within {timeout_s:.0f} s")
+
+    def download_mission(self, timeout_s: float = 10.0, retries: int = 3) -> list[PlanItem]:
+        """The mission on the vehicle (MISSION_REQUEST_LIST, then each item by MISSION_REQUEST_INT)."""
+        mav = self.conn.mav
+        count = None
+        for _ in range(retries + 1):
+            mav.mission_request_list_send(*VEHICLE, mavlink.MAV_MISSION_TYPE_MISSION)
+            count = self.pump(timeout_s / (retries + 1), until=lambda m: m.get_type() == "MISSION_COUNT" and
+                              getattr(m, "mission_type", 0) == mavlink.MAV_MISSION_TYPE_MISSION)
+            if count is not None:
+                break
+        if count is None:
+            raise GcsError("mission download: no MISSION_COUNT")
+        items = []
+        for seq in range(count.count):
+            for _ in range(retries + 1):
+                mav.mission_request_int_send(*VEHICLE, seq, mavlink.MAV_MISSION_TYPE_MISSION)
+                m = self.pump(timeout_s / (retries + 1),
+                              until=lambda m, seq=seq: m.get_type() == "MISSION_ITEM_INT" and m.seq == seq)
+                if m is not None:
+                    items.append(PlanItem.from_wire(m))
+                    break
+            else:
+                raise GcsError(f"mission download: item {seq} never came")
+        mav.mission_ack_send(*VEHICLE, mavlink.MAV_MISSION_ACCEPTED, mavlink.MAV_MISSION_TYPE_MISSION)
+        return items
+
+    def clear_mission(self, timeout_s: float = 3.0) -> None:
+        self.conn.mav.mission_clear_all_send(*VEHICLE, mavlink.MAV_MISSION_TYPE_MISSION)
+        ack = self.pump(timeout_s, until=lambda m: m.get_type() == "MISSION_ACK")
+        if ack is None or ack.type != mavlink.MAV_MISSION_ACCEPTED:
+            raise GcsError(f"mission clear refused: {'; '.join(self.snap.statustexts[-2:]) or 'no answer'}")
+
+    def fly_mission(self, count: int, on_reached=None, timeout_s: float = 600.0) -> dict:
+        """Arm if needed, MAV_CMD_MISSION_START, then follow the mission to its end: landed and
+        disarmed (a land item, or AUTO.RTL), or holding after the last item (AUTO.LOITER).
+        ``on_reached(seq, vehicle_s, position_ned)`` is told of each MISSION_ITEM_REACHED."""
+        if not self.armed():
+            self.arm()
+        n_text = len(self.snap.statustexts)
+        reached: list[tuple[int, float]] = []
+
+        def take(m) -> bool:
+            if m.get_type() == "MISSION_ITEM_REACHED" and m.get_srcSystem() == VEHICLE_SYSID:
+                t = self.sim_time_ms() / 1000.0
+                reached.append((m.seq, t))
+                if on_reached is not None:
+                    on_reached(m.seq, t, self.position())
+            return False
+
+        start_ms = self.sim_time_ms()
+        self.command(mavlink.MAV_CMD_MISSION_START, 0, max(count - 1, 0))
+        deadline = time.monotonic() + timeout_s
+        seen_mission = False
+        while time.monotonic() < deadline:
+            self.pump(0.05, until=take)
+            mode = self.mode()
+            seen_mission = seen_mission or mode == "AUTO.MISSION"
+            if not self.armed():
+                end = "landed"
+                break
+            done = bool(reached) and reached[-1][0] == count - 1
+            if seen_mission and mode not in ("AUTO.MISSION", *MISSION_END_MODES) or \
+                    (mode == "AUTO.LOITER" and seen_mission and not done):
+                raise GcsError(f"mission interrupted: mode {mode} ("
+                               + ("; ".join(self.snap.statustexts[n_text:][-3:]) or "no reason given") + ")")
+            if mode == "AUTO.LOITER" and done:
+                end = "holding"
+                break
+        else:
+            raise GcsError(f"mission: not ended within {timeout_s:.0f} s (item {reached[-1][0] if reached else '-'} "
+                           f"of {count} reached)")
+        self.pump(0.3, until=take)  # the last positions and reports may trail the end
+        return {"reached": reached, "end": end, "vehicle_s": (self.sim_time_ms() - start_ms) / 1000.0,
+                "position": self.position().tolist()}
 
     # ------------------------------------------------------------------ parameters
     def params_list(self, timeout_s: float = 5.0) -> dict[str, float]:

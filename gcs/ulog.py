@@ -69,7 +69,8 @@ TOPICS: dict[str, list[Field]] = {
 """Each topic's ULog format: PX4's message definitions (msg/*.msg), the fields this vehicle fills."""
 
 ARMING_STATE_DISARMED, ARMING_STATE_ARMED = 1, 2
-NAV_STATE = {"POSCTL": 2, "AUTO.LOITER": 4, "AUTO.RTL": 5, "OFFBOARD": 14, "AUTO.TAKEOFF": 17, "AUTO.LAND": 18}
+NAV_STATE = {"POSCTL": 2, "AUTO.MISSION": 3, "AUTO.LOITER": 4, "AUTO.RTL": 5, "OFFBOARD": 14, "AUTO.TAKEOFF": 17,
+             "AUTO.LAND": 18}
 """Our modes (PX4's custom_mode encoding, :data:`mavlink_links.PX4_MODES`) -> vehicle_status.nav_state."""
 VEHICLE_TYPE_ROTARY_WING = 1
 HIL_STATE_ON = 1

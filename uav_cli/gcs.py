@@ -156,8 +156,81 @@ def gcs_land(timeout: float = typer.Option(60.0, help="s (wall clock) to wait fo
     _run(lambda c: (c.land(timeout), f"landed at {fmt_ned(c.position())} NED")[1])
 
 
+@command("mission")
+def gcs_mission(plan: Path = typer.Argument(None, help="a QGroundControl .plan file: uploaded, then flown"),
+                download: Path = typer.Option(None, "--download", help="instead: write the vehicle's mission to "
+                                                                       "this .plan file"),
+                start: bool = typer.Option(True, "--start/--no-start", help="fly it after the upload (arms; "
+                                                                             "the first item must be a takeoff "
+                                                                             "on the ground)"),
+                timeout: float = typer.Option(600.0, help="s (wall clock) for the whole mission")) -> None:
+    """Upload a mission (.plan) and fly it in AUTO.MISSION, printing each item reached, until it
+    lands or holds at the end; or --download the vehicle's mission as a .plan."""
+    from gcs.plan import PlanError, read_plan, write_plan
+
+    if (plan is None) == (download is None):
+        usage_error("give a .plan file to fly, or --download OUT.plan")
+    if not (math.isfinite(timeout) and timeout > 0):
+        usage_error(f"--timeout must be a finite number > 0 s, got {timeout}")
+    if download is not None:
+        def fetch(c):
+            items = c.download_mission()
+            write_plan(download, items, _vehicle_home(c))
+            return f"downloaded {len(items)} items to {download}"
+        _run(fetch)
+        return
+    try:
+        mission = read_plan(plan)
+    except PlanError as exc:
+        usage_error(str(exc))
+    items = mission.items
+
+    def fly(c):
+        note = _home_note(mission.planned_home, _vehicle_home(c))
+        if note:
+            typer.echo(note)
+        c.upload_mission(items)
+        typer.echo(f"uploaded {len(items)} items")
+        if not start:
+            return None
+
+        def reached(seq: int, t: float, pos) -> None:
+            what = items[seq].name() if 0 <= seq < len(items) else "?"
+            typer.echo(f"item {seq} reached ({what}) at t={t:.1f} s, {fmt_ned(pos)} NED")
+
+        res = c.fly_mission(len(items), on_reached=reached, timeout_s=timeout)
+        end = "landed" if res["end"] == "landed" else "holding (AUTO.LOITER)"
+        return (f"mission complete: {end} at {fmt_ned(res['position'])} NED, {len(res['reached'])} of "
+                f"{len(items)} items reached in {res['vehicle_s']:.1f} s of vehicle time")
+    _run(fly)
+
+
+def _vehicle_home(c) -> tuple[float, float, float] | None:
+    """The vehicle's home as a .plan's [lat, lon, alt AMSL] (HOME_POSITION, sent at 1 Hz)."""
+    c.pump(2.0, until=lambda m: m.get_type() == "HOME_POSITION")
+    h = c.latest("HOME_POSITION")
+    return None if h is None else (h.latitude / 1e7, h.longitude / 1e7, h.altitude / 1000.0)
+
+
+def _home_note(planned, home) -> str | None:
+    """A line when the plan was made around another home than the vehicle's (items keep their
+    coordinates; relative altitudes are above the vehicle's home)."""
+    if planned is None or home is None or not all(map(math.isfinite, planned)):
+        return None
+    from mavlink_links import latlon_to_ned
+
+    n0, e0 = latlon_to_ned(home[0], home[1])
+    n1, e1 = latlon_to_ned(planned[0], planned[1])
+    d = math.hypot(n1 - n0, e1 - e0)
+    if d <= 1.0:
+        return None
+    return (f"note: the plan's home is {d:.1f} m from the vehicle's; items fly at their own coordinates, "
+            "relative altitudes above the vehicle's home")
+
+
 @command("mode")
-def gcs_mode(name: str = typer.Argument(..., help="POSCTL|OFFBOARD|AUTO.LOITER|AUTO.TAKEOFF|AUTO.LAND")) -> None:
+def gcs_mode(name: str = typer.Argument(..., help="POSCTL|OFFBOARD|AUTO.LOITER|AUTO.MISSION|AUTO.TAKEOFF|"
+                                                   "AUTO.LAND")) -> None:
     """Change flight mode (e.g. give control back to the companion after a failsafe)."""
     _run(lambda c: (c.set_mode(name), f"mode {name}")[1])
 
