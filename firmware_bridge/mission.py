@@ -179,22 +179,22 @@ def plan_step(item: MissionItem, home: np.ndarray, params: Params) -> Step | tup
     """The item as a flight step, or (MAV_MISSION_RESULT, why) it is refused."""
     seq, kind = item.seq, KINDS.get(item.command)
     if kind is None:
-        return M.MAV_MISSION_UNSUPPORTED, f"item {seq}: {command_name(item.command)} unsupported"
+        return M.MAV_MISSION_UNSUPPORTED, f"mission item {seq}: {command_name(item.command)} unsupported"
     if kind == "rtl":
         return Step(seq, kind)
     if kind == "delay":
         if not (_finite(item.param1) and item.param1 >= 0):
-            return M.MAV_MISSION_INVALID_PARAM1, f"item {seq}: delay {item.param1} s invalid"
+            return M.MAV_MISSION_INVALID_PARAM1, f"mission item {seq}: delay {item.param1} s invalid"
         if any(_finite(p) and p != -1 for p in (item.param2, item.param3, item.param4)):
-            return M.MAV_MISSION_UNSUPPORTED, f"item {seq}: NAV_DELAY to a time of day unsupported"
+            return M.MAV_MISSION_UNSUPPORTED, f"mission item {seq}: NAV_DELAY to a time of day unsupported"
         return Step(seq, kind, hold_s=float(item.param1))
     if item.frame not in POSITION_FRAMES:
-        return M.MAV_MISSION_UNSUPPORTED_FRAME, f"item {seq}: frame {item.frame} unsupported"
+        return M.MAV_MISSION_UNSUPPORTED_FRAME, f"mission item {seq}: frame {item.frame} unsupported"
     pos = item_position(item, home)
     if not _finite(pos[2]) and kind != "land":
-        return M.MAV_MISSION_INVALID_PARAM7, f"item {seq}: altitude NaN/inf"
+        return M.MAV_MISSION_INVALID_PARAM7, f"mission item {seq}: altitude NaN/inf"
     if kind == "waypoint" and not all(map(_finite, pos)):
-        return M.MAV_MISSION_INVALID_PARAM5_X, f"item {seq}: waypoint needs a position"
+        return M.MAV_MISSION_INVALID_PARAM5_X, f"mission item {seq}: waypoint needs a position"
     # the geofence: where the item goes (a takeoff climbs where the vehicle is; a landing is on the ground)
     check = pos.copy()
     if not _finite(check[0]):
@@ -203,7 +203,7 @@ def plan_step(item: MissionItem, home: np.ndarray, params: Params) -> Step | tup
         check[2] = home[2]
     breach = geofence_breach(params, home, check, floor=kind != "land")
     if breach is not None:
-        return M.MAV_MISSION_INVALID, f"item {seq} outside fence: {breach}"
+        return M.MAV_MISSION_INVALID, f"mission item {seq} outside geofence: {breach}"
     if kind == "land":
         return Step(seq, kind, position=np.array([pos[0], pos[1], math.nan]))
     if kind == "takeoff":
@@ -416,7 +416,8 @@ class Mission:
         return self.status.mode == "AUTO.MISSION" and self.status.armed
 
     def refusal(self, companion_alive: bool) -> str | None:
-        """Why AUTO.MISSION cannot begin now (None: it can)."""
+        """Why AUTO.MISSION cannot begin now (None: it can).  The items are checked again against
+        the geofence and home in force now (a parameter may have changed since the upload)."""
         st = self.status
         if not self.steps:
             return "AUTO.MISSION refused: no mission"
@@ -424,6 +425,11 @@ class Mission:
             return "AUTO.MISSION refused: disarmed (arm first)"
         if self.params["CTRL_SRC"] == 0 and not companion_alive:
             return "AUTO.MISSION refused: no companion"
+        fresh = [plan_step(item, st.home, self.params) for item in self.items]  # the fence and home now
+        for step in fresh:
+            if isinstance(step, tuple):
+                return f"AUTO.MISSION refused: {step[1]}"
+        self.steps = fresh
         first = 0 if self.current >= len(self.steps) else self.current
         if st.landed and self.steps[first].kind != "takeoff":
             return f"AUTO.MISSION refused: landed, item {first} no takeoff"

@@ -86,6 +86,9 @@ PER_PASS = 1
 """Datagrams read from a readable socket per pass of the loop: the next select finds any other
 at once, and a second read would mostly find the socket empty, an EAGAIN exception costing as
 much as the read itself, on the state's path and the command's."""
+STATUSTEXT_BYTES = 50
+"""STATUSTEXT.text's size: a longer text goes in chunks."""
+STATUSTEXT_CHUNKS_MAX = 4
 EVENTS_KEPT = 256
 """STATUSTEXTs kept in memory (``events``, for in-process tests and logs): the latest only."""
 
@@ -138,6 +141,7 @@ class Firmware:
         self.last_hb_wall = 0.0
         self._stop = False
         self.events: deque[str] = deque(maxlen=EVENTS_KEPT)
+        self._text_id = 0  # the last chunked STATUSTEXT's id
         self._rx_cpu = time.thread_time()  # a datagram's arrival, in CPU time (the processing report)
         self._state_proc_s = 0.0
         self._cmd_sent_cpu = 0.0
@@ -164,8 +168,20 @@ class Firmware:
                 self.telemetry.params_changed()
 
     def statustext(self, text: str, severity: int = mavlink.MAV_SEVERITY_INFO) -> None:
+        """A STATUSTEXT to every client; one longer than its 50 bytes goes in chunks (MAVLink 2: one
+        non-zero id, chunk_seq from 0, the last chunk shorter or NUL-padded), so a refusal keeps
+        the limit it names (``mission item 12 outside fence: ... > GF_RADIUS 10 m``)."""
         self.events.append(text)
-        self.telemetry.broadcast(mavlink.MAVLink_statustext_message(severity, text[:50].encode(), 0, 0))
+        data = text.encode()
+        if len(data) <= STATUSTEXT_BYTES:
+            self.telemetry.broadcast(mavlink.MAVLink_statustext_message(severity, data, 0, 0))
+            return
+        self._text_id = self._text_id % 0xFFFF + 1
+        chunks = [data[i:i + STATUSTEXT_BYTES] for i in range(0, len(data), STATUSTEXT_BYTES)]
+        if len(chunks[-1]) == STATUSTEXT_BYTES:
+            chunks.append(b"")  # all NUL: the end
+        for k, chunk in enumerate(chunks[:STATUSTEXT_CHUNKS_MAX]):
+            self.telemetry.broadcast(mavlink.MAVLink_statustext_message(severity, chunk, self._text_id, k))
 
     def on_client(self, link: UdpLink, msg) -> None:
         """A client's message, to the part it is for."""

@@ -70,6 +70,7 @@ class VehicleClient:
         self.port = port
         self.conn = connect(f"udpin:127.0.0.1:{port}", key=signing_key)
         self.snap = Snapshot()
+        self._chunks: dict[int, dict[int, str]] = {}  # long STATUSTEXTs being reassembled, by id
         self.timeout_s = timeout_s
         deadline = time.monotonic() + timeout_s
         while time.monotonic() < deadline:
@@ -98,7 +99,21 @@ class VehicleClient:
         if t == "HEARTBEAT" and m.get_srcComponent() == FIRMWARE_COMPID:
             self.snap.heartbeat_wall = time.monotonic()
         elif t == "STATUSTEXT":
-            self.snap.statustexts.append(m.text)
+            self._statustext(m)
+
+    def _statustext(self, m) -> None:
+        """A STATUSTEXT, or a chunk of a long one (MAVLink 2: a non-zero id; the text is complete at
+        a chunk shorter than 50 characters)."""
+        text = m.text.rstrip("\x00")
+        text_id = getattr(m, "id", 0)
+        if not text_id:
+            self.snap.statustexts.append(text)
+            return
+        parts = self._chunks.setdefault(text_id, {})
+        parts[getattr(m, "chunk_seq", 0)] = text
+        if len(text) < 50:
+            self.snap.statustexts.append("".join(parts[k] for k in sorted(parts)))
+            del self._chunks[text_id]
 
     def pump(self, wait_s: float = 0.0, until=None):
         """Read everything waiting (and up to ``wait_s`` more); returns the first message ``until`` accepts."""

@@ -237,13 +237,13 @@ def test_geofence_refused_at_upload_with_the_limit_named():
     assert upload(link, good) == M.MAV_MISSION_ACCEPTED
     too_high = [*good[:3], local(3, M.MAV_CMD_NAV_WAYPOINT, 0.0, 1.0, -12.0), good[4]]
     assert upload(link, too_high) == M.MAV_MISSION_INVALID
-    assert any("item 3 outside fence" in t and "GF_MAX_ALT 10 m" in t for t in link.texts), link.texts
+    assert any("mission item 3 outside geofence: 12.0 m > GF_MAX_ALT 10 m" in t for t in link.texts), link.texts
     too_far = [*good[:2], local(2, M.MAV_CMD_NAV_WAYPOINT, 11.0, 0.0, -1.5), *good[3:]]
     assert upload(link, too_far) == M.MAV_MISSION_INVALID
-    assert any("item 2 outside fence" in t and "GF_RADIUS 10 m" in t for t in link.texts), link.texts
+    assert any("mission item 2 outside geofence: 11.0 m > GF_RADIUS 10 m" in t for t in link.texts), link.texts
     too_low = [*good[:1], local(1, M.MAV_CMD_NAV_WAYPOINT, 1.0, 0.0, -0.1), *good[2:]]
     assert upload(link, too_low) == M.MAV_MISSION_INVALID
-    assert any("item 1 outside fence" in t and "GF_FLOOR" in t for t in link.texts), link.texts
+    assert any("mission item 1 outside geofence: 0.06 m below GF_FLOOR 0.3 m" in t for t in link.texts), link.texts
     assert len(mission.steps) == 5 and mission.steps[3].position[2] == -1.5  # the good mission stays
 
 
@@ -252,7 +252,7 @@ def test_unsupported_command_and_frame_refused_with_the_name():
     link = FakeLink(mission, [0.0])
     items = [local(0, M.MAV_CMD_NAV_TAKEOFF, 0, 0, -1.5), local(1, M.MAV_CMD_DO_SET_SERVO, 0, 0, 0)]
     assert upload(link, items) == M.MAV_MISSION_UNSUPPORTED
-    assert any("item 1: DO_SET_SERVO unsupported" in t for t in link.texts), link.texts
+    assert any("mission item 1: DO_SET_SERVO unsupported" in t for t in link.texts), link.texts
     body = [local(0, M.MAV_CMD_NAV_WAYPOINT, 1, 0, -1.5, frame=M.MAV_FRAME_BODY_NED)]
     assert upload(link, body) == M.MAV_MISSION_UNSUPPORTED_FRAME
     assert mission.steps == []
@@ -349,3 +349,18 @@ def test_a_mission_without_a_landing_ends_holding_in_loiter():
     assert not commander.set_mode("AUTO.MISSION", True, True, out)
     link.take(out)
     assert any("no takeoff" in t for t in link.texts)
+
+
+def test_a_fence_tightened_after_the_upload_refuses_the_start():
+    mission, commander, state, status, sp = make()
+    link = FakeLink(mission, [0.0])
+    items = [local(i, c, n, e, d, params=p) for i, (c, n, e, d, p) in enumerate(SQUARE)]
+    assert upload(link, items) == M.MAV_MISSION_ACCEPTED
+    status.sim_ever, status.armed, status.landed = True, True, True
+    commander.params.set("GF_RADIUS", 1.2)  # item 2 (1, 1) is 1.41 m out
+    out = Outbox()
+    assert not commander.set_mode("AUTO.MISSION", True, True, out)
+    link.take(out)
+    why = "AUTO.MISSION refused: mission item 2 outside geofence: 1.4 m > GF_RADIUS 1.2 m"
+    assert why in link.texts, link.texts
+    assert status.mode == "POSCTL"

@@ -336,7 +336,7 @@ def test_uav_gcs_mission_flies_a_plan_and_bad_plans_are_one_line_errors(stack, t
         high = tmp_path / "high.plan"
         high.write_text(json.dumps(_plan([items[0], (16, rel, [0, 0, 0, None, *wp, 12.0]), items[2]])))
         r = stack.gcs_cli("mission", str(high), timeout=60)
-        assert r.returncode == 1 and "item 1 outside fence: 12.0 m > GF_MAX_ALT 10 m" in r.stderr, r.stderr
+        assert r.returncode == 1 and "mission item 1 outside geofence: 12.0 m > GF_MAX_ALT 10 m" in r.stderr, r.stderr
         good = tmp_path / "good.plan"
         good.write_text(json.dumps(_plan(items)))
         t0 = time.monotonic()
