@@ -17,6 +17,8 @@ AUTO.LOITER  companion (SAC) [CTRL_SRC=0]     hold; MAV_CMD_DO_REPOSITION moves 
                                               point (setpoints are not flown here, as PX4)
 AUTO.TAKEOFF firmware baseline                climb to MIS_TAKEOFF_ALT (or the command's),
                                               then AUTO.LOITER
+AUTO.MISSION baseline (takeoff, landing),      the uploaded mission: the legs (a moving
+             companion between [CTRL_SRC=0]   setpoint) and holds; :mod:`~.mission`
 AUTO.RTL     firmware baseline                climb to RTL_RETURN_ALT, fly home, land
 AUTO.LAND    firmware baseline                descend at LND_SPEED, touchdown, disarm
 ============ ================================ ==========================================
