@@ -98,9 +98,9 @@ class ObservationPidAgent:
         return C.pwm_to_action(pwm)
 
     def act(self, obs: np.ndarray, envs: list, slots: list[int] | None = None) -> np.ndarray:
-        if obs.shape[1] != OBSERVATION_SIZES["general"]:
+        if obs.shape[1] not in (OBSERVATION_SIZES["general"], OBSERVATION_SIZES["history"]):
             raise ValueError(f"the observation PID reads the 'general' observation ({OBSERVATION_SIZES['general']} "
-                             f"values), got {obs.shape[1]}")
+                             f"values, or 'history', which begins with them), got {obs.shape[1]}")
         return np.array([self.action(o) for o in obs], dtype=np.float32)
 
 

@@ -40,6 +40,7 @@ import select
 import signal
 import sys
 import time
+from collections import deque
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -63,7 +64,7 @@ from mavlink_links import (
 )
 from mavlink_links.stats import Window
 from policy.actor import NumpyActor
-from policy.observation import ObservationBuilder
+from policy.observation import HISTORY_STEPS, ObservationBuilder
 
 COMPANION_INPUT_IDS = frozenset({mavlink.MAVLINK_MSG_ID_ODOMETRY, mavlink.MAVLINK_MSG_ID_POSITION_TARGET_LOCAL_NED,
                                  mavlink.MAVLINK_MSG_ID_HIL_ACTUATOR_CONTROLS})
@@ -109,11 +110,13 @@ class Companion:
         self.target: tuple | None = None  # (position, velocity, yaw) of the target in force
         self.builder = ObservationBuilder(actor.observation)  # the layout the actor was trained on
         self.plan_builder = ObservationBuilder(actor.observation)  # the predicted next step's
-        self._before: tuple[np.ndarray, np.ndarray] | None = None  # builder state before this step
+        self._before: tuple | None = None  # builder state before this step (ObservationBuilder.state)
         self.last_target: tuple | None = None
         self.last_time_usec: int | None = None
         self.last_answer: list[float] | None = None
         self.flown: tuple[int, np.ndarray] | None = None  # (time_usec, action) the vehicle reported flying
+        self.flown_before: deque = deque(maxlen=HISTORY_STEPS + 1)
+        """The actions the vehicle reported flying, oldest first: the builder's history at a handover."""
         self.stats = CompanionStats()
         self._stop = False
         self._last_hb = 0.0
@@ -135,14 +138,14 @@ class Companion:
             return
         b = self.builder
         if same_step and self._before is not None:  # the same step again, with a new target: redo it
-            b.previous_action[:], b.integral[:] = self._before
+            b.restore(self._before)
         elif self.last_time_usec is not None and msg.time_usec < self.last_time_usec:
             b.reset()  # the vehicle restarted: a new flight
         if self.flown is not None and self.flown[0] < msg.time_usec:
-            b.previous_action[:] = self.flown[1]  # the baseline flew the previous step: that is the action
-            b.restart_integral()  # and the integral is this controller's, from when it takes over
-            self.flown = None
-        self._before = (b.previous_action.copy(), b.integral.copy())
+            b.take_over(self.flown_before)  # the baseline flew the previous steps: those are the actions
+            self.flown_before.clear()
+            self.flown = None  # (and the integral is this controller's, from when it takes over)
+        self._before = b.state()
         self.last_target = self.target
         position, velocity, yaw_target = self.target
         obs = b.observe((msg.x, msg.y, msg.z), position, rotation_rows_from_quaternion(msg.q),
@@ -188,6 +191,7 @@ class Companion:
             controls = msg.controls[:4]
             if msg.mode & HIL_ARMED_FLAG and math.isfinite(sum(controls)):
                 self.flown = (msg.time_usec, pwm_to_action(np.array(hil_to_pwm(controls))).astype(np.float32))
+                self.flown_before.append(self.flown[1])
         elif t == "POSITION_TARGET_LOCAL_NED":
             tgt = (msg.x, msg.y, msg.z)
             if not math.isfinite(sum(tgt)):

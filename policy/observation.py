@@ -20,6 +20,13 @@ Two named, versioned layouts; an actor file records the one it expects
           arrived at the target wound up), and restarts from zero when this controller takes
           over (a new episode; a handover from the baseline).
 
+``history`` (46 values, version 1): the general 30 first, then
+  [30:46] the actions sent HISTORY_STEPS steps before the previous one, most recent first
+          (steps t-2 ... t-5; with ``previous_action`` the last 250 ms of commands): what a
+          controller needs to fly through an action delay (up to 150 ms) and the motors' lag
+          -- the commands still in flight.  Zeros at an episode's start; at a handover the
+          actions the vehicle reported flying.
+
 :class:`ObservationBuilder` keeps the state both callers must keep alike (previous action,
 integral); :func:`build_observation` is the stateless core.
 """
@@ -37,6 +44,9 @@ INTEGRAL_ZONE_M = 0.5
 """The integral accumulates only this close to the target (conditional integration, as a PID's
 anti-wind-up): the approach from far away leaves it at zero."""
 INTEGRAL_DECAY = 0.9
+HISTORY_STEPS = 4
+"""``history``: the earlier actions it holds beside ``previous_action`` (5 steps in all, 250 ms:
+the 150 ms of delay its training randomises over and the motors' 50 ms lag)."""
 """Per control step outside the zone the integral shrinks by this factor (a 0.5 s time constant)."""
 OBSERVATION_LAYOUT = {
     "relative_position_ned": slice(0, 3),
@@ -47,6 +57,7 @@ OBSERVATION_LAYOUT = {
     "target_velocity_ned": slice(22, 25),
     "heading_error_sin_cos": slice(25, 27),
     "position_error_integral": slice(27, 30),
+    "action_history": slice(30, 30 + 4 * HISTORY_STEPS),
 }
 """Part name -> its values: the paper's layout is the parts up to ``previous_action``, the
 general one all of them (the slices every reader and the builder below use)."""
@@ -62,13 +73,17 @@ OBSERVATION_MEANINGS = {
                                 f"+-{INTEGRAL_LIMIT_M_S:g}; accumulates only within {INTEGRAL_ZONE_M:g} m of the "
                                 f"target, shrinks by x{INTEGRAL_DECAY:g} per step outside; 0 when this controller "
                                 f"takes over"),
+    "action_history": (f"the actions sent {HISTORY_STEPS} steps before the previous one, in [-1, 1], most recent "
+                       f"first (steps t-2 ... t-{HISTORY_STEPS + 1}), 4 per step in motor order; 0 at an episode's "
+                       f"start, the flown actions at a handover"),
 }
 """What each part of OBSERVATION_LAYOUT holds, in words (policy.export writes it into exported
 files; a test pins that every part has one)."""
 _L = OBSERVATION_LAYOUT
-OBSERVATION_SIZES = {"paper": _L["previous_action"].stop, "general": _L["position_error_integral"].stop}
+OBSERVATION_SIZES = {"paper": _L["previous_action"].stop, "general": _L["position_error_integral"].stop,
+                     "history": _L["action_history"].stop}
 """Layout name -> size.  "paper" is the paper's reference-code observation."""
-OBSERVATION_VERSIONS = {"paper": 1, "general": 2}
+OBSERVATION_VERSIONS = {"paper": 1, "general": 2, "history": 1}
 """Layout name -> version of its definition; an actor records the version it was trained on."""
 OBSERVATION_SIZE = OBSERVATION_SIZES["paper"]
 """Size of the paper's layout (kept for the paper-only callers)."""
@@ -126,13 +141,29 @@ class ObservationBuilder:
         self.name = name
         self.size = observation_size(name)
         self.previous_action = np.zeros(4, dtype=np.float32)
+        self.history = np.zeros((HISTORY_STEPS, 4), dtype=np.float32)
+        """'history': the actions sent before ``previous_action``, most recent first."""
         self.integral = np.zeros(3)
         self._pending_integral = np.zeros(3)
         self.obs = np.zeros(self.size, dtype=np.float32)
+        self._history = self.size > _L["position_error_integral"].stop
 
     def reset(self) -> None:
         """A new episode, or this controller takes over: no previous action, no integral."""
         self.previous_action[:] = 0.0
+        self.history[:] = 0.0
+        self.restart_integral()
+
+    def take_over(self, flown) -> None:
+        """This controller takes over from another: ``flown`` the actions the vehicle flew the
+        last ``len(flown)`` steps (oldest first) in place of what this builder was told it applied
+        those steps (the last becomes the previous action, the ones before it the history); the
+        integral restarts."""
+        flown = np.asarray(flown, dtype=np.float32).reshape(-1, 4)
+        if len(flown):
+            self.previous_action[:] = flown[-1]
+            earlier = flown[-2::-1][:HISTORY_STEPS]  # most recent first
+            self.history[:len(earlier)] = earlier
         self.restart_integral()
 
     def restart_integral(self) -> None:
@@ -155,17 +186,32 @@ class ObservationBuilder:
             else:
                 np.multiply(self.integral, INTEGRAL_DECAY, out=self._pending_integral)
             obs[_L["position_error_integral"]] = self._pending_integral
+            if self._history:
+                obs[_L["action_history"]] = self.history.ravel()
             # BatchObservationBuilder.observe computes the same, row by row (tests pin the two)
         return obs
 
     def applied(self, action) -> None:
         """The action flown this step: it is the next observation's previous action."""
+        if self._history:
+            self.history[1:] = self.history[:-1]
+            self.history[0] = self.previous_action
         self.previous_action[:] = action
         self.integral[:] = self._pending_integral
+
+    def state(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(previous action, history, integral): what :meth:`restore` puts back (a step redone)."""
+        return self.previous_action.copy(), self.history.copy(), self.integral.copy()
+
+    def restore(self, state: tuple[np.ndarray, np.ndarray, np.ndarray]) -> None:
+        self.previous_action[:], self.history[:], self.integral[:] = state
 
     def continue_from(self, other: ObservationBuilder, action) -> None:
         """Take the state ``other`` will have once ``action`` is applied (the next step of a
         one-step prediction), leaving ``other`` as it is."""
+        if self._history:
+            self.history[1:] = other.history[:-1]
+            self.history[0] = other.previous_action
         self.previous_action[:] = action
         self.integral[:] = other._pending_integral
 
@@ -179,12 +225,15 @@ class BatchObservationBuilder:
         self.name = name
         self.size = observation_size(name)
         self.previous_action = np.zeros((n, 4), dtype=np.float32)
+        self.history = np.zeros((n, HISTORY_STEPS, 4), dtype=np.float32)
         self.integral = np.zeros((n, 3))
         self._pending_integral = np.zeros((n, 3))
+        self._history = self.size > _L["position_error_integral"].stop
 
     def reset(self, index) -> None:
         """New episodes of the vehicles ``index``: no previous action, no integral."""
         self.previous_action[index] = 0.0
+        self.history[index] = 0.0
         self.integral[index] = 0.0
         self._pending_integral[index] = 0.0
 
@@ -217,9 +266,16 @@ class BatchObservationBuilder:
                                integral * INTEGRAL_DECAY)
             self._pending_integral[index] = pending
             obs[:, _L["position_error_integral"]] = pending
+            if self._history:
+                obs[:, _L["action_history"]] = self.history[index].reshape(k, -1)
         return obs
 
     def applied(self, index, actions) -> None:
         """The actions flown this step by the vehicles ``index``."""
+        if self._history:
+            h = self.history[index]
+            h[:, 1:] = h[:, :-1].copy()
+            h[:, 0] = self.previous_action[index]
+            self.history[index] = h
         self.previous_action[index] = actions
         self.integral[index] = self._pending_integral[index]

@@ -39,6 +39,46 @@ def test_observation_layout_pinned():
     assert np.allclose(obs[18:22], 0)
 
 
+def test_the_history_layout_holds_the_actions_sent_before_the_previous_one_most_recent_first():
+    """'history' (issue #23): the general 30 values, then the actions of steps t-2 ... t-5; zeros
+    at the start, shifted one step per control step, in the env and in the builder alike."""
+    from policy.observation import HISTORY_STEPS, ObservationBuilder
+
+    assert HISTORY_STEPS == 4 and OBSERVATION_LAYOUT["action_history"] == slice(30, 46)
+    env = ArDroneGoToTargetEnv(observation="history")
+    obs, _ = env.reset(seed=0)
+    assert obs.shape == (46,) and np.all(obs[18:22] == 0) and np.all(obs[30:46] == 0)
+    sent = [np.full(4, v, dtype=np.float32) for v in (0.1, 0.2, 0.3, 0.4, 0.5, 0.6)]
+    for k, a in enumerate(sent):
+        obs, *_ = env.step(a)
+        assert np.allclose(obs[18:22], a)  # the previous action
+        earlier = [sent[k - 1 - j] if k - 1 - j >= 0 else np.zeros(4) for j in range(HISTORY_STEPS)]
+        assert np.allclose(obs[30:46], np.concatenate(earlier)), k
+    # a handover: the actions the vehicle flew replace those the builder applied, oldest first
+    b = ObservationBuilder("history")
+    for a in sent:
+        b.observe((0, 0, 0), (0, 0, 0), np.eye(3), (0, 0, 0), (0, 0, 0))
+        b.applied(a)
+    flown = [np.full(4, -0.7, dtype=np.float32), np.full(4, -0.8, dtype=np.float32)]
+    b.take_over(flown)
+    obs = b.observe((0, 0, 0), (0, 0, 0), np.eye(3), (0, 0, 0), (0, 0, 0))
+    assert np.allclose(obs[18:22], -0.8) and np.allclose(obs[30:34], -0.7)
+    assert np.allclose(obs[34:46], np.concatenate([sent[3], sent[2], sent[1]]))
+    assert np.all(obs[27:30] == 0)  # the integral restarts with the new controller
+
+
+def test_the_action_change_term_costs_its_weight_per_squared_change_of_the_action_sent():
+    envs = [ArDroneGoToTargetEnv(reward_fn="general", reward_weights={"action_change": w}) for w in (0.0, 0.5)]
+    for e in envs:
+        e.reset(seed=3)
+    prev = np.zeros(4)
+    for a in ([0.1, -0.2, 0.3, 0.0], [0.1, -0.2, 0.3, 0.0], [-0.4, 0.2, 0.0, 0.1]):
+        a = np.array(a, dtype=np.float32)
+        r0, r1 = (e.step(a)[1] for e in envs)
+        assert r0 - r1 == pytest.approx(0.5 * float(((a.astype(float) - prev) ** 2).sum()), abs=1e-7)
+        prev = a
+
+
 def test_action_maps_affinely_to_pwm():
     assert np.allclose(C.action_to_pwm(np.array([-1, 0, 0.5, 1])), [0, 50, 75, 100])
     env = ArDroneGoToTargetEnv()

@@ -200,21 +200,25 @@ def test_shipped_policy_loads_without_the_training_code():
     assert meta["config"]["recipe"] == "general" and meta["config"]["seed"] == 3 and meta["eval"]["survived"] == 216
 
 
-@pytest.mark.parametrize("autotune,critic,actor,bc_weight", [(True, [48, 40], [24, 16], 0.0),
-                                                             (False, [48, 40], [24, 16], 0.0),
-                                                             (True, [32, 32, 24], [16, 16, 8], 0.0),
-                                                             (True, [48, 40], [24, 16], 0.7)])
-def test_hand_written_gradients_equal_autograd_of_the_loss(autotune, critic, actor, bc_weight):
+@pytest.mark.parametrize("autotune,critic,actor,bc_weight,privileged", [(True, [48, 40], [24, 16], 0.0, False),
+                                                                        (False, [48, 40], [24, 16], 0.0, False),
+                                                                        (True, [32, 32, 24], [16, 16, 8], 0.0, False),
+                                                                        (True, [48, 40], [24, 16], 0.7, False),
+                                                                        (True, [48, 40], [24, 16], 0.7, True)])
+def test_hand_written_gradients_equal_autograd_of_the_loss(autotune, critic, actor, bc_weight, privileged):
     """The fast path's gradients are those of the readable loss (``SAC.loss``), the
-    behaviour-cloning anchor included."""
-    cfg = SACConfig.from_dict({**TINY, "critic_hidden": critic, "actor_hidden": actor, "autotune_alpha": autotune})
+    behaviour-cloning anchor and the asymmetric critic (privileged columns) included."""
+    cfg = SACConfig.from_dict({**TINY, "critic_hidden": critic, "actor_hidden": actor, "autotune_alpha": autotune,
+                               **({"privileged_critic": True, "simulator": "twin"} if privileged else {})})
     agent = FastSAC(cfg)
     agent.bc_weight = bc_weight
-    buf = ReplayBuffer(400)
+    width = cfg.critic_observation_size()
+    assert agent.actor_inputs == 22 and width == (22 + 14 if privileged else 22)
+    buf = ReplayBuffer(400, width)
     rng = np.random.default_rng(3)
     n = 400
-    buf.add(rng.normal(size=(n, 22)).astype(np.float32), rng.uniform(-1, 1, (n, 4)).astype(np.float32),
-            rng.normal(size=n).astype(np.float32), rng.normal(size=(n, 22)).astype(np.float32),
+    buf.add(rng.normal(size=(n, width)).astype(np.float32), rng.uniform(-1, 1, (n, 4)).astype(np.float32),
+            rng.normal(size=n).astype(np.float32), rng.normal(size=(n, width)).astype(np.float32),
             rng.uniform(size=n) < 0.2, rng.uniform(-1, 1, (n, 4)).astype(np.float32))
     batch = buf.sample(128, torch.Generator().manual_seed(0))
     noise = torch.randn(256, 4)

@@ -55,12 +55,14 @@ def test_default_policy_and_pid_fly_the_same_episodes_on_the_twin():
         assert trace_err < 1e-5, (agent.name, trace_err)
 
 
-def test_observation_reward_and_termination_match_the_jsbsim_env():
+@pytest.mark.parametrize("layout,reward", [("general", {}), ("history", {"reward_fn": "general", "reward_weights": {
+    "action_change": 0.5}})])
+def test_observation_reward_and_termination_match_the_jsbsim_env(layout, reward):
     rng = np.random.default_rng(0)
     starts = robustness_start_states()[::27]
-    vec = TwinGoToTargetVectorEnv(len(starts), observation="general")
+    vec = TwinGoToTargetVectorEnv(len(starts), observation=layout, **reward)
     obs, _ = vec.reset(options={"start_states": starts})
-    envs = [ArDroneGoToTargetEnv(observation="general") for _ in starts]
+    envs = [ArDroneGoToTargetEnv(observation=layout, **reward) for _ in starts]
     ref = np.array([e.reset(options={"start_state": s})[0] for e, s in zip(envs, starts, strict=True)])
     assert np.abs(obs - ref).max() < 1e-6
     for _ in range(5):

@@ -27,7 +27,7 @@ TINY = {"total_env_steps": 1600, "learning_starts": 800, "num_envs": 8, "batch_s
         "checkpoint_every_env_steps": 800, "buffer_size": 5000, "compile": False}
 
 
-@pytest.mark.parametrize("layout", ["paper", "general"])
+@pytest.mark.parametrize("layout", ["paper", "general", "history"])
 def test_the_batched_observation_is_the_single_builders_row_by_row(layout):
     rng = np.random.default_rng(4)
     n, steps = 12, 40
@@ -156,3 +156,36 @@ def test_noisy_and_lossy_protocols_are_seeded_and_the_same_on_both_simulators():
             assert a.steps == c.steps and np.abs(a.distances - c.distances).max() < 1e-5, name
         other = E.run_episodes(agent, specs, parallel=len(specs), seed=100)
         assert any(not np.array_equal(a.distances, b.distances) for a, b in zip(first, other, strict=True))
+
+
+def test_the_asymmetric_critic_sees_each_episodes_draws_and_the_actor_only_the_observation(tmp_path):
+    """privileged_critic (issue #23): each stored row carries its episode's model errors and link
+    (twin_env.PRIVILEGED_VALUES, the draws the env flew), the critics read them, the actor and the
+    saved policy take the observation alone."""
+    from training.sac import ReplayBuffer
+    from training.twin_env import PRIVILEGED_VALUES
+
+    cfg = SACConfig.from_dict({**TINY, "simulator": "twin", "observation": "history", "privileged_critic": True,
+                               "domain_randomization": "delay"})
+    vec = make_training_envs(cfg, seed=5)
+    obs = vec.reset()
+    width = cfg.critic_observation_size()
+    buffer = ReplayBuffer(400, width)
+    assert width == 46 + len(PRIVILEGED_VALUES)
+    drawn = []
+    for _ in range(30):
+        drawn.append([(p.action_delay_steps, p.model_options.mass_scale if p.model_options else 1.0)
+                      for p in vec.env.perturbations])
+        obs, *_ = step_and_store(vec, obs, np.zeros((cfg.num_envs, 4), np.float32), buffer)
+    rows = buffer.rows[:buffer.size].numpy()
+    priv = rows[:, 46:width]
+    delay, mass = PRIVILEGED_VALUES.index("action_delay_steps"), PRIVILEGED_VALUES.index("mass_scale")
+    want = np.array([d for step in drawn for d in step])
+    assert np.array_equal(priv[:, delay], want[:, 0]) and np.allclose(priv[:, mass], want[:, 1])
+    assert len(set(want[:, 0])) > 1 and len(set(np.round(want[:, 1], 3))) > 1  # the draws differ per episode
+    next_priv = rows[:, 46 + width + 6:2 * width + 6]  # [obs | act | rew | done | next_obs | expert]
+    assert np.array_equal(next_priv, priv)  # s' is the same episode's
+    state = train(cfg, tmp_path, progress=False, log_fn=lambda m: None)
+    assert state.env_steps == cfg.total_env_steps
+    actor = load_actor(str(tmp_path / "best_actor.npz"))
+    assert actor.observation == "history" and actor.act(np.zeros(46, np.float32)).shape == (4,)

@@ -357,6 +357,9 @@ class ArDroneGoToTargetEnv(gym.Env, EpisodeDraws):
         a = [-1.0 if v < -1.0 else 1.0 if v > 1.0 else v for v in a]  # min(max(v, -1), 1), without the calls
         flown = self._link.send(a)
         self.model.step_unchecked(C.action_to_pwm_values(flown))
+        w_change = self._reward_weights.action_change
+        change = w_change * sum((x - y) ** 2 for x, y in zip(a, self._prev_action.tolist(), strict=True)) \
+            if w_change else 0.0
         self.builder.applied(a)  # the controller's previous action: what it sent (it cannot see the delay)
         self._steps += 1
         self._apply_wind()
@@ -374,6 +377,7 @@ class ArDroneGoToTargetEnv(gym.Env, EpisodeDraws):
         reward = self._reward(d, s[9], s[10], s[11], self._reward_weights)
         if self._heading_term:
             reward -= self._reward_weights.heading * (1.0 - math.cos(self._target_yaw - s[8]))
+        reward -= change
         ending = ("crash" if crashed else "distance") if terminated else ("timeout" if truncated else None)
         info = {"distance_m": d, "eval_return": eval_return_step(d), "crashed": crashed, "termination": ending}
         return self._observe().copy(), reward, terminated, truncated, info

@@ -131,7 +131,7 @@ def imitate_expert(agent: SAC, vec, obs: np.ndarray, expert: ExpertLabels, buffe
         for update in range(im.updates_per_round):
             opt.param_groups[0]["lr"] = cloning_lr(im, update)
             o, *_, target = buffer.sample(im.batch_size, gen)
-            loss = cloning_loss(agent.actor, o, target, im)
+            loss = cloning_loss(agent.actor, o[:, :agent.actor_inputs], target, im)
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()

@@ -258,6 +258,14 @@ DR_PRESETS: dict[str, DomainRandomization | None] = {
         literature_fits_probability=0.1, motor_time_constant_s=(0.0, 0.05), action_delay_steps=(0, 1),
         wind_force_n=(0.0, 0.3), gust_std_n=(0.0, 0.05), position_noise_m=(0.0, 0.01),
         velocity_noise_mps=(0.0, 0.03), attitude_noise_rad=(0.0, 0.01), rates_noise_radps=(0.0, 0.05)),
+    # issue #23's: the latencies a learned controller with memory of its commands must beat --
+    # an action delay of 0-3 steps (0-150 ms) -- and mass +-40 %, with the general set's other
+    # errors; a fifth of the episodes nominal
+    "delay": DomainRandomization(
+        probability=0.8, mass_scale=(0.6, 1.4), inertia_scale=(0.8, 1.2), motor_thrust_scale=(0.85, 1.0),
+        literature_fits_probability=0.1, motor_time_constant_s=(0.0, 0.05), action_delay_steps=(0, 3),
+        wind_force_n=(0.0, 0.3), gust_std_n=(0.0, 0.05), position_noise_m=(0.0, 0.01),
+        velocity_noise_mps=(0.0, 0.03), attitude_noise_rad=(0.0, 0.01), rates_noise_radps=(0.0, 0.05)),
     # a lossy control link: each step's command lost (the motors hold the last one) with a
     # chance drawn per episode up to 30 % -- 5 % loss on each of the four legs of the MAVLink
     # loop (simulator -> firmware -> companion -> firmware -> simulator) is ~19 % of the steps;

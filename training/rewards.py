@@ -25,6 +25,10 @@ class RewardWeights:
     """Its width: exp(-(d / scale)^2)."""
     heading: float = 0.2
     """'general': per (1 - cos(heading error to the target yaw))."""
+    action_change: float = 0.0
+    """Any reward: per squared change of the action sent from the previous step's (summed over
+    the motors; the smoothness term of L2F and RAPTOR, which a delayed link punishes).  0 in
+    every reward trained before issue #23; the envs subtract it."""
 
     def __post_init__(self) -> None:
         for f in fields(self):

@@ -159,8 +159,12 @@ class SAC:
     def __init__(self, cfg: SACConfig):
         self.cfg = cfg
         obs_size = observation_size(cfg.observation)
+        self.actor_inputs = obs_size
+        """The first columns of a stored observation, what the actor sees (the rest: the critics'
+        privileged values, SACConfig.privileged_critic)."""
+        obs_size = cfg.critic_observation_size()  # the critics' (and V's) view
         in_q = obs_size + ACTION_SIZE
-        self.actor = Actor(cfg.actor_hidden, obs_size)
+        self.actor = Actor(cfg.actor_hidden, self.actor_inputs)
         self.q = EnsembleMLP(2, in_q, cfg.critic_hidden)
         self.q_target = None  # twin_q bootstraps from target Qs; the paper's variant from a target V
         if cfg.variant == "twin_q":
@@ -228,7 +232,7 @@ class SAC:
         obs, act, rew, next_obs, done, expert = batch
         b = obs.shape[0]
         alpha = self.log_alpha.detach().exp()
-        a_all, logp_all = self.actor.sample(torch.cat([obs, next_obs]), noise)  # one pass on [s; s']
+        a_all, logp_all = self.actor.sample(torch.cat([obs, next_obs])[:, :self.actor_inputs], noise)  # [s; s']
         a_pi, logp_pi = a_all[:b], logp_all[:b]
         a_next, logp_next = a_all[b:].detach(), logp_all[b:].detach()
         with torch.no_grad():
@@ -272,7 +276,7 @@ class SAC:
         alpha = self.log_alpha.detach().exp()
         with torch.no_grad():
             y = rew + cfg.gamma * (1 - done) * self.v_target(next_obs)[0]
-            a_new, logp_new = self.actor.sample(obs)
+            a_new, logp_new = self.actor.sample(obs[:, :self.actor_inputs])
             v_y = self.q(torch.cat([obs, a_new], 1)).min(0).values - alpha * logp_new
         q = self.q(torch.cat([obs, act], 1))
         v = self.v(obs)[0]
@@ -281,7 +285,7 @@ class SAC:
         out = {"critic_loss": critic_loss.detach()}
         if self.updates % cfg.policy_frequency == 0:
             self.q.requires_grad_(False)
-            a, logp = self.actor.sample(obs)
+            a, logp = self.actor.sample(obs[:, :self.actor_inputs])
             actor_loss = (alpha * logp - self.q(torch.cat([obs, a], 1)).min(0).values).mean()
             _step(self.actor_opt, actor_loss)
             self.q.requires_grad_(True)

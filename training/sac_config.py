@@ -28,7 +28,7 @@ import typing
 from dataclasses import dataclass, field, fields
 
 from firmware_bridge.pid_agents import BEST_CLASSICAL_COLLECTIVE_I, BEST_CLASSICAL_GAINS, BEST_CLASSICAL_POSITION_I
-from policy.observation import OBSERVATION_SIZES
+from policy.observation import OBSERVATION_SIZES, observation_size
 from training import SIMULATORS
 from training.config_types import check_fields, jsonable, typed
 from training.rewards import REWARDS, RewardWeights
@@ -108,9 +108,9 @@ class ImitationConfig:
         if len(self.expert_position_i) != 3 or any(not (math.isfinite(v) and v >= 0) for v in self.expert_position_i):
             raise ValueError(f"imitation.expert_position_i must be 3 finite numbers >= 0, got "
                              f"{list(self.expert_position_i)}")
-        if self.demonstrator == "observation_pid" and cfg.observation != "general":
-            raise ValueError(f"imitation.demonstrator 'observation_pid' flies from the 'general' observation, got "
-                             f"observation {cfg.observation!r}")
+        if self.demonstrator == "observation_pid" and cfg.observation not in ("general", "history"):
+            raise ValueError(f"imitation.demonstrator 'observation_pid' flies from the 'general' observation (or "
+                             f"'history', which begins with it), got observation {cfg.observation!r}")
         if self.demonstrator != "none" and cfg.variant != "twin_q":
             raise ValueError(f"imitation.demonstrator {self.demonstrator!r} needs variant 'twin_q', got "
                              f"{cfg.variant!r}")
@@ -213,6 +213,8 @@ class SACConfig:
     """Its width (m)."""
     reward_heading: float = RewardWeights.heading
     """'general': the weight of (1 - cos(heading error to the target yaw))."""
+    reward_action_change: float = RewardWeights.action_change
+    """Any reward: the weight of the squared change of the action from the previous step's."""
     simulator: str = "jsbsim"
     """Where the training episodes and the periodic evaluation fly: 'jsbsim' (training.env's
     ArDroneGoToTarget-v0, the reference model, one JSBSim per env) or 'twin' (training.twin_env,
@@ -236,8 +238,14 @@ class SACConfig:
     {"wind_force_n": [0, 0.5]}); over 'none' they start from a nominal model, every episode drawn."""
     validation: str = "paper"
     """Best-checkpoint selection: 'paper' (the 216 starts), 'general' (the 216 nominal and the
-    216 under a cycle of model errors, delay included) or 'envelope' ('general' and 216 seeded
-    envelope starts, not those of `uav eval envelope`)."""
+    216 under a cycle of model errors, delay included), 'envelope' ('general' and 216 seeded
+    envelope starts, not those of `uav eval envelope`) or 'delay' ('general' with two steps of
+    delay in a fifth of the perturbed starts)."""
+    privileged_critic: bool = False
+    """Asymmetric actor-critic: the critics also see the episode's privileged values
+    (training.twin_env.PRIVILEGED_VALUES: mass, inertia, motor scales, motor lag, delay steps,
+    wind, command loss), stored beside the observation in the replay buffer; the actor sees the
+    observation only, so nothing privileged is needed to fly.  Twin only."""
     imitation: ImitationConfig = field(default_factory=ImitationConfig)
     """Learning from a demonstrator before and beside SAC (off unless ``imitation.demonstrator``)."""
 
@@ -273,6 +281,9 @@ class SACConfig:
                        "checkpoint_every_env_steps", "torch_threads", "policy_frequency"),
                positive=("actor_lr", "critic_lr", "alpha_lr", "alpha", "updates_per_env_step"),
                non_negative=("learning_starts", "max_wallclock_s", "curriculum_env_steps"))
+        if self.privileged_critic and self.simulator != "twin":
+            raise ValueError(f"privileged_critic needs simulator 'twin' (its env keeps the episodes' privileged "
+                             f"values), got {self.simulator!r}")
         if not 0 < self.gamma < 1:
             raise ValueError(f"gamma must be in (0, 1), got {self.gamma}")
         if not 0 < self.tau <= 1:
@@ -289,11 +300,18 @@ class SACConfig:
         self.domain_randomization_config()
         self.imitation.validate(self)
 
+    def critic_observation_size(self) -> int:
+        """What the critics see: the observation, and the privileged values when asymmetric."""
+        from training.twin_env import PRIVILEGED_VALUES
+
+        return observation_size(self.observation) + (len(PRIVILEGED_VALUES) if self.privileged_critic else 0)
+
     def reward_weights(self):
         """The env's :class:`training.rewards.RewardWeights` (ValueError naming a bad weight)."""
         return RewardWeights(distance=self.reward_distance, rates=self.reward_rates,
                              precision_bonus=self.reward_precision_bonus,
-                             precision_scale_m=self.reward_precision_scale_m, heading=self.reward_heading)
+                             precision_scale_m=self.reward_precision_scale_m, heading=self.reward_heading,
+                             action_change=self.reward_action_change)
 
     def domain_randomization_config(self):
         """The preset with ``domain_randomization_ranges`` over it (None: no randomisation)."""
@@ -318,7 +336,7 @@ class SACConfig:
 
 
 VARIANTS = ("twin_q", "paper")
-VALIDATIONS = ("paper", "general", "envelope")
+VALIDATIONS = ("paper", "general", "envelope", "delay")
 DEMONSTRATORS = ("none", "pid", "observation_pid")
 IMITATION_LOSSES = ("squared", "matching")
 FLAT_IMITATION_KEYS = {

@@ -101,8 +101,9 @@ def twin_q_gradients(nets: tuple, obs, act, rew, next_obs, done, expert, noise, 
     actor_w, actor_b, mean_w, mean_b, std_w, std_b, q_w, q_b, target_w, target_b = nets
     b = obs.shape[0]
     alpha = log_alpha.exp()
-    # actor on [s; s'] (the s' half feeds the target only)
-    hidden = [torch.cat([obs, next_obs])]
+    # actor on [s; s'] (the s' half feeds the target only): the first columns, its observation (the
+    # rest are the critics' privileged values, SACConfig.privileged_critic)
+    hidden = [torch.cat([obs, next_obs])[:, :actor_w[0].shape[1]]]
     for w, v in zip(actor_w, actor_b, strict=True):
         hidden.append(torch.relu(torch.addmm(v, hidden[-1], w.t())))
     mean = torch.addmm(mean_b, hidden[-1], mean_w.t())

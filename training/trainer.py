@@ -72,6 +72,8 @@ EVAL_ENVS = 27
 """Environments stepped together in the periodic evaluation (216 = 8 batches of 27)."""
 VALIDATION_ERRORS = ("mass +20%", "mass -20%", "front_right -15%", "rear_left -15%", "motor lag 50 ms",
                      "wind 0.3 N", "noise 1 cm, 0.05 rad/s", "delay 1 step")
+VALIDATION_DELAY_ERRORS = (*VALIDATION_ERRORS, "delay 2 steps", "delay 2 steps")
+"""'delay' validation: the cycle of 'general' with two steps (100 ms) of delay in a fifth of the starts."""
 VALIDATION_ENVELOPE_STARTS, VALIDATION_ENVELOPE_SEED = 216, 1001
 """'envelope' validation: its own seeded starts (`uav eval envelope` draws seed 0): a checkpoint
 is not chosen on the starts it is judged on."""
@@ -80,7 +82,8 @@ is not chosen on the starts it is judged on."""
 def evaluate_actor(actor, pool=None, validation: str = "paper", simulator: str = "jsbsim") -> dict:
     """The periodic evaluation: the 216 robustness starts; with 'general' validation also the
     216 starts each under one of VALIDATION_ERRORS in turn (``perturbed_*`` keys); with
-    'envelope' those and the envelope starts (``envelope_*`` keys); on ``simulator``."""
+    'envelope' those and the envelope starts (``envelope_*`` keys); with 'delay' the 'general'
+    ones with VALIDATION_DELAY_ERRORS' cycle; on ``simulator``."""
     from training.evaluate import (
         PAPER_EPISODE,
         EpisodeSpec,
@@ -99,10 +102,10 @@ def evaluate_actor(actor, pool=None, validation: str = "paper", simulator: str =
                            parallel=EVAL_ENVS, env_pool=pool, simulator=simulator)
         summary["envelope_survived"] = int(sum(r.survived for r in res))
         summary["envelope_mean_distance_m"] = float(np.mean([r.mean_distance_m for r in res]))
-    if validation in ("general", "envelope"):
+    if validation in ("general", "envelope", "delay"):
         errors = model_errors()
-        specs = [EpisodeSpec(s, {**PAPER_EPISODE,
-                                 "perturbations": errors[VALIDATION_ERRORS[i % len(VALIDATION_ERRORS)]]})
+        cycle = VALIDATION_DELAY_ERRORS if validation == "delay" else VALIDATION_ERRORS
+        specs = [EpisodeSpec(s, {**PAPER_EPISODE, "perturbations": errors[cycle[i % len(cycle)]]})
                  for i, s in enumerate(robustness_start_states())]
         res = run_episodes(agent, specs, parallel=EVAL_ENVS, env_pool=pool, simulator=simulator)
         summary["perturbed_survived"] = int(sum(r.survived for r in res))
@@ -140,7 +143,7 @@ def train(cfg: SACConfig, run_dir: Path, resume: bool = False, progress: bool = 
     np_rng = np.random.default_rng(cfg.seed)
     gen = torch.Generator().manual_seed(cfg.seed + 1)
     agent = make_agent(cfg)
-    buffer = ReplayBuffer(min(cfg.buffer_size, cfg.total_env_steps + cfg.num_envs), observation_size(cfg.observation))
+    buffer = ReplayBuffer(min(cfg.buffer_size, cfg.total_env_steps + cfg.num_envs), cfg.critic_observation_size())
     state = RunState()
     if resume:
         ckpt = load_checkpoint(ckpt_path)
@@ -326,6 +329,10 @@ class _SeededTwin:
 
     def step(self, actions: np.ndarray):
         return self.env.step(actions)
+
+    @property
+    def privileged(self) -> np.ndarray:
+        return self.env.privileged
 
     @property
     def general_task_share(self) -> float:

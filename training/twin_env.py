@@ -64,6 +64,22 @@ class _Setpoint:
         return self._env.target_velocity_ned(self._i)
 
 
+PRIVILEGED_VALUES = ("mass_scale", "inertia_scale_x", "inertia_scale_y", "inertia_scale_z", "thrust_scale_front_left",
+                     "thrust_scale_front_right", "thrust_scale_rear_left", "thrust_scale_rear_right",
+                     "motor_time_constant_s", "action_delay_steps", "wind_north_n", "wind_east_n", "wind_down_n",
+                     "command_loss_probability")
+"""An episode's model errors and link, as the asymmetric critic sees them (issue #23): the
+domain randomisation's draws, one value each (the motors in flightsim.constants' order)."""
+
+
+def privileged_values(model_options, perturbations: Perturbations) -> list[float]:
+    """PRIVILEGED_VALUES of one episode (its model options and perturbations)."""
+    m = ModelOptions.from_dict(model_options) if not isinstance(model_options, ModelOptions) else model_options
+    wind = perturbations.wind_force_ned_n
+    return [m.mass_scale, *m.inertia_scale, *m.thrust_scale, m.motor_time_constant_s,
+            float(perturbations.action_delay_steps), *wind, perturbations.command_loss_probability]
+
+
 class TwinGoToTargetVectorEnv(gym.vector.VectorEnv, EpisodeDraws):
     metadata = {"autoreset_mode": AutoresetMode.NEXT_STEP}
 
@@ -105,6 +121,9 @@ class TwinGoToTargetVectorEnv(gym.vector.VectorEnv, EpisodeDraws):
         self.obs = np.zeros((n, size), dtype=np.float32)
         self.perturbations = [self._default_perturbations] * n
         """Per vehicle, its episode's training.perturbations.Perturbations."""
+        self.privileged = np.zeros((n, len(PRIVILEGED_VALUES)), dtype=np.float32)
+        """Per vehicle, its episode's PRIVILEGED_VALUES: what an asymmetric critic sees beside the
+        observation (SACConfig.privileged_critic); no controller flies from them."""
         self._rngs: list[np.random.Generator] = []
         self._links = [CommandLink(Perturbations(), None)] * n
         self._gusts: list = [None] * n
@@ -156,6 +175,7 @@ class TwinGoToTargetVectorEnv(gym.vector.VectorEnv, EpisodeDraws):
             self._linked[i], self._noisy[i] = self._links[i].active, bool(pert.observation_noise)
             self._windy[i] = e.gusts is not None or pert.wind_force_ned_n != (0.0, 0.0, 0.0)
             self._moving[i] = e.path is not None
+            self.privileged[i] = privileged_values(e.model_options, pert)
         self.builder.reset(index)
         self._apply_wind(index[self._windy[index]])
         self.steps[index] = 0
@@ -211,6 +231,8 @@ class TwinGoToTargetVectorEnv(gym.vector.VectorEnv, EpisodeDraws):
         pwm[restart] = self.twin.pwm.T[restart]  # ignored: these vehicles are reset below
         self.twin.step(pwm)
         self.steps += 1
+        change = self._weights.action_change * ((a - self.builder.previous_action) ** 2).sum(1) \
+            if self._weights.action_change else 0.0
         self.builder.applied(live, a[live])
         self._apply_wind(np.nonzero(self._windy & ~self._autoreset)[0])
         for i in np.nonzero(self._moving & ~self._autoreset)[0]:
@@ -226,6 +248,7 @@ class TwinGoToTargetVectorEnv(gym.vector.VectorEnv, EpisodeDraws):
         reward = self._reward(d, rates[0], rates[1], rates[2], self._weights)  # every reward takes arrays
         if self._heading_term:
             reward = reward - self._weights.heading * (1.0 - np.cos(self.target_yaw_rad - attitude[1][:, 2]))
+        reward = reward - change
         self._observe(live, attitude)
         if len(restart):
             self._reset(restart)

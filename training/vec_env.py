@@ -124,8 +124,11 @@ class SubprocVecArDrone:
 def step_and_store(vec, obs: np.ndarray, actions: np.ndarray, buffer, labels=None, expert=None):
     """Step the environments and store the transitions in ``buffer`` (training.sac.ReplayBuffer:
     the true last observation of an episode that ended, not the next episode's first); the
-    expert's episodes (training.imitation.ExpertLabels) end with them.
+    expert's episodes (training.imitation.ExpertLabels) end with them.  Where the buffer's rows
+    are wider than the observation (an asymmetric critic), each row also gets its episode's
+    privileged values (``vec.privileged``, read before the step: a new episode draws new ones).
     Returns the next observations, rewards, terminations, truncations and their union."""
+    privileged = vec.privileged.copy() if buffer.obs_size > obs.shape[1] else None
     next_obs, rew, term, trunc, infos = vec.step(actions)
     done = term | trunc
     real_next = next_obs.copy()
@@ -133,5 +136,7 @@ def step_and_store(vec, obs: np.ndarray, actions: np.ndarray, buffer, labels=Non
         real_next[done] = infos["final_obs"][done]
         if expert is not None:
             expert.episodes_ended(done)
+    if privileged is not None:
+        obs, real_next = np.hstack([obs, privileged]), np.hstack([real_next, privileged])
     buffer.add(obs, actions, rew, real_next, term, labels)
     return next_obs, rew, term, trunc, done
