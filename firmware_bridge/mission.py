@@ -31,10 +31,12 @@ param2 acceptance radius m, 0 → ``NAV_ACC_RAD``; param4 yaw deg, NaN → keep)
 **AUTO.MISSION** (PX4 main 4, sub 4): entered by DO_SET_MODE / SET_MODE or MAV_CMD_MISSION_START,
 armed (on the ground only with a takeoff as the item in force).  Who flies is the baseline's
 rule elsewhere too: the baseline climbs (a takeoff item from the ground) and lands (a land item),
-the companion flies everything between — each leg a moving setpoint at ``MPC_XY_CRUISE`` along
-the straight line (:meth:`~firmware_bridge.setpoints.Setpoints.fly_leg`: the companion sees the
-leg's velocity, as on a streamed path, where a jump would ramp at TGT_SPEED_MAX with no velocity
-to follow), each hold and the end.  A waypoint is reached within its acceptance radius (3D), then
+the companion flies everything between — each leg a moving setpoint along the straight line,
+speeding up and slowing down at ``MPC_ACC_HOR`` to and from ``MPC_XY_CRUISE``
+(:meth:`~firmware_bridge.setpoints.Setpoints.fly_leg`: the companion sees the leg's velocity, as
+on a streamed path, where a jump would ramp at TGT_SPEED_MAX with no velocity to follow; a target
+that stopped at once had the default policy overshoot by 0.155 m, the ramp by 0.019 m), each hold
+and the end.  A waypoint is reached within its acceptance radius (3D), then
 held for its hold time, then MISSION_ITEM_REACHED and the next.  A mission that ends without a
 land or RTL holds there in AUTO.LOITER (PX4's loiter); an RTL item hands over to AUTO.RTL.
 
@@ -495,7 +497,7 @@ class Mission:
     def _fly_to(self, goal: np.ndarray) -> None:
         self._phase("fly")
         self._goal = np.asarray(goal, dtype=np.float64)
-        self.setpoints.fly_leg(self._goal, self.params["MPC_XY_CRUISE"])
+        self.setpoints.fly_leg(self._goal, self.params["MPC_XY_CRUISE"], self.params["MPC_ACC_HOR"])
 
     def _land(self, step: Step) -> None:
         """The baseline lands, as AUTO.LAND: over the item's point when it has one, else where it is."""

@@ -38,6 +38,8 @@ PARAM_SPECS: tuple[ParamSpec, ...] = (
               "mission: a waypoint is reached within this distance (3D) when its item gives no radius (param2 0)"),
     ParamSpec("MPC_XY_CRUISE", 0.5, 0.05, 5.0, "m/s",
               "mission: the target in force moves along each leg at this speed (a moving setpoint, as a stream)"),
+    ParamSpec("MPC_ACC_HOR", 0.25, 0.05, 10.0, "m/s^2",
+              "mission: each leg's target speeds up to MPC_XY_CRUISE and slows down to its waypoint at this rate"),
     ParamSpec("TGT_SPEED_MAX", 2.0, 0.05, 20.0, "m/s",
               "the target in force moves toward a new setpoint at most this fast"),
     ParamSpec("COM_ARM_TILT", 30.0, 1.0, 90.0, "deg", "arming on the ground is refused beyond this tilt"),

@@ -34,6 +34,8 @@ SETPOINT_AHEAD_MAX_S = 2.0
 (a ground station streams ~1 s ahead); beyond that it is flown at once, as an unstamped one."""
 SETPOINT_QUEUE_MAX = 256
 """Future setpoints kept at most (a stream at 200 Hz, 1 s ahead, fits); the latest stamped are kept."""
+LEG_RAMP_STEPS = 5
+"""Constant-speed pieces in each speed ramp of a mission leg (:meth:`Setpoints.fly_leg`)."""
 
 
 def _close(x: float, y: float) -> bool:
@@ -104,24 +106,38 @@ class Setpoints:
         self.hold_at(position)
         self.target = self.setpoint.copy()
 
-    def fly_leg(self, end, speed_mps: float) -> float:
+    def fly_leg(self, end, speed_mps: float, accel_mps2: float) -> float:
         """A mission leg: the target in force moves from where it is to ``end`` in a straight line
-        at ``speed_mps`` and stops there, as a streamed path does (a moving setpoint from now, the
-        end queued at its arrival): the companion sees the leg's velocity, not a jump.  Returns
-        the leg's duration (s of vehicle time)."""
+        and stops there, as a streamed path does (stamped setpoints, each taking over at its
+        time): it speeds up at ``accel_mps2`` to ``speed_mps``, cruises, and slows down the same
+        way (a trapezoid, in ``LEG_RAMP_STEPS`` constant-speed pieces per ramp), so the companion
+        sees the leg's velocity, never a jump nor a sudden stop.  Returns the leg's duration (s
+        of vehicle time)."""
         end = np.asarray(end, dtype=np.float64).copy()
         start = self.target.copy()
         length = float(np.linalg.norm(end - start))
         self.since_arm = True
-        if length < 1e-6 or speed_mps <= 0:
+        if length < 1e-6 or speed_mps <= 0 or accel_mps2 <= 0:
             self.hold_at(end)
             return 0.0
-        duration = length / speed_mps
-        now = self.state.sim_time_s
+        unit = (end - start) / length
+        v = min(speed_mps, math.sqrt(accel_mps2 * length))  # a short leg never reaches the cruise
+        ramp_s = v / accel_mps2 / LEG_RAMP_STEPS
+        ramp = [(ramp_s, v * (k + 0.5) / LEG_RAMP_STEPS) for k in range(LEG_RAMP_STEPS)]
+        cruise_m = length - v * v / accel_mps2
+        pieces = ramp + ([(cruise_m / v, v)] if cruise_m > 1e-9 else []) + ramp[::-1]
+        now = t = self.state.sim_time_s
         self.queued.clear()
-        self._fly(start, (end - start) / duration, now, None)
-        self.queued.append((now + duration, end, np.zeros(3), None))
-        return duration
+        p = start
+        for i, (duration, speed) in enumerate(pieces):
+            if i == 0:
+                self._fly(p.copy(), unit * speed, t, None)
+            else:
+                self.queued.append((t, p.copy(), unit * speed, None))
+            p = p + unit * speed * duration
+            t += duration
+        self.queued.append((t, end, np.zeros(3), None))
+        return t - now
 
     def desired_target(self) -> np.ndarray:
         """The setpoint extrapolated to now with its velocity (a moving target streamed by a GCS)."""

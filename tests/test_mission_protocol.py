@@ -325,6 +325,7 @@ def test_a_mission_without_a_landing_ends_holding_in_loiter():
     ]
     assert upload(link, items) == M.MAV_MISSION_ACCEPTED
     state.position = np.array([0.0, 0.0, -1.5])
+    sp.hold_here(state.position)
     status.sim_ever, status.armed, status.landed = True, True, False
     out = Outbox()
     assert commander.set_mode("AUTO.MISSION", True, True, out)
@@ -341,8 +342,9 @@ def test_a_mission_without_a_landing_ends_holding_in_loiter():
     link.take(out)
     assert status.mode == "AUTO.LOITER" and status.mission_phase == ""
     assert [b.seq for b in link.broadcasts if b.get_type() == "MISSION_ITEM_REACHED"] == [0, 1]
-    np.testing.assert_allclose(sp.setpoint, [0.5, 0.0, -1.5])
-    assert t > 1.0 + 0.5 / 0.5 - 0.1  # the leg at MPC_XY_CRUISE, then the 1 s delay
+    end = sp.queued[-1][1] if sp.queued else sp.setpoint  # the leg's target goes on to its end
+    np.testing.assert_allclose(end, [0.5, 0.0, -1.5])
+    assert t > 1.0  # the leg until within NAV_ACC_RAD, then the 1 s delay
     # a landed start needs a takeoff first
     status.landed = True
     mission.current = 0
@@ -364,3 +366,31 @@ def test_a_fence_tightened_after_the_upload_refuses_the_start():
     why = "AUTO.MISSION refused: mission item 2 outside geofence: 1.4 m > GF_RADIUS 1.2 m"
     assert why in link.texts, link.texts
     assert status.mode == "POSCTL"
+
+
+def test_a_leg_speeds_up_cruises_and_slows_down_to_its_waypoint():
+    """Setpoints.fly_leg: the target in force moves along the straight line at no more than the
+    cruise speed, speeds up and slows down in small steps (no jump, no sudden stop), and ends at
+    rest on the waypoint at the time it returns."""
+    _, _, state, status, sp = make()
+    status.armed = True
+    state.position = np.array([0.0, 0.0, -1.5])
+    sp.hold_here(state.position)
+    end = np.array([2.0, 1.0, -2.0])
+    duration = sp.fly_leg(end, 0.5, 0.25)
+    length = float(np.linalg.norm(end - state.position))
+    assert duration == pytest.approx(length / 0.5 + 0.5 / 0.25)  # cruise + one ramp's worth
+    path, vel, t = [], [], 0.0
+    while t < duration + 1.0:
+        t += 0.05
+        state.time_usec = int(round(t * 1e6))
+        sp.advance()
+        path.append(sp.target.copy())
+        vel.append(float(np.linalg.norm(sp.target_velocity())))
+    path = np.array(path)
+    off_line = np.linalg.norm(np.cross(path - state.position, (end - state.position) / length), axis=1)
+    assert off_line.max() < 1e-9
+    speeds = np.linalg.norm(np.diff(path, axis=0), axis=1) / 0.05
+    assert speeds.max() <= 0.5 + 1e-9 and np.abs(np.diff(speeds)).max() <= 0.5 / 5 + 1e-6
+    assert speeds[0] < 0.1 and vel[-1] == 0.0
+    np.testing.assert_allclose(path[-1], end)
