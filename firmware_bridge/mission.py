@@ -79,8 +79,8 @@ GLOBAL_FRAMES = {
 POSITION_FRAMES = frozenset({M.MAV_FRAME_LOCAL_NED, *GLOBAL_FRAMES})
 REQUEST_RETRY_S = 0.5
 """Wall seconds without the item asked for before it is asked for again."""
-REQUEST_TRIES = 5
-"""Requests per item before an upload is cancelled (2.5 s of silence)."""
+REQUEST_TRIES = 8
+"""Requests per item before an upload is cancelled (4 s of silence)."""
 MAX_ITEMS = 256
 TAKEOFF_DONE_M, TAKEOFF_DONE_MPS = 0.1, 0.3
 """A takeoff is done within this of its height and below this speed (AUTO.TAKEOFF's rule)."""

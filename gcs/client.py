@@ -364,14 +364,25 @@ class VehicleClient:
             return m.get_type() in ("MISSION_REQUEST_INT", "MISSION_REQUEST", "MISSION_ACK") and \
                 getattr(m, "mission_type", 0) == mavlink.MAV_MISSION_TYPE_MISSION
 
+        def send_item(seq: int, legacy: bool) -> None:
+            it = items[seq]
+            head = (*VEHICLE, seq, it.frame, it.command, int(seq == 0), it.autocontinue, *it.params)
+            if legacy:
+                mav.mission_item_send(*head, it.x, it.y, it.z, mavlink.MAV_MISSION_TYPE_MISSION)
+            else:
+                mav.mission_item_int_send(*head, *it.wire_xy(), it.z, mavlink.MAV_MISSION_TYPE_MISSION)
+
         mav.mission_count_send(*VEHICLE, len(items), mavlink.MAV_MISSION_TYPE_MISSION)
         deadline = time.monotonic() + timeout_s
-        last_heard, asked = time.monotonic(), False
+        last_heard, last_sent = time.monotonic(), None
         while time.monotonic() < deadline:
             m = self.pump(0.2, until=for_us)
-            if m is None:
-                if not asked and time.monotonic() - last_heard > MISSION_COUNT_RETRY_S:
-                    mav.mission_count_send(*VEHICLE, len(items), mavlink.MAV_MISSION_TYPE_MISSION)
+            if m is None:  # silence: the count, or the last item (its ACK may be lost: ACKed again), once more
+                if time.monotonic() - last_heard > MISSION_COUNT_RETRY_S:
+                    if last_sent is None:
+                        mav.mission_count_send(*VEHICLE, len(items), mavlink.MAV_MISSION_TYPE_MISSION)
+                    else:
+                        send_item(*last_sent)
                     last_heard = time.monotonic()
                 continue
             last_heard = time.monotonic()
@@ -381,18 +392,13 @@ class VehicleClient:
                 self.pump(0.2)  # the reason, in a STATUSTEXT, may follow the ACK
                 reason = "; ".join(self.snap.statustexts[n_text:]) or "no reason given"
                 raise GcsError(f"mission upload refused ({MISSION_RESULT_NAMES.get(m.type, m.type)}): {reason}")
-            asked = True
             if not 0 <= m.seq < len(items):
                 continue
-            it = items[m.seq]
-            head = (*VEHICLE, m.seq, it.frame, it.command, int(m.seq == 0), it.autocontinue, *it.params)
-            if m.get_type() == "MISSION_REQUEST_INT":
-                mav.mission_item_int_send(*head, *it.wire_xy(), it.z, mavlink.MAV_MISSION_TYPE_MISSION)
-            else:
-                mav.mission_item_send(*head, it.x, it.y, it.z, mavlink.MAV_MISSION_TYPE_MISSION)
+            last_sent = (m.seq, m.get_type() == "MISSION_REQUEST")
+            send_item(*last_sent)
         raise GcsError(f"mission upload: no MISSION_ACK within {timeout_s:.0f} s")
 
-    def download_mission(self, timeout_s: float = 10.0, retries: int = 3) -> list[PlanItem]:
+    def download_mission(self, timeout_s: float = 10.0, retries: int = 9) -> list[PlanItem]:
         """The mission on the vehicle (MISSION_REQUEST_LIST, then each item by MISSION_REQUEST_INT)."""
         mav = self.conn.mav
         count = None

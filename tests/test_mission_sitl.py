@@ -365,3 +365,43 @@ def test_uav_gcs_mission_flies_a_plan_and_bad_plans_are_one_line_errors(stack, t
         f"uav gcs mission: {wall:.1f} s wall; waypoint closest {d:.3f} m (radius 0.2 m); landed "
         f"{math.hypot(end[1] - 0.8, end[2] + 0.6):.3f} m from the land point"
     )
+
+
+def test_uploads_and_downloads_through_a_lossy_link_lose_nothing(stack):
+    """20 % of the ground station's datagrams dropped each way (seeded): each upload still
+    completes (the vehicle asks again for what it is missing, the client sends its count or last
+    item again when nothing comes: a lost ACK is answered again) and the download is what was sent."""
+    from gcs.client import VehicleClient
+    from gcs.plan import PlanItem
+    from tests.sitl import LossyRelay
+
+    listen = free_udp_port()
+    relay = LossyRelay(listen, 0.2, seed=3)
+    c = None
+    try:
+        stack.start_sim("--controller", "pid", "--gcs-port", str(relay.port))
+        c = VehicleClient(listen, timeout_s=30)
+        rel, nan = M.MAV_FRAME_GLOBAL_RELATIVE_ALT, math.nan
+        t0 = time.monotonic()
+        for k in range(3):
+            pts = [ned_to_latlon(0.5 * i, 0.1 * k) for i in range(4)]
+            items = [PlanItem(M.MAV_CMD_NAV_TAKEOFF, rel, (nan,) * 4, 0.0, 0.0, 1.5)]
+            items += [
+                PlanItem(M.MAV_CMD_NAV_WAYPOINT, rel, (0.0, 0.2, 0.0, nan), lat, lon, 1.5 + 0.1 * k) for lat, lon in pts
+            ]
+            items.append(PlanItem(M.MAV_CMD_NAV_LAND, rel, (nan,) * 4, 0.0, 0.0, 0.0))
+            c.upload_mission(items, timeout_s=30)
+            got = c.download_mission(timeout_s=5)
+            assert [(i.command, i.frame, i.wire_xy(), round(i.z, 4)) for i in got] == [
+                (i.command, i.frame, i.wire_xy(), round(i.z, 4)) for i in items
+            ], k
+        wall = time.monotonic() - t0
+    finally:
+        if c is not None:
+            c.close()
+        relay.close()
+    assert relay.dropped > 0
+    print(
+        f"lossy link: 3 uploads + downloads of 6 items in {wall:.1f} s, {relay.dropped} of "
+        f"{relay.dropped + relay.passed} datagrams dropped"
+    )
