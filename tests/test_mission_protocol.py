@@ -394,3 +394,23 @@ def test_a_leg_speeds_up_cruises_and_slows_down_to_its_waypoint():
     assert speeds.max() <= 0.5 + 1e-9 and np.abs(np.diff(speeds)).max() <= 0.5 / 5 + 1e-6
     assert speeds[0] < 0.1 and vel[-1] == 0.0
     np.testing.assert_allclose(path[-1], end)
+
+
+def test_set_current_while_flying_jumps_to_that_item():
+    mission, commander, state, status, sp = make()
+    link = FakeLink(mission, [0.0])
+    items = [local(i, c, n, e, d, params=p) for i, (c, n, e, d, p) in enumerate(SQUARE)]
+    assert upload(link, items) == M.MAV_MISSION_ACCEPTED
+    state.position = np.array([0.0, 0.0, -1.5])
+    sp.hold_here(state.position)
+    status.sim_ever, status.armed, status.landed = True, True, False
+    out = Outbox()
+    assert commander.set_mode("AUTO.MISSION", True, True, out)  # in the air: the takeoff item climbs in place
+    link.send(M.MAVLink_mission_set_current_message(1, 1, 3))
+    assert mission.current == 3 and status.mission_phase == "fly"
+    end = sp.queued[-1][1]
+    np.testing.assert_allclose(end, [0.0, 1.0, -1.5])  # the leg to item 3, from where the target is
+    cur = [b for b in link.broadcasts if b.get_type() == "MISSION_CURRENT"][-1]
+    assert (cur.seq, cur.mission_state, cur.mission_mode) == (3, M.MISSION_STATE_ACTIVE, 1)
+    link.send(M.MAVLink_mission_set_current_message(1, 1, 7))  # no such item: refused, nothing changes
+    assert mission.current == 3 and any("mission item 7: no such item" in t for t in link.texts)
