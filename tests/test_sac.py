@@ -353,3 +353,41 @@ def test_the_buffer_keeps_the_expert_labels_through_a_checkpoint_and_reads_old_o
     old = {k: v for k, v in buf.state().items() if k != "expert"}  # a checkpoint from before labels
     again.load(old)
     assert again.size == n + 5 and not again.state()["expert"].any()
+
+
+@pytest.mark.parametrize("manual", [True, False])
+def test_residual_sac_starts_as_its_base_keeps_it_and_trains_only_the_branch(manual):
+    """residual_base (issue #23): the actor flies the base policy's actions at the start (its
+    observation a prefix of the actor's), SAC's updates leave every base entry as it was and move
+    the branch, and the trained actor is one plain network (it saves, loads and exports as any)."""
+    from policy.actor import load_actor
+
+    base = load_actor("default")
+    cfg = SACConfig.from_dict({**TINY, "simulator": "twin", "observation": "history", "residual_base": "default",
+                               "manual_gradients": manual})
+    agent = make_agent(cfg)
+    obs = np.random.default_rng(0).normal(size=(64, 46)).astype(np.float32)
+    start = agent.numpy_actor()
+    assert np.abs(start.act_batch(obs) - base.act_batch(obs[:, :30])).max() < 1e-5
+    before = {k: v.clone() for k, v in agent.actor.state_dict().items()}
+    buf = ReplayBuffer(256, 46)
+    rng = np.random.default_rng(1)
+    buf.add(obs.repeat(4, 0), rng.uniform(-1, 1, (256, 4)).astype(np.float32), rng.normal(size=256).astype(np.float32),
+            obs.repeat(4, 0), np.zeros(256, bool))
+    for _ in range(20):
+        agent.update(buf.sample(64, torch.Generator().manual_seed(0)))
+    after = agent.actor.state_dict()
+    moved = 0
+    for name, keep in agent.trainable.items():
+        assert torch.equal(after[name][~keep], before[name][~keep]), name  # the base and its zeros as they were
+        moved += int((after[name][keep] != before[name][keep]).sum())
+    assert moved > 1000
+    trained = agent.numpy_actor()
+    assert [w.shape for w, _ in trained.layers] == [(46, 256 + 16), (256 + 16, 256 + 16), (256 + 16, 4)]
+    assert np.abs(trained.act_batch(obs) - base.act_batch(obs[:, :30])).max() > 1e-4  # the branch acts
+    with pytest.raises(ValueError, match="residual_base has 2 hidden layers"):
+        SACConfig.from_dict({**TINY, "actor_hidden": [16], "observation": "history", "residual_base": "default"})
+    with pytest.raises(ValueError, match="not a prefix"):
+        SACConfig.from_dict({**TINY, "observation": "paper", "residual_base": "default"})
+    with pytest.raises(ValueError, match="residual_base: policy not found"):
+        SACConfig.from_dict({**TINY, "residual_base": "/nonexistent.npz"})

@@ -61,6 +61,50 @@ class Actor(nn.Module):
         return a, logp
 
 
+def residual_actor(base, hidden: tuple[int, ...], obs_size: int, log_std: float) -> tuple[Actor, dict]:
+    """An actor that starts as ``base`` (a policy.actor.NumpyActor, frozen) with a trainable branch
+    of ``hidden`` beside it: residual SAC (Johannink et al. 2019) in the squash's input,
+    tanh(mean_base(s) + mean_branch(s)), as ONE network, so it saves, flies and exports as any
+    actor.  Each layer is block-structured: the base's units read only the base's inputs (its
+    observation is a prefix of ``obs_size``'s layout) and its own units, with its weights; the
+    branch's units read everything (the base's features too); the mean head sums both, the
+    branch's part zero at the start, so the actor's mean IS the base's until SAC moves it.  The
+    log-std head starts flat at ``log_std``.  Returns the actor and, per parameter name, a mask
+    of the entries SAC may change (the base's entries and the zeros that keep it apart: False)."""
+    base_layers = base.layers
+    if len(base_layers) - 1 != len(hidden):
+        raise ValueError(f"residual_base has {len(base_layers) - 1} hidden layers; actor_hidden (the branch) must "
+                         f"have as many, got {list(hidden)}")
+    base_in = base_layers[0][0].shape[0]
+    if base_in > obs_size:
+        raise ValueError(f"residual_base reads {base_in} observation values, more than the actor's {obs_size}")
+    sizes = [w.shape[1] for w, _ in base_layers[:-1]]
+    actor = Actor(tuple(b + h for b, h in zip(sizes, hidden, strict=True)), obs_size)
+    linears = [m for m in actor.net if isinstance(m, nn.Linear)]
+    masks: dict[str, torch.Tensor] = {}
+    names = {id(m): f"net.{i}" for i, m in enumerate(actor.net)} | {id(actor.mean): "mean"}
+    with torch.no_grad():
+        prev_base = base_in
+        for layer, (w, b), nb in zip([*linears, actor.mean], base_layers, [*sizes, ACTION_SIZE], strict=True):
+            keep = torch.ones_like(layer.weight, dtype=torch.bool)
+            layer.weight[:nb, :] = 0.0
+            layer.weight[:nb, :prev_base] = torch.from_numpy(np.ascontiguousarray(w.T))
+            keep[:nb, :] = False  # the base's rows: its weights, and zeros for what it does not read
+            keep_b = torch.ones_like(layer.bias, dtype=torch.bool)
+            layer.bias[:nb] = torch.from_numpy(np.asarray(b))
+            if layer is actor.mean:
+                layer.weight[:, prev_base:] = 0.0  # the branch's share of the mean: zero at the start
+                keep[:, prev_base:] = True
+            else:
+                keep_b[:nb] = False
+            masks[f"{names[id(layer)]}.weight"], masks[f"{names[id(layer)]}.bias"] = keep, keep_b
+            prev_base = nb
+        actor.log_std.weight.zero_()
+        c = 0.5 * (LOG_STD_MAX - LOG_STD_MIN)
+        actor.log_std.bias.fill_(math.atanh((log_std - LOG_STD_MIN) / c - 1.0))
+    return actor, masks
+
+
 def ensemble_forward(weights: list[torch.Tensor], biases: list[torch.Tensor], h: torch.Tensor) -> torch.Tensor:
     """(E, B, in) -> (E, B): one baddbmm per layer for all members."""
     n = len(weights)
@@ -165,6 +209,13 @@ class SAC:
         obs_size = cfg.critic_observation_size()  # the critics' (and V's) view
         in_q = obs_size + ACTION_SIZE
         self.actor = Actor(cfg.actor_hidden, self.actor_inputs)
+        self.trainable: dict[str, torch.Tensor] = {}
+        """Residual SAC (``cfg.residual_base``): per actor parameter, the entries SAC may change."""
+        if cfg.residual_base:
+            from policy.actor import load_actor
+
+            self.actor, self.trainable = residual_actor(load_actor(cfg.residual_base), cfg.actor_hidden,
+                                                        self.actor_inputs, cfg.residual_log_std)
         self.q = EnsembleMLP(2, in_q, cfg.critic_hidden)
         self.q_target = None  # twin_q bootstraps from target Qs; the paper's variant from a target V
         if cfg.variant == "twin_q":
@@ -185,6 +236,9 @@ class SAC:
     def _make_optimisers(self) -> None:
         cfg = self.cfg
         alpha = [self.log_alpha] if cfg.autotune_alpha else []
+        for name, p in self.actor.named_parameters():  # residual SAC: the base's entries get no gradient
+            if name in self.trainable:
+                p.register_hook(lambda g, keep=self.trainable[name]: g * keep)
         if cfg.variant == "twin_q":  # one simultaneous step: one Adam, a learning rate per part
             groups = [{"params": list(self.q.parameters()), "lr": cfg.critic_lr},
                       {"params": list(self.actor.parameters()), "lr": cfg.actor_lr}]
@@ -211,6 +265,10 @@ class SAC:
     @bc_weight.setter
     def bc_weight(self, value: float) -> None:
         self._bc_weight.fill_(value)
+
+    def set_actor_lr_scale(self, scale: float) -> None:
+        """The actor's learning rate is ``scale`` x its configured one (SACConfig.actor_lr_ramp_env_steps)."""
+        self.opt.param_groups[1]["lr"] = self.cfg.actor_lr * scale
 
     @property
     def alpha(self) -> float:

@@ -246,6 +246,21 @@ class SACConfig:
     (training.twin_env.PRIVILEGED_VALUES: mass, inertia, motor scales, motor lag, delay steps,
     wind, command loss), stored beside the observation in the replay buffer; the actor sees the
     observation only, so nothing privileged is needed to fly.  Twin only."""
+    residual_base: str = ""
+    """Residual SAC (training.sac.residual_actor): a policy (a shipped name or a weights file) the
+    actor starts as and keeps, frozen, with a trainable branch of ``actor_hidden`` beside it whose
+    share of the mean starts at zero; its observation must be a prefix of ``observation``'s
+    (e.g. 'general' under 'history').  Before ``learning_starts`` it flies, not uniform noise, so
+    the critics first learn from the start policy's own flights.  '' = an actor from scratch."""
+    residual_log_std: float = -2.0
+    """Residual SAC: the log std (pre-tanh) the actor explores with at the start."""
+    actor_release_env_steps: int = 0
+    """The actor (and the temperature) stay as they are, the critics learning alone, until this many
+    env steps: a critic burn-in on the start policy's flights before it follows them (WSRL,
+    PIRLNav).  0 = from ``learning_starts``."""
+    actor_lr_ramp_env_steps: int = 0
+    """After its release the actor's learning rate ramps linearly from 0 to ``actor_lr`` over this
+    many env steps (0 = at once)."""
     imitation: ImitationConfig = field(default_factory=ImitationConfig)
     """Learning from a demonstrator before and beside SAC (off unless ``imitation.demonstrator``)."""
 
@@ -280,7 +295,25 @@ class SACConfig:
                counts=("total_env_steps", "num_envs", "batch_size", "buffer_size", "eval_every_env_steps",
                        "checkpoint_every_env_steps", "torch_threads", "policy_frequency"),
                positive=("actor_lr", "critic_lr", "alpha_lr", "alpha", "updates_per_env_step"),
-               non_negative=("learning_starts", "max_wallclock_s", "curriculum_env_steps"))
+               non_negative=("learning_starts", "max_wallclock_s", "curriculum_env_steps", "actor_release_env_steps",
+                             "actor_lr_ramp_env_steps"))
+        if self.residual_base:
+            if self.variant != "twin_q" or self.imitation.demonstrator != "none":
+                raise ValueError("residual_base needs variant 'twin_q' and no imitation (it starts from the policy)")
+            from policy.actor import load_actor
+
+            try:
+                base = load_actor(self.residual_base)
+            except (FileNotFoundError, ValueError) as exc:
+                raise ValueError(f"residual_base: {exc}") from None
+            if base.obs_size > observation_size(self.observation):  # the layouts nest: paper, general, history
+                raise ValueError(f"residual_base flies observation {base.observation!r} ({base.obs_size} values), "
+                                 f"which is not a prefix of {self.observation!r}")
+            if len(base.layers) - 1 != len(self.actor_hidden):
+                raise ValueError(f"residual_base has {len(base.layers) - 1} hidden layers; actor_hidden (the "
+                                 f"branch beside them) must have as many, got {list(self.actor_hidden)}")
+        if not LOG_STD_MIN < self.residual_log_std < LOG_STD_MAX:
+            raise ValueError(f"residual_log_std must be in ({LOG_STD_MIN}, {LOG_STD_MAX}), got {self.residual_log_std}")
         if self.privileged_critic and self.simulator != "twin":
             raise ValueError(f"privileged_critic needs simulator 'twin' (its env keeps the episodes' privileged "
                              f"values), got {self.simulator!r}")

@@ -46,6 +46,13 @@ class FastSAC(SAC):
         lr = torch.full_like(self.flat, cfg.actor_lr)
         lr[:self.n_critic] = cfg.critic_lr
         lr[-1] = cfg.alpha_lr if cfg.autotune_alpha else 0.0
+        off = self.n_critic
+        for name, p in self.actor.named_parameters():  # residual SAC: the base's entries stay as they are
+            if name in self.trainable:
+                lr[off:off + p.numel()] *= self.trainable[name].reshape(-1)
+            off += p.numel()
+        self.actor_lr = lr[self.n_critic:-1].clone()
+        """The actor's per-entry learning rates (0 where frozen): SACConfig.actor_lr_ramp_env_steps scales them."""
         self.opt = FlatAdam(self.flat, lr)
         linears = [m for m in self.actor.net if isinstance(m, nn.Linear)]
         self.nets = ([m.weight for m in linears], [m.bias for m in linears], self.actor.mean.weight,
@@ -53,6 +60,9 @@ class FastSAC(SAC):
                      list(self.q.weights), list(self.q.biases), list(self.q_target.weights),
                      list(self.q_target.biases))
         self._gradients = torch.compile(twin_q_gradients, dynamic=False) if cfg.compile else twin_q_gradients
+
+    def set_actor_lr_scale(self, scale: float) -> None:
+        self.opt.lr[self.n_critic:-1] = self.actor_lr * scale
 
     def update(self, batch) -> dict:
         noise = torch.randn(2 * batch[0].shape[0], ACTION_SIZE)

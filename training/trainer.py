@@ -255,9 +255,9 @@ def train(cfg: SACConfig, run_dir: Path, resume: bool = False, progress: bool = 
                 agent.bc_weight = weight = anchor_weight(im, state.env_steps - state.imitation_env_steps)
                 if weight > 0:
                     labels = expert(obs)
-            if state.env_steps < cfg.learning_starts:
+            if state.env_steps < cfg.learning_starts and not cfg.residual_base:
                 actions = np_rng.uniform(-1, 1, (cfg.num_envs, ACTION_SIZE)).astype(np.float32)
-            else:
+            else:  # (residual SAC: its start policy flies from the first step)
                 actions = agent.act(obs)
             obs, rew, term, trunc, done = step_and_store(vec, obs, actions, buffer, labels, expert)
             ep_ret += rew
@@ -276,6 +276,10 @@ def train(cfg: SACConfig, run_dir: Path, resume: bool = False, progress: bool = 
                 if cfg.final_target_entropy is not None and cfg.autotune_alpha:
                     frac = min(1.0, state.env_steps / cfg.total_env_steps)
                     agent.target_entropy = cfg.target_entropy + frac * (cfg.final_target_entropy - cfg.target_entropy)
+                release = max(cfg.actor_release_env_steps, cfg.learning_starts)
+                agent.actor_frozen = state.env_steps < release  # the critics' burn-in
+                if cfg.actor_lr_ramp_env_steps and not agent.actor_frozen:
+                    agent.set_actor_lr_scale(min(1.0, (state.env_steps - release) / cfg.actor_lr_ramp_env_steps))
                 debt += cfg.num_envs * cfg.updates_per_env_step
                 while debt >= 1.0:
                     last_losses = agent.update(buffer.sample(cfg.batch_size, gen))
