@@ -7,6 +7,7 @@ spawned native viewer, the web viewer's gRPC server) and the web viewer process
 
 from __future__ import annotations
 
+import re
 import socket
 import struct
 import threading
@@ -35,9 +36,25 @@ def rerun_executable() -> str:
     return str(beside) if beside.exists() else (shutil.which("rerun") or "rerun")
 
 
-def new_recording(spawn: bool = False, save: Path | None = None, grpc_url: str | None = None):
-    """A recording that tees to a file, a spawned native viewer and/or a gRPC server (the web
-    viewer's, see :class:`WebViewer`), with live micro-batching."""
+VIEWER_MEMORY_LIMIT = "1GiB"
+"""A live viewer's memory (the native viewer's and the web viewer's gRPC server): past it, Rerun
+drops the oldest data, so a long live view stays bounded (Rerun's own default is 75 % of the
+host's memory, which a flight of hours reaches).  ``uav view --memory-limit``."""
+MEMORY_LIMIT_RE = re.compile(r"^\d+(\.\d+)?(%|B|kB|KB|MB|GB|TB|KiB|MiB|GiB|TiB)$")
+"""What Rerun takes as a memory limit ('16GiB', '500MB', '75%')."""
+
+
+def check_memory_limit(text: str) -> str:
+    """``text`` if Rerun reads it as a memory limit, else ValueError (before a viewer starts)."""
+    if not MEMORY_LIMIT_RE.match(text.strip()):
+        raise ValueError(f"memory limit must look like '1GiB', '500MB' or '75%', got {text!r}")
+    return text.strip()
+
+
+def new_recording(spawn: bool = False, save: Path | None = None, grpc_url: str | None = None,
+                  memory_limit: str = VIEWER_MEMORY_LIMIT):
+    """A recording that tees to a file, a spawned native viewer (holding at most ``memory_limit``)
+    and/or a gRPC server (the web viewer's, see :class:`WebViewer`), with live micro-batching."""
     import rerun as rr
 
     rec = rr.RecordingStream("uav_sac_flight", batcher_config=rr.ChunkBatcherConfig(**LIVE_BATCHING))
@@ -46,7 +63,8 @@ def new_recording(spawn: bool = False, save: Path | None = None, grpc_url: str |
         Path(save).parent.mkdir(parents=True, exist_ok=True)
         sinks.append(rr.FileSink(str(save)))
     if spawn:
-        rr.spawn(recording=rec, connect=False, executable_path=rerun_executable())
+        rr.spawn(recording=rec, connect=False, executable_path=rerun_executable(),
+                 memory_limit=check_memory_limit(memory_limit), server_memory_limit=memory_limit)
         sinks.append(rr.GrpcSink())
     if grpc_url is not None:
         sinks.append(rr.GrpcSink(grpc_url))
@@ -57,14 +75,16 @@ def new_recording(spawn: bool = False, save: Path | None = None, grpc_url: str |
 
 class WebViewer:
     """The Rerun web viewer and its gRPC proxy as one child process bound to 127.0.0.1
-    (``rerun --serve-web``), so a recording can tee to it and to a file at once."""
+    (``rerun --serve-web``), so a recording can tee to it and to a file at once.  The server keeps
+    what it was sent for viewers that connect later: at most ``memory_limit`` (the oldest goes)."""
 
-    def __init__(self, web_port: int, grpc_port: int, group) -> None:
+    def __init__(self, web_port: int, grpc_port: int, group, memory_limit: str = VIEWER_MEMORY_LIMIT) -> None:
         self.web_port, self.grpc_port = web_port, grpc_port
         self.grpc_url = f"rerun+http://127.0.0.1:{grpc_port}/proxy"
         self.url = f"http://127.0.0.1:{web_port}/?url={self.grpc_url.replace('+', '%2B')}"
         group.start("rerun-web", [rerun_executable(), "--serve-web", "--bind", "127.0.0.1", "--port", str(grpc_port),
-                                  "--web-viewer-port", str(web_port), "--hide-welcome-screen"])
+                                  "--web-viewer-port", str(web_port), "--hide-welcome-screen",
+                                  "--server-memory-limit", check_memory_limit(memory_limit)])
         _wait_tcp(web_port, 30.0)
         _wait_tcp(grpc_port, 30.0)
 

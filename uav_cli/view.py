@@ -29,6 +29,9 @@ def view_cmd(
     plot_window: float = typer.Option(None, "--plot-window", help="live: the plots scroll, showing the last S "
                                                                   "seconds of sim time (default: gcs.recording."
                                                                   "PLOT_WINDOW_S, 20 s; 0: the whole flight)"),
+    memory_limit: str = typer.Option("1GiB", "--memory-limit",
+                                     help="--spawn/--web: the most the live viewer holds (Rerun drops the oldest "
+                                          "data past it): e.g. 1GiB, 500MB, 75% of the host's memory"),
     signing_key: str = typer.Option(None, "--signing-key", help="MAVLink 2 signing passphrase of the vehicle's "
                                                                  "links (as given to `uav sim`)"),
 ) -> None:
@@ -45,6 +48,10 @@ def view_cmd(
         usage_error("choose at least one of --spawn, --web, --save FILE.rrd, --ulog FILE.ulg")
     if plot_window is not None and not (plot_window >= 0.0):
         usage_error(f"--plot-window must be >= 0 s, got {plot_window}")
+    try:
+        memory_limit = sources.check_memory_limit(memory_limit)
+    except ValueError as exc:
+        usage_error(f"--memory-limit: {exc}")
     if tlog is not None and not tlog.is_file():
         usage_error(f"tlog not found: {tlog}")  # before any .rrd is created
     if tlog is not None and not (spawn or web or save):  # a tlog to a .ulg: no Rerun recording
@@ -56,10 +63,11 @@ def view_cmd(
     stop = []
     signal.signal(signal.SIGTERM, lambda *_: stop.append(1))
     try:
-        server = sources.WebViewer(web_port, grpc_port, group) if web else None
+        server = sources.WebViewer(web_port, grpc_port, group, memory_limit) if web else None
         # --ulog alone: the Rerun recording goes nowhere (not into memory for the whole flight)
         sink = save if (save or spawn or web) else Path(os.devnull)
-        rec = sources.new_recording(spawn=spawn, save=sink, grpc_url=server.grpc_url if server else None)
+        rec = sources.new_recording(spawn=spawn, save=sink, grpc_url=server.grpc_url if server else None,
+                                    memory_limit=memory_limit)
         if server is not None:
             typer.echo(f"Rerun web viewer: {server.url}", err=True)
         if tlog is not None:
