@@ -99,6 +99,26 @@ def _pwm_colours(pwm) -> list[tuple[int, int, int]]:
     return out
 
 
+class Segments:
+    """A path logged in segments of ``TRAIL_SEGMENT`` points that keeps only the last one (and the
+    point before it, where it joins the previous): a recorder of hours of flight holds one
+    segment, not every point flown (a list of them grew ~6 MB per vehicle hour of a soak)."""
+
+    def __init__(self) -> None:
+        self.count = 0
+        self.last: list[list[float]] = []
+        """The segment the latest point belongs to, after the previous segment's last point."""
+
+    def append(self, point: list[float]) -> None:
+        self.count += 1
+        if self.count > 1 and (self.count - 1) % TRAIL_SEGMENT == 0:  # a new segment begins
+            del self.last[:-1]
+        self.last.append(point)
+
+    def __len__(self) -> int:
+        return self.count
+
+
 class FlightRecorder:
     """Turns MAVLink telemetry messages into Rerun log calls (live or from a tlog)."""
 
@@ -110,8 +130,9 @@ class FlightRecorder:
         self.position: np.ndarray | None = None
         self.quat_xyzw = [0.0, 0.0, 0.0, 1.0]
         self.target: np.ndarray | None = None
-        self.trail: list[list[float]] = []
-        self.targets: list[list[float]] = []
+        self.trail = Segments()
+        """The path flown: only its last segment is kept (the earlier ones are logged and left)."""
+        self.targets = Segments()
         self.rows = 0
         self._mode = None
         self._armed = None
@@ -158,12 +179,12 @@ class FlightRecorder:
     def _time(self, seconds: float) -> None:
         self.rr.set_time("sim_time", duration=float(seconds), recording=self.rec)
 
-    def _segmented(self, prefix: str, points: list[list[float]], colour, radius: float) -> None:
+    def _segmented(self, prefix: str, points: Segments, colour, radius: float) -> None:
         """Log the segment that ``points``' last point belongs to (with the previous point, so the
         segments join)."""
         k = (len(points) - 1) // TRAIL_SEGMENT
-        seg = points[max(0, k * TRAIL_SEGMENT - 1):]
-        self.rr.log(f"{prefix}/{k:04d}", self.rr.LineStrips3D([seg], colors=[colour], radii=radius), recording=self.rec)
+        self.rr.log(f"{prefix}/{k:04d}", self.rr.LineStrips3D([points.last], colors=[colour], radii=radius),
+                    recording=self.rec)
 
     def on_message(self, msg) -> None:
         rr = self.rr
