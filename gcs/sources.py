@@ -52,16 +52,22 @@ def check_memory_limit(text: str) -> str:
 
 
 def new_recording(spawn: bool = False, save: Path | None = None, grpc_url: str | None = None,
-                  memory_limit: str = VIEWER_MEMORY_LIMIT):
+                  memory_limit: str = VIEWER_MEMORY_LIMIT, footer: bool = True):
     """A recording that tees to a file, a spawned native viewer (holding at most ``memory_limit``)
-    and/or a gRPC server (the web viewer's, see :class:`WebViewer`), with live micro-batching."""
+    and/or a gRPC server (the web viewer's, see :class:`WebViewer`), with live micro-batching.
+
+    ``footer``: the file ends with Rerun's footer, a manifest of every chunk (random access for
+    Rerun's readers), which the sink keeps in memory until it closes: ~0.9 KB a chunk, and a live
+    recording makes a chunk per entity every micro-batch, so a soak's recorder grew ~55 MB per
+    vehicle hour with it.  A live view of unknown length goes without (``footer=False``: the file
+    is still a valid .rrd the viewer reads; ``rerun rrd optimize`` adds a footer afterwards)."""
     import rerun as rr
 
     rec = rr.RecordingStream("uav_sac_flight", batcher_config=rr.ChunkBatcherConfig(**LIVE_BATCHING))
     sinks = []
     if save is not None:
         Path(save).parent.mkdir(parents=True, exist_ok=True)
-        sinks.append(rr.FileSink(str(save)))
+        sinks.append(rr.FileSink(str(save), write_footer=footer))
     if spawn:
         rr.spawn(recording=rec, connect=False, executable_path=rerun_executable(),
                  memory_limit=check_memory_limit(memory_limit), server_memory_limit=memory_limit)

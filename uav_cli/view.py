@@ -66,8 +66,9 @@ def view_cmd(
         server = sources.WebViewer(web_port, grpc_port, group, memory_limit) if web else None
         # --ulog alone: the Rerun recording goes nowhere (not into memory for the whole flight)
         sink = save if (save or spawn or web) else Path(os.devnull)
+        # live: no footer (its chunk manifest grows with the flight in memory); a tlog's is bounded
         rec = sources.new_recording(spawn=spawn, save=sink, grpc_url=server.grpc_url if server else None,
-                                    memory_limit=memory_limit)
+                                    memory_limit=memory_limit, footer=tlog is not None)
         if server is not None:
             typer.echo(f"Rerun web viewer: {server.url}", err=True)
         if tlog is not None:
