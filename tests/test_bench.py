@@ -102,7 +102,7 @@ def test_every_bench_command_has_a_smoke_run():
     from uav_cli.bench import app
 
     commands = {c.name or c.callback.__name__ for c in app.registered_commands}
-    assert commands == {args[0] for args in RUNS.values()}
+    assert commands == {args[0] for args in RUNS.values()} | {"soak"}  # soak: tests/test_soak.py (a flight)
 
 
 def test_bench_env(runs):
