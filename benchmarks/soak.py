@@ -335,7 +335,6 @@ class Soak:
     # ------------------------------------------------------------------ flight
     def fly(self, c: SoakClient, group: ProcessGroup) -> dict:
         mission = square_mission()
-        c.param_set("GF_MAX_ALT", 10)
         c.arm()
         c.takeoff(ALTITUDE_M)
         c.upload_mission(mission)
