@@ -111,6 +111,16 @@ def children(pid: int) -> list[int]:
         return []
 
 
+def descendants(pid: int) -> list[int]:
+    """Every process below ``pid`` (children, theirs, ...)."""
+    out, todo = [], children(pid)
+    while todo:
+        p = todo.pop()
+        out.append(p)
+        todo.extend(children(p))
+    return out
+
+
 def check_ports_free(udp: list[int], tcp: list[int]) -> None:
     """A port in use is an error, before anything starts (never a shared port)."""
     for kind, ports in ((socket.SOCK_DGRAM, udp), (socket.SOCK_STREAM, tcp)):
@@ -293,8 +303,11 @@ class Soak:
         d_vehicle = vehicle_s - prev["vehicle_s"] if prev else 0.0
         row["speed_x"] = round(d_vehicle / d_wall, 2) if d_wall > 0 else None
         for name in self.names:
-            mb = rss_mb(self.pids[name])
-            row[f"rss_mb_{name}"] = None if mb is None else round(mb, 2)
+            pid = self.pids[name]
+            # the web viewer is a launcher (the venv's `rerun` entry point) and the server below it
+            tree = [pid] + (descendants(pid) if name == "web-viewer" else [])
+            mbs = [m for m in map(rss_mb, tree) if m is not None]
+            row[f"rss_mb_{name}"] = round(sum(mbs), 2) if mbs else None
         for kind, path in self.files.items():
             row[f"{kind}_mb"] = round(path.stat().st_size / 2**20, 3) if path.exists() else 0.0
         n = c.count
