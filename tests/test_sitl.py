@@ -32,25 +32,55 @@ def test_parity_mavlink_flight_matches_the_environment_within_1mm(stack, policy)
     assert np.linalg.norm(ref[-1] - TARGET) < 0.2  # and it flew to the target
 
 
-def test_parity_through_a_handover_from_the_baseline_to_the_companion(stack):
+def _history_actor(path):
+    """A policy of the 'history' layout whose actions depend on the action history: the default
+    policy with a small random branch beside it (training.sac.residual_actor) that reads it."""
+    import torch
+
+    from policy.actor import actor_from_state_dict, load_actor
+    from training.sac import residual_actor
+
+    torch.manual_seed(0)
+    actor, _ = residual_actor(load_actor("default"), (16, 16), 46, -2.0)
+    with torch.no_grad():
+        actor.mean.weight[:, 256:] = 0.02 * torch.randn(4, 16)
+        actor.net[0].weight[256:, 30:] *= 5.0  # the branch leans on the history
+    numpy_actor = actor_from_state_dict(actor.state_dict(), {"observation_layout": "history",
+                                                             "observation_version": 1})
+    numpy_actor.save(path)
+    obs = np.zeros(46, np.float32)
+    moved = obs.copy()
+    moved[30:46] = 0.3
+    assert np.abs(numpy_actor.act(moved) - numpy_actor.act(obs)).max() > 1e-3  # the history is an input
+    return str(path)
+
+
+@pytest.mark.parametrize("layout", ["paper", "history"])
+def test_parity_through_a_handover_from_the_baseline_to_the_companion(stack, layout, tmp_path):
     """The baseline flies first (POSCTL), then OFFBOARD hands over to the companion mid-flight: the
-    companion's previous-action input is the baseline's last action, as in an env rollout that
-    switches controller at the same step, so the flight matches it within 1 mm."""
+    companion's previous-action input is the baseline's last action -- and with the 'history'
+    layout its action history the baseline's last actions, from the vehicle's reports, and its
+    integral restarts -- as in an env rollout that switches controller at the same step, so the
+    flight matches it within 1 mm."""
     from firmware_bridge.pid_agents import PidAgent
     from flightsim.model import state_at
     from policy.actor import load_actor
     from training.env import ArDroneGoToTargetEnv
 
-    actor = load_actor("paper")  # the paper's observation has no integral to restart at the handover
+    policy = "paper" if layout == "paper" else _history_actor(tmp_path / "history.npz")
+    actor = load_actor(policy)
     start = state_at(START[:3], euler=START[3:])
 
     def rollout(handover: int | None, steps: int):
-        env = ArDroneGoToTargetEnv(max_steps=steps)
+        env = ArDroneGoToTargetEnv(max_steps=steps, observation=actor.observation)
         obs, _ = env.reset(options={"start_state": start, "target_ned": TARGET})
         pid = PidAgent()
         pid.reset(0, env)
         pos, pwm = [], []
         for k in range(steps):
+            if k == handover and actor.observation != "paper":  # the companion's integral starts at the handover
+                env.builder.restart_integral()
+                obs = env._observe().copy()  # the same step observed again, from the restarted integral
             a = actor.act(obs) if handover is not None and k >= handover else pid.act(obs[None], [env])[0]
             obs, _, term, _, _ = env.step(a)
             pos.append(env.model.raw_state()[0:3])
@@ -59,7 +89,7 @@ def test_parity_through_a_handover_from_the_baseline_to_the_companion(stack):
         return np.array(pos), np.array(pwm)
 
     stack.start_sim("--start", ",".join(str(v) for v in START))
-    stack.start_companion("paper")
+    stack.start_companion(policy)
     c = VehicleClient(stack.gcs, timeout_s=20)
     c.set_message_interval(mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED, 20.0)  # every control step
     c.set_message_interval(mavlink.MAVLINK_MSG_ID_ACTUATOR_OUTPUT_STATUS, 20.0)
