@@ -189,3 +189,22 @@ def test_the_asymmetric_critic_sees_each_episodes_draws_and_the_actor_only_the_o
     assert state.env_steps == cfg.total_env_steps
     actor = load_actor(str(tmp_path / "best_actor.npz"))
     assert actor.observation == "history" and actor.act(np.zeros(46, np.float32)).shape == (4,)
+
+
+def test_residual_anchor_labels_each_stored_state_with_the_base_policys_action(tmp_path):
+    """residual_anchor (issue #23): every transition the residual run stores carries the frozen
+    base's action in its state as the anchor's label (the actor's loss reads it as the BC tests pin)."""
+    import torch
+
+    cfg = SACConfig.from_dict({**TINY, "simulator": "twin", "observation": "history", "residual_base": "default",
+                               "residual_anchor": 2.5, "domain_randomization": "delay"})
+    state = train(cfg, tmp_path, progress=False, log_fn=lambda m: None)
+    assert state.env_steps == cfg.total_env_steps
+    ck = torch.load(tmp_path / "checkpoint.pt", weights_only=False)
+    obs, labels = ck["buffer"]["obs"].numpy(), ck["buffer"]["expert"].numpy()
+    base = load_actor("default")
+    n = len(obs)
+    assert n == cfg.total_env_steps
+    assert np.abs(labels - base.act_batch(obs[:, :30])).max() < 1e-5 and np.abs(labels).max() > 0.01
+    with pytest.raises(ValueError, match="residual_anchor needs residual_base"):
+        SACConfig.from_dict({**TINY, "residual_anchor": 1.0})

@@ -261,6 +261,11 @@ class SACConfig:
     actor_lr_ramp_env_steps: int = 0
     """After its release the actor's learning rate ramps linearly from 0 to ``actor_lr`` over this
     many env steps (0 = at once)."""
+    residual_anchor: float = 0.0
+    """Residual SAC: the weight of |a - a_base(s)|^2 in the actor's loss, the frozen start policy's
+    own action in each stored state (TD3+BC's anchor, Fujimoto & Gu 2021): the residual pays for
+    each change it makes, so the actor moves off its start only where the critics agree it gains
+    more than that (0 = none)."""
     imitation: ImitationConfig = field(default_factory=ImitationConfig)
     """Learning from a demonstrator before and beside SAC (off unless ``imitation.demonstrator``)."""
 
@@ -296,7 +301,7 @@ class SACConfig:
                        "checkpoint_every_env_steps", "torch_threads", "policy_frequency"),
                positive=("actor_lr", "critic_lr", "alpha_lr", "alpha", "updates_per_env_step"),
                non_negative=("learning_starts", "max_wallclock_s", "curriculum_env_steps", "actor_release_env_steps",
-                             "actor_lr_ramp_env_steps"))
+                             "actor_lr_ramp_env_steps", "residual_anchor"))
         if self.residual_base:
             if self.variant != "twin_q" or self.imitation.demonstrator != "none":
                 raise ValueError("residual_base needs variant 'twin_q' and no imitation (it starts from the policy)")
@@ -312,6 +317,8 @@ class SACConfig:
             if len(base.layers) - 1 != len(self.actor_hidden):
                 raise ValueError(f"residual_base has {len(base.layers) - 1} hidden layers; actor_hidden (the "
                                  f"branch beside them) must have as many, got {list(self.actor_hidden)}")
+        if self.residual_anchor and not self.residual_base:
+            raise ValueError("residual_anchor needs residual_base (the policy whose actions it anchors to)")
         if not LOG_STD_MIN < self.residual_log_std < LOG_STD_MAX:
             raise ValueError(f"residual_log_std must be in ({LOG_STD_MIN}, {LOG_STD_MAX}), got {self.residual_log_std}")
         if self.privileged_critic and self.simulator != "twin":

@@ -24,6 +24,7 @@ import numpy as np
 import torch
 
 from flightsim.constants import ACTION_SIZE, MOTOR_NAMES
+from policy.actor import load_actor
 from policy.observation import OBSERVATION_VERSIONS, observation_size
 from training.imitation import ExpertLabels, anchor_weight, imitate_expert
 from training.sac import ReplayBuffer
@@ -172,6 +173,7 @@ def train(cfg: SACConfig, run_dir: Path, resume: bool = False, progress: bool = 
         if cfg.simulator == "jsbsim" else None
     im = cfg.imitation
     expert = ExpertLabels(vec, cfg) if im.demonstrator != "none" else None
+    anchor_base = load_actor(cfg.residual_base) if cfg.residual_anchor else None  # residual SAC's anchor
     ep_ret = np.zeros(cfg.num_envs)
     recent_ret: list[float] = []
     recent_success: list[float] = []
@@ -255,6 +257,9 @@ def train(cfg: SACConfig, run_dir: Path, resume: bool = False, progress: bool = 
                 agent.bc_weight = weight = anchor_weight(im, state.env_steps - state.imitation_env_steps)
                 if weight > 0:
                     labels = expert(obs)
+            elif anchor_base is not None:
+                agent.bc_weight = cfg.residual_anchor
+                labels = anchor_base.act_batch(obs[:, :anchor_base.obs_size])
             if state.env_steps < cfg.learning_starts and not cfg.residual_base:
                 actions = np_rng.uniform(-1, 1, (cfg.num_envs, ACTION_SIZE)).astype(np.float32)
             else:  # (residual SAC: its start policy flies from the first step)
@@ -350,7 +355,6 @@ class _SeededTwin:
 def judge_on_jsbsim(cfg: SACConfig, run_dir: Path, state: RunState, log) -> dict:
     """A twin run's best actor on JSBSim, the reference (the same evaluation as its periodic
     one): into jsbsim_eval.json, the RunState and the log, beside the twin's figures."""
-    from policy.actor import load_actor
 
     ev = evaluate_actor(load_actor(str(run_dir / "best_actor.npz")), None, cfg.validation, "jsbsim")
     state.jsbsim_eval = ev
