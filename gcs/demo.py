@@ -1,6 +1,6 @@
 """``uav demo``: the whole stack as processes, one flight, its recording and a summary.
 
-Starts the SAC companion and the sim vehicle (simulator + firmware), then as a ground station:
+Starts the companion (the learned policy) and the sim vehicle (simulator + firmware), then as a ground station:
 arm, take off, goto, fly the paper's square at 0.2 m/s, land.  It checks who flew: the
 companion alive and in control after takeoff and after the square, no failsafe; the result
 records the controller.  Writes flight.rrd (Rerun),
@@ -9,6 +9,7 @@ flight.tlog (pymavlink) and flight.png, prints the mean tracking error.
 
 from __future__ import annotations
 
+import re
 import time
 from pathlib import Path
 
@@ -27,8 +28,8 @@ keeps up and the flight takes a few seconds."""
 
 
 def run_demo(out: Path, policy: str = "default", spawn: bool = False, lockstep: bool = True, echo=print) -> dict:
-    """Fly the demo; raises RuntimeError (with the companion's own message) if the SAC companion
-    is not the one flying: a demo that the baseline flew is no SAC result."""
+    """Fly the demo; raises RuntimeError (with the companion's own message) if the companion
+    is not the one flying: a demo that the baseline flew is no result of the learned policy."""
     from flightsim.paper import trajectory
     from gcs.client import GcsError, VehicleClient
     from gcs.sources import LiveRecorder, new_recording
@@ -44,9 +45,9 @@ def run_demo(out: Path, policy: str = "default", spawn: bool = False, lockstep: 
 
     def companion_flying(c: VehicleClient, when: str) -> None:
         if not group.alive("companion"):
-            raise RuntimeError(f"the SAC companion died {when}: {group.last_error('companion')}")
+            raise RuntimeError(f"the companion died {when}: {group.last_error('companion')}")
         if c.mode() not in ("AUTO.LOITER", "OFFBOARD"):
-            raise RuntimeError(f"the SAC companion is not flying {when} (mode {c.mode()})")
+            raise RuntimeError(f"the companion is not flying {when} (mode {c.mode()})")
 
     try:
         group.start("companion", UAV + ["companion", "--policy", policy, "--port", str(api), "--report-every", "0"])
@@ -62,7 +63,7 @@ def run_demo(out: Path, policy: str = "default", spawn: bool = False, lockstep: 
         c.takeoff(1.7)
         companion_flying(c, "after takeoff")
         mode_after_takeoff = c.mode()
-        echo(f"took off: {_ned(c.position())} NED, mode {mode_after_takeoff} (the SAC companion flies)")
+        echo(f"took off: {_ned(c.position())} NED, mode {mode_after_takeoff} (the companion's policy flies)")
         goal = (1.0, -0.5, -2.0)
         d = c.goto(goal)
         echo(f"goto {goal}: reached {_ned(c.position())} ({d:.3f} m)")
@@ -76,7 +77,9 @@ def run_demo(out: Path, policy: str = "default", spawn: bool = False, lockstep: 
         failsafe = any("failsafe" in t for t in c.snap.statustexts)
         if failsafe:
             raise RuntimeError("the failsafe fired during the demo: the baseline landed it")
-        result = {"controller": "sac", "policy": policy, "mode_after_takeoff": mode_after_takeoff,
+        said = re.search(r"\(trained by: (.*)\), listening", group.log("companion"))
+        result = {"controller": "companion", "trained_by": said.group(1) if said else "unknown",
+                  "policy": policy, "mode_after_takeoff": mode_after_takeoff,
                   "companion_alive": group.alive("companion"), "failsafe": failsafe,
                   "goto_error_m": d, "square_mean_distance_m": track["mean_distance_m"],
                   "square_max_distance_m": track["max_distance_m"], "landed": not c.armed()}

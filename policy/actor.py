@@ -51,6 +51,29 @@ class NumpyActor:
                 raise ValueError("actor layer shapes do not chain")
         self.obs_size = expected
 
+    @property
+    def trained_by(self) -> str:
+        """What trained this actor, in one line (the demo and the companion say it): the run's
+        own record (``trained_by``, written since issue #23), else read off its config."""
+        if self.metadata.get("trained_by"):
+            return str(self.metadata["trained_by"])
+        config = self.metadata.get("config")
+        if isinstance(config, str):
+            import ast
+
+            try:
+                config = ast.literal_eval(config)
+            except (ValueError, SyntaxError):
+                config = None
+        if not isinstance(config, dict):
+            return "unknown (no training record)"
+        demonstrator = (config.get("imitation") or {}).get("demonstrator", "none")
+        if config.get("residual_base"):
+            return f"residual SAC on {config['residual_base']!r}, {self.metadata.get('env_steps', '?')} env steps"
+        if demonstrator != "none":
+            return f"imitation of the {demonstrator} demonstrator, then SAC (split not recorded)"
+        return f"SAC from scratch, {self.metadata.get('env_steps', '?')} env steps (recipe {config.get('recipe')!r})"
+
     def act_batch(self, obs: np.ndarray) -> np.ndarray:
         x = np.asarray(obs, dtype=np.float32)
         if x.ndim != 2 or x.shape[1] != self.obs_size:

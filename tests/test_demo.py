@@ -12,6 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from policy.actor import load_actor
 from tests.sitl import ROOT, UAV
 
 
@@ -29,8 +30,9 @@ def test_demo_flies_with_the_companion_and_writes_a_recording_that_reads_back(de
 
     out, result = demo
     assert result["landed"] and result["goto_error_m"] < 0.1
-    assert result["controller"] == "sac" and result["mode_after_takeoff"] == "AUTO.LOITER"
+    assert result["controller"] == "companion" and result["mode_after_takeoff"] == "AUTO.LOITER"
     assert result["companion_alive"] and not result["failsafe"]
+    assert result["trained_by"] == load_actor("default").trained_by and "DAgger" in result["trained_by"]
     for name in ("flight.rrd", "flight.tlog", "flight.png", "flight.ulg"):
         assert (out / name).stat().st_size > 1000
     from pyulog import ULog  # the demo's flight as PX4's tools read it

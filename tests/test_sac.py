@@ -391,3 +391,23 @@ def test_residual_sac_starts_as_its_base_keeps_it_and_trains_only_the_branch(man
         SACConfig.from_dict({**TINY, "observation": "paper", "residual_base": "default"})
     with pytest.raises(ValueError, match="residual_base: policy not found"):
         SACConfig.from_dict({**TINY, "residual_base": "/nonexistent.npz"})
+
+
+def test_each_saved_actor_says_what_trained_it(tmp_path):
+    """Issue #23 item 6: a run's saved actor records its imitation and SAC env steps and says in one
+    line what trained it (the companion prints it, the demo's JSON carries it); the shipped default
+    says it is a DAgger clone with no SAC step, the paper's policy SAC from scratch."""
+    from policy.actor import load_actor
+    from training.trainer import train, trained_by
+
+    state = train(SACConfig.from_dict({**TINY, "simulator": "twin"}), tmp_path, progress=False, log_fn=lambda m: None)
+    saved = load_actor(str(tmp_path / "best_actor.npz"))
+    assert saved.metadata["imitation_env_steps"] == 0 and saved.metadata["sac_env_steps"] == saved.metadata["env_steps"]
+    assert saved.trained_by == f"SAC from scratch, {saved.metadata['env_steps']} env steps" and state.env_steps == 1600
+    general = SACConfig.from_dict({"recipe": "general"})
+    assert trained_by(general, 320_000, 0).endswith("from the observation_pid demonstrator, no SAC step")
+    assert trained_by(general, 320_000, 80_000).endswith("then SAC for 80000 env steps")
+    residual = SACConfig.from_dict({**TINY, "observation": "history", "residual_base": "default", "residual_anchor": 5})
+    assert trained_by(residual, 0, 1600) == "residual SAC on the frozen 'default', 1600 env steps (anchor 5)"
+    assert "DAgger" in load_actor("default").trained_by and "no SAC step" in load_actor("default").trained_by
+    assert load_actor("paper").trained_by.startswith("SAC from scratch")

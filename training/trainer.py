@@ -373,13 +373,29 @@ def _mean(xs) -> float:
 
 
 def _provenance(cfg: SACConfig, state: RunState, ev: dict) -> dict:
+    imitation = state.imitation_env_steps or 0
     return {"config": cfg.to_json(), "env_steps": state.env_steps, "wallclock_s": round(state.wallclock_s, 1),
+            "imitation_env_steps": imitation, "sac_env_steps": state.env_steps - imitation,
+            "trained_by": trained_by(cfg, imitation, state.env_steps - imitation),
             "eval": ev, "observation_layout": cfg.observation,
             "observation_version": OBSERVATION_VERSIONS[cfg.observation],
             "observation": f"policy.observation.ObservationBuilder({cfg.observation!r}, "
                            f"{observation_size(cfg.observation)} values)",
             "action_map": "flightsim.constants.action_to_pwm: pwm = (a + 1) * 50",
             "motor_order": ", ".join(MOTOR_NAMES)}
+
+
+def trained_by(cfg: SACConfig, imitation_env_steps: int, sac_env_steps: int) -> str:
+    """One line saying what trained an actor: how much imitation, how much SAC and on what start."""
+    im = cfg.imitation
+    if cfg.residual_base:
+        start = f"residual SAC on the frozen {cfg.residual_base!r}"
+        anchor = f" (anchor {cfg.residual_anchor:g})" if cfg.residual_anchor else ""
+        return f"{start}, {sac_env_steps} env steps{anchor}"
+    if im.demonstrator != "none":
+        clone = f"DAgger ({im.rounds} rounds, {imitation_env_steps} env steps) from the {im.demonstrator} demonstrator"
+        return clone + (f", then SAC for {sac_env_steps} env steps" if sac_env_steps else ", no SAC step")
+    return f"SAC from scratch, {sac_env_steps} env steps"
 
 
 def plot_learning_curve(metrics_csv: Path, out: Path) -> None:

@@ -156,6 +156,7 @@ def companion_cmd(
         refuse(str(exc))
     try:
         main(actor, port, derive(signing_key) if signing_key else None, report_every,
-             on_ready=lambda: typer.echo(f"companion: policy {policy}, listening on UDP {port}", err=True), plan=plan)
+             on_ready=lambda: typer.echo(f"companion: policy {policy} (trained by: {actor.trained_by}), "
+                                               f"listening on UDP {port}", err=True), plan=plan)
     except PortInUseError as exc:
         refuse(exc.strerror)
