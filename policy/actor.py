@@ -53,26 +53,8 @@ class NumpyActor:
 
     @property
     def trained_by(self) -> str:
-        """What trained this actor, in one line (the demo and the companion say it): the run's
-        own record (``trained_by``, written since issue #23), else read off its config."""
-        if self.metadata.get("trained_by"):
-            return str(self.metadata["trained_by"])
-        config = self.metadata.get("config")
-        if isinstance(config, str):
-            import ast
-
-            try:
-                config = ast.literal_eval(config)
-            except (ValueError, SyntaxError):
-                config = None
-        if not isinstance(config, dict):
-            return "unknown (no training record)"
-        demonstrator = (config.get("imitation") or {}).get("demonstrator", "none")
-        if config.get("residual_base"):
-            return f"residual SAC on {config['residual_base']!r}, {self.metadata.get('env_steps', '?')} env steps"
-        if demonstrator != "none":
-            return f"imitation of the {demonstrator} demonstrator, then SAC (split not recorded)"
-        return f"SAC from scratch, {self.metadata.get('env_steps', '?')} env steps (recipe {config.get('recipe')!r})"
+        """What trained this actor, in one line (:func:`trained_by`)."""
+        return trained_by(self.metadata)
 
     def act_batch(self, obs: np.ndarray) -> np.ndarray:
         x = np.asarray(obs, dtype=np.float32)
@@ -107,6 +89,29 @@ class NumpyActor:
         meta = dict(self.metadata)
         meta.update(metadata or {})
         path.with_suffix(".json").write_text(json.dumps(meta, indent=2))
+
+
+def trained_by(metadata: dict) -> str:
+    """What trained an actor, in one line (the companion prints it, the demo's JSON carries it):
+    the run's own record (``trained_by``, written since issue #23), else read off its config."""
+    if metadata.get("trained_by"):
+        return str(metadata["trained_by"])
+    config = metadata.get("config")
+    if isinstance(config, str):
+        import ast
+
+        try:
+            config = ast.literal_eval(config)
+        except (ValueError, SyntaxError):
+            config = None
+    if not isinstance(config, dict):
+        return "unknown (no training record)"
+    steps = metadata.get("env_steps", "?")
+    if config.get("residual_base"):
+        return f"residual SAC on {config['residual_base']!r}, {steps} env steps"
+    if (config.get("imitation") or {}).get("demonstrator", "none") != "none":
+        return f"imitation of the {config['imitation']['demonstrator']} demonstrator, then SAC (split not recorded)"
+    return f"SAC from scratch, {steps} env steps (recipe {config.get('recipe')!r})"
 
 
 SHIPPED = {"default": DEFAULT_WEIGHTS, "general": GENERAL_WEIGHTS, "paper": PAPER_WEIGHTS,

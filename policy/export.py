@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from flightsim.constants import ACTION_SIZE, MOTOR_NAMES, PWM_MAX, PWM_MIN, PWM_PER_ACTION
-from policy.actor import NumpyActor
+from policy.actor import NumpyActor, trained_by
 from policy.observation import OBSERVATION_LAYOUT, OBSERVATION_MEANINGS, OBSERVATION_VERSIONS, observation_size
 
 FORMATS = {"onnx": ".onnx", "c": ".c"}
@@ -69,7 +69,7 @@ def provenance(actor: NumpyActor, source: str) -> dict:
     meta.update(observation_layout=actor.observation,
                 observation_version=int(meta.get("observation_version", OBSERVATION_VERSIONS[actor.observation])),
                 exported_from=source, weights_sha256=weights_digest(actor),
-                hidden_sizes=[w.shape[1] for w, _ in actor.layers[:-1]])
+                hidden_sizes=[w.shape[1] for w, _ in actor.layers[:-1]], trained_by=actor.trained_by)
     return meta
 
 
@@ -151,6 +151,8 @@ class OnnxActor:
         if [i.name for i in inputs] != ["observation"] or [o.name for o in outputs] != ["action"]:
             raise ValueError(f"policy file {path}: expected input 'observation' and output 'action'")
         self.metadata = json.loads(props["provenance"])
+        self.trained_by = trained_by(self.metadata)
+        """What trained the actor it was exported from (policy.actor.trained_by)."""
         self.observation = props["observation_layout"]
         """The observation layout this actor was trained on (policy.observation)."""
         self.obs_size = observation_size(self.observation)

@@ -167,7 +167,12 @@ def test_onnx_carries_layout_action_map_motor_order_and_provenance(exports):
     assert props["observation_layout"] == "general"
     assert int(props["observation_version"]) == OBSERVATION_VERSIONS["general"]
     assert int(props["observation_size"]) == actor.obs_size == 30
-    assert json.loads(props["observation_parts"]) == {k: [s.start, s.stop] for k, s in OBSERVATION_LAYOUT.items()}
+    assert json.loads(props["observation_parts"]) == {k: [s.start, s.stop] for k, s in OBSERVATION_LAYOUT.items()
+                                                      if s.stop <= 30}  # its layout's parts, not 'history''s
+    assert "action_history" in OBSERVATION_LAYOUT
+    from policy.export import load_onnx_actor
+
+    assert load_onnx_actor(onnx_path).trained_by == actor.trained_by and "no SAC step" in actor.trained_by
     assert props["motor_order"] == ", ".join(f"{i} {m}" for i, m in enumerate(MOTOR_NAMES))
     assert "(action + 1) * 50" in props["action_map"]
     prov = json.loads(props["provenance"])
