@@ -65,9 +65,9 @@ def bench_train(json_path: Path = typer.Option(None, "--json", help=JSON_HELP),
 def bench_loop(json_path: Path = typer.Option(None, "--json", help=JSON_HELP),
                window: float = typer.Option(3.0, min=0.01, help="seconds per timed window"),
                repeats: int = typer.Option(3, min=1, help="timed windows (median reported)"),
-               policy: str = typer.Option("default", "--policy", help="the SAC companion's policy: a shipped one "
+               policy: str = typer.Option("default", "--policy", help="the learned companion's policy: a shipped one "
                                           "(default = general, paper, wide) or a weights/checkpoint path")) -> None:
-    """The MAVLink loop: lockstep steps/s (minimal and SAC companion), real-time latency, inference."""
+    """The MAVLink loop: lockstep steps/s (minimal and policy companion), real-time latency, inference."""
     from benchmarks.bench_loop import run
 
     result = run(window, repeats, policy=policy)

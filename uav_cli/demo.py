@@ -21,7 +21,7 @@ def demo(
                                   help="lockstep as fast as the loop answers (seconds), or real time (minutes)"),
     json_path: Path = typer.Option(None, "--json", help="also write the result to this JSON file"),
 ) -> None:
-    """The main job: sim vehicle + SAC companion; arm, take off, goto, the square at 0.2 m/s, land."""
+    """The main job: sim vehicle + the policy's companion; arm, take off, goto, the square at 0.2 m/s, land."""
     from gcs.demo import run_demo
 
     try:
