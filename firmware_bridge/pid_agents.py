@@ -104,10 +104,10 @@ class ObservationPidAgent:
         return np.array([self.action(o) for o in obs], dtype=np.float32)
 
 
-BEST_CLASSICAL_GAINS = {name: getattr(DEFAULT_GAINS, name) for name in ("pos_p", "vel_p", "max_tilt_rad")}
-"""The best classical controller's outer loops (retuned for the general task: a fast vertical
-velocity loop for the sine's climbs), as tuned for the ``general`` recipe's demonstrator
-(training.sac_config.RECIPES["general"]); the firmware's own since issue #23 (DEFAULT_GAINS)."""
+BEST_CLASSICAL_GAINS = {"pos_p": (2.3, 2.3, 2.5), "vel_p": (3.75, 3.75, 9.0), "max_tilt_rad": math.radians(50.0)}
+"""The best classical controller's gains over the firmware's (DEFAULT_GAINS): the outer loops
+retuned for the general task (a fast vertical velocity loop for the sine's climbs), as tuned for
+the ``general`` recipe's demonstrator (training.sac_config.RECIPES["general"])."""
 BEST_CLASSICAL_POSITION_I = (1.0, 1.0, 0.0)
 BEST_CLASSICAL_COLLECTIVE_I = 0.8
 

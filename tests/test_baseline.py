@@ -168,24 +168,24 @@ def test_the_observation_pid_is_a_function_of_the_observation():
         agent.act(np.zeros((1, 22), np.float32), [env])
 
 
-def test_the_firmware_flies_its_retuned_gains_better_than_its_first_ones():
-    """Issue #23 item 1: the firmware's PID got the best classical controller's outer loops.
-    Flown on the twin (the PID's 216 figures equal JSBSim's to 1e-6), the retune must beat the
-    first set on the 216's mean distance and on each 1.5 m/s moving target, and keep 216/216."""
-    from firmware_bridge.controller import GAINS_BEFORE_ISSUE_23
+def test_the_retuned_gains_fly_the_firmwares_cascade_better_than_its_own():
+    """Issue #23 item 1: the best classical controller's outer loops on the firmware's cascade
+    (RETUNED_GAINS).  Flown on the twin (the PID's 216 figures equal JSBSim's to 1e-6), they must
+    beat the firmware's gains on the 216's mean distance and on each 1.5 m/s moving target, and
+    keep 216/216."""
+    from firmware_bridge.controller import RETUNED_GAINS
     from firmware_bridge.pid_agents import BEST_CLASSICAL_GAINS, PidAgent
-    from firmware_bridge.vehicle import FirmwareConfig
     from training.evaluate import robustness, trajectories
 
-    assert FirmwareConfig(hil_port=0).gains == DEFAULT_GAINS  # the vehicle (its hold, lander, failsafe) flies them
-    assert all(getattr(DEFAULT_GAINS, k) == v for k, v in BEST_CLASSICAL_GAINS.items())
+    assert all(getattr(RETUNED_GAINS, k) == tuple(v) if isinstance(v, tuple) else getattr(RETUNED_GAINS, k) == v
+               for k, v in BEST_CLASSICAL_GAINS.items())
     figures = {}
-    for name, gains in (("before", GAINS_BEFORE_ISSUE_23), ("now", DEFAULT_GAINS)):
+    for name, gains in (("firmware", DEFAULT_GAINS), ("retuned", RETUNED_GAINS)):
         rob, _ = robustness(PidAgent(gains), simulator="twin")
         trajs, _ = trajectories(PidAgent(gains), speeds=(1.5,), simulator="twin")
         fast = {t["path"]: t["mean_distance_m"] for t in trajs}
         figures[name] = (rob["survived"], rob["mean_distance_m"], fast)
-    (n0, mean0, fast0), (n1, mean1, fast1) = figures["before"], figures["now"]
+    (n0, mean0, fast0), (n1, mean1, fast1) = figures["firmware"], figures["retuned"]
     assert n1 == 216 and n0 == 216
     assert mean1 < mean0 - 0.01, figures  # measured 0.149 against 0.164 m
     assert all(fast1[p] < 0.9 * fast0[p] for p in fast0), figures  # 0.094/0.383/0.287 against 0.124/0.524/0.433 m
