@@ -51,10 +51,6 @@ class Gains:
 
 
 DEFAULT_GAINS = Gains()
-RETUNED_GAINS = Gains(pos_p=(2.3, 2.3, 2.5), vel_p=(3.75, 3.75, 9.0), max_tilt_rad=math.radians(50.0))
-"""The best classical controller's outer loops on the firmware's cascade (issue #23 item 1):
-better on the 216 and every moving target (docs/results.md, "The firmware's PID, retuned"), not
-the default until the history layout's handover parity holds with it."""
 
 # Mixer: rows are (collective thrust, roll torque, pitch torque, yaw torque) per motor thrust.
 # Thrust along body -z at (x, y): torque = (-y T, x T, 0); yaw via the reaction torque,

@@ -173,12 +173,12 @@ def test_the_retuned_gains_fly_the_firmwares_cascade_better_than_its_own():
     (RETUNED_GAINS).  Flown on the twin (the PID's 216 figures equal JSBSim's to 1e-6), they must
     beat the firmware's gains on the 216's mean distance and on each 1.5 m/s moving target, and
     keep 216/216."""
-    from firmware_bridge.controller import RETUNED_GAINS
-    from firmware_bridge.pid_agents import BEST_CLASSICAL_GAINS, PidAgent
+    from firmware_bridge.pid_agents import RETUNED_GAINS, PidAgent
     from training.evaluate import robustness, trajectories
 
-    assert all(getattr(RETUNED_GAINS, k) == tuple(v) if isinstance(v, tuple) else getattr(RETUNED_GAINS, k) == v
-               for k, v in BEST_CLASSICAL_GAINS.items())
+    # only the outer loops differ: the inner loops and integrators are the firmware's
+    assert (RETUNED_GAINS.att_p, RETUNED_GAINS.rate_p, RETUNED_GAINS.vel_i) == \
+        (DEFAULT_GAINS.att_p, DEFAULT_GAINS.rate_p, DEFAULT_GAINS.vel_i) and RETUNED_GAINS != DEFAULT_GAINS
     figures = {}
     for name, gains in (("firmware", DEFAULT_GAINS), ("retuned", RETUNED_GAINS)):
         rob, _ = robustness(PidAgent(gains), simulator="twin")
