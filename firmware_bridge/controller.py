@@ -12,6 +12,12 @@ checked, not searched, on the 216 robustness starts of the default model: the fi
 survived 200/216; the failures were all-axes 0.78 rad starts where the mixer had clipped
 the collective to zero and lost attitude authority, and the airmode-style mixer below
 brought it to 216/216.  tests/test_baseline.py pins that these gains fly the default model.
+
+Retuned (issue #23): the outer loops of the best classical controller -- position P 2.3/2.5,
+velocity P 3.75 and a fast vertical 9.0, tilt up to 50 deg, found for the ``general`` recipe's
+demonstrator -- fly the firmware's cascade better than the first set on the 216, every moving
+target and a one-step delay (docs/results.md, "The firmware's PID, retuned"); the first set is
+:data:`GAINS_BEFORE_ISSUE_23`.
 """
 
 from __future__ import annotations
@@ -29,9 +35,9 @@ from flightsim.frames import rotation_rows_from_euler
 class Gains:
     """Cascade gains and limits (SI units)."""
 
-    pos_p: tuple[float, float, float] = (1.6, 1.6, 1.8)
+    pos_p: tuple[float, float, float] = (2.3, 2.3, 2.5)
     """Position error (m) -> velocity command (m/s), north, east, down."""
-    vel_p: tuple[float, float, float] = (3.0, 3.0, 4.0)
+    vel_p: tuple[float, float, float] = (3.75, 3.75, 9.0)
     """Velocity error -> acceleration command (m/s^2 per m/s)."""
     vel_i: tuple[float, float, float] = (0.6, 0.6, 1.5)
     """Integral of velocity error (removes thrust-model bias)."""
@@ -39,7 +45,7 @@ class Gains:
     """Clamp of each velocity integrator contribution (m/s^2)."""
     max_speed_xy: float = 3.0
     max_speed_z: float = 2.0
-    max_tilt_rad: float = math.radians(40.0)
+    max_tilt_rad: float = math.radians(50.0)
     att_p: tuple[float, float, float] = (7.0, 7.0, 3.0)
     """Attitude error (rad) -> body-rate command (rad/s)."""
     max_rate: tuple[float, float, float] = (6.0, 6.0, 2.0)
@@ -51,6 +57,9 @@ class Gains:
 
 
 DEFAULT_GAINS = Gains()
+GAINS_BEFORE_ISSUE_23 = Gains(pos_p=(1.6, 1.6, 1.8), vel_p=(3.0, 3.0, 4.0), max_tilt_rad=math.radians(40.0))
+"""The firmware's first gains (issues 2-22): kept for the before/after figures and the tests
+that pin the retune's gain."""
 
 # Mixer: rows are (collective thrust, roll torque, pitch torque, yaw torque) per motor thrust.
 # Thrust along body -z at (x, y): torque = (-y T, x T, 0); yaw via the reaction torque,

@@ -104,14 +104,10 @@ class ObservationPidAgent:
         return np.array([self.action(o) for o in obs], dtype=np.float32)
 
 
-BEST_CLASSICAL_GAINS = {"pos_p": (2.3, 2.3, 2.5), "vel_p": (3.75, 3.75, 9.0), "max_tilt_rad": math.radians(50.0)}
-"""The best classical controller's gains over the firmware's (DEFAULT_GAINS): the outer loops
-retuned for the general task (a fast vertical velocity loop for the sine's climbs), as tuned for
-the ``general`` recipe's demonstrator (training.sac_config.RECIPES["general"])."""
-RETUNED_GAINS = dataclasses.replace(DEFAULT_GAINS, **BEST_CLASSICAL_GAINS)
-"""The best classical controller's outer loops on the firmware's cascade (issue #23 item 1):
-better on the 216 and every moving target (docs/results.md, "The firmware's PID, retuned"), not
-the firmware's default until the history layout's handover parity holds with it."""
+BEST_CLASSICAL_GAINS = {name: getattr(DEFAULT_GAINS, name) for name in ("pos_p", "vel_p", "max_tilt_rad")}
+"""The best classical controller's outer loops (retuned for the general task: a fast vertical
+velocity loop for the sine's climbs), as tuned for the ``general`` recipe's demonstrator
+(training.sac_config.RECIPES["general"]); the firmware's own since issue #23 (DEFAULT_GAINS)."""
 BEST_CLASSICAL_POSITION_I = (1.0, 1.0, 0.0)
 BEST_CLASSICAL_COLLECTIVE_I = 0.8
 
@@ -120,7 +116,7 @@ def best_classical_agent() -> ObservationPidAgent:
     """The best classical controller this project has: the observation PID with its feed-forward,
     integral and :data:`BEST_CLASSICAL_GAINS` (the ``general`` recipe's teacher).  Every
     evaluation table shows it beside the firmware's PID."""
-    agent = ObservationPidAgent(RETUNED_GAINS,
+    agent = ObservationPidAgent(DEFAULT_GAINS,
                                 BEST_CLASSICAL_POSITION_I, BEST_CLASSICAL_COLLECTIVE_I)
     agent.name = "best classical"
     return agent

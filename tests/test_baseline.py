@@ -168,24 +168,62 @@ def test_the_observation_pid_is_a_function_of_the_observation():
         agent.act(np.zeros((1, 22), np.float32), [env])
 
 
-def test_the_retuned_gains_fly_the_firmwares_cascade_better_than_its_own():
-    """Issue #23 item 1: the best classical controller's outer loops on the firmware's cascade
-    (RETUNED_GAINS).  Flown on the twin (the PID's 216 figures equal JSBSim's to 1e-6), they must
-    beat the firmware's gains on the 216's mean distance and on each 1.5 m/s moving target, and
-    keep 216/216."""
-    from firmware_bridge.pid_agents import RETUNED_GAINS, PidAgent
+def test_the_firmware_flies_its_retuned_gains_better_than_its_first_ones():
+    """Issue #23 item 1: the firmware's PID got the best classical controller's outer loops.
+    Flown on the twin (the PID's 216 figures equal JSBSim's to 1e-6), the retune must beat the
+    first set on the 216's mean distance and on each 1.5 m/s moving target, and keep 216/216."""
+    from firmware_bridge.controller import GAINS_BEFORE_ISSUE_23
+    from firmware_bridge.pid_agents import BEST_CLASSICAL_GAINS, PidAgent
+    from firmware_bridge.vehicle import FirmwareConfig
     from training.evaluate import robustness, trajectories
 
-    # only the outer loops differ: the inner loops and integrators are the firmware's
-    assert (RETUNED_GAINS.att_p, RETUNED_GAINS.rate_p, RETUNED_GAINS.vel_i) == \
-        (DEFAULT_GAINS.att_p, DEFAULT_GAINS.rate_p, DEFAULT_GAINS.vel_i) and RETUNED_GAINS != DEFAULT_GAINS
+    assert FirmwareConfig(hil_port=0).gains == DEFAULT_GAINS  # the vehicle (its hold, lander, failsafe) flies them
+    assert all(getattr(DEFAULT_GAINS, k) == v for k, v in BEST_CLASSICAL_GAINS.items())
     figures = {}
-    for name, gains in (("firmware", DEFAULT_GAINS), ("retuned", RETUNED_GAINS)):
+    for name, gains in (("before", GAINS_BEFORE_ISSUE_23), ("now", DEFAULT_GAINS)):
         rob, _ = robustness(PidAgent(gains), simulator="twin")
         trajs, _ = trajectories(PidAgent(gains), speeds=(1.5,), simulator="twin")
         fast = {t["path"]: t["mean_distance_m"] for t in trajs}
         figures[name] = (rob["survived"], rob["mean_distance_m"], fast)
-    (n0, mean0, fast0), (n1, mean1, fast1) = figures["firmware"], figures["retuned"]
+    (n0, mean0, fast0), (n1, mean1, fast1) = figures["before"], figures["now"]
     assert n1 == 216 and n0 == 216
     assert mean1 < mean0 - 0.01, figures  # measured 0.149 against 0.164 m
     assert all(fast1[p] < 0.9 * fast0[p] for p in fast0), figures  # 0.094/0.383/0.287 against 0.124/0.524/0.433 m
+
+
+def test_the_lander_lands_as_softly_and_nearer_with_the_retuned_gains():
+    """Issue #23 item 1, the failsafe lander: the retuned cascade lands every one of 50 seeded
+    starts (1-3 m up, tilted up to 0.3 rad, moving up to 1 m/s per axis), touching down slower
+    than 0.5 m/s and within 5 cm of where the landing began, no worse than the first gains.
+    Measured: median / max touchdown 0.064 / 0.296 m/s (first gains 0.081 / 0.308), offset
+    0.004 / 0.016 m (0.011 / 0.035)."""
+    from firmware_bridge.controller import GAINS_BEFORE_ISSUE_23
+
+    rng = np.random.default_rng(0)
+    starts = [state_at(rng.uniform([-1, -1, -3], [1, 1, -1]), euler=rng.uniform(-0.3, 0.3, 3),
+                       velocity_ned=rng.uniform(-1, 1, 3)) for _ in range(50)]
+    figures = {}
+    for name, gains in (("first", GAINS_BEFORE_ISSUE_23), ("retuned", DEFAULT_GAINS)):
+        speeds, offsets = [], []
+        for start in starts:
+            m = ArDroneModel()
+            m.reset(start)
+            land = LandingController(controller=CascadedController(gains=gains))
+            began, touchdown, stopped = None, 0.0, False
+            for _ in range(1200):
+                s = m.raw_state()
+                pwm, stopped = land.update(s[0:3], s[3:6], s[6:9], s[9:12])
+                began = np.array(s[0:2]) if began is None else began
+                airborne = not m.on_ground()
+                m.step_fast(pwm, stopped=stopped)
+                if airborne and m.on_ground():
+                    touchdown = abs(m.raw_state()[5])
+                if stopped:
+                    break
+            assert stopped and land.landed, (name, start)
+            speeds.append(touchdown)
+            offsets.append(float(np.hypot(*(np.array(m.raw_state()[0:2]) - began))))
+        figures[name] = (max(speeds), max(offsets))
+    (speed0, offset0), (speed1, offset1) = figures["first"], figures["retuned"]
+    assert speed1 < 0.5 and offset1 < 0.05, figures
+    assert speed1 <= speed0 + 0.02 and offset1 <= offset0 + 0.005, figures

@@ -26,7 +26,10 @@ def test_the_bars_of_the_shipped_evaluation_are_the_ones_the_results_page_claims
     r = _uav("bars", str(SHIPPED_EVAL))
     assert r.returncode == 0, r.stderr
     rows = {line.split(" | ")[0].strip("| "): line for line in r.stdout.splitlines() if line.startswith("| ")}
-    assert rows["default"].endswith("| 9/9 |") and rows["pid"].endswith("| 8/9 |")
+    # the firmware's PID is retuned (issue #23): it beats the default's 1.5 m/s line and sine, so the
+    # default misses that bar against it; against the PID it was measured beside on 12-17, 9/9
+    assert rows["default"].endswith("| 8/9 |") and rows["pid"].endswith("| 9/9 |")
+    assert rows["pid (first gains)"].endswith("| 7/9 |")
     fast = "0.111 / 0.391 / 0.367 m"  # the 1.5 m/s paths
     assert fast in rows["default"] and fast in (ROOT / "docs" / "results.md").read_text()
     assert "the 'pid' entry of these files" in r.stdout
@@ -34,8 +37,8 @@ def test_the_bars_of_the_shipped_evaluation_are_the_ones_the_results_page_claims
 
 def test_without_a_pid_entry_the_bars_take_the_recorded_one():
     default = {"default": json.loads(SHIPPED_EVAL.read_text())["default"]}
-    table = bars_table(default)
-    assert "| 9/9 |" in table and "not measured in this run" in table
+    table = bars_table(default)  # the recorded PID is the retuned firmware's: the default misses its 1.5 m/s bar
+    assert "| 8/9 |" in table and "not measured in this run" in table
 
 
 def test_a_short_run_writes_every_named_protocol_and_the_bars_refuse_a_partial_file(tmp_path):

@@ -59,9 +59,10 @@ def _history_actor(path):
 def test_parity_through_a_handover_from_the_baseline_to_the_companion(stack, layout, tmp_path):
     """The baseline flies first (POSCTL), then OFFBOARD hands over to the companion mid-flight: the
     companion's previous-action input is the baseline's last action -- and with the 'history'
-    layout its action history the baseline's last actions, from the vehicle's reports, and its
-    integral restarts -- as in an env rollout that switches controller at the same step, so the
-    flight matches it within 1 mm."""
+    layout its action history the baseline's last actions, from the vehicle's reports, its
+    integral restarts and its heading target is the heading at the mode change -- as in an env
+    rollout that switches controller at the same step, so the flight matches it within 1 mm and
+    its commands within 1e-3 PWM %."""
     from firmware_bridge.pid_agents import PidAgent
     from flightsim.model import state_at
     from policy.actor import load_actor
@@ -77,10 +78,15 @@ def test_parity_through_a_handover_from_the_baseline_to_the_companion(stack, lay
         pid = PidAgent()
         pid.reset(0, env)
         pos, pwm = [], []
+        yaw_last_step = 0.0
         for k in range(steps):
             if k == handover and actor.observation != "paper":  # the companion's integral starts at the handover
                 env.builder.restart_integral()
-                obs = env._observe().copy()  # the same step observed again, from the restarted integral
+                # and its target heading: the vehicle holds the heading it found at the mode change
+                # (the state before the handover step; firmware_bridge.commands, as PX4)
+                env._target_yaw = yaw_last_step
+                obs = env._observe().copy()  # the same step observed again
+            yaw_last_step = float(env.model.raw_state()[8])
             a = actor.act(obs) if handover is not None and k >= handover else pid.act(obs[None], [env])[0]
             obs, _, term, _, _ = env.step(a)
             pos.append(env.model.raw_state()[0:3])
@@ -127,7 +133,7 @@ def test_parity_through_a_handover_from_the_baseline_to_the_companion(stack, lay
     err = np.linalg.norm(got_pos - ref_pos, axis=1)
     assert err.max() < 1e-3, f"max deviation {err.max() * 1000:.3f} mm at step {int(err.argmax()) + 1} " \
                              f"(handover at step {handover})"
-    assert np.abs(got_pwm[1:] - ref_pwm[1:]).max() < 0.05
+    assert np.abs(got_pwm[1:] - ref_pwm[1:]).max() < 1e-3  # PWM %: the same commands (2e-5 measured)
     assert np.linalg.norm(ref_pos[-1] - TARGET) < 0.2
 
 

@@ -287,8 +287,9 @@ def missing_protocols(policies: dict[str, dict]) -> list[str]:
 
 
 RECORDED_PID = GENERAL_WEIGHTS.parent / "eval.json"
-"""The PID measured in the same run as the shipped general policy (its "pid" entry): the 1.5 m/s
-bar's reference when the files given to `uav eval bars` hold no PID of their own."""
+"""The firmware's PID as it flies now (its "pid" entry: the retuned gains, measured 2026-12-23;
+"pid (first gains)" is the one measured beside the shipped general policy): the 1.5 m/s bar's
+reference when the files given to `uav eval bars` hold no PID of their own."""
 
 
 def bars_table(policies: dict[str, dict]) -> str:
