@@ -16,6 +16,8 @@
   floor p99 + 0.5 ms, each checked on this run's own floor;
 - ``*_no_plan``: the real-time figures with ``uav companion --no-plan`` (no next-step plan
   with each command: one inference and no prediction per step), the plan's cost;
+- ``*_no_warm_up``: the real-time figures with the firmware's and the companion's rehearsal
+  off (``--no-warm-up``: mavlink_links.rehearsal_due), what it gains;
 - ``inference_us_p50``: one observation through the shipped actor, in process.
 Medians over ``repeats`` timed windows (the latencies: percentiles over the firmware's window
 of recent samples).  ``policy``: the shipped policy (or weights path) the SAC companion flies and
@@ -104,7 +106,8 @@ def pingpong_floor(duration_s: float, period_s: float = CONTROL_DT_S) -> tuple[f
     return float(np.percentile(rtts, 50)), float(np.percentile(rtts, 99))
 
 
-def _fly(companion_cmd: list[str], lockstep: bool, window_s: float, repeats: int, cpu: int | None = None) -> dict:
+def _fly(companion_cmd: list[str], lockstep: bool, window_s: float, repeats: int, cpu: int | None = None,
+         sim_args: tuple[str, ...] = ()) -> dict:
     import tempfile
 
     from gcs.client import VehicleClient
@@ -115,7 +118,7 @@ def _fly(companion_cmd: list[str], lockstep: bool, window_s: float, repeats: int
     group = ProcessGroup(log_dir=logs)
     pace = ["--lockstep", "--speed-factor", "max"] if lockstep else ["--realtime"]
     group.start("sim", UAV + ["sim", *pace, "--hil-port", str(hil),
-                              "--gcs-port", str(gcs), "--api-port", str(api), "--start", "0,0,-1.7", *pin])
+                              "--gcs-port", str(gcs), "--api-port", str(api), "--start", "0,0,-1.7", *pin, *sim_args])
     group.start("companion", companion_cmd + [str(api)], cpu=cpu)
     try:
         c = VehicleClient(gcs, timeout_s=30)
@@ -178,6 +181,7 @@ def run(window_s: float = 3.0, repeats: int = 3, policy: str = "default") -> dic
     lock_sac_free = _fly(sac, True, window_s, repeats)
     rt_sac = _fly(sac, False, window_s * 3, repeats)
     rt_sac_no_plan = _fly(sac[:-1] + ["--no-plan", "--port"], False, window_s * 3, repeats)
+    rt_sac_cold = _fly(sac[:-1] + ["--no-warm-up", "--port"], False, window_s * 3, repeats, sim_args=("--no-warm-up",))
     floor50, floor99 = pingpong_floor(window_s * 3 * repeats)
     proc99 = None
     if rt_sac["fw_proc99"] is not None and rt_sac["companion_proc99"] is not None:
@@ -206,12 +210,16 @@ def run(window_s: float = 3.0, repeats: int = 3, policy: str = "default") -> dic
         "latency_p50_ms_no_plan": _r(rt_sac_no_plan["lat50"]),
         "latency_p99_ms_no_plan": _r(rt_sac_no_plan["lat99"]),
         "processing_p99_ms_companion_no_plan": _r(rt_sac_no_plan["companion_proc99"]),
+        "latency_p50_ms_no_warm_up": _r(rt_sac_cold["lat50"]),
+        "latency_p99_ms_no_warm_up": _r(rt_sac_cold["lat99"]),
+        "processing_p99_ms_no_warm_up": _r(None if None in (rt_sac_cold["fw_proc99"], rt_sac_cold["companion_proc99"])
+                                           else rt_sac_cold["fw_proc99"] + rt_sac_cold["companion_proc99"]),
         "lockstep_latency_p50_ms": _r(lock_sac["lat50"]),
         "lockstep_latency_p99_ms": _r(lock_sac["lat99"]),
         "realtime_steps_per_s": round(rt_sac["steps_per_s"], 1),
         "inference_us_p50": round(inference_us(policy=policy), 1),
         "still_flying": bool(lock_echo["flying"] and lock_sac["flying"] and lock_sac_free["flying"]
-                             and rt_sac["flying"] and rt_sac_no_plan["flying"]),
+                             and rt_sac["flying"] and rt_sac_no_plan["flying"] and rt_sac_cold["flying"]),
         "window_s": window_s, "repeats": repeats,
     }
 

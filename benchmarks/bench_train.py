@@ -168,7 +168,7 @@ def recipe_on_twin(recipe: str, total_env_steps: int | None = None, compile: boo
 
 
 def run(updates: int = 100, repeats: int = 5, threads: int = 2, with_contention: bool = True,
-        transitions: int = 20_000, compile: bool = True, twin_recipes: tuple[str, ...] = ("fast",),
+        transitions: int = 20_000, compile: bool = True, twin_recipes: tuple[str, ...] = ("fast", "fast-twin"),
         twin_steps: int | None = None) -> dict:
     """``compile``: our update as the recipes run it (torch.compile, ``SACConfig.compile``);
     off, the same update eagerly (a smoke run's choice: compiling costs seconds per size)."""

@@ -72,7 +72,9 @@ from mavlink_links import (
     new_mav,
     pack_fast,
     quiet_gc,
+    rehearsal_due,
 )
+from mavlink_links.stats import Window
 
 __all__ = ["Firmware", "FirmwareConfig", "MODES", "MODE_BY_CUSTOM", "COMPANION_MODES", "main"]
 
@@ -106,6 +108,9 @@ class FirmwareConfig:
     """The simulator steps only on our answers (``uav sim --lockstep``, its default): the
     companion-loss rule reads vehicle time and FS_LOCKSTEP_T (:mod:`firmware_bridge.failsafe`)."""
     gains: Gains = field(default_factory=Gains)
+    warm_up: bool = True
+    """In real time, rehearse the state's and the command's path just before each state is due
+    (:meth:`Firmware.warm`), so they meet warm CPU caches."""
 
 
 class Firmware:
@@ -145,6 +150,12 @@ class Firmware:
         self._rx_cpu = time.thread_time()  # a datagram's arrival, in CPU time (the processing report)
         self._state_proc_s = 0.0
         self._cmd_sent_cpu = 0.0
+        self._step_period_s: float | None = None  # wall time between the latest two new steps
+        self._last_state_msg = None
+        self._warmed = True
+        self._warm_mav = new_mav(VEHICLE_SYSID, FIRMWARE_COMPID)  # the rehearsal's encoding: no link's sequence
+        self.warm_cpu_s = Window()
+        """CPU time of each rehearsal (off the state's path, but ours)."""
 
     # ------------------------------------------------------------------ routing the parts' outboxes
     def route(self, out: Outbox, link: UdpLink | None = None) -> None:
@@ -229,7 +240,12 @@ class Firmware:
         by_fd = {self.hil.sock.fileno(): self.hil, **{c.sock.fileno(): c for c in self.clients}}
         while not self._stop and (until is None or not until()):
             timeout = 0.01 if self.pending_time_usec is not None else 0.05
+            due = self.warm_due()
+            if due is not None:
+                timeout = min(timeout, max(0.0, due - time.monotonic()))
             readable, _, _ = select.select(socks, [], [], timeout)
+            if not readable and due is not None and time.monotonic() >= due:
+                self.warm()
             for sock in readable:
                 link = by_fd[sock.fileno()]
                 self._rx_cpu = time.thread_time()  # arrival: decoding is part of the processing
@@ -241,6 +257,35 @@ class Firmware:
             self.housekeeping()
         for link in [self.hil, *self.clients]:
             link.close()
+
+    def warm_due(self) -> float | None:
+        """When (monotonic) to rehearse the next step, once a step (None: not now;
+        mavlink_links.rehearsal_due: real time only)."""
+        if not self.cfg.warm_up or self._warmed or self._last_state_msg is None:
+            return None
+        return rehearsal_due(self._last_step_wall, self._step_period_s)
+
+    def warm(self) -> None:
+        """Rehearse a step's path on copies, changing nothing: decode the latest state and
+        command datagrams again, encode the target and state for the companion and a motor
+        command (unsent, on a scratch encoder), convert the state as :meth:`_take_state` does.
+        policy.companion.Companion.warm does the same on its side; figures in
+        mavlink_links.rehearsal_due."""
+        t = time.thread_time()
+        self._warmed = True
+        self.hil.warm_decode()
+        for link in self.api:
+            link.warm_decode()
+        msg, mav = self._last_state_msg, self._warm_mav
+        for m in (self.telemetry.position_target_msg(), msg):
+            frame_message(mav, m)
+        np.array((msg.x, msg.y, msg.z), dtype=np.float64)
+        np.array(msg.q, dtype=np.float64)
+        quaternion_to_euler(msg.q)
+        pwm = action_pwm([0.0, 0.0, 0.0, 0.0])
+        pack_fast(mav, mavlink.MAVLink_hil_actuator_controls_message,
+                  *motor_command_fields(msg.time_usec, pwm, pwm, armed=self.status.armed))
+        self.warm_cpu_s.add(time.thread_time() - t)
 
     def housekeeping(self, now: float | None = None) -> None:
         now = time.monotonic() if now is None else now
@@ -290,7 +335,9 @@ class Firmware:
     def summary(self) -> dict:
         """What the run saw, printed when the process stops."""
         st = self.status
-        return {**self.companion.summary(), "failsafe": st.failsafe, "armed": st.armed, "mode": st.mode}
+        warm = self.warm_cpu_s.percentile(50)
+        return {**self.companion.summary(), "failsafe": st.failsafe, "armed": st.armed, "mode": st.mode,
+                "warm_ups": self.warm_cpu_s.count, "warm_us_p50": None if warm is None else round(warm * 1e6, 1)}
 
     # ------------------------------------------------------------------ HIL side
     def on_hil(self, msg) -> None:
@@ -324,7 +371,10 @@ class Firmware:
             status.sim_lost = False
             self.statustext("simulator connected")
         if new_step:
+            if self._last_step_wall:
+                self._step_period_s = now - self._last_step_wall
             self._last_step_wall = now
+            self._last_state_msg, self._warmed = msg, False
             self.setpoints.advance()
         # every state (a held or re-published one too) goes to the companion first, so it works
         # while we do the rest; target before state in one datagram: it answers the state with

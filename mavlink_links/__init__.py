@@ -59,7 +59,14 @@ from mavlink_links.ids import (  # noqa: E402
     px4_custom_mode,
 )
 from mavlink_links.signing import enable_signing, new_mav, signing_key  # noqa: E402
-from mavlink_links.udp import PortInUseError, UdpLink, connect, free_udp_port, quiet_gc  # noqa: E402
+from mavlink_links.udp import (  # noqa: E402
+    PortInUseError,
+    UdpLink,
+    connect,
+    free_udp_port,
+    quiet_gc,
+    rehearsal_due,
+)
 
 __all__ = [
     "mavlink", "mavutil", "PX4_MODES", "PX4_MAIN_AUTO", "px4_custom_mode", "mode_name", "pwm_to_hil",
@@ -71,5 +78,5 @@ __all__ = [
     "free_udp_port", "quiet_gc", "Encoded", "FastMessage", "FAST_TYPES", "pack_fast", "fast_decode", "frame_message",
     "frame_msgid",
     "split_frames", "mavlink_crc", "signing_key", "enable_signing", "new_mav", "UdpLink", "PortInUseError",
-    "connect",
+    "connect", "rehearsal_due",
 ]

@@ -26,6 +26,25 @@ def quiet_gc() -> None:
     gc.set_threshold(100_000, 50, 1000)
 
 
+REHEARSAL_LEAD_S = 0.0015
+"""A real-time loop rehearses its step this long before the next datagram is due."""
+REHEARSAL_MIN_PERIOD_S = 0.005
+"""Datagrams further apart than this are real time; lockstep ones come back to back, already warm."""
+
+
+def rehearsal_due(last_arrival: float | None, period_s: float | None) -> float | None:
+    """When (``last_arrival``'s clock) a loop that sleeps between periodic datagrams should
+    rehearse its next step, so the datagram meets its code and data in the CPU's caches: the
+    rehearsal lead before the next is due; None before two have come or in lockstep.
+
+    Measured on the 2-core host in real time (20 Hz): the companion's step took 300-370 us of
+    CPU from cold against 225-240 us after a rehearsal (its inference alone 45 against 22 us),
+    and the state-to-command latency p50 fell from 0.51 to 0.37-0.39 ms."""
+    if last_arrival is None or period_s is None or period_s < REHEARSAL_MIN_PERIOD_S:
+        return None
+    return last_arrival + period_s - REHEARSAL_LEAD_S
+
+
 def free_udp_port() -> int:
     """A UDP port on loopback that is free right now (for tests and ``--port 0``)."""
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
@@ -76,6 +95,8 @@ class UdpLink:
     bad: int = 0
     last_rx_wall: float = 0.0
     last_peer_wall: float = 0.0
+    last_datagram: bytes = b""
+    """The latest datagram accepted: :meth:`warm_decode` decodes it again."""
 
     @classmethod
     def listen(cls, name: str, port: int, mav: mavlink.MAVLink, host: str = "127.0.0.1", **kw) -> UdpLink:
@@ -184,6 +205,7 @@ class UdpLink:
             if frames is not None and self.mav.signing.secret_key is None:
                 fast = [fast_decode(f) for f in frames]
                 if all(m is not None for m in fast):  # the hot loop's datagrams: all fast
+                    self.last_datagram = data
                     self._accept(fast, addr, now, out)
                     continue
             if frames is not None and only is not None:
@@ -201,6 +223,13 @@ class UdpLink:
             self.bad += len(msgs) - len(valid)
             self._accept(valid, addr, now, out)
         return out
+
+    def warm_decode(self) -> int:
+        """Decode the latest fast datagram again, changing nothing (no counters, no peer): a dry
+        run of the receive path, so that the next state meets it in the CPU's caches (the
+        real-time loops' warm-up, policy.companion / firmware_bridge.vehicle); how many frames."""
+        frames = split_frames(self.last_datagram) or ()
+        return sum(fast_decode(f) is not None for f in frames)
 
     def _reset_parser(self) -> None:
         m = self.mav

@@ -61,6 +61,7 @@ from mavlink_links import (
     new_mav,
     pack_fast,
     quiet_gc,
+    rehearsal_due,
 )
 from mavlink_links.stats import Window
 from policy.actor import NumpyActor
@@ -85,6 +86,8 @@ class CompanionStats:
     """Wall time from the state's arrival to the command's send."""
     cpu_us: Window = field(default_factory=Window)
     """The same in CPU time (this process's own processing, not the host's scheduling)."""
+    warm_us: Window = field(default_factory=Window)
+    """CPU time of each rehearsed step (:meth:`Companion.warm`: off the state's path, but ours)."""
 
     def summary(self) -> dict:
         def p(window: Window, q: float) -> float | None:
@@ -95,15 +98,18 @@ class CompanionStats:
                 "window": len(self.loop_us),
                 "inference_us_p50": p(self.inference_us, 50), "inference_us_p99": p(self.inference_us, 99),
                 "loop_us_p50": p(self.loop_us, 50), "loop_us_p99": p(self.loop_us, 99),
-                "cpu_us_p50": p(self.cpu_us, 50), "cpu_us_p99": p(self.cpu_us, 99)}
+                "cpu_us_p50": p(self.cpu_us, 50), "cpu_us_p99": p(self.cpu_us, 99),
+                "warm_ups": self.warm_us.count, "warm_us_p50": p(self.warm_us, 50)}
 
 
 class Companion:
     def __init__(self, actor: NumpyActor, port: int, signing_key: bytes | None = None, host: str = "127.0.0.1",
-                 plan: bool = True):
+                 plan: bool = True, warm_up: bool = True):
         self.actor = actor
         self.plan = plan
         """Send the next step's action with each command (controls[4:8]), for lossy links."""
+        self.warm_up = warm_up
+        """In real time, rehearse a step just before each state is due (:meth:`warm`)."""
         self.link = UdpLink.listen("companion", port, new_mav(VEHICLE_SYSID, COMPANION_COMPID, signing_key), host,
                                    lock_peer=True, unlock_after_s=VEHICLE_SILENT_S,
                                    trusted=(VEHICLE_SYSID, FIRMWARE_COMPID))
@@ -118,6 +124,12 @@ class Companion:
         self.flown_before: deque = deque(maxlen=HISTORY_STEPS + 1)
         """The actions the vehicle reported flying, oldest first: the builder's history at a handover."""
         self.stats = CompanionStats()
+        self._warm_builder = ObservationBuilder(actor.observation)  # the rehearsal's (the real one untouched)
+        self._warm_mav = new_mav(VEHICLE_SYSID, COMPANION_COMPID, None)  # its encoding: the link's sequence untouched
+        self._last_odometry = None
+        self._last_state_t: float | None = None  # perf_counter at the latest new step's arrival
+        self._period_s: float | None = None  # between the latest two
+        self._warmed = True
         self._stop = False
         self._last_hb = 0.0
         self._rx_t = time.perf_counter()
@@ -147,10 +159,7 @@ class Companion:
             self.flown = None  # (and the integral is this controller's, from when it takes over)
         self._before = b.state()
         self.last_target = self.target
-        position, velocity, yaw_target = self.target
-        obs = b.observe((msg.x, msg.y, msg.z), position, rotation_rows_from_quaternion(msg.q),
-                        (msg.rollspeed, msg.pitchspeed, msg.yawspeed), (msg.vx, msg.vy, msg.vz),
-                        quaternion_to_euler(msg.q)[2], velocity, yaw_target)
+        obs = self._observe(b, msg)
         t1 = time.perf_counter()
         action = self.actor.act(obs)
         t2 = time.perf_counter()
@@ -159,12 +168,47 @@ class Companion:
         self._send(msg.time_usec, answer)
         sent_cpu, sent_t = time.thread_time(), time.perf_counter()  # the command is out: the rest is bookkeeping
         b.applied(action)
+        if not same_step:
+            if self._last_state_t is not None:
+                self._period_s = t0 - self._last_state_t
+            self._last_state_t, self._last_odometry, self._warmed = t0, msg, False
         self.last_time_usec = msg.time_usec
         self.last_answer = answer
         self.stats.answered += 1
         self.stats.inference_us.add((t2 - t1) * 1e6)
         self.stats.loop_us.add((sent_t - t0) * 1e6)
         self.stats.cpu_us.add((sent_cpu - self._rx_cpu) * 1e6)
+
+    def _observe(self, b: ObservationBuilder, msg) -> np.ndarray:
+        position, velocity, yaw_target = self.target
+        return b.observe((msg.x, msg.y, msg.z), position, rotation_rows_from_quaternion(msg.q),
+                         (msg.rollspeed, msg.pitchspeed, msg.yawspeed), (msg.vx, msg.vy, msg.vz),
+                         quaternion_to_euler(msg.q)[2], velocity, yaw_target)
+
+    def warm_due(self) -> float | None:
+        """When (perf_counter) to rehearse the next step, once a step (None: not now;
+        mavlink_links.rehearsal_due: real time only)."""
+        if not self.warm_up or self._warmed or self.target is None:
+            return None
+        return rehearsal_due(self._last_state_t, self._period_s)
+
+    def warm(self) -> None:
+        """Rehearse a step on copies: decode the latest datagram again, observe the latest state
+        with a copy of the builder, act, plan and encode a command, and send nothing (no state
+        of the companion or its link changes).  In real time it sleeps 50 ms between states and a
+        step's code and data leave the CPU's caches; this puts them back just before the state
+        (mavlink_links.rehearsal_due), for one step's CPU per step, off the state's path."""
+        t = time.thread_time()
+        self._warmed = True
+        msg = self._last_odometry
+        self.link.warm_decode()
+        b = self._warm_builder
+        b.restore(self.builder.state())
+        answer = [float(a) for a in self.actor.act(self._observe(b, msg))]
+        answer += self.next_action(msg, answer) if self.plan else NO_PLAN
+        pack_fast(self._warm_mav, mavlink.MAVLink_set_actuator_control_target_message, msg.time_usec, 0,
+                  VEHICLE_SYSID, FIRMWARE_COMPID, answer)
+        self.stats.warm_us.add((time.thread_time() - t) * 1e6)
 
     def next_action(self, msg, action: list[float]) -> list[float]:
         """The plan: the action for the state predicted one step after ``msg`` with ``action``
@@ -210,7 +254,12 @@ class Companion:
         quiet_gc()
         sock = self.link.sock
         while not self._stop and (until is None or not until()):
-            r, _, _ = select.select([sock], [], [], 0.2)
+            due = self.warm_due()
+            timeout = 0.2 if due is None else min(0.2, max(0.0, due - time.perf_counter()))
+            r, _, _ = select.select([sock], [], [], timeout)
+            if not r and due is not None and time.perf_counter() >= due:
+                self.warm()
+                continue
             if r:
                 self._rx_t = time.perf_counter()  # arrival: decoding is part of the processing
                 self._rx_cpu = time.thread_time()
@@ -226,8 +275,8 @@ class Companion:
 
 
 def main(actor: NumpyActor, port: int, signing_key: bytes | None = None, report_every_s: float = 10.0,
-         on_ready=None, plan: bool = True) -> dict:
-    comp = Companion(actor, port, signing_key, plan=plan)
+         on_ready=None, plan: bool = True, warm_up: bool = True) -> dict:
+    comp = Companion(actor, port, signing_key, plan=plan, warm_up=warm_up)
     if on_ready is not None:
         on_ready()  # the port is bound: the vehicle's states will reach us
     signal.signal(signal.SIGTERM, comp.stop)

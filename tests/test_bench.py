@@ -53,7 +53,8 @@ LOOP_FIGURES = {"lockstep_steps_per_s", "lockstep_steps_per_s_sac", "lockstep_st
                 "lockstep_realtime_factor_sac", "latency_p50_ms", "latency_p99_ms", "floor_pingpong_p50_ms",
                 "floor_pingpong_p99_ms", "processing_p99_ms", "processing_p99_ms_firmware",
                 "processing_p99_ms_companion", "latency_p50_ms_no_plan", "latency_p99_ms_no_plan",
-                "processing_p99_ms_companion_no_plan", "lockstep_latency_p50_ms", "lockstep_latency_p99_ms",
+                "processing_p99_ms_companion_no_plan", "latency_p50_ms_no_warm_up", "latency_p99_ms_no_warm_up",
+                "processing_p99_ms_no_warm_up", "lockstep_latency_p50_ms", "lockstep_latency_p99_ms",
                 "realtime_steps_per_s", "inference_us_p50", "window_s"}
 LOOP_KEYS = LOOP_FIGURES | {"benchmark", "policy", "layout", "bars", "still_flying", "repeats"}
 LOOP_BARS = {"processing_p99_ms<=0.5", "latency_p50_ms<=floor_p50+0.3", "latency_p99_ms<=floor_p99+0.5"}

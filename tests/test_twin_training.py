@@ -5,6 +5,7 @@ transitions (same seeds, same episode draws) and judges its best actor on JSBSim
 
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import numpy as np
@@ -17,7 +18,7 @@ from policy.observation import BatchObservationBuilder, ObservationBuilder
 from training import evaluate as E
 from training.protocols import robustness_start_states
 from training.rewards import REWARDS, RewardWeights
-from training.sac_config import SACConfig
+from training.sac_config import RECIPES, SACConfig
 from training.trainer import make_training_envs, train
 from training.twin_env import TwinGoToTargetVectorEnv
 from training.vec_env import step_and_store
@@ -138,6 +139,18 @@ def test_a_twin_run_is_judged_on_jsbsim(tmp_path):
     assert json.loads((tmp_path / "config.json").read_text())["simulator"] == "twin"
     with pytest.raises(ValueError, match="simulator"):
         SACConfig.from_dict({"simulator": "gazebo"})
+
+
+def test_the_fast_twin_recipe_is_fast_with_more_vehicles_and_fewer_updates_per_step():
+    """fast-twin = fast on the twin with 8x the vehicles and 1/4 the updates per env step (each
+    update sees ~4x fresher data; the twin's steps are nearly free): nothing else differs."""
+    fast, twin = RECIPES["fast"], RECIPES["fast-twin"]
+    changed = {f.name for f in dataclasses.fields(SACConfig) if getattr(fast, f.name) != getattr(twin, f.name)}
+    assert changed == {"recipe", "simulator", "num_envs", "updates_per_env_step", "total_env_steps",
+                       "eval_every_env_steps", "checkpoint_every_env_steps"}
+    assert twin.simulator == "twin" and twin.num_envs == 8 * fast.num_envs
+    assert twin.updates_per_env_step == fast.updates_per_env_step / 4
+    assert SACConfig.from_dict({"recipe": "fast-twin"}) == twin
 
 
 def test_noisy_and_lossy_protocols_are_seeded_and_the_same_on_both_simulators():

@@ -40,7 +40,7 @@ def bench_train(json_path: Path = typer.Option(None, "--json", help=JSON_HELP),
                                                         "(--no-compile: eager, no compile time; a smoke run)"),
                 contention: bool = typer.Option(True, help="also the contention table (8 fresh processes: "
                                                            "minutes)"),
-                twin_recipe: list[str] = typer.Option(["fast"], "--twin-recipe",
+                twin_recipe: list[str] = typer.Option(["fast", "fast-twin"], "--twin-recipe",
                                                       help="a named recipe to train on the twin to its bar, "
                                                            "timed (repeatable; 'none' for none)"),
                 twin_steps: int = typer.Option(None, min=2, help="shorten the twin recipes to this many env steps "

@@ -15,8 +15,9 @@ app = typer.Typer()
 @app.command("train")
 def train_cmd(
     run_dir: Path = typer.Option(Path("runs/sac"), "--run-dir", help="folder for checkpoints, metrics, plots"),
-    recipe: str = typer.Option(None, help="named recipe: fast (the default; the paper-observation policy), wide, "
-                                          "paper, or general (the default policy's)"),
+    recipe: str = typer.Option(None, help="named recipe: fast (the default; the paper-observation policy), fast-twin "
+                                          "(fast on the training twin, 8x the vehicles), wide, paper, or general "
+                                          "(the default policy's)"),
     config: Path = typer.Option(None, "--config", help="JSON file of config overrides"),
     seed: int = typer.Option(None, help="seed (overrides the recipe's)"),
     total_env_steps: int = typer.Option(None, help="env steps (overrides the recipe's)"),

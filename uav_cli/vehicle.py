@@ -35,12 +35,16 @@ def simulator_cmd(firmware_port: int = typer.Option(DEFAULT_HIL_PORT, help="the 
         usage_error(str(exc))
 
 
+WARM_UP_HELP = "in real time, rehearse a step (nothing sent) just before each state is due, so it meets warm CPU caches"
+
+
 @app.command("firmware", hidden=True)
 def firmware_cmd(hil_port: int = typer.Option(DEFAULT_HIL_PORT), gcs_port: list[int] = typer.Option([DEFAULT_GCS_PORT]),
                  api_port: list[int] = typer.Option([DEFAULT_API_PORT]), signing_key: str = typer.Option(None),
                  param: list[str] = typer.Option([], help="NAME=VALUE initial parameter"),
                  lockstep: bool = typer.Option(True, "--lockstep/--realtime",
-                                               help="the simulator's timing (the companion-loss rule's clocks)")
+                                               help="the simulator's timing (the companion-loss rule's clocks)"),
+                 warm_up: bool = typer.Option(True, "--warm-up/--no-warm-up", help=WARM_UP_HELP),
                  ) -> None:
     """The firmware process alone."""
     from firmware_bridge.vehicle import FirmwareConfig, main
@@ -51,7 +55,7 @@ def firmware_cmd(hil_port: int = typer.Option(DEFAULT_HIL_PORT), gcs_port: list[
     try:
         cfg = FirmwareConfig(hil_port=hil_port, gcs_ports=list(gcs_port), api_ports=list(api_port),
                              signing_key=derive(signing_key) if signing_key else None, params=params,
-                             lockstep=lockstep)
+                             lockstep=lockstep, warm_up=warm_up)
         main(cfg)
     except PortInUseError as exc:
         refuse(exc.strerror)
@@ -75,6 +79,7 @@ def sim_cmd(
     controller: str = typer.Option("companion", help="who flies OFFBOARD/LOITER: companion or pid"),
     cpu: int = typer.Option(None, help="pin both processes to this CPU (lockstep is a strictly sequential "
                                        "ping-pong; one core saves the cross-core wake-ups)"),
+    warm_up: bool = typer.Option(True, "--warm-up/--no-warm-up", help="the firmware's: " + WARM_UP_HELP),
 ) -> None:
     """Start the sim vehicle: the simulator and the firmware, two processes over the HIL link.
 
@@ -87,7 +92,8 @@ def sim_cmd(
     parse_model_options(model_options)
     params = parse_params(list(param) + ([] if controller == "companion" else ["CTRL_SRC=1"]))
     check_udp_ports_free([hil_port])
-    fw = UAV + ["firmware", "--hil-port", str(hil_port), "--lockstep" if lockstep else "--realtime"]
+    fw = UAV + ["firmware", "--hil-port", str(hil_port), "--lockstep" if lockstep else "--realtime",
+                "--warm-up" if warm_up else "--no-warm-up"]
     for p in gcs_port:
         fw += ["--gcs-port", str(p)]
     for p in api_port:
@@ -137,6 +143,7 @@ def companion_cmd(
     plan: bool = typer.Option(True, "--plan/--no-plan",
                               help="send the next step's action with each command: the vehicle flies it when a "
                                    "command is lost or late (real time), instead of holding the last one"),
+    warm_up: bool = typer.Option(True, "--warm-up/--no-warm-up", help=WARM_UP_HELP),
 ) -> None:
     """Run the SAC policy onboard: answer every vehicle state with four motor commands."""
     if cpu is not None:
@@ -157,6 +164,6 @@ def companion_cmd(
     try:
         main(actor, port, derive(signing_key) if signing_key else None, report_every,
              on_ready=lambda: typer.echo(f"companion: policy {policy} (trained by: {actor.trained_by}), "
-                                               f"listening on UDP {port}", err=True), plan=plan)
+                                               f"listening on UDP {port}", err=True), plan=plan, warm_up=warm_up)
     except PortInUseError as exc:
         refuse(exc.strerror)
