@@ -147,7 +147,7 @@ def test_the_fast_twin_recipe_is_fast_with_more_vehicles_and_fewer_updates_per_s
     fast, twin = RECIPES["fast"], RECIPES["fast-twin"]
     changed = {f.name for f in dataclasses.fields(SACConfig) if getattr(fast, f.name) != getattr(twin, f.name)}
     assert changed == {"recipe", "simulator", "num_envs", "updates_per_env_step", "total_env_steps",
-                       "eval_every_env_steps", "checkpoint_every_env_steps"}
+                       "eval_every_env_steps", "checkpoint_every_env_steps", "torch_threads"}
     assert twin.simulator == "twin" and twin.num_envs == 8 * fast.num_envs
     assert twin.updates_per_env_step == fast.updates_per_env_step / 4
     assert SACConfig.from_dict({"recipe": "fast-twin"}) == twin

@@ -428,10 +428,11 @@ RECIPES: dict[str, SACConfig] = {
     "fast": SACConfig(),
     # "fast" where env steps are nearly free (the twin): 8x the vehicles and a quarter of the
     # updates per env step, so the replay fills 4x faster per update; the 216 bar (judged on
-    # JSBSim) in 22-31k updates instead of 35-85k (docs/results.md, "The training twin")
+    # JSBSim) in 22-31k updates instead of 35-85k; one torch thread (two were slower at these
+    # sizes: 80-110 s to the bar against 43-53 s; docs/results.md, "The training twin")
     "fast-twin": SACConfig(recipe="fast-twin", simulator="twin", num_envs=128, updates_per_env_step=0.0625,
                            total_env_steps=1_600_000, eval_every_env_steps=100_000,
-                           checkpoint_every_env_steps=400_000),
+                           checkpoint_every_env_steps=400_000, torch_threads=1),
     # the first shipped recipe: wider critics, larger batch; a tighter hover (0.146 m mean
     # distance, 0.007 m median final) at about a third of the update rate of "fast"
     "wide": SACConfig(recipe="wide", critic_hidden=(256, 256), batch_size=512),
