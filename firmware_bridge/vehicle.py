@@ -279,9 +279,7 @@ class Firmware:
         msg, mav = self._last_state_msg, self._warm_mav
         for m in (self.telemetry.position_target_msg(), msg):
             frame_message(mav, m)
-        np.array((msg.x, msg.y, msg.z), dtype=np.float64)
-        np.array(msg.q, dtype=np.float64)
-        quaternion_to_euler(msg.q)
+        state_arrays(msg)
         pwm = action_pwm([0.0, 0.0, 0.0, 0.0])
         pack_fast(mav, mavlink.MAVLink_hil_actuator_controls_message,
                   *motor_command_fields(msg.time_usec, pwm, pwm, armed=self.status.armed))
@@ -406,11 +404,7 @@ class Firmware:
     def _take_state(self, msg) -> None:
         """The state's position, velocity, attitude and rates, as the parts read them (numpy)."""
         s = self.state
-        s.position = np.array((msg.x, msg.y, msg.z), dtype=np.float64)
-        s.velocity = np.array((msg.vx, msg.vy, msg.vz), dtype=np.float64)
-        s.quaternion = np.array(msg.q, dtype=np.float64)
-        s.euler = np.array(quaternion_to_euler(msg.q))
-        s.rates = np.array((msg.rollspeed, msg.pitchspeed, msg.yawspeed), dtype=np.float64)
+        s.position, s.velocity, s.quaternion, s.euler, s.rates = state_arrays(msg)
 
     def _after_command(self) -> None:
         """Work off the control path, done once the simulator has its command: this step's
@@ -469,6 +463,14 @@ class Firmware:
         if controls is not None and self.pending_time_usec is not None and msg.time_usec == self.pending_time_usec:
             self.answer_state(companion_controls=controls, plan=finite_plan(msg.controls))
             self.companion.processing_s.add(self._state_proc_s + self._cmd_sent_cpu - self._rx_cpu)
+
+
+def state_arrays(msg) -> tuple[np.ndarray, ...]:
+    """An ODOMETRY's position, velocity, quaternion, Euler angles and body rates as the parts
+    read them (float64 arrays)."""
+    return (np.array((msg.x, msg.y, msg.z), dtype=np.float64), np.array((msg.vx, msg.vy, msg.vz), dtype=np.float64),
+            np.array(msg.q, dtype=np.float64), np.array(quaternion_to_euler(msg.q)),
+            np.array((msg.rollspeed, msg.pitchspeed, msg.yawspeed), dtype=np.float64))
 
 
 def action_pwm(action) -> list[float]:

@@ -428,8 +428,9 @@ RECIPES: dict[str, SACConfig] = {
     "fast": SACConfig(),
     # "fast" where env steps are nearly free (the twin): 8x the vehicles and a quarter of the
     # updates per env step, so the replay fills 4x faster per update; the 216 bar (judged on
-    # JSBSim) in 22-31k updates instead of 35-85k; one torch thread (two were slower at these
-    # sizes: 80-110 s to the bar against 43-53 s; docs/results.md, "The training twin")
+    # JSBSim) in 24-30k updates instead of 35-85k; one torch thread (two were slower at these
+    # sizes: 80-110 s to the bar against 82-106 s with one in the same stretch of a slow host,
+    # 43-53 s earlier; docs/results.md, "The training twin")
     "fast-twin": SACConfig(recipe="fast-twin", simulator="twin", num_envs=128, updates_per_env_step=0.0625,
                            total_env_steps=1_600_000, eval_every_env_steps=100_000,
                            checkpoint_every_env_steps=400_000, torch_threads=1),
