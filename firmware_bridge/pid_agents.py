@@ -17,9 +17,15 @@ import numpy as np
 
 from firmware_bridge.controller import DEFAULT_GAINS, CascadedController
 from flightsim import constants as C
-from flightsim.frames import euler_from_rotation_rows
+from flightsim.frames import (
+    euler_from_rotation_rows,
+    euler_to_quaternion,
+    quaternion_to_euler,
+    rotation_rows_from_quaternion,
+)
+from flightsim.rigid_body import predict
+from policy.observation import HISTORY_STEPS, OBSERVATION_SIZES
 from policy.observation import OBSERVATION_LAYOUT as L
-from policy.observation import OBSERVATION_SIZES
 
 ROTATION = L["rotation_matrix"]
 
@@ -120,3 +126,80 @@ def best_classical_agent() -> ObservationPidAgent:
                                 BEST_CLASSICAL_POSITION_I, BEST_CLASSICAL_COLLECTIVE_I)
     agent.name = "best classical"
     return agent
+
+
+class PredictorPidAgent:
+    """The best classical controller for a known action delay: a Smith predictor in front of it.
+
+    With ``delay_steps`` of delay the action chosen now reaches the motors ``delay_steps`` steps
+    later, after the ones already sent.  The ``history`` observation holds those (the previous
+    action and the ones before it, the actions sent), so the state they will lead to is predicted
+    with the rigid body of :mod:`flightsim.rigid_body` (the one model the companion's plan uses),
+    the target moved on by its velocity, and the best classical controller flies that state.
+    Like the observation PID it keeps no state of its own: its action is a function of the
+    observation (and the delay it is built for), so a learner can clone it exactly.
+    """
+
+    observation = "history"
+
+    def __init__(self, delay_steps: int, base: ObservationPidAgent | None = None):
+        if not isinstance(delay_steps, int) or not 0 <= delay_steps <= HISTORY_STEPS + 1:
+            raise ValueError(f"the predictor reads the sent actions of the 'history' observation: delay_steps "
+                             f"must be an integer in [0, {HISTORY_STEPS + 1}], got {delay_steps!r}")
+        self.delay_steps = delay_steps
+        self.base = base or best_classical_agent()
+        self.name = f"best classical + predictor ({delay_steps} step{'s' if delay_steps != 1 else ''})"
+
+    def reset(self, index: int, env) -> None:
+        pass
+
+    def pending_actions(self, obs: np.ndarray) -> np.ndarray:
+        """The actions the motors fly before this step's, oldest first (delay_steps x 4)."""
+        sent = np.concatenate([obs[L["previous_action"]], obs[L["action_history"]]]).reshape(-1, 4)  # newest first
+        return sent[:self.delay_steps][::-1]
+
+    def predicted_observation(self, obs: np.ndarray) -> np.ndarray:
+        """``obs`` as it will be when this step's action reaches the motors."""
+        o = np.array(obs, dtype=np.float64)
+        if self.delay_steps == 0:
+            return o
+        rel = o[L["relative_position_ned"]]
+        q0 = euler_to_quaternion(*euler_from_rotation_rows(o[ROTATION]))
+        pos, vel, quat, rates = tuple(rel), tuple(o[L["velocity_ned"]]), q0, tuple(o[L["body_rates"]])
+        for action in self.pending_actions(o):
+            pos, vel, quat, rates = predict(pos, vel, quat, rates, C.action_to_pwm_values(action))
+        yaw_change = quaternion_to_euler(quat)[2] - quaternion_to_euler(q0)[2]
+        sin_e, cos_e = o[L["heading_error_sin_cos"]]
+        heading_error = math.atan2(sin_e, cos_e) - yaw_change
+        target_moved = self.delay_steps * C.CONTROL_DT_S * o[L["target_velocity_ned"]]
+        o[L["relative_position_ned"]] = np.asarray(pos) - target_moved
+        o[ROTATION] = rotation_rows_from_quaternion(quat)
+        o[L["velocity_ned"]] = vel
+        o[L["body_rates"]] = rates
+        o[L["heading_error_sin_cos"]] = (math.sin(heading_error), math.cos(heading_error))
+        return o
+
+    def action(self, obs: np.ndarray) -> np.ndarray:
+        return self.base.action(self.predicted_observation(obs))
+
+    def act(self, obs: np.ndarray, envs: list, slots: list[int] | None = None) -> np.ndarray:
+        if obs.shape[1] != OBSERVATION_SIZES["history"]:
+            raise ValueError(f"the predictor reads the 'history' observation ({OBSERVATION_SIZES['history']} values), "
+                             f"got {obs.shape[1]}")
+        return np.array([self.action(o) for o in obs], dtype=np.float32)
+
+
+CLASSICAL_CONTROLLERS = ("best-classical", "pid", *(f"predictor-{n}" for n in range(1, HISTORY_STEPS + 2)))
+"""The classical controllers by name: the best one this project has, the firmware's cascaded PID,
+and the best one behind the predictor for an action delay of 1 to 5 control steps."""
+
+
+def classical_agent(name: str):
+    """The agent of a name in :data:`CLASSICAL_CONTROLLERS` (ValueError naming the valid ones)."""
+    if name == "pid":
+        return PidAgent()
+    if name == "best-classical":
+        return best_classical_agent()
+    if name in CLASSICAL_CONTROLLERS:
+        return PredictorPidAgent(int(name.removeprefix("predictor-")))
+    raise ValueError(f"unknown controller {name!r}; valid: {', '.join(CLASSICAL_CONTROLLERS)}")

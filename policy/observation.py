@@ -44,10 +44,10 @@ INTEGRAL_ZONE_M = 0.5
 """The integral accumulates only this close to the target (conditional integration, as a PID's
 anti-wind-up): the approach from far away leaves it at zero."""
 INTEGRAL_DECAY = 0.9
+"""Per control step outside the zone the integral shrinks by this factor (a 0.5 s time constant)."""
 HISTORY_STEPS = 4
 """``history``: the earlier actions it holds beside ``previous_action`` (5 steps in all, 250 ms:
 the 150 ms of delay its training randomises over and the motors' 50 ms lag)."""
-"""Per control step outside the zone the integral shrinks by this factor (a 0.5 s time constant)."""
 OBSERVATION_LAYOUT = {
     "relative_position_ned": slice(0, 3),
     "rotation_matrix": slice(3, 12),

@@ -227,3 +227,53 @@ def test_the_lander_lands_as_softly_and_nearer_with_the_retuned_gains():
     (speed0, offset0), (speed1, offset1) = figures["first"], figures["retuned"]
     assert speed1 < 0.5 and offset1 < 0.05, figures
     assert speed1 <= speed0 + 0.02 and offset1 <= offset0 + 0.005, figures
+
+
+def test_the_predictor_predicts_the_state_the_delayed_action_meets():
+    """The Smith predictor's one model: flown on JSBSim with a two-step action delay, the
+    observation it predicts at step t is the one the environment gives at step t + 2 (the sent
+    actions of the 'history' observation are what the motors fly in between, oldest first).
+    Its rigid body is the plan's (flightsim.rigid_body: its own integration, not JSBSim's
+    multistep integrators and their derivative history), so it is near, not exact: measured 1.6
+    mm and 7-12 % of each part's largest one-step change at most; the pending actions in reverse
+    order give 55 % on the attitude, a one-step prediction ~100 % on every part."""
+    from firmware_bridge.pid_agents import PredictorPidAgent
+    from policy.observation import OBSERVATION_LAYOUT as L
+    from training.env import ArDroneGoToTargetEnv
+    from training.perturbations import Perturbations
+
+    env = ArDroneGoToTargetEnv(observation="history")
+    obs, _ = env.reset(seed=3, options={"perturbations": Perturbations(action_delay_steps=2)})
+    agent = PredictorPidAgent(2)
+    predicted, seen = [], []
+    for _ in range(40):
+        predicted.append(agent.predicted_observation(obs))
+        obs, _, term, trunc, _ = env.step(agent.act(obs[None], [env])[0])
+        seen.append(obs)
+        assert not (term or trunc)
+    state = [L[k] for k in ("relative_position_ned", "rotation_matrix", "body_rates", "velocity_ned")]
+    later = seen[1:-1]  # the observation two steps after each prediction (seen[k] is step k + 1's)
+    errors = np.array([[np.abs(p[s] - o[s]).max() for s in state] for p, o in zip(predicted[:-2], later, strict=True)])
+    moved = np.array([[np.abs(a[s] - b[s]).max() for s in state] for a, b in zip(seen[:-2], later, strict=True)])
+    assert errors.max(axis=0)[0] < 3e-3, errors.max(axis=0)  # position within 3 mm over two steps
+    assert (errors.max(axis=0) < 0.2 * moved.max(axis=0)).all(), (errors.max(axis=0), moved.max(axis=0))
+
+
+def test_a_two_step_delay_crashes_the_best_classical_controller_and_not_its_predictor():
+    """A 100 ms action delay (two control steps): the best classical controller crashes from
+    every start tried, the same controller behind the predictor built for the delay survives
+    each and ends at the target (on the twin; the 216 in docs/results.md)."""
+    from firmware_bridge.pid_agents import PredictorPidAgent, best_classical_agent
+    from training.evaluate import PAPER_EPISODE, EpisodeSpec, run_episodes
+    from training.perturbations import Perturbations
+    from training.protocols import robustness_start_states
+
+    delay = Perturbations(action_delay_steps=2)
+    specs = [EpisodeSpec(s, {**PAPER_EPISODE, "perturbations": delay}) for s in robustness_start_states()[::27]]
+    plain = run_episodes(best_classical_agent(), specs, simulator="twin")
+    predicted = run_episodes(PredictorPidAgent(2), specs, simulator="twin")
+    assert not any(r.survived for r in plain)
+    assert all(r.survived for r in predicted)
+    assert max(r.final_distance_m for r in predicted) < 0.01, [r.final_distance_m for r in predicted]
+    with pytest.raises(ValueError, match="delay_steps"):
+        PredictorPidAgent(6)

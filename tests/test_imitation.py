@@ -335,3 +335,27 @@ def test_sigterm_during_the_imitation_stops_at_once_and_a_resume_imitates_again(
     assert "imitation round 2/2" in r.stdout + r.stderr
     state = load_checkpoint(run / "checkpoint.pt")["run_state"]
     assert state["imitation_env_steps"] is not None and state["env_steps"] >= 9600
+
+
+def test_the_predictor_demonstrator_needs_the_history_observation_and_a_delay_it_can_predict():
+    """'predictor_pid' labels from the sent actions of the 'history' layout; it is the
+    observation PID behind the predictor, with the demonstrator's gains."""
+    from firmware_bridge.pid_agents import PredictorPidAgent
+    from training.vec_env import VecArDrone
+
+    with pytest.raises(ValueError, match="predictor_pid.*'history'"):
+        SACConfig.from_dict({"recipe": "general", "imitation": {"demonstrator": "predictor_pid"}})
+    with pytest.raises(ValueError, match="delay_steps"):
+        SACConfig.from_dict({"recipe": "general", "observation": "history",
+                             "imitation": {"demonstrator": "predictor_pid", "expert_delay_steps": 9}})
+    cfg = SACConfig.from_dict({"recipe": "general", "observation": "history",
+                               "imitation": {"demonstrator": "predictor_pid", "expert_delay_steps": 2}})
+    assert SACConfig.from_dict(cfg.to_json()) == cfg
+    vec = VecArDrone(2, seed=3, env_kwargs={"observation": "history"})
+    labels = ExpertLabels(vec, cfg)
+    assert isinstance(labels.agent, PredictorPidAgent) and labels.agent.delay_steps == 2
+    assert labels.agent.base.gains.pos_p == cfg.imitation.demonstrator_gains().pos_p
+    obs = vec.reset()
+    obs[:, 18:22] = 0.5  # a previous action in the pipe: the predicted state, so the label, moves
+    assert np.array_equal(labels(obs), labels.agent.act(obs, vec.envs))
+    assert not np.allclose(labels(obs), labels.agent.base.act(obs, vec.envs))

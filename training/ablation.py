@@ -4,8 +4,12 @@ same run, and what each controller met.
 
     python -m training.ablation default clone RUN/best_actor.npz --simulator twin --json out.json
 
-Policies are anything ``policy.actor.load_actor`` takes; the best classical controller
-(firmware_bridge.pid_agents.best_classical_agent) is always flown first.  On the twin the whole
+Policies are anything ``policy.actor.load_actor`` takes, or a classical controller by name
+(firmware_bridge.pid_agents.CLASSICAL_CONTROLLERS: ``predictor-N`` is the best classical
+controller behind a Smith predictor for an action delay of N steps, the one built for the delay
+rows);
+the best classical controller (firmware_bridge.pid_agents.best_classical_agent) is always flown
+first.  On the twin the whole
 table takes about a minute per controller on two cores; ``--simulator jsbsim`` flies the reference.
 """
 
@@ -94,19 +98,31 @@ def markdown(figures: dict[str, dict]) -> str:
     return "\n".join(lines)
 
 
-def main(argv: list[str] | None = None) -> None:
-    from firmware_bridge.pid_agents import best_classical_agent
+def agent_for(spec: str):
+    """A classical controller by name, or a policy file or name (policy.actor.load_actor)."""
+    from firmware_bridge.pid_agents import CLASSICAL_CONTROLLERS, classical_agent
     from policy.actor import load_actor
 
+    if spec in CLASSICAL_CONTROLLERS:
+        return classical_agent(spec)
+    return E.PolicyAgent(load_actor(spec))
+
+
+def main(argv: list[str] | None = None) -> None:
+    from firmware_bridge.pid_agents import best_classical_agent
+
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("policies", nargs="+", help="policies to fly beside the best classical controller")
+    ap.add_argument("policies", nargs="+", help="policies (or predictor-N) to fly beside the best classical controller")
     ap.add_argument("--simulator", default="twin", choices=("twin", "jsbsim"))
     ap.add_argument("--envelope-episodes", type=int, default=1000)
     ap.add_argument("--json", type=Path, help="write the figures here")
     args = ap.parse_args(argv)
     agents = {"best classical": best_classical_agent()}
     for spec in args.policies:
-        agents[spec] = E.PolicyAgent(load_actor(spec))
+        try:
+            agents[spec] = agent_for(spec)
+        except (ValueError, FileNotFoundError) as e:
+            ap.error(str(e))
     figures = {name: acceptance_figures(a, args.simulator, args.envelope_episodes) for name, a in agents.items()}
     if args.json:
         args.json.write_text(json.dumps(figures, indent=2, default=lambda o: o if math.isfinite(o) else None))

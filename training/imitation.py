@@ -32,16 +32,19 @@ class ExpertLabels:
     """The demonstrator flying beside the learner on the learner's states: its action in each.
     'pid' is the firmware's cascaded PID (it keeps its own integrators per environment, reset
     with each episode); 'observation_pid' the same cascade flying from the observation alone
-    (firmware_bridge.pid_agents.ObservationPidAgent)."""
+    (firmware_bridge.pid_agents.ObservationPidAgent); 'predictor_pid' that one behind a Smith
+    predictor for a known delay (PredictorPidAgent)."""
 
     def __init__(self, vec, cfg: SACConfig):
-        from firmware_bridge.pid_agents import ObservationPidAgent, PidAgent
+        from firmware_bridge.pid_agents import ObservationPidAgent, PidAgent, PredictorPidAgent
 
         self.vec = vec
         im = cfg.imitation
         gains = im.demonstrator_gains()
-        if im.demonstrator == "observation_pid":
+        if im.demonstrator in ("observation_pid", "predictor_pid"):
             self.agent = ObservationPidAgent(gains, im.expert_position_i, im.expert_collective_i)
+            if im.demonstrator == "predictor_pid":
+                self.agent = PredictorPidAgent(im.expert_delay_steps, self.agent)
         else:
             self.agent = PidAgent(gains)
         for i, env in enumerate(vec.envs):

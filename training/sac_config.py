@@ -48,7 +48,12 @@ class ImitationConfig:
     (its labels depend on its integrators, which no observation holds); 'observation_pid' the
     same cascade flying from the 'general' observation alone, the observation's error integral
     in place of its integrators (firmware_bridge.pid_agents.ObservationPidAgent), so its labels
-    are a function of what the actor sees.  twin_q only."""
+    are a function of what the actor sees; 'predictor_pid' that one behind a Smith predictor for
+    ``expert_delay_steps`` of action delay (firmware_bridge.pid_agents.PredictorPidAgent: the
+    'history' observation's sent actions flown forward on the rigid body), again a function of
+    the observation.  twin_q only."""
+    expert_delay_steps: int = 1
+    """'predictor_pid': the action delay (control steps) its predictor is built for."""
     expert_gains: dict = field(default_factory=dict)
     """The demonstrator's gains over the firmware's (firmware_bridge.controller.Gains fields,
     e.g. {"pos_p": [2.6, 2.6, 2.8]}); the firmware's own baseline keeps its defaults."""
@@ -111,6 +116,12 @@ class ImitationConfig:
         if self.demonstrator == "observation_pid" and cfg.observation not in ("general", "history"):
             raise ValueError(f"imitation.demonstrator 'observation_pid' flies from the 'general' observation (or "
                              f"'history', which begins with it), got observation {cfg.observation!r}")
+        if self.demonstrator == "predictor_pid" and cfg.observation != "history":
+            raise ValueError(f"imitation.demonstrator 'predictor_pid' reads the sent actions of the 'history' "
+                             f"observation, got observation {cfg.observation!r}")
+        if self.demonstrator == "predictor_pid":
+            from firmware_bridge.pid_agents import PredictorPidAgent
+            PredictorPidAgent(self.expert_delay_steps)  # ValueError on a delay it cannot predict
         if self.demonstrator != "none" and cfg.variant != "twin_q":
             raise ValueError(f"imitation.demonstrator {self.demonstrator!r} needs variant 'twin_q', got "
                              f"{cfg.variant!r}")
@@ -377,13 +388,14 @@ class SACConfig:
 
 VARIANTS = ("twin_q", "paper")
 VALIDATIONS = ("paper", "general", "envelope", "delay")
-DEMONSTRATORS = ("none", "pid", "observation_pid")
+DEMONSTRATORS = ("none", "pid", "observation_pid", "predictor_pid")
 IMITATION_LOSSES = ("squared", "matching")
 FLAT_IMITATION_KEYS = {
     "demonstrations": "demonstrator",
     **{f"imitation_{k}": k for k in ("rounds", "env_steps_per_round", "updates_per_round", "batch_size", "lr",
                                      "loss", "final_lr", "inverted_weight", "log_std")},
-    **{k: k for k in ("expert_gains", "expert_position_i", "expert_collective_i", "critic_warmup_updates",
+    **{k: k for k in ("expert_gains", "expert_position_i", "expert_collective_i", "expert_delay_steps",
+                      "critic_warmup_updates",
                       "bc_weight", "bc_decay_env_steps")},
 }
 """The flat names of configs from before the imitation section (run folders, the shipped

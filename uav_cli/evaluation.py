@@ -24,24 +24,21 @@ class Protocol(str, Enum):
     model_error = "model-error"
 
 
-CONTROLLERS = ("best-classical", "pid")
-"""The classical controllers by name: the best one this project has (the observation PID with its
-feed-forward and the general recipe's teacher gains) and the firmware's cascaded PID."""
+COMPARED = ("best-classical", "pid")
+"""The classical controllers flown beside a policy: the best one this project has (the observation
+PID with its feed-forward and the general recipe's teacher gains) and the firmware's cascaded PID
+(--controller also takes the others of firmware_bridge.pid_agents.CLASSICAL_CONTROLLERS: the best
+one behind the predictor for a known action delay, predictor-N)."""
 
 
 def _agent(name: str):
-    """A controller of CONTROLLERS or a policy: a shipped name or a weights/checkpoint path."""
+    """A classical controller (CLASSICAL_CONTROLLERS) or a policy: a shipped name or a weights/checkpoint path."""
+    from firmware_bridge.pid_agents import CLASSICAL_CONTROLLERS, classical_agent
     from policy.actor import load_actor
     from training import evaluate as E
 
-    if name == "pid":
-        from firmware_bridge.pid_agents import PidAgent
-
-        return PidAgent()
-    if name == "best-classical":
-        from firmware_bridge.pid_agents import best_classical_agent
-
-        return best_classical_agent()
+    if name in CLASSICAL_CONTROLLERS:
+        return classical_agent(name)
     try:
         return E.PolicyAgent(load_actor(name))
     except (FileNotFoundError, ValueError) as exc:
@@ -53,7 +50,9 @@ def _protocol_command(protocol: Protocol):
         policy: str = typer.Option(None, "--policy", help="a shipped policy (default = general, paper, wide) "
                                                            "or a checkpoint/weights path"),
         controller: str = typer.Option(None, "--controller", help="a classical controller alone: best-classical "
-                                                                   "(the best we have) or pid (the firmware's)"),
+                                                                   "(the best we have), pid (the firmware's) or "
+                                                                   "predictor-N (the best behind a predictor for "
+                                                                   "N steps of action delay)"),
         json_path: Path = typer.Option(None, "--json", help="write the results as JSON here"),
         plots: Path = typer.Option(Path("eval_plots"), "--plots", help="folder for the PNG figures"),
         compare: bool = typer.Option(True, help="also run the best classical controller and the firmware PID "
@@ -100,16 +99,18 @@ def run_protocol(protocol: Protocol, policy: str | None, controller: str | None,
         usage_error(f"unknown simulator {simulator!r}; valid: {', '.join(SIMULATORS)}")
     on_jsbsim = simulator == "jsbsim"
 
+    from firmware_bridge.pid_agents import CLASSICAL_CONTROLLERS
+
     agents = {}
     if policy is None and controller is None:
-        usage_error(f"give --policy default|PATH or --controller {'|'.join(CONTROLLERS)}")
+        usage_error(f"give --policy default|PATH or --controller {'|'.join(CLASSICAL_CONTROLLERS)}")
     if controller is not None:
-        if controller not in CONTROLLERS:
-            usage_error(f"unknown controller {controller!r}; valid: {', '.join(CONTROLLERS)}")
+        if controller not in CLASSICAL_CONTROLLERS:
+            usage_error(f"unknown controller {controller!r}; valid: {', '.join(CLASSICAL_CONTROLLERS)}")
         agents[controller] = _agent(controller)
     if policy is not None:
         agents = {"sac": _agent(policy), **agents}
-        for name in CONTROLLERS if compare else ():
+        for name in COMPARED if compare else ():
             agents.setdefault(name, _agent(name))
         if compare and protocol in (Protocol.envelope, Protocol.model_error) and policy != "paper":
             agents["paper policy"] = _agent("paper")
