@@ -277,3 +277,15 @@ def test_a_two_step_delay_crashes_the_best_classical_controller_and_not_its_pred
     assert max(r.final_distance_m for r in predicted) < 0.01, [r.final_distance_m for r in predicted]
     with pytest.raises(ValueError, match="delay_steps"):
         PredictorPidAgent(6)
+
+
+def test_the_classical_controllers_by_name():
+    """One table of names for `uav eval --controller` and training.ablation."""
+    from firmware_bridge.pid_agents import PidAgent, PredictorPidAgent, classical_agent
+
+    assert isinstance(classical_agent("pid"), PidAgent)
+    assert classical_agent("best-classical").name == "best classical"
+    assert classical_agent("predictor-2").delay_steps == 2
+    assert isinstance(classical_agent("predictor-5"), PredictorPidAgent)
+    with pytest.raises(ValueError, match="unknown controller 'predictor-6'; valid: best-classical, pid, predictor-1"):
+        classical_agent("predictor-6")
