@@ -7,10 +7,10 @@ same run, and what each controller met.
 Policies are anything ``policy.actor.load_actor`` takes, or a classical controller by name
 (firmware_bridge.pid_agents.CLASSICAL_CONTROLLERS: ``predictor-N`` is the best classical
 controller behind a Smith predictor for an action delay of N steps, the one built for the delay
-rows);
-the best classical controller (firmware_bridge.pid_agents.best_classical_agent) is always flown
-first.  On the twin the whole
-table takes about a minute per controller on two cores; ``--simulator jsbsim`` flies the reference.
+rows); the best classical controller (firmware_bridge.pid_agents.best_classical_agent) is always
+flown first.  On the twin the whole table takes about a minute per policy on two cores (a
+classical controller, a Python loop per vehicle: 3-12 min); ``--simulator jsbsim`` flies the
+reference.
 """
 
 from __future__ import annotations

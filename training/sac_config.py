@@ -394,8 +394,7 @@ FLAT_IMITATION_KEYS = {
     "demonstrations": "demonstrator",
     **{f"imitation_{k}": k for k in ("rounds", "env_steps_per_round", "updates_per_round", "batch_size", "lr",
                                      "loss", "final_lr", "inverted_weight", "log_std")},
-    **{k: k for k in ("expert_gains", "expert_position_i", "expert_collective_i", "expert_delay_steps",
-                      "critic_warmup_updates",
+    **{k: k for k in ("expert_gains", "expert_position_i", "expert_collective_i", "critic_warmup_updates",
                       "bc_weight", "bc_decay_env_steps")},
 }
 """The flat names of configs from before the imitation section (run folders, the shipped
