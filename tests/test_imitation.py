@@ -341,6 +341,7 @@ def test_the_predictor_demonstrator_needs_the_history_observation_and_a_delay_it
     """'predictor_pid' labels from the sent actions of the 'history' layout; it is the
     observation PID behind the predictor, with the demonstrator's gains."""
     from firmware_bridge.pid_agents import PredictorPidAgent
+    from policy.observation import OBSERVATION_LAYOUT
     from training.vec_env import VecArDrone
 
     with pytest.raises(ValueError, match="predictor_pid.*'history'"):
@@ -356,6 +357,6 @@ def test_the_predictor_demonstrator_needs_the_history_observation_and_a_delay_it
     assert isinstance(labels.agent, PredictorPidAgent) and labels.agent.delay_steps == 2
     assert labels.agent.base.gains.pos_p == cfg.imitation.demonstrator_gains().pos_p
     obs = vec.reset()
-    obs[:, 18:22] = 0.5  # a previous action in the pipe: the predicted state, so the label, moves
+    obs[:, OBSERVATION_LAYOUT["previous_action"]] = 0.5  # an action in the pipe: the label moves
     assert np.array_equal(labels(obs), labels.agent.act(obs, vec.envs))
     assert not np.allclose(labels(obs), labels.agent.base.act(obs, vec.envs))

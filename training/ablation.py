@@ -98,16 +98,6 @@ def markdown(figures: dict[str, dict]) -> str:
     return "\n".join(lines)
 
 
-def agent_for(spec: str):
-    """A classical controller by name, or a policy file or name (policy.actor.load_actor)."""
-    from firmware_bridge.pid_agents import CLASSICAL_CONTROLLERS, classical_agent
-    from policy.actor import load_actor
-
-    if spec in CLASSICAL_CONTROLLERS:
-        return classical_agent(spec)
-    return E.PolicyAgent(load_actor(spec))
-
-
 def main(argv: list[str] | None = None) -> None:
     from firmware_bridge.pid_agents import best_classical_agent
 
@@ -120,7 +110,7 @@ def main(argv: list[str] | None = None) -> None:
     agents = {"best classical": best_classical_agent()}
     for spec in args.policies:
         try:
-            agents[spec] = agent_for(spec)
+            agents[spec] = E.agent_for(spec)
         except (ValueError, FileNotFoundError) as e:
             ap.error(str(e))
     figures = {name: acceptance_figures(a, args.simulator, args.envelope_episodes) for name, a in agents.items()}

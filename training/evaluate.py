@@ -53,6 +53,18 @@ class PolicyAgent:
         return self.actor.act_batch(obs)
 
 
+def agent_for(name: str):
+    """A classical controller by name (firmware_bridge.pid_agents.CLASSICAL_CONTROLLERS) or a
+    policy: a shipped name or a weights/checkpoint path (policy.actor.load_actor; its
+    FileNotFoundError / ValueError)."""
+    from firmware_bridge.pid_agents import CLASSICAL_CONTROLLERS, classical_agent
+    from policy.actor import load_actor
+
+    if name in CLASSICAL_CONTROLLERS:
+        return classical_agent(name)
+    return PolicyAgent(load_actor(name))
+
+
 @dataclass
 class EpisodeSpec:
     start: VehicleState

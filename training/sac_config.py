@@ -116,11 +116,12 @@ class ImitationConfig:
         if self.demonstrator == "observation_pid" and cfg.observation not in ("general", "history"):
             raise ValueError(f"imitation.demonstrator 'observation_pid' flies from the 'general' observation (or "
                              f"'history', which begins with it), got observation {cfg.observation!r}")
-        if self.demonstrator == "predictor_pid" and cfg.observation != "history":
-            raise ValueError(f"imitation.demonstrator 'predictor_pid' reads the sent actions of the 'history' "
-                             f"observation, got observation {cfg.observation!r}")
         if self.demonstrator == "predictor_pid":
+            if cfg.observation != "history":
+                raise ValueError(f"imitation.demonstrator 'predictor_pid' reads the sent actions of the 'history' "
+                                 f"observation, got observation {cfg.observation!r}")
             from firmware_bridge.pid_agents import PredictorPidAgent
+
             PredictorPidAgent(self.expert_delay_steps)  # ValueError on a delay it cannot predict
         if self.demonstrator != "none" and cfg.variant != "twin_q":
             raise ValueError(f"imitation.demonstrator {self.demonstrator!r} needs variant 'twin_q', got "

@@ -32,15 +32,11 @@ one behind the predictor for a known action delay, predictor-N)."""
 
 
 def _agent(name: str):
-    """A classical controller (CLASSICAL_CONTROLLERS) or a policy: a shipped name or a weights/checkpoint path."""
-    from firmware_bridge.pid_agents import CLASSICAL_CONTROLLERS, classical_agent
-    from policy.actor import load_actor
+    """training.evaluate.agent_for, a bad name a usage error."""
     from training import evaluate as E
 
-    if name in CLASSICAL_CONTROLLERS:
-        return classical_agent(name)
     try:
-        return E.PolicyAgent(load_actor(name))
+        return E.agent_for(name)
     except (FileNotFoundError, ValueError) as exc:
         usage_error(str(exc))
 
