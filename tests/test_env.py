@@ -249,9 +249,17 @@ def test_reward_weights_default_to_the_shipped_rewards_float_for_float_and_each_
     assert precision_reward(0.0, 0, 0, 0, RewardWeights(precision_bonus=1.0)) == pytest.approx(2.5)
     wide = precision_reward(0.1, 0, 0, 0, RewardWeights(precision_scale_m=0.2))
     assert wide == pytest.approx(1.4 + 0.5 * math.exp(-0.25))
-    for bad in ({"distance": -1.0}, {"rates": float("nan")}, {"precision_scale_m": 0.0}):
+    for bad in ({"distance": -1.0}, {"rates": float("nan")}, {"precision_scale_m": 0.0}, {"distance_cap_m": 1.0}):
         with pytest.raises(ValueError, match="reward weight"):
             RewardWeights(**bad)
+    # the cap: beyond 1.5 m the default pays nothing for a metre closer; a cap of 4 m pays for
+    # each metre up to 4, and a step alive still pays where it did (rates and bonus at 0 here)
+    flat = RewardWeights(rates=0.0, precision_bonus=0.0)
+    far = RewardWeights(rates=0.0, precision_bonus=0.0, distance_cap_m=4.0)
+    assert general_reward(2.2, 0, 0, 0, flat) == general_reward(1.6, 0, 0, 0, flat) == 1.0
+    assert general_reward(1.6, 0, 0, 0, far) - general_reward(2.2, 0, 0, 0, far) == pytest.approx(0.6)
+    assert general_reward(1.0, 0, 0, 0, far) - general_reward(1.0, 0, 0, 0, flat) == pytest.approx(2.5)
+    assert general_reward(5.0, 0, 0, 0, far) == pytest.approx(1.0)
 
 
 def test_the_env_flies_the_reward_weights_it_is_given():

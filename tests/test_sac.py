@@ -59,9 +59,29 @@ def test_reward_weights_and_randomisation_ranges_are_config_fields_a_sweep_can_s
             SACConfig.from_dict(bad)
 
 
-@pytest.mark.parametrize("variant, manual", [("twin_q", True), ("twin_q", False), ("paper", False)])
-def test_updates_are_finite_and_move_the_networks(variant, manual):
-    cfg = SACConfig.from_dict({**TINY, "variant": variant, "manual_gradients": manual})
+def test_layer_norm_critics_normalise_each_hidden_layer_and_need_the_autograd_update():
+    """RLPD's critics: scaling a layer's weights and biases leaves a LayerNorm critic unchanged
+    (not one without it); the fast path's hand-written gradient has no LayerNorm, so it refuses."""
+    from training.sac import EnsembleMLP
+
+    torch.manual_seed(0)
+    x = torch.randn(64, 26)
+    for layer_norm in (True, False):
+        q = EnsembleMLP(2, 26, (32, 32), layer_norm=layer_norm)
+        before = q(x).detach().clone()
+        with torch.no_grad():
+            q.weights[1].mul_(7.0)
+            q.biases[1].mul_(7.0)
+        assert torch.allclose(q(x), before, atol=1e-4) == layer_norm
+    with pytest.raises(ValueError, match="critic_layer_norm needs manual_gradients false"):
+        SACConfig.from_dict({**TINY, "critic_layer_norm": True})
+    assert SAC(SACConfig.from_dict({**TINY, "critic_layer_norm": True, "manual_gradients": False})).q_target.layer_norm
+
+
+@pytest.mark.parametrize("variant, manual, layer_norm", [("twin_q", True, False), ("twin_q", False, False),
+                                                         ("twin_q", False, True), ("paper", False, False)])
+def test_updates_are_finite_and_move_the_networks(variant, manual, layer_norm):
+    cfg = SACConfig.from_dict({**TINY, "variant": variant, "manual_gradients": manual, "critic_layer_norm": layer_norm})
     agent = make_agent(cfg)
     assert isinstance(agent, FastSAC) == manual
     buf = ReplayBuffer(1000)

@@ -23,6 +23,11 @@ class RewardWeights:
     """'precision' and 'general': the height of the bonus that peaks at the target."""
     precision_scale_m: float = 0.1
     """Its width: exp(-(d / scale)^2)."""
+    distance_cap_m: float = 1.5
+    """'general': the distance beyond which a metre further costs nothing more.  Above 1.5 m
+    the step's alive constant grows with it (2.5 + distance * (cap - 1.5)), so a step alive
+    still pays; issue #23: with 1.5 the first metre of the 216 starts' approach (2.2 m away)
+    earned nothing, while the tables' mean distance counts all of it."""
     heading: float = 0.2
     """'general': per (1 - cos(heading error to the target yaw))."""
     action_change: float = 0.0
@@ -37,6 +42,9 @@ class RewardWeights:
                 raise ValueError(f"reward weight {f.name} must be a finite number >= 0, got {v!r}")
         if self.precision_scale_m <= 0:
             raise ValueError(f"reward weight precision_scale_m must be > 0, got {self.precision_scale_m}")
+        if self.distance_cap_m < 1.5:
+            raise ValueError(f"reward weight distance_cap_m must be >= 1.5 (the general reward's alive "
+                             f"constant is built on it), got {self.distance_cap_m}")
 
 
 DEFAULT_REWARD_WEIGHTS = RewardWeights()
@@ -64,11 +72,13 @@ def general_reward(distance: float, p: float, q: float, r: float, w: RewardWeigh
 
     The paper's reward goes negative beyond ~1.5 m, so far from the target an agent learns that
     crashing early pays (measured: no survivor after 200k steps on the general task).  Here the
-    distance and rate terms are capped, so a step alive is always positive; the precision bonus
-    still peaks at the target.  The env subtracts ``w.heading * (1 - cos(heading error))``.
+    distance (at ``w.distance_cap_m``) and rate terms are capped, so a step alive is always
+    positive; the precision bonus still peaks at the target.  The env subtracts
+    ``w.heading * (1 - cos(heading error))``.
     """
     rates = np.minimum(w.rates * (0.05 * abs(p) + 0.05 * abs(q) + 0.1 * abs(r)), 0.4)
-    return (2.5 - w.distance * np.minimum(distance, 1.5) - rates
+    alive = 2.5 + w.distance * (w.distance_cap_m - 1.5)
+    return (alive - w.distance * np.minimum(distance, w.distance_cap_m) - rates
             + w.precision_bonus * _exp(-((distance / w.precision_scale_m) ** 2)))
 
 

@@ -105,12 +105,16 @@ def residual_actor(base, hidden: tuple[int, ...], obs_size: int, log_std: float)
     return actor, masks
 
 
-def ensemble_forward(weights: list[torch.Tensor], biases: list[torch.Tensor], h: torch.Tensor) -> torch.Tensor:
-    """(E, B, in) -> (E, B): one baddbmm per layer for all members."""
+def ensemble_forward(weights: list[torch.Tensor], biases: list[torch.Tensor], h: torch.Tensor,
+                     layer_norm: bool = False) -> torch.Tensor:
+    """(E, B, in) -> (E, B): one baddbmm per layer for all members (``layer_norm``: a
+    parameter-free LayerNorm before each hidden ReLU)."""
     n = len(weights)
     for i in range(n):
         h = torch.baddbmm(biases[i], h, weights[i])
         if i < n - 1:
+            if layer_norm:
+                h = F.layer_norm(h, h.shape[-1:])
             h = torch.relu(h)
     return h.squeeze(-1)
 
@@ -118,8 +122,10 @@ def ensemble_forward(weights: list[torch.Tensor], biases: list[torch.Tensor], h:
 class EnsembleMLP(nn.Module):
     """E independent MLPs evaluated with one batched matmul per layer (the twin critics)."""
 
-    def __init__(self, ensemble: int, in_size: int, hidden: tuple[int, ...], out_size: int = 1):
+    def __init__(self, ensemble: int, in_size: int, hidden: tuple[int, ...], out_size: int = 1,
+                 layer_norm: bool = False):
         super().__init__()
+        self.layer_norm = layer_norm
         sizes = [in_size, *hidden, out_size]
         self.weights = nn.ParameterList()
         self.biases = nn.ParameterList()
@@ -134,7 +140,8 @@ class EnsembleMLP(nn.Module):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """x: (B, in) shared by all members -> (E, B)."""
-        return ensemble_forward(list(self.weights), list(self.biases), x.unsqueeze(0).expand(self.ensemble, -1, -1))
+        return ensemble_forward(list(self.weights), list(self.biases), x.unsqueeze(0).expand(self.ensemble, -1, -1),
+                                self.layer_norm)
 
 
 # ----------------------------------------------------------------------------- buffer
@@ -216,10 +223,10 @@ class SAC:
 
             self.actor, self.trainable = residual_actor(load_actor(cfg.residual_base), cfg.actor_hidden,
                                                         self.actor_inputs, cfg.residual_log_std)
-        self.q = EnsembleMLP(2, in_q, cfg.critic_hidden)
+        self.q = EnsembleMLP(2, in_q, cfg.critic_hidden, layer_norm=cfg.critic_layer_norm)
         self.q_target = None  # twin_q bootstraps from target Qs; the paper's variant from a target V
         if cfg.variant == "twin_q":
-            self.q_target = EnsembleMLP(2, in_q, cfg.critic_hidden)
+            self.q_target = EnsembleMLP(2, in_q, cfg.critic_hidden, layer_norm=cfg.critic_layer_norm)
             self.q_target.load_state_dict(self.q.state_dict())
         else:
             self.v = EnsembleMLP(1, obs_size, cfg.critic_hidden)
@@ -298,7 +305,7 @@ class SAC:
             y = rew + self.cfg.gamma * (1 - done) * (q_next - alpha * logp_next)
         x_pi = torch.cat([obs, a_pi], 1).unsqueeze(0).expand(2, -1, -1)
         q_pi = ensemble_forward([w.detach() for w in self.q.weights], [v.detach() for v in self.q.biases],
-                                x_pi).min(0).values
+                                x_pi, self.q.layer_norm).min(0).values
         q_data = self.q(torch.cat([obs, act], 1))
         critic_loss = ((q_data - y) ** 2).mean(1).sum()
         actor_loss = (alpha * logp_pi - q_pi).mean() + self._bc_weight * ((a_pi - expert) ** 2).sum(1).mean()

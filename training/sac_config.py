@@ -184,6 +184,10 @@ class SACConfig:
     """Actor hidden layers (ReLU); the paper's policy is (64, 64)."""
     critic_hidden: tuple[int, ...] = (64, 64, 64)
     """Q (and V) hidden layers (ReLU); the paper's are (256, 256)."""
+    critic_layer_norm: bool = False
+    """A parameter-free LayerNorm before each hidden ReLU of the critics (RLPD, Ball et al. 2023):
+    it bounds how far a critic extrapolates to actions off the data, the error the actor follows
+    when it leaves its start.  The autograd update only (``manual_gradients`` False)."""
     autotune_alpha: bool = True
     """Learn the entropy temperature toward ``target_entropy``."""
     alpha: float = 0.2
@@ -223,6 +227,9 @@ class SACConfig:
     """'precision'/'general': the height of the bonus that peaks at the target."""
     reward_precision_scale_m: float = RewardWeights.precision_scale_m
     """Its width (m)."""
+    reward_distance_cap_m: float = RewardWeights.distance_cap_m
+    """'general': the distance (m) beyond which the reward stops counting it (its alive constant
+    grows with it so a step alive still pays)."""
     reward_heading: float = RewardWeights.heading
     """'general': the weight of (1 - cos(heading error to the target yaw))."""
     reward_action_change: float = RewardWeights.action_change
@@ -314,6 +321,9 @@ class SACConfig:
                positive=("actor_lr", "critic_lr", "alpha_lr", "alpha", "updates_per_env_step"),
                non_negative=("learning_starts", "max_wallclock_s", "curriculum_env_steps", "actor_release_env_steps",
                              "actor_lr_ramp_env_steps", "residual_anchor"))
+        if self.critic_layer_norm and self.manual_gradients and self.variant == "twin_q":
+            raise ValueError("critic_layer_norm needs manual_gradients false "
+                             "(the hand-written gradient has no LayerNorm)")
         if self.residual_base:
             if self.variant != "twin_q" or self.imitation.demonstrator != "none":
                 raise ValueError("residual_base needs variant 'twin_q' and no imitation (it starts from the policy)")
@@ -362,7 +372,8 @@ class SACConfig:
         """The env's :class:`training.rewards.RewardWeights` (ValueError naming a bad weight)."""
         return RewardWeights(distance=self.reward_distance, rates=self.reward_rates,
                              precision_bonus=self.reward_precision_bonus,
-                             precision_scale_m=self.reward_precision_scale_m, heading=self.reward_heading,
+                             precision_scale_m=self.reward_precision_scale_m,
+                             distance_cap_m=self.reward_distance_cap_m, heading=self.reward_heading,
                              action_change=self.reward_action_change)
 
     def domain_randomization_config(self):
