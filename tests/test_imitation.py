@@ -360,3 +360,46 @@ def test_the_predictor_demonstrator_needs_the_history_observation_and_a_delay_it
     obs[:, OBSERVATION_LAYOUT["previous_action"]] = 0.5  # an action in the pipe: the label moves
     assert np.array_equal(labels(obs), labels.agent.act(obs, vec.envs))
     assert not np.allclose(labels(obs), labels.agent.base.act(obs, vec.envs))
+
+
+def test_the_delay_demonstrator_labels_each_vehicle_with_the_controller_for_its_own_delay():
+    """'delay_pid' reads each episode's drawn delay and motor lag (the twin's privileged values,
+    which the learner does not see): the observation PID with the fast gains where there is no
+    delay and the motors are fast, with its own gains under a motor lag, and behind the
+    predictor for the drawn delay otherwise."""
+    from firmware_bridge.pid_agents import ObservationPidAgent, PredictorPidAgent
+    from policy.observation import OBSERVATION_LAYOUT
+    from training.trainer import make_training_envs
+    from training.twin_env import PRIVILEGED_VALUES
+
+    base = {"recipe": "general", "observation": "history", "simulator": "twin", "domain_randomization": "delay",
+            "num_envs": 4, "imitation": {"demonstrator": "delay_pid", "expert_fast_gains": {"att_p": [10, 10, 3]}}}
+    with pytest.raises(ValueError, match="needs simulator 'twin'"):
+        SACConfig.from_dict({**base, "simulator": "jsbsim"})
+    with pytest.raises(ValueError, match="delay_pid.*'history'"):
+        SACConfig.from_dict({**base, "observation": "general"})
+    with pytest.raises(ValueError, match="expert_fast_gains att_p must be 3"):
+        SACConfig.from_dict({**base, "imitation": {"demonstrator": "delay_pid", "expert_fast_gains": {"att_p": 1}}})
+    cfg = SACConfig.from_dict(base)
+    assert SACConfig.from_dict(cfg.to_json()) == cfg
+    vec = make_training_envs(cfg, seed=5)
+    labels = ExpertLabels(vec, cfg)
+    obs = vec.reset()
+    obs[:, OBSERVATION_LAYOUT["previous_action"]] = 0.5  # an action in the pipe: a predictor's label moves
+    obs[:, OBSERVATION_LAYOUT["action_history"]] = -0.3
+    delay, lag = PRIVILEGED_VALUES.index("action_delay_steps"), PRIVILEGED_VALUES.index("motor_time_constant_s")
+    vec.privileged[:, delay] = (0, 0, 1, 2)
+    vec.privileged[:, lag] = (0.0, 0.05, 0.0, 0.0)
+    im = cfg.imitation
+    plain = ObservationPidAgent(im.demonstrator_gains(), im.expert_position_i, im.expert_collective_i)
+    fast = ObservationPidAgent(im.demonstrator_gains(fast=True), im.expert_position_i, im.expert_collective_i)
+    assert fast.gains.att_p == (10.0, 10.0, 3.0) and plain.gains.att_p != fast.gains.att_p
+    expected = [fast.action(obs[0]), plain.action(obs[1]), PredictorPidAgent(1, plain).action(obs[2]),
+                PredictorPidAgent(2, plain).action(obs[3])]
+    got = labels(obs)
+    for i, want in enumerate(expected):
+        assert np.allclose(got[i], want, atol=1e-6), i
+    others = [plain.action(obs[0]), fast.action(obs[1]), plain.action(obs[2]),
+              PredictorPidAgent(1, plain).action(obs[3])]
+    for i, wrong in enumerate(others):
+        assert not np.allclose(got[i], wrong, atol=1e-4), i

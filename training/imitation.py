@@ -19,7 +19,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from policy.observation import OBSERVATION_LAYOUT
+from policy.observation import HISTORY_STEPS, OBSERVATION_LAYOUT
 from training.sac import SAC, Actor, ReplayBuffer
 from training.sac_config import ImitationConfig, SACConfig
 from training.vec_env import step_and_store
@@ -33,7 +33,9 @@ class ExpertLabels:
     'pid' is the firmware's cascaded PID (it keeps its own integrators per environment, reset
     with each episode); 'observation_pid' the same cascade flying from the observation alone
     (firmware_bridge.pid_agents.ObservationPidAgent); 'predictor_pid' that one behind a Smith
-    predictor for a known delay (PredictorPidAgent)."""
+    predictor for a known delay (PredictorPidAgent); 'delay_pid' the predictor for each
+    vehicle's own drawn delay (the twin's privileged values: the learner does not see them), with
+    ``expert_fast_gains`` where the link has no delay and the motors are fast."""
 
     def __init__(self, vec, cfg: SACConfig):
         from firmware_bridge.pid_agents import ObservationPidAgent, PidAgent, PredictorPidAgent
@@ -41,20 +43,40 @@ class ExpertLabels:
         self.vec = vec
         im = cfg.imitation
         gains = im.demonstrator_gains()
-        if im.demonstrator in ("observation_pid", "predictor_pid"):
+        if im.demonstrator == "delay_pid":
+            from training.twin_env import PRIVILEGED_VALUES
+
+            base = ObservationPidAgent(gains, im.expert_position_i, im.expert_collective_i)
+            self.fast = ObservationPidAgent(im.demonstrator_gains(fast=True), im.expert_position_i,
+                                            im.expert_collective_i)
+            self.predictors = [base] + [PredictorPidAgent(d, base) for d in range(1, HISTORY_STEPS + 2)]
+            self.fast_max_lag_s = im.expert_fast_max_lag_s
+            self._delay = PRIVILEGED_VALUES.index("action_delay_steps")
+            self._lag = PRIVILEGED_VALUES.index("motor_time_constant_s")
+            self.agent = None
+        elif im.demonstrator in ("observation_pid", "predictor_pid"):
             self.agent = ObservationPidAgent(gains, im.expert_position_i, im.expert_collective_i)
             if im.demonstrator == "predictor_pid":
                 self.agent = PredictorPidAgent(im.expert_delay_steps, self.agent)
         else:
             self.agent = PidAgent(gains)
-        for i, env in enumerate(vec.envs):
-            self.agent.reset(i, env)
+        self.episodes_ended(np.ones(len(vec.envs), dtype=bool))
 
     def __call__(self, obs: np.ndarray) -> np.ndarray:
-        return self.agent.act(obs, self.vec.envs)
+        return self.agent.act(obs, self.vec.envs) if self.agent else self.by_episode(obs)
+
+    def by_episode(self, obs: np.ndarray) -> np.ndarray:
+        """'delay_pid': each vehicle's label from the controller for its own delay and motors."""
+        priv = self.vec.privileged
+        out = np.empty((obs.shape[0], 4), dtype=np.float32)
+        for i, o in enumerate(obs):
+            delay = int(round(float(priv[i, self._delay])))
+            fast = delay == 0 and priv[i, self._lag] <= self.fast_max_lag_s
+            out[i] = (self.fast if fast else self.predictors[delay]).action(o)
+        return out
 
     def episodes_ended(self, done: np.ndarray) -> None:
-        for i in np.flatnonzero(done):
+        for i in np.flatnonzero(done) if self.agent else ():  # 'delay_pid''s controllers keep no state
             self.agent.reset(int(i), self.vec.envs[i])
 
 

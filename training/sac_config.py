@@ -51,12 +51,20 @@ class ImitationConfig:
     are a function of what the actor sees; 'predictor_pid' that one behind a Smith predictor for
     ``expert_delay_steps`` of action delay (firmware_bridge.pid_agents.PredictorPidAgent: the
     'history' observation's sent actions flown forward on the rigid body), again a function of
-    the observation.  twin_q only."""
+    the observation; 'delay_pid' (the twin only) the predictor for each episode's own drawn
+    delay (0: the observation PID alone), so the learner must tell the delay from what it sees
+    (issue #23: one policy for every delay).  twin_q only."""
     expert_delay_steps: int = 1
     """'predictor_pid': the action delay (control steps) its predictor is built for."""
     expert_gains: dict = field(default_factory=dict)
     """The demonstrator's gains over the firmware's (firmware_bridge.controller.Gains fields,
     e.g. {"pos_p": [2.6, 2.6, 2.8]}); the firmware's own baseline keeps its defaults."""
+    expert_fast_gains: dict = field(default_factory=dict)
+    """'delay_pid': gains over ``expert_gains`` it flies in the episodes with no delay and motors
+    no slower than ``expert_fast_max_lag_s`` (a stiffer attitude loop flies those better, and
+    crashes under a delay or a 30 ms motor lag); {} = the same gains everywhere."""
+    expert_fast_max_lag_s: float = 0.01
+    """'delay_pid': the slowest motor time constant (s) ``expert_fast_gains`` are flown with."""
     expert_position_i: tuple[float, ...] = (1.0, 1.0, 0.0)
     """'observation_pid': the velocity command per m*s of the observation's position-error
     integral (north, east, down): its I term, which removes a steady offset under model error."""
@@ -104,7 +112,8 @@ class ImitationConfig:
         check_fields(self, "imitation.", {"demonstrator": DEMONSTRATORS, "loss": IMITATION_LOSSES},
                counts=("rounds", "env_steps_per_round", "batch_size", "bc_decay_env_steps"),
                positive=("lr", "inverted_weight"),
-               non_negative=("updates_per_round", "critic_warmup_updates", "bc_weight", "expert_collective_i"))
+               non_negative=("updates_per_round", "critic_warmup_updates", "bc_weight", "expert_collective_i",
+                             "expert_fast_max_lag_s"))
         if self.final_lr is not None and not (math.isfinite(self.final_lr) and 0 < self.final_lr <= self.lr):
             raise ValueError(f"imitation.final_lr must be a finite number in (0, imitation.lr={self.lr}], "
                              f"got {self.final_lr}")
@@ -116,10 +125,13 @@ class ImitationConfig:
         if self.demonstrator == "observation_pid" and cfg.observation not in ("general", "history"):
             raise ValueError(f"imitation.demonstrator 'observation_pid' flies from the 'general' observation (or "
                              f"'history', which begins with it), got observation {cfg.observation!r}")
-        if self.demonstrator == "predictor_pid":
+        if self.demonstrator in ("predictor_pid", "delay_pid"):
             if cfg.observation != "history":
-                raise ValueError(f"imitation.demonstrator 'predictor_pid' reads the sent actions of the 'history' "
-                                 f"observation, got observation {cfg.observation!r}")
+                raise ValueError(f"imitation.demonstrator {self.demonstrator!r} reads the sent actions of the "
+                                 f"'history' observation, got observation {cfg.observation!r}")
+            if self.demonstrator == "delay_pid" and cfg.simulator != "twin":
+                raise ValueError("imitation.demonstrator 'delay_pid' reads each episode's drawn delay from the twin's "
+                                 f"privileged values: it needs simulator 'twin', got {cfg.simulator!r}")
             from firmware_bridge.pid_agents import PredictorPidAgent
 
             PredictorPidAgent(self.expert_delay_steps)  # ValueError on a delay it cannot predict
@@ -127,24 +139,28 @@ class ImitationConfig:
             raise ValueError(f"imitation.demonstrator {self.demonstrator!r} needs variant 'twin_q', got "
                              f"{cfg.variant!r}")
         self.demonstrator_gains()
+        self.demonstrator_gains(fast=True)
 
-    def demonstrator_gains(self):
-        """The PID demonstrator's firmware_bridge.controller.Gains (ValueError naming a bad field)."""
+    def demonstrator_gains(self, fast: bool = False):
+        """The PID demonstrator's firmware_bridge.controller.Gains (ValueError naming a bad field);
+        ``fast``: 'delay_pid''s with no delay and fast motors (``expert_fast_gains`` over them)."""
         from firmware_bridge.controller import DEFAULT_GAINS, Gains
 
         known = {f.name: f for f in fields(Gains)}
         over = {}
-        for name, value in self.expert_gains.items():
-            if name not in known:
-                raise ValueError(f"unknown imitation.expert_gains field {name!r}; valid: {sorted(known)}")
-            default = getattr(DEFAULT_GAINS, name)
-            size = len(default) if isinstance(default, tuple) else None
-            values = value if isinstance(value, list | tuple) else [value]
-            if any(isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v) or v < 0
-                   for v in values) or (size or 1) != len(values):
-                raise ValueError(f"imitation.expert_gains {name} must be {size or 1} finite number(s) >= 0, "
-                                 f"got {value!r}")
-            over[name] = tuple(float(v) for v in values) if size else float(values[0])
+        for section, given in (("expert_gains", self.expert_gains),
+                               ("expert_fast_gains", self.expert_fast_gains if fast else {})):
+            for name, value in given.items():
+                if name not in known:
+                    raise ValueError(f"unknown imitation.{section} field {name!r}; valid: {sorted(known)}")
+                default = getattr(DEFAULT_GAINS, name)
+                size = len(default) if isinstance(default, tuple) else None
+                values = value if isinstance(value, list | tuple) else [value]
+                if any(isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v) or v < 0
+                       for v in values) or (size or 1) != len(values):
+                    raise ValueError(f"imitation.{section} {name} must be {size or 1} finite number(s) >= 0, "
+                                     f"got {value!r}")
+                over[name] = tuple(float(v) for v in values) if size else float(values[0])
         return dataclasses.replace(DEFAULT_GAINS, **over)
 
 
@@ -400,7 +416,7 @@ class SACConfig:
 
 VARIANTS = ("twin_q", "paper")
 VALIDATIONS = ("paper", "general", "envelope", "delay")
-DEMONSTRATORS = ("none", "pid", "observation_pid", "predictor_pid")
+DEMONSTRATORS = ("none", "pid", "observation_pid", "predictor_pid", "delay_pid")
 IMITATION_LOSSES = ("squared", "matching")
 FLAT_IMITATION_KEYS = {
     "demonstrations": "demonstrator",
