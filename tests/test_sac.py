@@ -171,7 +171,9 @@ def test_resume_continues_after_sigkill(tmp_path):
                        cwd=ROOT, capture_output=True, text=True, timeout=120)
     assert r.returncode == 2 and "seed: 7 != 1" in r.stderr, r.stderr
     assert load_checkpoint(run / "checkpoint.pt")["run_state"]["env_steps"] == killed_at
-    r = subprocess.run(UAV + ["train", "--run-dir", str(run), "--config", str(tmp_path / "cfg.json"), "--resume",
+    # how long the resumed process may run is not the run's config: a run stopped by its limit gets more
+    (tmp_path / "more_time.json").write_text(json.dumps({**cfg, "max_wallclock_s": 3600.0}))
+    r = subprocess.run(UAV + ["train", "--run-dir", str(run), "--config", str(tmp_path / "more_time.json"), "--resume",
                               "--no-progress"], cwd=ROOT, capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, r.stderr[-2000:]
     final = load_checkpoint(run / "checkpoint.pt")

@@ -149,8 +149,10 @@ def train(cfg: SACConfig, run_dir: Path, resume: bool = False, progress: bool = 
     if resume:
         ckpt = load_checkpoint(ckpt_path)
         saved = SACConfig.from_dict(ckpt["config"])
-        differing = cfg.differences(saved)
-        if differing:  # a resumed run is the same run: a changed config would be another experiment
+        # a resumed run is the same run: a changed config would be another experiment; how long
+        # this process may run is not part of it (a run stopped by its limit is given more time)
+        differing = [d for d in cfg.differences(saved) if not d.startswith("max_wallclock_s:")]
+        if differing:
             raise ValueError(f"--resume: the config differs from the saved run's ({'; '.join(differing)}); "
                              "drop those options or train into a new --run-dir")
         agent.load(ckpt["agent"])
