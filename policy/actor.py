@@ -19,6 +19,8 @@ PAPER_WEIGHTS = Path(__file__).parent / "weights" / "sac_ardrone.npz"
 """The paper-observation policy (the reproduction of the paper)."""
 GENERAL_WEIGHTS = PAPER_WEIGHTS.parent / "general" / PAPER_WEIGHTS.name
 """The general-observation policy of the 'general' recipe (the whole envelope, yaw, moving targets)."""
+SAC_WEIGHTS = PAPER_WEIGHTS.parent / "sac" / PAPER_WEIGHTS.name
+"""Residual SAC on the general policy (issue #23): the first SAC phase that improves its start."""
 DEFAULT_WEIGHTS = GENERAL_WEIGHTS
 """What ``--policy default`` flies."""
 
@@ -115,10 +117,11 @@ def trained_by(metadata: dict) -> str:
 
 
 SHIPPED = {"default": DEFAULT_WEIGHTS, "general": GENERAL_WEIGHTS, "paper": PAPER_WEIGHTS,
-           "wide": PAPER_WEIGHTS.parent / "wide" / PAPER_WEIGHTS.name}
+           "wide": PAPER_WEIGHTS.parent / "wide" / PAPER_WEIGHTS.name, "sac": SAC_WEIGHTS}
 """Named shipped policies: 'general' (the default) the general-observation policy of the
 'general' recipe; 'paper' the paper-observation policy (the reproduction); 'wide' the
-paper-observation policy of the 'wide' recipe."""
+paper-observation policy of the 'wide' recipe; 'sac' residual SAC on 'general' with LayerNorm
+critics (the 'history' observation; policy/weights/sac/TRAINING.md)."""
 
 
 def load_actor(spec: str | Path) -> NumpyActor:

@@ -46,3 +46,21 @@ def test_the_default_policy_meets_the_robustness_figures_its_training_recorded()
     assert summary["survived"] == documented["survived"] == evaluated["survived"] == 216
     assert summary["mean_distance_m"] == pytest.approx(documented["mean_distance_m"], rel=0.01)
     assert summary["median_final_distance_m"] == pytest.approx(documented["median_final_distance_m"], rel=0.01)
+
+
+def test_the_sac_policy_meets_its_recorded_figures_and_beats_its_start():
+    """'sac' is residual SAC on the general policy (its frozen start): flown here through the 216
+    starts it comes out as its training recorded, and closer to the target than its start."""
+    from policy.actor import SAC_WEIGHTS
+
+    documented = json.loads(SAC_WEIGHTS.with_suffix(".json").read_text())["eval_jsbsim"]
+    start = json.loads(DEFAULT_WEIGHTS.with_suffix(".json").read_text())["eval"]
+    _quoted_everywhere(documented["mean_distance_m"])
+    actor = load_actor("sac")
+    assert actor.observation == "history" and actor.trained_by.startswith("residual SAC on the frozen")
+
+    summary, _ = robustness(PolicyAgent(actor))
+    assert summary["survived"] == documented["survived"] == 216
+    assert summary["mean_distance_m"] == pytest.approx(documented["mean_distance_m"], rel=0.01)
+    assert summary["median_final_distance_m"] <= 0.005
+    assert summary["mean_distance_m"] < 0.95 * start["mean_distance_m"]

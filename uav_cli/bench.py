@@ -66,7 +66,7 @@ def bench_loop(json_path: Path = typer.Option(None, "--json", help=JSON_HELP),
                window: float = typer.Option(3.0, min=0.01, help="seconds per timed window"),
                repeats: int = typer.Option(3, min=1, help="timed windows (median reported)"),
                policy: str = typer.Option("default", "--policy", help="the learned companion's policy: a shipped one "
-                                          "(default = general, paper, wide) or a weights/checkpoint path")) -> None:
+                                          "(default = general, paper, wide, sac) or a .npz/.pt file")) -> None:
     """The MAVLink loop: lockstep steps/s (minimal and policy companion), real-time latency, inference."""
     from benchmarks.bench_loop import run
 

@@ -43,7 +43,7 @@ def _agent(name: str):
 
 def _protocol_command(protocol: Protocol):
     def command(
-        policy: str = typer.Option(None, "--policy", help="a shipped policy (default = general, paper, wide) "
+        policy: str = typer.Option(None, "--policy", help="a shipped policy (default = general, paper, wide, sac) "
                                                            "or a checkpoint/weights path"),
         controller: str = typer.Option(None, "--controller", help="a classical controller alone: best-classical "
                                                                    "(the best we have), pid (the firmware's) or "

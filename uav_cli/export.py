@@ -14,7 +14,7 @@ app = typer.Typer()
 @app.command("export")
 def export_cmd(
     out: Path = typer.Argument(..., help="the file to write: FILE.onnx, or FILE.c (FILE.h is written beside it)"),
-    policy: str = typer.Option("default", "--policy", help="a shipped policy (default = general, paper, wide) or "
+    policy: str = typer.Option("default", "--policy", help="a shipped policy (default = general, paper, wide, sac) or "
                                                           "a weights/checkpoint path"),
     fmt: str = typer.Option(None, "--format", help="onnx or c (default: from OUT's suffix)"),
 ) -> None:

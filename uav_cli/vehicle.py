@@ -134,8 +134,8 @@ def sim_cmd(
 @app.command("companion")
 def companion_cmd(
     policy: str = typer.Option("default", "--policy",
-                               help="a shipped policy (default = general, paper, wide), a weights/checkpoint path, "
-                                    "or an actor exported by `uav export` (FILE.onnx)"),
+                               help="a shipped policy (default = general, paper, wide, sac), a weights/checkpoint "
+                                    "path, or an actor exported by `uav export` (FILE.onnx)"),
     port: int = typer.Option(DEFAULT_API_PORT, help="the API port the vehicle sends to (the companion listens)"),
     signing_key: str = typer.Option(None, "--signing-key", help="MAVLink 2 signing passphrase"),
     report_every: float = typer.Option(10.0, help="print latency stats every N s (0 = only at exit)"),
