@@ -378,6 +378,8 @@ def test_the_delay_demonstrator_labels_each_vehicle_with_the_controller_for_its_
         SACConfig.from_dict({**base, "simulator": "jsbsim"})
     with pytest.raises(ValueError, match="delay_pid.*'history'"):
         SACConfig.from_dict({**base, "observation": "general"})
+    with pytest.raises(ValueError, match="predicts up to 5 steps of delay"):
+        SACConfig.from_dict({**base, "domain_randomization_ranges": {"action_delay_steps": [0, 6]}})
     with pytest.raises(ValueError, match="expert_fast_gains att_p must be 3"):
         SACConfig.from_dict({**base, "imitation": {"demonstrator": "delay_pid", "expert_fast_gains": {"att_p": 1}}})
     cfg = SACConfig.from_dict(base)

@@ -73,8 +73,9 @@ def test_layer_norm_critics_normalise_each_hidden_layer_and_need_the_autograd_up
             q.weights[1].mul_(7.0)
             q.biases[1].mul_(7.0)
         assert torch.allclose(q(x), before, atol=1e-4) == layer_norm
-    with pytest.raises(ValueError, match="critic_layer_norm needs manual_gradients false"):
-        SACConfig.from_dict({**TINY, "critic_layer_norm": True})
+    for bad in ({}, {"variant": "paper", "manual_gradients": False}):
+        with pytest.raises(ValueError, match="critic_layer_norm needs variant 'twin_q' and manual_gradients false"):
+            SACConfig.from_dict({**TINY, "critic_layer_norm": True, **bad})
     assert SAC(SACConfig.from_dict({**TINY, "critic_layer_norm": True, "manual_gradients": False})).q_target.layer_norm
 
 

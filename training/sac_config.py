@@ -28,7 +28,7 @@ import typing
 from dataclasses import dataclass, field, fields
 
 from firmware_bridge.pid_agents import BEST_CLASSICAL_COLLECTIVE_I, BEST_CLASSICAL_GAINS, BEST_CLASSICAL_POSITION_I
-from policy.observation import OBSERVATION_SIZES, observation_size
+from policy.observation import HISTORY_STEPS, OBSERVATION_SIZES, observation_size
 from training import SIMULATORS
 from training.config_types import check_fields, jsonable, typed
 from training.rewards import REWARDS, RewardWeights
@@ -132,6 +132,11 @@ class ImitationConfig:
             if self.demonstrator == "delay_pid" and cfg.simulator != "twin":
                 raise ValueError("imitation.demonstrator 'delay_pid' reads each episode's drawn delay from the twin's "
                                  f"privileged values: it needs simulator 'twin', got {cfg.simulator!r}")
+            dr = cfg.domain_randomization_config()
+            if self.demonstrator == "delay_pid" and dr and dr.action_delay_steps[1] > HISTORY_STEPS + 1:
+                raise ValueError(f"imitation.demonstrator 'delay_pid' predicts up to {HISTORY_STEPS + 1} steps of "
+                                 f"delay (the sent actions the 'history' observation holds); the randomisation draws up to "
+                                 f"{dr.action_delay_steps[1]}")
             from firmware_bridge.pid_agents import PredictorPidAgent
 
             PredictorPidAgent(self.expert_delay_steps)  # ValueError on a delay it cannot predict
@@ -337,9 +342,9 @@ class SACConfig:
                positive=("actor_lr", "critic_lr", "alpha_lr", "alpha", "updates_per_env_step"),
                non_negative=("learning_starts", "max_wallclock_s", "curriculum_env_steps", "actor_release_env_steps",
                              "actor_lr_ramp_env_steps", "residual_anchor"))
-        if self.critic_layer_norm and self.manual_gradients and self.variant == "twin_q":
-            raise ValueError("critic_layer_norm needs manual_gradients false "
-                             "(the hand-written gradient has no LayerNorm)")
+        if self.critic_layer_norm and (self.manual_gradients or self.variant != "twin_q"):
+            raise ValueError("critic_layer_norm needs variant 'twin_q' and manual_gradients false "
+                             "(the hand-written gradient has no LayerNorm, the paper variant's V none)")
         if self.residual_base:
             if self.variant != "twin_q" or self.imitation.demonstrator != "none":
                 raise ValueError("residual_base needs variant 'twin_q' and no imitation (it starts from the policy)")
