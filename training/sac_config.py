@@ -135,8 +135,8 @@ class ImitationConfig:
             dr = cfg.domain_randomization_config()
             if self.demonstrator == "delay_pid" and dr and dr.action_delay_steps[1] > HISTORY_STEPS + 1:
                 raise ValueError(f"imitation.demonstrator 'delay_pid' predicts up to {HISTORY_STEPS + 1} steps of "
-                                 f"delay (the sent actions the 'history' observation holds); the randomisation draws up to "
-                                 f"{dr.action_delay_steps[1]}")
+                                 f"delay (the sent actions the 'history' observation holds); the randomisation "
+                                 f"draws up to {dr.action_delay_steps[1]}")
             from firmware_bridge.pid_agents import PredictorPidAgent
 
             PredictorPidAgent(self.expert_delay_steps)  # ValueError on a delay it cannot predict
