@@ -44,40 +44,55 @@ class ExpertLabels:
         im = cfg.imitation
         gains = im.demonstrator_gains()
         if im.demonstrator == "delay_pid":
-            from training.twin_env import PRIVILEGED_VALUES
-
-            base = ObservationPidAgent(gains, im.expert_position_i, im.expert_collective_i)
-            self.fast = ObservationPidAgent(im.demonstrator_gains(fast=True), im.expert_position_i,
-                                            im.expert_collective_i)
-            self.predictors = [base] + [PredictorPidAgent(d, base) for d in range(1, HISTORY_STEPS + 2)]
-            self.fast_max_lag_s = im.expert_fast_max_lag_s
-            self._delay = PRIVILEGED_VALUES.index("action_delay_steps")
-            self._lag = PRIVILEGED_VALUES.index("motor_time_constant_s")
-            self.agent = None
+            self.agent = DelayPidAgent(vec, im)
         elif im.demonstrator in ("observation_pid", "predictor_pid"):
             self.agent = ObservationPidAgent(gains, im.expert_position_i, im.expert_collective_i)
             if im.demonstrator == "predictor_pid":
                 self.agent = PredictorPidAgent(im.expert_delay_steps, self.agent)
         else:
             self.agent = PidAgent(gains)
-        self.episodes_ended(np.ones(len(vec.envs), dtype=bool))
+        for i, env in enumerate(vec.envs):
+            self.agent.reset(i, env)
 
     def __call__(self, obs: np.ndarray) -> np.ndarray:
-        return self.agent.act(obs, self.vec.envs) if self.agent else self.by_episode(obs)
+        return self.agent.act(obs, self.vec.envs)
 
-    def by_episode(self, obs: np.ndarray) -> np.ndarray:
-        """'delay_pid': each vehicle's label from the controller for its own delay and motors."""
+    def episodes_ended(self, done: np.ndarray) -> None:
+        for i in np.flatnonzero(done):
+            self.agent.reset(int(i), self.vec.envs[i])
+
+
+class DelayPidAgent:
+    """'delay_pid': each vehicle labelled by the controller for its own drawn delay and motors
+    (the twin's privileged values, which the learner does not see): the observation PID with
+    ``expert_fast_gains`` where there is no delay and the motors are fast, with its own gains
+    under a slower motor, and behind the predictor for the drawn delay otherwise.  Its
+    controllers keep no state."""
+
+    def __init__(self, vec, im: ImitationConfig):
+        from firmware_bridge.pid_agents import ObservationPidAgent, PredictorPidAgent
+        from training.twin_env import PRIVILEGED_VALUES
+
+        base = ObservationPidAgent(im.demonstrator_gains(), im.expert_position_i, im.expert_collective_i)
+        self.fast = ObservationPidAgent(im.demonstrator_gains(fast=True), im.expert_position_i,
+                                        im.expert_collective_i)
+        self.by_delay = [base] + [PredictorPidAgent(d, base) for d in range(1, HISTORY_STEPS + 2)]
+        self.fast_max_lag_s = im.expert_fast_max_lag_s
+        self.vec = vec
+        self._delay = PRIVILEGED_VALUES.index("action_delay_steps")
+        self._lag = PRIVILEGED_VALUES.index("motor_time_constant_s")
+
+    def reset(self, index: int, env) -> None:
+        pass
+
+    def act(self, obs: np.ndarray, envs: list) -> np.ndarray:
         priv = self.vec.privileged
         out = np.empty((obs.shape[0], 4), dtype=np.float32)
         for i, o in enumerate(obs):
             delay = int(round(float(priv[i, self._delay])))
             fast = delay == 0 and priv[i, self._lag] <= self.fast_max_lag_s
-            out[i] = (self.fast if fast else self.predictors[delay]).action(o)
+            out[i] = (self.fast if fast else self.by_delay[delay]).action(o)
         return out
-
-    def episodes_ended(self, done: np.ndarray) -> None:
-        for i in np.flatnonzero(done) if self.agent else ():  # 'delay_pid''s controllers keep no state
-            self.agent.reset(int(i), self.vec.envs[i])
 
 
 def anchor_weight(im: ImitationConfig, env_steps_since_imitation: int) -> float:

@@ -151,7 +151,7 @@ def train(cfg: SACConfig, run_dir: Path, resume: bool = False, progress: bool = 
         saved = SACConfig.from_dict(ckpt["config"])
         # a resumed run is the same run: a changed config would be another experiment; how long
         # this process may run is not part of it (a run stopped by its limit is given more time)
-        differing = [d for d in cfg.differences(saved) if not d.startswith("max_wallclock_s:")]
+        differing = cfg.differences(dataclasses.replace(saved, max_wallclock_s=cfg.max_wallclock_s))
         if differing:
             raise ValueError(f"--resume: the config differs from the saved run's ({'; '.join(differing)}); "
                              "drop those options or train into a new --run-dir")
