@@ -59,9 +59,10 @@ def test_reward_weights_and_randomisation_ranges_are_config_fields_a_sweep_can_s
             SACConfig.from_dict(bad)
 
 
-def test_layer_norm_critics_normalise_each_hidden_layer_and_need_the_autograd_update():
+def test_layer_norm_critics_normalise_each_hidden_layer_on_both_updates():
     """RLPD's critics: scaling a layer's weights and biases leaves a LayerNorm critic unchanged
-    (not one without it); the fast path's hand-written gradient has no LayerNorm, so it refuses."""
+    (not one without it); the paper variant's V has none, so it refuses there; both updates
+    (the fast path's and autograd's) build them, target included."""
     from training.sac import EnsembleMLP
 
     torch.manual_seed(0)
@@ -73,14 +74,16 @@ def test_layer_norm_critics_normalise_each_hidden_layer_and_need_the_autograd_up
             q.weights[1].mul_(7.0)
             q.biases[1].mul_(7.0)
         assert torch.allclose(q(x), before, atol=1e-4) == layer_norm
-    for bad in ({}, {"variant": "paper", "manual_gradients": False}):
-        with pytest.raises(ValueError, match="critic_layer_norm needs variant 'twin_q' and manual_gradients false"):
-            SACConfig.from_dict({**TINY, "critic_layer_norm": True, **bad})
-    assert SAC(SACConfig.from_dict({**TINY, "critic_layer_norm": True, "manual_gradients": False})).q_target.layer_norm
+    with pytest.raises(ValueError, match="critic_layer_norm needs variant 'twin_q'"):
+        SACConfig.from_dict({**TINY, "critic_layer_norm": True, "variant": "paper", "manual_gradients": False})
+    for manual in (True, False):
+        agent = make_agent(SACConfig.from_dict({**TINY, "critic_layer_norm": True, "manual_gradients": manual}))
+        assert isinstance(agent, FastSAC) == manual and agent.q.layer_norm and agent.q_target.layer_norm
 
 
 @pytest.mark.parametrize("variant, manual, layer_norm", [("twin_q", True, False), ("twin_q", False, False),
-                                                         ("twin_q", False, True), ("paper", False, False)])
+                                                         ("twin_q", False, True), ("twin_q", True, True),
+                                                         ("paper", False, False)])
 def test_updates_are_finite_and_move_the_networks(variant, manual, layer_norm):
     cfg = SACConfig.from_dict({**TINY, "variant": variant, "manual_gradients": manual, "critic_layer_norm": layer_norm})
     agent = make_agent(cfg)
@@ -223,15 +226,16 @@ def test_shipped_policy_loads_without_the_training_code():
     assert meta["config"]["recipe"] == "general" and meta["config"]["seed"] == 3 and meta["eval"]["survived"] == 216
 
 
-@pytest.mark.parametrize("autotune,critic,actor,bc_weight,privileged", [(True, [48, 40], [24, 16], 0.0, False),
-                                                                        (False, [48, 40], [24, 16], 0.0, False),
-                                                                        (True, [32, 32, 24], [16, 16, 8], 0.0, False),
-                                                                        (True, [48, 40], [24, 16], 0.7, False),
-                                                                        (True, [48, 40], [24, 16], 0.7, True)])
-def test_hand_written_gradients_equal_autograd_of_the_loss(autotune, critic, actor, bc_weight, privileged):
+@pytest.mark.parametrize("autotune,critic,actor,bc_weight,privileged,layer_norm", [
+    (True, [48, 40], [24, 16], 0.0, False, False), (False, [48, 40], [24, 16], 0.0, False, False),
+    (True, [32, 32, 24], [16, 16, 8], 0.0, False, False), (True, [48, 40], [24, 16], 0.7, False, False),
+    (True, [48, 40], [24, 16], 0.7, True, False), (True, [48, 40], [24, 16], 0.0, False, True),
+    (True, [32, 32, 24], [16, 16, 8], 0.7, True, True)])
+def test_hand_written_gradients_equal_autograd_of_the_loss(autotune, critic, actor, bc_weight, privileged, layer_norm):
     """The fast path's gradients are those of the readable loss (``SAC.loss``), the
-    behaviour-cloning anchor and the asymmetric critic (privileged columns) included."""
+    behaviour-cloning anchor, the asymmetric critic (privileged columns) and LayerNorm critics included."""
     cfg = SACConfig.from_dict({**TINY, "critic_hidden": critic, "actor_hidden": actor, "autotune_alpha": autotune,
+                               "critic_layer_norm": layer_norm,
                                **({"privileged_critic": True, "simulator": "twin"} if privileged else {})})
     agent = FastSAC(cfg)
     agent.bc_weight = bc_weight
@@ -276,13 +280,13 @@ def test_compiled_gradients_equal_eager_ones():
     assert torch.allclose(a, b, rtol=1e-4, atol=1e-6 * float(a.abs().max()))
 
 
-@pytest.mark.parametrize("frozen", [False, True])
-def test_the_fast_path_trains_as_the_autograd_update(frozen):
+@pytest.mark.parametrize("frozen, layer_norm", [(False, False), (True, False), (False, True)])
+def test_the_fast_path_trains_as_the_autograd_update(frozen, layer_norm):
     """``manual_gradients`` picks the agent: FastSAC (hand-written gradient, flat Adam) and SAC
     (autograd of ``SAC.loss``, torch.optim.Adam), from the same initial networks and on the same
     minibatches and noise, end ten updates at the same actor, critics, targets and temperature;
     with the actor frozen (the critic warm-up) both leave the actor and temperature where they were."""
-    cfg = SACConfig.from_dict(TINY)
+    cfg = SACConfig.from_dict({**TINY, "critic_layer_norm": layer_norm})
     buf = ReplayBuffer(500)
     rng = np.random.default_rng(4)
     buf.add(rng.normal(size=(500, 22)).astype(np.float32), rng.uniform(-1, 1, (500, 4)).astype(np.float32),

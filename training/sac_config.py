@@ -208,7 +208,8 @@ class SACConfig:
     critic_layer_norm: bool = False
     """A parameter-free LayerNorm before each hidden ReLU of the critics (RLPD, Ball et al. 2023):
     it bounds how far a critic extrapolates to actions off the data, the error the actor follows
-    when it leaves its start.  The autograd update only (``manual_gradients`` False)."""
+    when it leaves its start.  Both updates have it (the hand-written gradient's LayerNorm
+    backward is pinned to autograd's by tests/test_sac.py)."""
     autotune_alpha: bool = True
     """Learn the entropy temperature toward ``target_entropy``."""
     alpha: float = 0.2
@@ -342,9 +343,8 @@ class SACConfig:
                positive=("actor_lr", "critic_lr", "alpha_lr", "alpha", "updates_per_env_step"),
                non_negative=("learning_starts", "max_wallclock_s", "curriculum_env_steps", "actor_release_env_steps",
                              "actor_lr_ramp_env_steps", "residual_anchor"))
-        if self.critic_layer_norm and (self.manual_gradients or self.variant != "twin_q"):
-            raise ValueError("critic_layer_norm needs variant 'twin_q' and manual_gradients false "
-                             "(the hand-written gradient has no LayerNorm, the paper variant's V none)")
+        if self.critic_layer_norm and self.variant != "twin_q":
+            raise ValueError("critic_layer_norm needs variant 'twin_q' (the paper variant's V has none)")
         if self.residual_base:
             if self.variant != "twin_q" or self.imitation.demonstrator != "none":
                 raise ValueError("residual_base needs variant 'twin_q' and no imitation (it starts from the policy)")

@@ -80,7 +80,8 @@ class FastSAC(SAC):
     def hand_gradients(self, batch, noise: torch.Tensor):
         """``twin_q_gradients`` on this agent's networks (compiled when configured; if the
         compiler is unavailable, e.g. no C++ toolchain, it says so once and runs eagerly)."""
-        args = (self.nets, *batch, noise, self.log_alpha, self._target_entropy, self._bc_weight, self.cfg.gamma)
+        args = (self.nets, *batch, noise, self.log_alpha, self._target_entropy, self._bc_weight, self.cfg.gamma,
+                self.cfg.critic_layer_norm)
         try:
             return self._gradients(*args)
         except Exception as exc:  # torch.compile's backends raise assorted errors
@@ -93,7 +94,8 @@ class FastSAC(SAC):
 
 
 def twin_q_gradients(nets: tuple, obs, act, rew, next_obs, done, expert, noise, log_alpha, target_entropy,
-                     bc_weight, gamma: float) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+                     bc_weight, gamma: float, layer_norm: bool = False
+                     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
     """The gradient of ``training.sac.SAC.loss`` written out by hand, as one flat vector in the
     order of ``FastSAC.trained`` (critic weights, critic biases, actor layers, log alpha); plus
     the critic loss, actor loss and entropy.  A pure function of tensors, so torch.compile
@@ -106,7 +108,9 @@ def twin_q_gradients(nets: tuple, obs, act, rew, next_obs, done, expert, noise, 
     dL/du = (alpha 2a - (dQ/da - 2 bc_weight (a - expert)) (1 - a^2)) / B, dL/dmean = dL/du,
     dL/dlog_std = dL/du * std * noise - alpha / B.
     Critics: dL/dQ_e = 2 (Q_e - y) / B for each member.  Temperature:
-    dL/dlog_alpha = -mean(logp + target_entropy).
+    dL/dlog_alpha = -mean(logp + target_entropy).  ``layer_norm`` (SACConfig.critic_layer_norm):
+    each hidden layer n = (z - mean z) r with r = 1 / sqrt(var z + eps) before its ReLU, so
+    dL/dz = r (dL/dn - mean(dL/dn) - n mean(dL/dn n)) over the layer's units.
     """
     actor_w, actor_b, mean_w, mean_b, std_w, std_b, q_w, q_b, target_w, target_b = nets
     b = obs.shape[0]
@@ -127,14 +131,21 @@ def twin_q_gradients(nets: tuple, obs, act, rew, next_obs, done, expert, noise, 
             - 2 * (math.log(2) - u - F.softplus(-2 * u))).sum(-1)
     a_pi, logp_pi = a[:b], logp[:b]
     # target
-    q_next = ensemble_forward(target_w, target_b, torch.cat([next_obs, a[b:]], 1).expand(2, -1, -1)).min(0).values
+    q_next = ensemble_forward(target_w, target_b, torch.cat([next_obs, a[b:]], 1).expand(2, -1, -1),
+                              layer_norm).min(0).values
     y = rew + gamma * (1 - done) * (q_next - alpha * logp[b:])
     # online critics on the data (critic loss) and on (s, pi(s)) (actor loss) in one pass of
     # 2B rows; the weight gradients take the data rows only, the input gradient the pi rows
     x = torch.cat([torch.cat([obs, act], 1), torch.cat([obs, a_pi], 1)]).expand(2, -1, -1)
-    inputs = [x]
+    inputs, normed, rstd = [x], [None], [None]
     for w, v in zip(q_w[:-1], q_b[:-1], strict=True):
-        inputs.append(torch.relu(torch.baddbmm(v, inputs[-1], w)))
+        z = torch.baddbmm(v, inputs[-1], w)
+        if layer_norm:  # F.layer_norm's: biased variance, eps 1e-5
+            r = torch.rsqrt(z.var(-1, unbiased=False, keepdim=True) + 1e-5)
+            z = (z - z.mean(-1, keepdim=True)) * r
+            normed.append(z)
+            rstd.append(r)
+        inputs.append(torch.relu(z))
     q_both = torch.baddbmm(q_b[-1], inputs[-1], q_w[-1]).squeeze(-1)
     err = q_both[:, :b] - y
     q_pi, argmin = q_both[:, b:].min(0)
@@ -147,6 +158,9 @@ def twin_q_gradients(nets: tuple, obs, act, rew, next_obs, done, expert, noise, 
         g = torch.bmm(g, q_w[i].transpose(1, 2))
         if i > 0:
             g = torch.ops.aten.threshold_backward(g, inputs[i], 0)
+            if layer_norm:
+                n = normed[i]
+                g = rstd[i] * (g - g.mean(-1, keepdim=True) - n * (g * n).mean(-1, keepdim=True))
     # actor through the critics' input gradient, the squash and the heads
     d_a = g[:, b:, -ACTION_SIZE:].sum(0) + (2.0 / b) * bc_weight * (a_pi - expert)  # critics' input: [obs | action]
     d_u = d_a * (1 - a_pi * a_pi) + (2.0 / b) * alpha * a_pi
