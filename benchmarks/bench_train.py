@@ -1,5 +1,6 @@
 """SAC gradient updates/s: ours vs stable-baselines3's SAC at the same network sizes and batch,
-in the same run; the same beside one busy core, per torch thread count and OpenMP wait policy
+in the same run; with LayerNorm critics on the hand-written and the autograd update
+(``layer_norm_critics``); the same beside one busy core, per torch thread count and OpenMP wait policy
 (``contention``); the shipped recipe's time to the bar as its training log recorded it
 (``logged_*``: read, not measured); and named recipes trained on the twin to their bar, timed
 (``twin_recipes``: the wall clock from the start of the run, torch's compile included, and the
@@ -12,6 +13,7 @@ the median of ``repeats`` timed blocks of ``updates`` updates (after a warm-up).
 from __future__ import annotations
 
 import csv
+import dataclasses
 import json
 import statistics
 import time
@@ -188,6 +190,10 @@ def run(updates: int = 100, repeats: int = 5, threads: int = 2, with_contention:
         sizes.append({"critic_hidden": list(critic), "batch_size": batch, "updates_per_s": round(o, 1),
                       "sb3_updates_per_s": None if s is None else round(s, 1),
                       "ratio": None if not s else round(o / s, 2)})
+    layer_norm = {}  # --policy sac's critics (SACConfig.critic_layer_norm) on both updates, shipped sizes
+    for path, manual in (("updates_per_s", True), ("autograd_updates_per_s", False)):
+        ln = dataclasses.replace(cfg, critic_layer_norm=True, manual_gradients=manual)
+        layer_norm[path] = round(_ours(ln, *data, updates, repeats), 1)
     out = {
         "benchmark": "train",
         "critic_hidden": list(cfg.critic_hidden), "actor_hidden": list(cfg.actor_hidden),
@@ -196,6 +202,7 @@ def run(updates: int = 100, repeats: int = 5, threads: int = 2, with_contention:
         "updates_per_s": round(ours, 1), "sb3_updates_per_s": None if sb3 is None else round(sb3, 1),
         "ratio": None if not sb3 else round(ours / sb3, 2),
         "other_sizes": sizes,
+        "layer_norm_critics": layer_norm,
     }
     out.update(bar_from_log())
     out["twin_recipes"] = [recipe_on_twin(r, twin_steps, compile) for r in twin_recipes]

@@ -45,7 +45,8 @@ ENV_KEYS = {"benchmark", "physics_dt_s", "control_dt_s", "env_steps_per_s", "vec
 ENV_LAYOUTS = {"inprocess_8", "subproc_2x32", "gymnasium_async_2"}
 TRAIN_KEYS = {"benchmark", "critic_hidden", "actor_hidden", "batch_size", "torch_threads", "compile",
               "transitions", "updates_per_s", "sb3_updates_per_s", "ratio", "other_sizes",
-              "logged_wallclock_to_bar_s", "logged_env_steps_to_bar", "logged_bar_source", "twin_recipes"}
+              "logged_wallclock_to_bar_s", "logged_env_steps_to_bar", "logged_bar_source", "twin_recipes",
+              "layer_norm_critics"}
 TWIN_RECIPE_KEYS = {"recipe", "total_env_steps", "env_steps", "wallclock_s", "bar_env_steps", "bar_wallclock_s",
                     "jsbsim_survived", "jsbsim_mean_distance_m", "jsbsim_median_final_distance_m"}
 TRAIN_SIZE_KEYS = {"critic_hidden", "batch_size", "updates_per_s", "sb3_updates_per_s", "ratio"}
@@ -129,6 +130,8 @@ def test_bench_train(runs):
     assert all(isinstance(n, int) and n > 0 for n in r["critic_hidden"] + r["actor_hidden"])
     assert isinstance(r["logged_bar_source"], str) and (ROOT / r["logged_bar_source"]).exists()
     assert len(r["other_sizes"]) == 3
+    assert set(r["layer_norm_critics"]) == {"updates_per_s", "autograd_updates_per_s"}
+    _positive(r["layer_norm_critics"], ["updates_per_s", "autograd_updates_per_s"])
     (twin,) = r["twin_recipes"]  # the fast recipe, shortened: trained on the twin, judged on JSBSim
     assert set(twin) == TWIN_RECIPE_KEYS and (twin["recipe"], twin["total_env_steps"]) == ("fast", 1600)
     assert twin["env_steps"] >= 1600 and twin["wallclock_s"] > 0 and 0 <= twin["jsbsim_survived"] <= 216
