@@ -405,3 +405,32 @@ def test_the_delay_demonstrator_labels_each_vehicle_with_the_controller_for_its_
               PredictorPidAgent(1, plain).action(obs[3])]
     for i, wrong in enumerate(others):
         assert not np.allclose(got[i], wrong, atol=1e-4), i
+
+
+def test_the_delay_demonstrator_can_label_the_flip_back_without_its_predictor():
+    """``expert_flip_without_predictor``: a vehicle turned over is labelled by the observation PID
+    whatever its drawn delay (upright ones still by their predictor); without it, by the predictor."""
+    from firmware_bridge.pid_agents import ObservationPidAgent, PredictorPidAgent
+    from policy.observation import OBSERVATION_LAYOUT
+    from training.trainer import make_training_envs
+    from training.twin_env import PRIVILEGED_VALUES
+
+    got = {}
+    for flag in (False, True):
+        cfg = SACConfig.from_dict({"recipe": "general", "observation": "history", "simulator": "twin",
+                                   "domain_randomization": "delay", "num_envs": 2,
+                                   "imitation": {"demonstrator": "delay_pid", "expert_flip_without_predictor": flag}})
+        vec = make_training_envs(cfg, seed=5)
+        obs = vec.reset()
+        obs[:, OBSERVATION_LAYOUT["previous_action"]] = 0.5
+        obs[:, OBSERVATION_LAYOUT["action_history"]] = -0.3
+        obs[0, OBSERVATION_LAYOUT["rotation_matrix"]] = (1, 0, 0, 0, -1, 0, 0, 0, -1)  # rolled 180 degrees
+        vec.privileged[:, PRIVILEGED_VALUES.index("action_delay_steps")] = 2
+        im = cfg.imitation
+        plain = ObservationPidAgent(im.demonstrator_gains(), im.expert_position_i, im.expert_collective_i)
+        predictor = PredictorPidAgent(2, plain)
+        got[flag] = ExpertLabels(vec, cfg)(obs)
+        assert np.allclose(got[flag][1], predictor.action(obs[1]), atol=1e-6)  # upright: its predictor
+        want, other = (plain, predictor) if flag else (predictor, plain)
+        assert np.allclose(got[flag][0], want.action(obs[0]), atol=1e-6)
+        assert not np.allclose(got[flag][0], other.action(obs[0]), atol=1e-4)

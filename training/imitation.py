@@ -66,8 +66,8 @@ class DelayPidAgent:
     """'delay_pid': each vehicle labelled by the controller for its own drawn delay and motors
     (the twin's privileged values, which the learner does not see): the observation PID with
     ``expert_fast_gains`` where there is no delay and the motors are fast, with its own gains
-    under a slower motor, and behind the predictor for the drawn delay otherwise.  Its
-    controllers keep no state."""
+    under a slower motor, and behind the predictor for the drawn delay otherwise (with
+    ``expert_flip_without_predictor``, not while turned over).  Its controllers keep no state."""
 
     def __init__(self, vec, im: ImitationConfig):
         from firmware_bridge.pid_agents import ObservationPidAgent, PredictorPidAgent
@@ -78,6 +78,7 @@ class DelayPidAgent:
                                         im.expert_collective_i)
         self.by_delay = [base] + [PredictorPidAgent(d, base) for d in range(1, HISTORY_STEPS + 2)]
         self.fast_max_lag_s = im.expert_fast_max_lag_s
+        self.flip_without_predictor = im.expert_flip_without_predictor
         self.vec = vec
         self._delay = PRIVILEGED_VALUES.index("action_delay_steps")
         self._lag = PRIVILEGED_VALUES.index("motor_time_constant_s")
@@ -90,6 +91,9 @@ class DelayPidAgent:
         out = np.empty((obs.shape[0], 4), dtype=np.float32)
         for i, o in enumerate(obs):
             delay = int(round(float(priv[i, self._delay])))
+            if self.flip_without_predictor and o[BODY_Z_DOWN] < 0.0:
+                out[i] = self.by_delay[0].action(o)
+                continue
             fast = delay == 0 and priv[i, self._lag] <= self.fast_max_lag_s
             out[i] = (self.fast if fast else self.by_delay[delay]).action(o)
         return out

@@ -65,6 +65,11 @@ class ImitationConfig:
     crashes under a delay or a 30 ms motor lag); {} = the same gains everywhere."""
     expert_fast_max_lag_s: float = 0.01
     """'delay_pid': the slowest motor time constant (s) ``expert_fast_gains`` are flown with."""
+    expert_flip_without_predictor: bool = False
+    """'delay_pid': states turned over (body z axis above the horizon) labelled by the observation
+    PID whatever the drawn delay.  The flip back is full torque and least collective, which the
+    predictors label differently from one delay to the next; a clone that must tell the delay
+    in those rare states learned their average and fell (the dA clone: no upside-down recovery)."""
     expert_position_i: tuple[float, ...] = (1.0, 1.0, 0.0)
     """'observation_pid': the velocity command per m*s of the observation's position-error
     integral (north, east, down): its I term, which removes a steady offset under model error."""
