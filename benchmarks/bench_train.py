@@ -191,9 +191,9 @@ def run(updates: int = 100, repeats: int = 5, threads: int = 2, with_contention:
                       "sb3_updates_per_s": None if s is None else round(s, 1),
                       "ratio": None if not s else round(o / s, 2)})
     layer_norm = {}  # --policy sac's critics (SACConfig.critic_layer_norm) on both updates, shipped sizes
-    for path, manual in (("updates_per_s", True), ("autograd_updates_per_s", False)):
+    for key, manual in (("updates_per_s", True), ("autograd_updates_per_s", False)):
         ln = dataclasses.replace(cfg, critic_layer_norm=True, manual_gradients=manual)
-        layer_norm[path] = round(_ours(ln, *data, updates, repeats), 1)
+        layer_norm[key] = round(_ours(ln, *data, updates, repeats), 1)
     out = {
         "benchmark": "train",
         "critic_hidden": list(cfg.critic_hidden), "actor_hidden": list(cfg.actor_hidden),

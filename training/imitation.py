@@ -92,10 +92,12 @@ class DelayPidAgent:
         for i, o in enumerate(obs):
             delay = int(round(float(priv[i, self._delay])))
             if self.flip_without_predictor and o[BODY_Z_DOWN] < 0.0:
-                out[i] = self.by_delay[0].action(o)
-                continue
-            fast = delay == 0 and priv[i, self._lag] <= self.fast_max_lag_s
-            out[i] = (self.fast if fast else self.by_delay[delay]).action(o)
+                controller = self.by_delay[0]
+            elif delay == 0 and priv[i, self._lag] <= self.fast_max_lag_s:
+                controller = self.fast
+            else:
+                controller = self.by_delay[delay]
+            out[i] = controller.action(o)
         return out
 
 
