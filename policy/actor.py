@@ -21,7 +21,13 @@ GENERAL_WEIGHTS = PAPER_WEIGHTS.parent / "general" / PAPER_WEIGHTS.name
 """The general-observation policy of the 'general' recipe (the whole envelope, yaw, moving targets)."""
 SAC_WEIGHTS = PAPER_WEIGHTS.parent / "sac" / PAPER_WEIGHTS.name
 """Residual SAC on the general policy (issue #23): the first SAC phase that improves its start."""
-DEFAULT_WEIGHTS = GENERAL_WEIGHTS
+DELAY_CLONE_WEIGHTS = PAPER_WEIGHTS.parent / "delay_clone" / PAPER_WEIGHTS.name
+"""The DAgger clone of the delay demonstrator (each vehicle labelled by the predictor PID for its
+own drawn action delay): the start of the 'delay' policy."""
+DELAY_WEIGHTS = PAPER_WEIGHTS.parent / "delay" / PAPER_WEIGHTS.name
+"""Residual SAC on the delay clone (issue #23): flies through 100 ms of action delay, which no
+PID here survives; policy/weights/delay/TRAINING.md."""
+DEFAULT_WEIGHTS = DELAY_WEIGHTS
 """What ``--policy default`` flies."""
 
 
@@ -116,12 +122,23 @@ def trained_by(metadata: dict) -> str:
     return f"SAC from scratch, {steps} env steps (recipe {config.get('recipe')!r})"
 
 
-SHIPPED = {"default": DEFAULT_WEIGHTS, "general": GENERAL_WEIGHTS, "paper": PAPER_WEIGHTS,
+SHIPPED = {"default": DEFAULT_WEIGHTS, "delay": DELAY_WEIGHTS, "delay_clone": DELAY_CLONE_WEIGHTS,
+           "clone": GENERAL_WEIGHTS, "general": GENERAL_WEIGHTS, "paper": PAPER_WEIGHTS,
            "wide": PAPER_WEIGHTS.parent / "wide" / PAPER_WEIGHTS.name, "sac": SAC_WEIGHTS}
-"""Named shipped policies: 'general' (the default) the general-observation policy of the
-'general' recipe; 'paper' the paper-observation policy (the reproduction); 'wide' the
-paper-observation policy of the 'wide' recipe; 'sac' residual SAC on 'general' with LayerNorm
-critics (the 'history' observation; policy/weights/sac/TRAINING.md)."""
+"""Named shipped policies: 'delay' (the default) residual SAC on 'delay_clone', the clone of the
+delay demonstrator (both the 'history' observation); 'clone' (also 'general', the default
+before issue #23) the DAgger clone of the best classical controller, the 'general' recipe's
+policy; 'sac' residual SAC on 'clone' with LayerNorm critics (the 'history' observation;
+policy/weights/sac/TRAINING.md); 'paper' the paper-observation policy (the reproduction);
+'wide' the paper-observation policy of the 'wide' recipe."""
+
+
+def shipped_names() -> str:
+    """The shipped names for a CLI's help, aliases together: 'default = delay, delay_clone, ...'."""
+    by_path: dict[Path, list[str]] = {}
+    for name, path in SHIPPED.items():
+        by_path.setdefault(path, []).append(name)
+    return ", ".join(" = ".join(names) for names in by_path.values())
 
 
 def load_actor(spec: str | Path) -> NumpyActor:

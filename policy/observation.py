@@ -267,7 +267,7 @@ class BatchObservationBuilder:
             self._pending_integral[index] = pending
             obs[:, _L["position_error_integral"]] = pending
             if self._history:
-                obs[:, _L["action_history"]] = self.history[index].reshape(k, -1)
+                obs[:, _L["action_history"]] = self.history[index].reshape(k, HISTORY_STEPS * 4)  # k may be 0
         return obs
 
     def applied(self, index, actions) -> None:

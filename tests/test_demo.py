@@ -32,7 +32,7 @@ def test_demo_flies_with_the_companion_and_writes_a_recording_that_reads_back(de
     assert result["landed"] and result["goto_error_m"] < 0.1
     assert result["controller"] == "companion" and result["mode_after_takeoff"] == "AUTO.LOITER"
     assert result["companion_alive"] and not result["failsafe"]
-    assert result["trained_by"] == load_actor("default").trained_by and "DAgger" in result["trained_by"]
+    assert result["trained_by"] == load_actor("default").trained_by and "residual SAC" in result["trained_by"]
     for name in ("flight.rrd", "flight.tlog", "flight.png", "flight.ulg"):
         assert (out / name).stat().st_size > 1000
     from pyulog import ULog  # the demo's flight as PX4's tools read it

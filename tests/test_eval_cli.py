@@ -6,11 +6,14 @@ from __future__ import annotations
 import json
 import subprocess
 
-from policy.actor import DEFAULT_WEIGHTS
+from policy.actor import DEFAULT_WEIGHTS, GENERAL_WEIGHTS
 from tests.sitl import ROOT, UAV
 from training.report import bars_table
 
-SHIPPED_EVAL = DEFAULT_WEIGHTS.parent / "eval.json"
+SHIPPED_EVAL = GENERAL_WEIGHTS.parent / "eval.json"
+"""The clone's evaluation (the default before issue #23), beside the PIDs of its day."""
+DEFAULT_EVAL = DEFAULT_WEIGHTS.parent / "eval.json"
+"""The default's ('delay'), beside the best classical controller and the firmware PID of the same run."""
 
 
 def _uav(*args: str) -> subprocess.CompletedProcess:
@@ -31,6 +34,20 @@ def test_the_bars_of_the_shipped_evaluation_are_the_ones_the_results_page_claims
     assert rows["default"].endswith("| 8/9 |") and rows["pid"].endswith("| 9/9 |")
     assert rows["pid (first gains)"].endswith("| 7/9 |")
     fast = "0.111 / 0.391 / 0.367 m"  # the 1.5 m/s paths
+    assert fast in rows["default"] and fast in (ROOT / "docs" / "results.md").read_text()
+    assert "the 'pid' entry of these files" in r.stdout
+
+
+def test_the_bars_of_the_default_are_the_ones_the_results_page_claims():
+    r = _uav("bars", str(DEFAULT_EVAL))
+    assert r.returncode == 0, r.stderr
+    rows = {line.split(" | ")[0].strip("| "): line for line in r.stdout.splitlines() if line.startswith("| ")}
+    assert set(rows) >= {"default", "best-classical", "pid"}
+    # the retuned firmware PID is the closest on the 1.5 m/s line and sine: neither the default nor
+    # the best classical controller meets issue #11's "1.5 m/s <= the PID's"
+    assert rows["default"].endswith("| 8/9 |") and rows["best-classical"].endswith("| 8/9 |")
+    assert rows["pid"].endswith("| 9/9 |")
+    fast = "0.128 / 0.364 / 0.357 m"  # the default's 1.5 m/s paths
     assert fast in rows["default"] and fast in (ROOT / "docs" / "results.md").read_text()
     assert "the 'pid' entry of these files" in r.stdout
 

@@ -27,7 +27,7 @@ from policy.observation import (
 )
 from tests.sitl import ROOT, UAV, env_rollout, offboard_flight
 
-POLICIES = ("default", "paper", "wide")
+POLICIES = ("default", "clone", "paper", "wide")
 PARITY_TOL = 1e-5
 """Max abs action difference allowed between an export and the numpy actor."""
 N_OBS = 10_000
@@ -161,7 +161,13 @@ def test_c_acts_as_the_numpy_actor_across_the_envelope(exports, name, tmp_path):
 def test_onnx_carries_layout_action_map_motor_order_and_provenance(exports):
     import onnx
 
-    actor, onnx_path, _ = exports["default"]
+    default, default_onnx, _ = exports["default"]
+    props = {p.key: p.value for p in onnx.load(str(default_onnx)).metadata_props}
+    assert props["observation_layout"] == "history" and int(props["observation_size"]) == default.obs_size == 46
+    from policy.export import load_onnx_actor
+
+    assert load_onnx_actor(default_onnx).trained_by == default.trained_by and "residual SAC" in default.trained_by
+    actor, onnx_path, _ = exports["clone"]
     model = onnx.load(str(onnx_path))
     props = {p.key: p.value for p in model.metadata_props}
     assert props["observation_layout"] == "general"
@@ -170,8 +176,6 @@ def test_onnx_carries_layout_action_map_motor_order_and_provenance(exports):
     assert json.loads(props["observation_parts"]) == {k: [s.start, s.stop] for k, s in OBSERVATION_LAYOUT.items()
                                                       if s.stop <= 30}  # its layout's parts, not 'history''s
     assert "action_history" in OBSERVATION_LAYOUT
-    from policy.export import load_onnx_actor
-
     assert load_onnx_actor(onnx_path).trained_by == actor.trained_by and "no SAC step" in actor.trained_by
     assert props["motor_order"] == ", ".join(f"{i} {m}" for i, m in enumerate(MOTOR_NAMES))
     assert "(action + 1) * 50" in props["action_map"]

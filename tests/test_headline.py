@@ -9,7 +9,7 @@ import json
 
 import pytest
 
-from policy.actor import DEFAULT_WEIGHTS, PAPER_WEIGHTS, load_actor
+from policy.actor import DEFAULT_WEIGHTS, GENERAL_WEIGHTS, PAPER_WEIGHTS, load_actor
 from tests.sitl import ROOT
 from training.evaluate import PolicyAgent, robustness
 
@@ -34,10 +34,10 @@ def test_the_paper_policy_meets_its_documented_robustness_figures():
 
 
 def test_the_default_policy_meets_the_robustness_figures_its_training_recorded():
-    """The default (general) policy's file records its validation figures at the checkpoint it
-    is, and its evaluation (``eval.json`` beside it, every protocol) the same 216 starts; flown
-    here through them they come out the same."""
-    documented = json.loads(DEFAULT_WEIGHTS.with_suffix(".json").read_text())["eval"]
+    """The default ('delay') policy's file records its figures on JSBSim at the checkpoint it is,
+    and its evaluation (``eval.json`` beside it, every protocol) the same 216 starts; flown here
+    through them they come out the same."""
+    documented = json.loads(DEFAULT_WEIGHTS.with_suffix(".json").read_text())["eval_jsbsim"]
     evaluated = json.loads((DEFAULT_WEIGHTS.parent / "eval.json").read_text())["default"]["robustness"]
     assert evaluated["mean_distance_m"] == pytest.approx(documented["mean_distance_m"], abs=1e-6)
     _quoted_everywhere(evaluated["mean_distance_m"])
@@ -45,16 +45,32 @@ def test_the_default_policy_meets_the_robustness_figures_its_training_recorded()
     summary, _ = robustness(PolicyAgent(load_actor("default")))
     assert summary["survived"] == documented["survived"] == evaluated["survived"] == 216
     assert summary["mean_distance_m"] == pytest.approx(documented["mean_distance_m"], rel=0.01)
-    assert summary["median_final_distance_m"] == pytest.approx(documented["median_final_distance_m"], rel=0.01)
+    assert summary["median_final_distance_m"] <= 0.005
+
+
+def test_the_default_flies_through_a_100_ms_delay_that_the_best_classical_controller_does_not():
+    """Issue #23's headline: with every command applied two control steps (100 ms) late the
+    default survives the 216 starts close to the target, and the best classical controller (the
+    teacher of its clone) falls from every one; its figures are those its evaluation recorded."""
+    from firmware_bridge.pid_agents import best_classical_agent
+    from training.evaluate import model_error
+
+    default = model_error(PolicyAgent(load_actor("default")), names=["delay 2 steps"])["delay 2 steps"]
+    classical = model_error(best_classical_agent(), names=["delay 2 steps"])["delay 2 steps"]
+    assert default["survived"] >= 205 and default["mean_distance_m"] <= 0.35
+    assert classical["survived"] == 0
+    recorded = json.loads((DEFAULT_WEIGHTS.parent / "eval.json").read_text())["default"]["model_error"]
+    assert default["mean_distance_m"] == pytest.approx(recorded["delay 2 steps"]["mean_distance_m"], abs=1e-6)
+    _quoted_everywhere(default["mean_distance_m"])
 
 
 def test_the_sac_policy_meets_its_recorded_figures_and_beats_its_start():
-    """'sac' is residual SAC on the general policy (its frozen start): flown here through the 216
+    """'sac' is residual SAC on the general policy ('clone', its frozen start): flown here through the 216
     starts it comes out as its training recorded, and closer to the target than its start."""
     from policy.actor import SAC_WEIGHTS
 
     documented = json.loads(SAC_WEIGHTS.with_suffix(".json").read_text())["eval_jsbsim"]
-    start = json.loads(DEFAULT_WEIGHTS.with_suffix(".json").read_text())["eval"]
+    start = json.loads(GENERAL_WEIGHTS.with_suffix(".json").read_text())["eval"]
     _quoted_everywhere(documented["mean_distance_m"])
     actor = load_actor("sac")
     assert actor.observation == "history" and actor.trained_by.startswith("residual SAC on the frozen")

@@ -219,7 +219,7 @@ def test_shipped_policy_loads_without_the_training_code():
             "print('training' in sys.modules, 'torch' in sys.modules)")
     r = subprocess.run([UAV[0], "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=60)
     assert r.returncode == 0, r.stderr
-    assert r.stdout.split() == ["30", "(4,)", "22", "(4,)", "False", "False"]
+    assert r.stdout.split() == ["46", "(4,)", "22", "(4,)", "False", "False"]
     meta = json.loads((ROOT / "policy" / "weights" / "sac_ardrone.json").read_text())
     assert meta["config"]["seed"] == 1 and meta["eval"]["survived"] == 216
     meta = json.loads((ROOT / "policy" / "weights" / "general" / "sac_ardrone.json").read_text())
@@ -389,8 +389,8 @@ def test_residual_sac_starts_as_its_base_keeps_it_and_trains_only_the_branch(man
     the branch, and the trained actor is one plain network (it saves, loads and exports as any)."""
     from policy.actor import load_actor
 
-    base = load_actor("default")
-    cfg = SACConfig.from_dict({**TINY, "simulator": "twin", "observation": "history", "residual_base": "default",
+    base = load_actor("clone")
+    cfg = SACConfig.from_dict({**TINY, "simulator": "twin", "observation": "history", "residual_base": "clone",
                                "manual_gradients": manual})
     agent = make_agent(cfg)
     obs = np.random.default_rng(0).normal(size=(64, 46)).astype(np.float32)
@@ -413,9 +413,9 @@ def test_residual_sac_starts_as_its_base_keeps_it_and_trains_only_the_branch(man
     assert [w.shape for w, _ in trained.layers] == [(46, 256 + 16), (256 + 16, 256 + 16), (256 + 16, 4)]
     assert np.abs(trained.act_batch(obs) - base.act_batch(obs[:, :30])).max() > 1e-4  # the branch acts
     with pytest.raises(ValueError, match="residual_base has 2 hidden layers"):
-        SACConfig.from_dict({**TINY, "actor_hidden": [16], "observation": "history", "residual_base": "default"})
+        SACConfig.from_dict({**TINY, "actor_hidden": [16], "observation": "history", "residual_base": "clone"})
     with pytest.raises(ValueError, match="not a prefix"):
-        SACConfig.from_dict({**TINY, "observation": "paper", "residual_base": "default"})
+        SACConfig.from_dict({**TINY, "observation": "paper", "residual_base": "clone"})
     with pytest.raises(ValueError, match="residual_base: policy not found"):
         SACConfig.from_dict({**TINY, "residual_base": "/nonexistent.npz"})
 
@@ -423,7 +423,8 @@ def test_residual_sac_starts_as_its_base_keeps_it_and_trains_only_the_branch(man
 def test_each_saved_actor_says_what_trained_it(tmp_path):
     """Issue #23 item 6: a run's saved actor records its imitation and SAC env steps and says in one
     line what trained it (the companion prints it, the demo's JSON carries it); the shipped default
-    says it is a DAgger clone with no SAC step, the paper's policy SAC from scratch."""
+    says it is residual SAC on the delay clone and names the clone's DAgger, the clone says it has no
+    SAC step, the paper's policy SAC from scratch; the run's last actor is saved beside its best."""
     from policy.actor import load_actor
     from training.trainer import train, trained_by
 
@@ -431,10 +432,22 @@ def test_each_saved_actor_says_what_trained_it(tmp_path):
     saved = load_actor(str(tmp_path / "best_actor.npz"))
     assert saved.metadata["imitation_env_steps"] == 0 and saved.metadata["sac_env_steps"] == saved.metadata["env_steps"]
     assert saved.trained_by == f"SAC from scratch, {saved.metadata['env_steps']} env steps" and state.env_steps == 1600
+    last = load_actor(str(tmp_path / "final_actor.npz"))
+    assert last.metadata["env_steps"] == 1600 and last.trained_by == "SAC from scratch, 1600 env steps"
+    assert last.metadata["eval"] == state.last_eval  # the last evaluation ran at the last step
+    from training.trainer import final_actor
+
+    again = final_actor(tmp_path)  # the same actor read off the checkpoint
+    assert all(np.array_equal(w1, w2) for (w1, _), (w2, _) in zip(again.layers, last.layers, strict=True))
     general = SACConfig.from_dict({"recipe": "general"})
     assert trained_by(general, 320_000, 0).endswith("from the observation_pid demonstrator, no SAC step")
     assert trained_by(general, 320_000, 80_000).endswith("then SAC for 80000 env steps")
-    residual = SACConfig.from_dict({**TINY, "observation": "history", "residual_base": "default", "residual_anchor": 5})
-    assert trained_by(residual, 0, 1600) == "residual SAC on the frozen 'default', 1600 env steps (anchor 5)"
-    assert "DAgger" in load_actor("default").trained_by and "no SAC step" in load_actor("default").trained_by
+    residual = SACConfig.from_dict({**TINY, "observation": "history", "residual_base": "clone", "residual_anchor": 5})
+    assert trained_by(residual, 0, 1600) == (
+        "residual SAC on the frozen 'clone' (DAgger (8 rounds, 320000 env steps) from the observation_pid "
+        "demonstrator, no SAC step), 1600 env steps (anchor 5)")
+    assert load_actor("default").trained_by == (
+        "residual SAC on the frozen 'delay_clone' (DAgger (8 rounds, 320000 env steps) from the delay_pid "
+        "demonstrator, no SAC step), 200000 env steps (anchor 10)")
+    assert "no SAC step" in load_actor("clone").trained_by and "no SAC step" in load_actor("delay_clone").trained_by
     assert load_actor("paper").trained_by.startswith("SAC from scratch")

@@ -41,7 +41,7 @@ def _history_actor(path):
     from training.sac import residual_actor
 
     torch.manual_seed(0)
-    actor, _ = residual_actor(load_actor("default"), (16, 16), 46, -2.0)
+    actor, _ = residual_actor(load_actor("clone"), (16, 16), 46, -2.0)
     with torch.no_grad():
         actor.mean.weight[:, 256:] = 0.02 * torch.randn(4, 16)
         actor.net[0].weight[256:, 30:] *= 5.0  # the branch leans on the history

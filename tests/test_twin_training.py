@@ -209,13 +209,13 @@ def test_residual_anchor_labels_each_stored_state_with_the_base_policys_action(t
     base's action in its state as the anchor's label (the actor's loss reads it as the BC tests pin)."""
     import torch
 
-    cfg = SACConfig.from_dict({**TINY, "simulator": "twin", "observation": "history", "residual_base": "default",
+    cfg = SACConfig.from_dict({**TINY, "simulator": "twin", "observation": "history", "residual_base": "clone",
                                "residual_anchor": 2.5, "domain_randomization": "delay"})
     state = train(cfg, tmp_path, progress=False, log_fn=lambda m: None)
     assert state.env_steps == cfg.total_env_steps
     ck = torch.load(tmp_path / "checkpoint.pt", weights_only=False)
     obs, labels = ck["buffer"]["obs"].numpy(), ck["buffer"]["expert"].numpy()
-    base = load_actor("default")
+    base = load_actor("clone")
     n = len(obs)
     assert n == cfg.total_env_steps
     assert np.abs(labels - base.act_batch(obs[:, :30])).max() < 1e-5 and np.abs(labels).max() > 0.01

@@ -24,7 +24,7 @@ import numpy as np
 import torch
 
 from flightsim.constants import ACTION_SIZE, MOTOR_NAMES
-from policy.actor import load_actor
+from policy.actor import NumpyActor, actor_from_state_dict, load_actor
 from policy.observation import OBSERVATION_VERSIONS, observation_size
 from training.imitation import ExpertLabels, anchor_weight, imitate_expert
 from training.sac import ReplayBuffer
@@ -125,7 +125,8 @@ def validation_score(ev: dict) -> tuple[float, float]:
 
 def train(cfg: SACConfig, run_dir: Path, resume: bool = False, progress: bool = True,
           log_fn=None, on_eval=None) -> RunState:
-    """Train; writes config.json, metrics.csv, learning_curve.png, checkpoint.pt, best_actor.npz.
+    """Train; writes config.json, metrics.csv, learning_curve.png, checkpoint.pt, best_actor.npz
+    and final_actor.npz (the last actor, :func:`final_actor`).
 
     ``on_eval(metrics)`` is called after each periodic evaluation with that evaluation's figures
     (env steps, wall clock, survived, distances, best, bar) — how a sweep reports a trial."""
@@ -307,6 +308,7 @@ def train(cfg: SACConfig, run_dir: Path, resume: bool = False, progress: bool = 
         if in_main:
             signal.signal(signal.SIGTERM, old)
     save_checkpoint()
+    agent.numpy_actor(_final_provenance(cfg, state)).save(run_dir / "final_actor.npz")
     if cfg.simulator != "jsbsim" and (run_dir / "best_actor.npz").exists():
         judge_on_jsbsim(cfg, run_dir, state, log_fn or print)
     return state
@@ -354,6 +356,27 @@ class _SeededTwin:
         self.env.general_task_share = share
 
 
+def final_actor(run_dir: Path) -> NumpyActor:
+    """The run's last actor (``checkpoint.pt``) with the provenance ``best_actor.npz`` carries.
+
+    The trainer keeps the best actor by validation; the last one can be the better one on rows
+    the validation does not fly (issue #23's delay and moving-target rows). Its ``eval`` is the
+    run's last periodic evaluation when that evaluation was of this actor (the run reached its
+    ``total_env_steps``), else absent."""
+    run_dir = Path(run_dir)
+    ckpt = load_checkpoint(run_dir / "checkpoint.pt")
+    cfg = SACConfig.from_dict(ckpt["config"])
+    state = RunState(**ckpt["run_state"])
+    return actor_from_state_dict(ckpt["agent"]["actor"], _final_provenance(cfg, state))
+
+
+def _final_provenance(cfg: SACConfig, state: RunState) -> dict:
+    provenance = _provenance(cfg, state, state.last_eval)
+    if state.env_steps < cfg.total_env_steps or not state.last_eval:
+        provenance.pop("eval")  # the last evaluation was of an earlier actor
+    return provenance
+
+
 def judge_on_jsbsim(cfg: SACConfig, run_dir: Path, state: RunState, log) -> dict:
     """A twin run's best actor on JSBSim, the reference (the same evaluation as its periodic
     one): into jsbsim_eval.json, the RunState and the log, beside the twin's figures."""
@@ -392,12 +415,23 @@ def trained_by(cfg: SACConfig, imitation_env_steps: int, sac_env_steps: int) -> 
     im = cfg.imitation
     if cfg.residual_base:
         start = f"residual SAC on the frozen {cfg.residual_base!r}"
+        base = _trained_by_of(cfg.residual_base)
+        start += f" ({base})" if base else ""
         anchor = f" (anchor {cfg.residual_anchor:g})" if cfg.residual_anchor else ""
         return f"{start}, {sac_env_steps} env steps{anchor}"
     if im.demonstrator != "none":
         clone = f"DAgger ({im.rounds} rounds, {imitation_env_steps} env steps) from the {im.demonstrator} demonstrator"
         return clone + (f", then SAC for {sac_env_steps} env steps" if sac_env_steps else ", no SAC step")
     return f"SAC from scratch, {sac_env_steps} env steps"
+
+
+def _trained_by_of(policy: str) -> str | None:
+    """What trained a residual base, as its own record says (None when it has no record)."""
+    try:
+        line = load_actor(policy).trained_by
+    except (FileNotFoundError, ValueError):
+        return None
+    return None if line.startswith("unknown") else line
 
 
 def plot_learning_curve(metrics_csv: Path, out: Path) -> None:

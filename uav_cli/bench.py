@@ -8,7 +8,7 @@ from pathlib import Path
 
 import typer
 
-from uav_cli.common import SPEED_FACTOR_HELP, parse_speed_factor, usage_error, write_json
+from uav_cli.common import SHIPPED_NAMES, SPEED_FACTOR_HELP, parse_speed_factor, usage_error, write_json
 
 app = typer.Typer(help="Benchmarks (each prints one JSON line on stdout).", no_args_is_help=True)
 JSON_HELP = "also write the result to this JSON file"
@@ -66,7 +66,7 @@ def bench_loop(json_path: Path = typer.Option(None, "--json", help=JSON_HELP),
                window: float = typer.Option(3.0, min=0.01, help="seconds per timed window"),
                repeats: int = typer.Option(3, min=1, help="timed windows (median reported)"),
                policy: str = typer.Option("default", "--policy", help="the learned companion's policy: a shipped one "
-                                          "(default = general, paper, wide, sac) or a .npz/.pt file")) -> None:
+                                          f"({SHIPPED_NAMES}) or a .npz/.pt file")) -> None:
     """The MAVLink loop: lockstep steps/s (minimal and policy companion), real-time latency, inference."""
     from benchmarks.bench_loop import run
 

@@ -9,6 +9,8 @@ from typing import NoReturn
 
 import typer
 
+from policy.actor import shipped_names
+
 
 def usage_error(msg: str) -> NoReturn:
     """A wrong argument: one line on stderr, exit 2 (as click's own usage errors)."""
@@ -67,6 +69,9 @@ def parse_model_options(text: str | None):
     except (json.JSONDecodeError, ValueError, TypeError) as exc:
         usage_error(f"bad --model-options: {exc}")
 
+
+SHIPPED_NAMES = shipped_names()
+"""The shipped policies' names for a --policy help (policy.actor.SHIPPED)."""
 
 SPEED_FACTOR_HELP = ("lockstep pace: N times real time (PX4's PX4_SIM_SPEED_FACTOR; 1 = real time, for flying "
                      "by hand) or 'max' (as fast as the loop answers: the demo, tests and benchmarks)")

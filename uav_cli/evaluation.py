@@ -11,7 +11,7 @@ from pathlib import Path
 
 import typer
 
-from uav_cli.common import usage_error, write_json
+from uav_cli.common import SHIPPED_NAMES, usage_error, write_json
 
 app = typer.Typer(help="Evaluate policies and the PID: the paper's protocols and ours.", no_args_is_help=True)
 
@@ -43,7 +43,7 @@ def _agent(name: str):
 
 def _protocol_command(protocol: Protocol):
     def command(
-        policy: str = typer.Option(None, "--policy", help="a shipped policy (default = general, paper, wide, sac) "
+        policy: str = typer.Option(None, "--policy", help=f"a shipped policy ({SHIPPED_NAMES}) "
                                                            "or a checkpoint/weights path"),
         controller: str = typer.Option(None, "--controller", help="a classical controller alone: best-classical "
                                                                    "(the best we have), pid (the firmware's) or "
@@ -155,7 +155,7 @@ def all_cmd(
     out: Path = typer.Argument(..., help="the JSON file to write: one entry per policy, every protocol's summary"),
     policies: list[str] = typer.Argument(None, help="shipped names, weights/checkpoint paths, 'best-classical' "
                                                     "(the best classical controller) or 'pid' (the firmware's "
-                                                    "cascaded PID) [default: general best-classical pid]"),
+                                                    "cascaded PID) [default: default best-classical pid]"),
     only: list[str] = typer.Option(None, "--only", help="run only this protocol (repeatable): robustness, "
                                                         "envelope, model-error, trajectories, yaw-step, recovery"),
     episodes: int = typer.Option(1000, help="envelope: seeded random starts"),
@@ -172,7 +172,7 @@ def all_cmd(
         usage_error(f"unknown protocol {unknown[0]!r}; valid: " + ", ".join(p.replace("_", "-") for p in PROTOCOLS))
     if episodes < 1:
         usage_error(f"--episodes must be >= 1, got {episodes}")
-    names = list(dict.fromkeys(policies or ["general", "best-classical", "pid"]))
+    names = list(dict.fromkeys(policies or ["default", "best-classical", "pid"]))
     agents = {name: _agent(name) for name in names}  # every name checked before anything flies
     from training.evaluate import every_protocol
 

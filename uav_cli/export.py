@@ -6,7 +6,7 @@ from pathlib import Path
 
 import typer
 
-from uav_cli.common import refuse, usage_error
+from uav_cli.common import SHIPPED_NAMES, refuse, usage_error
 
 app = typer.Typer()
 
@@ -14,7 +14,7 @@ app = typer.Typer()
 @app.command("export")
 def export_cmd(
     out: Path = typer.Argument(..., help="the file to write: FILE.onnx, or FILE.c (FILE.h is written beside it)"),
-    policy: str = typer.Option("default", "--policy", help="a shipped policy (default = general, paper, wide, sac) or "
+    policy: str = typer.Option("default", "--policy", help=f"a shipped policy ({SHIPPED_NAMES}) or "
                                                           "a weights/checkpoint path"),
     fmt: str = typer.Option(None, "--format", help="onnx or c (default: from OUT's suffix)"),
 ) -> None:

@@ -6,6 +6,7 @@ import typer
 
 from mavlink_links.ids import DEFAULT_API_PORT, DEFAULT_GCS_PORT, DEFAULT_HIL_PORT
 from uav_cli.common import (
+    SHIPPED_NAMES,
     SPEED_FACTOR_HELP,
     check_udp_ports_free,
     parse_model_options,
@@ -134,7 +135,7 @@ def sim_cmd(
 @app.command("companion")
 def companion_cmd(
     policy: str = typer.Option("default", "--policy",
-                               help="a shipped policy (default = general, paper, wide, sac), a weights/checkpoint "
+                               help=f"a shipped policy ({SHIPPED_NAMES}), a weights/checkpoint "
                                     "path, or an actor exported by `uav export` (FILE.onnx)"),
     port: int = typer.Option(DEFAULT_API_PORT, help="the API port the vehicle sends to (the companion listens)"),
     signing_key: str = typer.Option(None, "--signing-key", help="MAVLink 2 signing passphrase"),
