@@ -52,6 +52,10 @@ def test_the_batched_observation_is_the_single_builders_row_by_row(layout):
             batch.reset([1, 5])
             singles[1].reset()
             singles[5].reset()
+    none = np.arange(0)  # a step on which no vehicle of the batch flies (the twin's lockstep parity has them)
+    states = (np.empty((0, m)) for m in (3, 3, 9, 3, 3))
+    empty = batch.observe(none, *states, np.empty(0), np.empty((0, 3)), np.empty(0))
+    assert empty.shape == (0, batch.size)
 
 
 def test_every_reward_takes_arrays_and_gives_the_scalar_figures():
