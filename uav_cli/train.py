@@ -61,6 +61,7 @@ def train_cmd(
         state = train(cfg, run_dir, resume=resume, progress=progress)
     except (FileNotFoundError, ValueError) as exc:
         usage_error(str(exc))
-    typer.echo(f"done: {state.env_steps} env steps, {state.wallclock_s:.0f} s; best actor: {run_dir}/best_actor.npz")
+    typer.echo(f"done: {state.env_steps} env steps, {state.wallclock_s:.0f} s; best actor: {run_dir}/best_actor.npz, "
+               f"last actor: {run_dir}/final_actor.npz")
     if state.bar_env_steps is not None:
         typer.echo(f"bar met at {state.bar_env_steps} env steps, {state.bar_wallclock_s:.0f} s")
