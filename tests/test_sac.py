@@ -5,6 +5,7 @@ from __future__ import annotations
 import csv
 import dataclasses
 import json
+import math
 import os
 import signal
 import subprocess
@@ -226,16 +227,18 @@ def test_shipped_policy_loads_without_the_training_code():
     assert meta["config"]["recipe"] == "general" and meta["config"]["seed"] == 3 and meta["eval"]["survived"] == 216
 
 
-@pytest.mark.parametrize("autotune,critic,actor,bc_weight,privileged,layer_norm", [
-    (True, [48, 40], [24, 16], 0.0, False, False), (False, [48, 40], [24, 16], 0.0, False, False),
-    (True, [32, 32, 24], [16, 16, 8], 0.0, False, False), (True, [48, 40], [24, 16], 0.7, False, False),
-    (True, [48, 40], [24, 16], 0.7, True, False), (True, [48, 40], [24, 16], 0.0, False, True),
-    (True, [32, 32, 24], [16, 16, 8], 0.7, True, True)])
-def test_hand_written_gradients_equal_autograd_of_the_loss(autotune, critic, actor, bc_weight, privileged, layer_norm):
+@pytest.mark.parametrize("autotune,critic,actor,bc_weight,privileged,layer_norm,radius", [
+    (True, [48, 40], [24, 16], 0.0, False, False, 0), (False, [48, 40], [24, 16], 0.0, False, False, 0),
+    (True, [32, 32, 24], [16, 16, 8], 0.0, False, False, 0), (True, [48, 40], [24, 16], 0.7, False, False, 0),
+    (True, [48, 40], [24, 16], 0.7, True, False, 0), (True, [48, 40], [24, 16], 0.0, False, True, 0),
+    (True, [32, 32, 24], [16, 16, 8], 0.7, True, True, 0), (True, [48, 40], [24, 16], 5.0, True, True, 1.5)])
+def test_hand_written_gradients_equal_autograd_of_the_loss(autotune, critic, actor, bc_weight, privileged, layer_norm,
+                                                           radius):
     """The fast path's gradients are those of the readable loss (``SAC.loss``), the
-    behaviour-cloning anchor, the asymmetric critic (privileged columns) and LayerNorm critics included."""
+    behaviour-cloning anchor (also gated by the distance to the target), the asymmetric critic
+    (privileged columns) and LayerNorm critics included."""
     cfg = SACConfig.from_dict({**TINY, "critic_hidden": critic, "actor_hidden": actor, "autotune_alpha": autotune,
-                               "critic_layer_norm": layer_norm,
+                               "critic_layer_norm": layer_norm, "anchor_radius_m": radius,
                                **({"privileged_critic": True, "simulator": "twin"} if privileged else {})})
     agent = FastSAC(cfg)
     agent.bc_weight = bc_weight
@@ -259,6 +262,17 @@ def test_hand_written_gradients_equal_autograd_of_the_loss(autotune, critic, act
         assert torch.allclose(grads[p], g, rtol=1e-4, atol=1e-6 * float(g.abs().max() + 1e-3)), p.shape
     for k, v in zip(("critic_loss", "actor_loss", "entropy"), stats, strict=True):
         assert torch.allclose(v, ref_stats[k], rtol=1e-5), k
+
+
+def test_the_anchor_gate_is_whole_at_the_target_and_fades_with_the_distance():
+    from training.sac import anchor_gate
+
+    obs = torch.zeros(4, 22)
+    obs[:, :3] = torch.tensor([[0.0, 0, 0], [0.1, 0, 0], [0, -0.06, 0.08], [0, 0, 1.0]])  # 0, 0.1, 0.1, 1 m off
+    gate = anchor_gate(obs, 0.1)
+    assert torch.allclose(gate, torch.tensor([1.0, math.exp(-1), math.exp(-1), math.exp(-100)]))
+    with pytest.raises(ValueError, match="anchor_radius_m must be >= 0"):
+        SACConfig.from_dict({**TINY, "anchor_radius_m": -0.1})
 
 
 def test_compiled_gradients_equal_eager_ones():

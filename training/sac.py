@@ -203,6 +203,12 @@ class ReplayBuffer:
 
 
 # ----------------------------------------------------------------------------- agent
+
+def anchor_gate(obs: torch.Tensor, radius_m: float) -> torch.Tensor:
+    """The anchor's share per state (SACConfig.anchor_radius_m): exp(-(d / radius)^2)
+    with d the distance to the target, the observation's first three values (position - target)."""
+    return torch.exp(-(obs[:, :3] ** 2).sum(1) / (radius_m * radius_m))
+
 class SAC:
     """The actor, the twin critics, their targets (or the paper's V and target V), the
     temperature alpha = exp(log_alpha), and one update per minibatch."""
@@ -308,7 +314,12 @@ class SAC:
                                 x_pi, self.q.layer_norm).min(0).values
         q_data = self.q(torch.cat([obs, act], 1))
         critic_loss = ((q_data - y) ** 2).mean(1).sum()
-        actor_loss = (alpha * logp_pi - q_pi).mean() + self._bc_weight * ((a_pi - expert) ** 2).sum(1).mean()
+        if self.cfg.anchor_radius_m:
+            gate = anchor_gate(obs, self.cfg.anchor_radius_m)
+            anchor = self._bc_weight * (gate * ((a_pi - expert) ** 2).sum(1)).mean()
+        else:
+            anchor = self._bc_weight * ((a_pi - expert) ** 2).sum(1).mean()
+        actor_loss = (alpha * logp_pi - q_pi).mean() + anchor
         loss = critic_loss + actor_loss
         if self.cfg.autotune_alpha:
             loss = loss - (self.log_alpha * (logp_pi.detach() + self.target_entropy)).mean()

@@ -312,6 +312,11 @@ class SACConfig:
     own action in each stored state (TD3+BC's anchor, Fujimoto & Gu 2021): the residual pays for
     each change it makes, so the actor moves off its start only where the critics agree it gains
     more than that (0 = none)."""
+    anchor_radius_m: float = 0.0
+    """The actor's anchor (``residual_anchor``, or the imitation's fading one) holds in full at the
+    target and fades with the state's distance d to it, as exp(-(d / radius)^2): the start policy
+    is kept where it is precise (the hover, slow targets) and SAC is free where it lags (far off,
+    fast targets). 0 = the same weight everywhere."""
     imitation: ImitationConfig = field(default_factory=ImitationConfig)
     """Learning from a demonstrator before and beside SAC (off unless ``imitation.demonstrator``)."""
 
@@ -367,6 +372,8 @@ class SACConfig:
                                  f"branch beside them) must have as many, got {list(self.actor_hidden)}")
         if self.residual_anchor and not self.residual_base:
             raise ValueError("residual_anchor needs residual_base (the policy whose actions it anchors to)")
+        if not self.anchor_radius_m >= 0:
+            raise ValueError(f"anchor_radius_m must be >= 0, got {self.anchor_radius_m}")
         if not LOG_STD_MIN < self.residual_log_std < LOG_STD_MAX:
             raise ValueError(f"residual_log_std must be in ({LOG_STD_MIN}, {LOG_STD_MAX}), got {self.residual_log_std}")
         if self.privileged_critic and self.simulator != "twin":
