@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 
 import numpy as np
 import pytest
@@ -58,14 +59,27 @@ def test_the_batched_observation_is_the_single_builders_row_by_row(layout):
     assert empty.shape == (0, batch.size)
 
 
-def test_every_reward_takes_arrays_and_gives_the_scalar_figures():
+@pytest.mark.parametrize("cusp", [0.0, 0.5])
+def test_every_reward_takes_arrays_and_gives_the_scalar_figures(cusp):
     rng = np.random.default_rng(0)
     d, p, q, r = rng.uniform(0, 3, 50), *rng.normal(size=(3, 50))
-    w = RewardWeights()
+    w = RewardWeights(precision_cusp=cusp)
     for name, fn in REWARDS.items():
         batch = fn(d, p, q, r, w)
         single = np.array([fn(float(d[i]), float(p[i]), float(q[i]), float(r[i]), w) for i in range(50)])
         assert np.allclose(batch, single, rtol=0, atol=1e-12), name
+
+
+def test_the_precision_cusp_pays_for_the_last_millimetre():
+    """The Gaussian bonus is flat at the target (a millimetre closer earns ~0 of it); the cusp's
+    slope there is cusp / scale per metre, on top of the distance term's 1."""
+    plain, cusp = RewardWeights(), RewardWeights(precision_cusp=0.5)
+    for fn in (REWARDS["precision"], REWARDS["general"]):
+        gain_plain = fn(0.0, 0, 0, 0, plain) - fn(0.001, 0, 0, 0, plain)
+        gain_cusp = fn(0.0, 0, 0, 0, cusp) - fn(0.001, 0, 0, 0, cusp)
+        assert gain_plain == pytest.approx(0.001 + 0.5 * (1 - math.exp(-1e-4)), rel=1e-6)  # the distance term
+        assert gain_cusp - gain_plain == pytest.approx(0.5 * (1 - math.exp(-0.01)), rel=1e-6)  # ~ 5 per m
+        assert fn(0.3, 1, 2, 3, plain) == fn(0.3, 1, 2, 3, RewardWeights(precision_cusp=0.0))
 
 
 def test_same_step_autoreset_is_next_step_one_step_sooner():

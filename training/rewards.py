@@ -23,6 +23,10 @@ class RewardWeights:
     """'precision' and 'general': the height of the bonus that peaks at the target."""
     precision_scale_m: float = 0.1
     """Its width: exp(-(d / scale)^2)."""
+    precision_cusp: float = 0.0
+    """'precision' and 'general': the height of a second bonus, exp(-d / precision_scale_m), whose
+    slope does not vanish at the target as the Gaussian's does: the last millimetres pay
+    (precision_cusp / precision_scale_m per metre there).  0 in every reward trained before."""
     distance_cap_m: float = 1.5
     """'general': the distance beyond which a metre further costs nothing more.  Above 1.5 m
     the step's alive constant grows with it (2.5 + distance * (cap - 1.5)), so a step alive
@@ -64,7 +68,8 @@ def paper_reward(distance: float, p: float, q: float, r: float, w: RewardWeights
 def precision_reward(distance: float, p: float, q: float, r: float,
                      w: RewardWeights = DEFAULT_REWARD_WEIGHTS) -> float:
     """The paper's reward plus a bonus that peaks at the target (sharpens the last 10 cm)."""
-    return paper_reward(distance, p, q, r, w) + w.precision_bonus * _exp(-((distance / w.precision_scale_m) ** 2))
+    return _with_cusp(paper_reward(distance, p, q, r, w)
+                      + w.precision_bonus * _exp(-((distance / w.precision_scale_m) ** 2)), distance, w)
 
 
 def general_reward(distance: float, p: float, q: float, r: float, w: RewardWeights = DEFAULT_REWARD_WEIGHTS) -> float:
@@ -78,8 +83,13 @@ def general_reward(distance: float, p: float, q: float, r: float, w: RewardWeigh
     """
     rates = np.minimum(w.rates * (0.05 * abs(p) + 0.05 * abs(q) + 0.1 * abs(r)), 0.4)
     alive = 2.5 + w.distance * (w.distance_cap_m - 1.5)
-    return (alive - w.distance * np.minimum(distance, w.distance_cap_m) - rates
-            + w.precision_bonus * _exp(-((distance / w.precision_scale_m) ** 2)))
+    return _with_cusp(alive - w.distance * np.minimum(distance, w.distance_cap_m) - rates
+                      + w.precision_bonus * _exp(-((distance / w.precision_scale_m) ** 2)), distance, w)
+
+
+def _with_cusp(reward, distance, w: RewardWeights):
+    """The reward plus ``w.precision_cusp``'s bonus (none added at 0: the earlier rewards' floats)."""
+    return reward + w.precision_cusp * _exp(-distance / w.precision_scale_m) if w.precision_cusp else reward
 
 
 REWARDS = {"paper": paper_reward, "precision": precision_reward, "general": general_reward}

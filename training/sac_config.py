@@ -254,6 +254,8 @@ class SACConfig:
     """'precision'/'general': the height of the bonus that peaks at the target."""
     reward_precision_scale_m: float = RewardWeights.precision_scale_m
     """Its width (m)."""
+    reward_precision_cusp: float = RewardWeights.precision_cusp
+    """'precision'/'general': a second bonus, exp(-d / scale), whose slope stays at the target."""
     reward_distance_cap_m: float = RewardWeights.distance_cap_m
     """'general': the distance (m) beyond which the reward stops counting it (its alive constant
     grows with it so a step alive still pays)."""
@@ -406,6 +408,7 @@ class SACConfig:
         return RewardWeights(distance=self.reward_distance, rates=self.reward_rates,
                              precision_bonus=self.reward_precision_bonus,
                              precision_scale_m=self.reward_precision_scale_m,
+                             precision_cusp=self.reward_precision_cusp,
                              distance_cap_m=self.reward_distance_cap_m, heading=self.reward_heading,
                              action_change=self.reward_action_change)
 
