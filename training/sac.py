@@ -209,6 +209,7 @@ def anchor_gate(obs: torch.Tensor, radius_m: float) -> torch.Tensor:
     with d the distance to the target, the observation's first three values (position - target)."""
     return torch.exp(-(obs[:, :3] ** 2).sum(1) / (radius_m * radius_m))
 
+
 class SAC:
     """The actor, the twin critics, their targets (or the paper's V and target V), the
     temperature alpha = exp(log_alpha), and one update per minibatch."""
@@ -292,13 +293,14 @@ class SAC:
 
             a' ~ pi(.|s'),  y = r + gamma (1 - d) (min_j Qtarget_j(s', a') - alpha log pi(a'|s'))
             L_Q  = sum_j mean (Q_j(s, a) - y)^2
-            L_pi = mean (alpha log pi(a~|s) - min_j Q_j(s, a~)) + bc_weight mean |a~ - a_expert|^2
+            L_pi = mean (alpha log pi(a~|s) - min_j Q_j(s, a~)) + bc_weight mean g(s) |a~ - a_expert|^2
             L_alpha = -mean log_alpha (log pi(a~|s) + target_entropy)
 
         with a~ ~ pi(.|s) drawn by ``noise`` (the first half for s, the second for s').  The actor
         sees the critics from before this step's critic update (a simultaneous update, SAC's
         original formulation): its gradient flows through the critics' detached weights into a~
-        only.  The ``bc_weight`` term is TD3+BC's anchor (Fujimoto & Gu 2021) on the sampled action.
+        only.  The ``bc_weight`` term is TD3+BC's anchor (Fujimoto & Gu 2021) on the sampled action;
+        g(s) = 1, or :func:`anchor_gate` with ``anchor_radius_m``.
         """
         obs, act, rew, next_obs, done, expert = batch
         b = obs.shape[0]
