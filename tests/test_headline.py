@@ -45,7 +45,8 @@ def test_the_default_policy_meets_the_robustness_figures_its_training_recorded()
     summary, _ = robustness(PolicyAgent(load_actor("default")))
     assert summary["survived"] == documented["survived"] == evaluated["survived"] == 216
     assert summary["mean_distance_m"] == pytest.approx(documented["mean_distance_m"], rel=0.01)
-    assert summary["median_final_distance_m"] <= 0.005
+    assert summary["median_final_distance_m"] == pytest.approx(documented["median_final_distance_m"], rel=0.01)
+    assert summary["median_final_distance_m"] <= 0.005  # issue #23's bar
 
 
 def test_the_default_flies_through_a_100_ms_delay_that_the_best_classical_controller_does_not():
