@@ -24,7 +24,7 @@ import torch.nn.functional as F
 
 from flightsim.constants import ACTION_SIZE
 from policy.actor import actor_from_state_dict
-from policy.observation import OBSERVATION_SIZES, OBSERVATION_VERSIONS, observation_size
+from policy.observation import OBSERVATION_LAYOUT, OBSERVATION_SIZES, OBSERVATION_VERSIONS, observation_size
 from training.sac_config import LOG_STD_MAX, LOG_STD_MIN, SACConfig
 
 
@@ -206,8 +206,8 @@ class ReplayBuffer:
 
 def anchor_gate(obs: torch.Tensor, radius_m: float) -> torch.Tensor:
     """The anchor's share per state (SACConfig.anchor_radius_m): exp(-(d / radius)^2)
-    with d the distance to the target, the observation's first three values (position - target)."""
-    return torch.exp(-(obs[:, :3] ** 2).sum(1) / (radius_m * radius_m))
+    with d the distance to the target, the observation's position - target."""
+    return torch.exp(-(obs[:, OBSERVATION_LAYOUT["relative_position_ned"]] ** 2).sum(1) / (radius_m * radius_m))
 
 
 class SAC:
@@ -316,7 +316,7 @@ class SAC:
                                 x_pi, self.q.layer_norm).min(0).values
         q_data = self.q(torch.cat([obs, act], 1))
         critic_loss = ((q_data - y) ** 2).mean(1).sum()
-        if self.cfg.anchor_radius_m:
+        if self.cfg.anchor_radius_m:  # (the else branch keeps the ungated runs' floats as they were)
             gate = anchor_gate(obs, self.cfg.anchor_radius_m)
             anchor = self._bc_weight * (gate * ((a_pi - expert) ** 2).sum(1)).mean()
         else:
