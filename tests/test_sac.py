@@ -227,18 +227,19 @@ def test_shipped_policy_loads_without_the_training_code():
     assert meta["config"]["recipe"] == "general" and meta["config"]["seed"] == 3 and meta["eval"]["survived"] == 216
 
 
-@pytest.mark.parametrize("autotune,critic,actor,bc_weight,privileged,layer_norm,radius", [
-    (True, [48, 40], [24, 16], 0.0, False, False, 0), (False, [48, 40], [24, 16], 0.0, False, False, 0),
-    (True, [32, 32, 24], [16, 16, 8], 0.0, False, False, 0), (True, [48, 40], [24, 16], 0.7, False, False, 0),
-    (True, [48, 40], [24, 16], 0.7, True, False, 0), (True, [48, 40], [24, 16], 0.0, False, True, 0),
-    (True, [32, 32, 24], [16, 16, 8], 0.7, True, True, 0), (True, [48, 40], [24, 16], 5.0, True, True, 1.5)])
+@pytest.mark.parametrize("autotune,critic,actor,bc_weight,privileged,layer_norm,radius,floor", [
+    (True, [48, 40], [24, 16], 0.0, False, False, 0, 0), (False, [48, 40], [24, 16], 0.0, False, False, 0, 0),
+    (True, [32, 32, 24], [16, 16, 8], 0.0, False, False, 0, 0), (True, [48, 40], [24, 16], 0.7, False, False, 0, 0),
+    (True, [48, 40], [24, 16], 0.7, True, False, 0, 0), (True, [48, 40], [24, 16], 0.0, False, True, 0, 0),
+    (True, [32, 32, 24], [16, 16, 8], 0.7, True, True, 0, 0), (True, [48, 40], [24, 16], 5.0, True, True, 1.5, 0),
+    (True, [48, 40], [24, 16], 5.0, True, True, 1.5, 0.3)])
 def test_hand_written_gradients_equal_autograd_of_the_loss(autotune, critic, actor, bc_weight, privileged, layer_norm,
-                                                           radius):
+                                                           radius, floor):
     """The fast path's gradients are those of the readable loss (``SAC.loss``), the
     behaviour-cloning anchor (also gated by the distance to the target), the asymmetric critic
     (privileged columns) and LayerNorm critics included."""
     cfg = SACConfig.from_dict({**TINY, "critic_hidden": critic, "actor_hidden": actor, "autotune_alpha": autotune,
-                               "critic_layer_norm": layer_norm, "anchor_radius_m": radius,
+                               "critic_layer_norm": layer_norm, "anchor_radius_m": radius, "anchor_floor": floor,
                                **({"privileged_critic": True, "simulator": "twin"} if privileged else {})})
     agent = FastSAC(cfg)
     agent.bc_weight = bc_weight
@@ -273,6 +274,13 @@ def test_the_anchor_gate_is_whole_at_the_target_and_fades_with_the_distance():
     assert torch.allclose(gate, torch.tensor([1.0, math.exp(-1), math.exp(-1), math.exp(-100)]))
     with pytest.raises(ValueError, match="anchor_radius_m must be >= 0"):
         SACConfig.from_dict({**TINY, "anchor_radius_m": -0.1})
+    floored = anchor_gate(obs, 0.1, 0.3)  # a share stays far off: 0.3 + 0.7 exp(-(d / r)^2)
+    assert torch.allclose(floored, 0.3 + 0.7 * gate)
+    assert float(floored[0]) == 1.0 and float(floored[3]) == pytest.approx(0.3)
+    for bad in ({"anchor_floor": 0.3}, {"anchor_radius_m": 0.1, "anchor_floor": 1.0},
+                {"anchor_radius_m": 0.1, "anchor_floor": -0.1}):
+        with pytest.raises(ValueError, match="anchor_floor must be in"):
+            SACConfig.from_dict({**TINY, **bad})
 
 
 def test_compiled_gradients_equal_eager_ones():

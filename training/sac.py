@@ -204,10 +204,12 @@ class ReplayBuffer:
 
 # ----------------------------------------------------------------------------- agent
 
-def anchor_gate(obs: torch.Tensor, radius_m: float) -> torch.Tensor:
-    """The anchor's share per state (SACConfig.anchor_radius_m): exp(-(d / radius)^2)
-    with d the distance to the target, the observation's position - target."""
-    return torch.exp(-(obs[:, OBSERVATION_LAYOUT["relative_position_ned"]] ** 2).sum(1) / (radius_m * radius_m))
+def anchor_gate(obs: torch.Tensor, radius_m: float, floor: float = 0.0) -> torch.Tensor:
+    """The anchor's share per state (SACConfig.anchor_radius_m, anchor_floor):
+    floor + (1 - floor) exp(-(d / radius)^2) with d the distance to the target, the
+    observation's position - target."""
+    bump = torch.exp(-(obs[:, OBSERVATION_LAYOUT["relative_position_ned"]] ** 2).sum(1) / (radius_m * radius_m))
+    return bump if not floor else floor + (1.0 - floor) * bump
 
 
 class SAC:
@@ -300,7 +302,7 @@ class SAC:
         sees the critics from before this step's critic update (a simultaneous update, SAC's
         original formulation): its gradient flows through the critics' detached weights into a~
         only.  The ``bc_weight`` term is TD3+BC's anchor (Fujimoto & Gu 2021) on the sampled action;
-        g(s) = 1, or :func:`anchor_gate` with ``anchor_radius_m``.
+        g(s) = 1, or :func:`anchor_gate` with ``anchor_radius_m`` and ``anchor_floor``.
         """
         obs, act, rew, next_obs, done, expert = batch
         b = obs.shape[0]
@@ -317,7 +319,7 @@ class SAC:
         q_data = self.q(torch.cat([obs, act], 1))
         critic_loss = ((q_data - y) ** 2).mean(1).sum()
         if self.cfg.anchor_radius_m:  # (the else branch keeps the ungated runs' floats as they were)
-            gate = anchor_gate(obs, self.cfg.anchor_radius_m)
+            gate = anchor_gate(obs, self.cfg.anchor_radius_m, self.cfg.anchor_floor)
             anchor = self._bc_weight * (gate * ((a_pi - expert) ** 2).sum(1)).mean()
         else:
             anchor = self._bc_weight * ((a_pi - expert) ** 2).sum(1).mean()

@@ -319,6 +319,10 @@ class SACConfig:
     target and fades with the state's distance d to it, as exp(-(d / radius)^2): the start policy
     is kept where it is precise (the hover, slow targets) and SAC is free where it lags (far off,
     fast targets). 0 = the same weight everywhere."""
+    anchor_floor: float = 0.0
+    """With ``anchor_radius_m``: the share of the anchor that stays however far the state is from
+    the target, floor + (1 - floor) exp(-(d / radius)^2), so SAC is loosened off the target, not
+    let go (the gate alone cost the delayed vehicles their clone's delay handling)."""
     imitation: ImitationConfig = field(default_factory=ImitationConfig)
     """Learning from a demonstrator before and beside SAC (off unless ``imitation.demonstrator``)."""
 
@@ -376,6 +380,8 @@ class SACConfig:
             raise ValueError("residual_anchor needs residual_base (the policy whose actions it anchors to)")
         if not self.anchor_radius_m >= 0:
             raise ValueError(f"anchor_radius_m must be >= 0, got {self.anchor_radius_m}")
+        if not 0.0 <= self.anchor_floor < 1.0 or (self.anchor_floor and not self.anchor_radius_m):
+            raise ValueError(f"anchor_floor must be in [0, 1) and needs anchor_radius_m, got {self.anchor_floor}")
         if not LOG_STD_MIN < self.residual_log_std < LOG_STD_MAX:
             raise ValueError(f"residual_log_std must be in ({LOG_STD_MIN}, {LOG_STD_MAX}), got {self.residual_log_std}")
         if self.privileged_critic and self.simulator != "twin":

@@ -81,7 +81,7 @@ class FastSAC(SAC):
         """``twin_q_gradients`` on this agent's networks (compiled when configured; if the
         compiler is unavailable, e.g. no C++ toolchain, it says so once and runs eagerly)."""
         args = (self.nets, *batch, noise, self.log_alpha, self._target_entropy, self._bc_weight, self.cfg.gamma,
-                self.cfg.critic_layer_norm, self.cfg.anchor_radius_m)
+                self.cfg.critic_layer_norm, self.cfg.anchor_radius_m, self.cfg.anchor_floor)
         try:
             return self._gradients(*args)
         except Exception as exc:  # torch.compile's backends raise assorted errors
@@ -94,7 +94,8 @@ class FastSAC(SAC):
 
 
 def twin_q_gradients(nets: tuple, obs, act, rew, next_obs, done, expert, noise, log_alpha, target_entropy,
-                     bc_weight, gamma: float, layer_norm: bool = False, anchor_radius_m: float = 0.0
+                     bc_weight, gamma: float, layer_norm: bool = False, anchor_radius_m: float = 0.0,
+                     anchor_floor: float = 0.0
                      ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
     """The gradient of ``training.sac.SAC.loss`` written out by hand, as one flat vector in the
     order of ``FastSAC.trained`` (critic weights, critic biases, actor layers, log alpha); plus
@@ -111,7 +112,7 @@ def twin_q_gradients(nets: tuple, obs, act, rew, next_obs, done, expert, noise, 
     dL/dlog_alpha = -mean(logp + target_entropy).  ``layer_norm`` (SACConfig.critic_layer_norm):
     each hidden layer n = (z - mean z) r with r = 1 / sqrt(var z + eps) before its ReLU, so
     dL/dz = r (dL/dn - mean(dL/dn) - n mean(dL/dn n)) over the layer's units.
-    ``anchor_radius_m`` (SACConfig.anchor_radius_m): bc_weight is scaled per state by
+    ``anchor_radius_m``, ``anchor_floor`` (SACConfig's): bc_weight is scaled per state by
     training.sac.anchor_gate.
     """
     actor_w, actor_b, mean_w, mean_b, std_w, std_b, q_w, q_b, target_w, target_b = nets
@@ -164,7 +165,8 @@ def twin_q_gradients(nets: tuple, obs, act, rew, next_obs, done, expert, noise, 
                 n = normed[i]
                 g = rstd[i] * (g - g.mean(-1, keepdim=True) - n * (g * n).mean(-1, keepdim=True))
     # actor through the critics' input gradient, the squash and the heads
-    anchor_weight = bc_weight * anchor_gate(obs, anchor_radius_m).unsqueeze(1) if anchor_radius_m else bc_weight
+    anchor_weight = (bc_weight * anchor_gate(obs, anchor_radius_m, anchor_floor).unsqueeze(1) if anchor_radius_m
+                     else bc_weight)
     d_a = g[:, b:, -ACTION_SIZE:].sum(0) + (2.0 / b) * anchor_weight * (a_pi - expert)  # critics' input: [obs | action]
     d_u = d_a * (1 - a_pi * a_pi) + (2.0 / b) * alpha * a_pi
     d_log_std = d_u * std[:b] * noise[:b] - alpha / b
