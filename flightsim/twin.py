@@ -30,15 +30,18 @@ the floor flat); ``stopped`` motors.
 Each quantity is a ``(3, N)`` or ``(4, N)`` view (component first) of one ``(N, 64)`` block, a
 row per vehicle; the accessors hand out ``(N, k)`` views.  The physics runs in compiled kernels
 (numba), one vehicle at a time: numpy over the batch pays ~1 us per operation whatever N is, and
-a substep is ~100 of them.  NED world, FRD body, Hamilton quaternions scalar first.
+a substep is ~100 of them.  From ``THREADS_MIN_N`` vehicles up the batch is cut into one slice
+per core (``Twin(n, threads=...)``); each vehicle's figures are the same bit for bit.
+NED world, FRD body, Hamilton quaternions scalar first.
 """
 
 from __future__ import annotations
 
 from collections.abc import Sequence
 
+import numba
 import numpy as np
-from numba import njit
+from numba import njit, prange
 
 from flightsim import constants as C
 from flightsim.aircraft import CONTACT_DAMPING_LBF_PER_FPS, CONTACT_SPRING_LBF_PER_FT, PLANET_RADIUS_M
@@ -70,12 +73,19 @@ _NEAR_GROUND_M = float(np.abs(CONTACTS_FRD_M).max() * np.sqrt(3.0))
 _ROW_WIDTH = 64
 """Values per vehicle in :attr:`Twin._block` (60 used: state, histories, parameters)."""
 
+THREADS_MIN_N = 1024
+"""Batches at least this large step on every core (:func:`_step_threads`); smaller ones in one
+thread, where waking the others costs more than it gives (and training's torch has the cores)."""
+
 
 class Twin:
     """N AR.Drones.  :meth:`reset` puts chosen vehicles in a state with their model options;
     :meth:`step` holds one PWM command per vehicle for one control period."""
 
-    def __init__(self, n: int, physics_dt_s: float = C.PHYSICS_DT_S, control_dt_s: float = C.CONTROL_DT_S):
+    def __init__(self, n: int, physics_dt_s: float = C.PHYSICS_DT_S, control_dt_s: float = C.CONTROL_DT_S,
+                 threads: int | None = None):
+        """``threads``: how many cores :meth:`step` uses (None: all numba has from
+        ``THREADS_MIN_N`` vehicles up, else one); the figures are the same whatever it is."""
         substeps = control_dt_s / physics_dt_s
         if abs(substeps - round(substeps)) > 1e-9 or round(substeps) < 1:
             raise ValueError("control_dt_s must be a whole multiple of physics_dt_s")
@@ -109,8 +119,14 @@ class Twin:
         """Each contact's last friction multipliers (static along the floor frame's two axes,
         dynamic), N: JSBSim warm-starts its solver from them.  Apart from the block: only
         vehicles on the floor touch them."""
-        self._work = np.zeros((2 * _CONTACTS.shape[1], 16 + 2 * _CONTACTS.shape[1]))
-        """The friction solver's scratch (one vehicle at a time)."""
+        if threads is None:
+            threads = numba.config.NUMBA_NUM_THREADS if self.n >= THREADS_MIN_N else 1
+        if not 1 <= threads <= numba.config.NUMBA_NUM_THREADS:
+            raise ValueError(f"threads must be in [1, {numba.config.NUMBA_NUM_THREADS}], got {threads}")
+        self.threads = int(threads)
+        self._works = np.zeros((self.threads, 2 * _CONTACTS.shape[1], 16 + 2 * _CONTACTS.shape[1]))
+        """The friction solver's scratch, one per thread (a thread steps one vehicle at a time)."""
+        self._work = self._works[0]
         self.set_options(np.arange(self.n), None)
 
     # -- parameters ----------------------------------------------------------------
@@ -170,8 +186,13 @@ class Twin:
     def step(self, pwm) -> None:
         """Advance every vehicle one control period holding its PWM command ((N, 4), clipped to
         [0, 100]; motor order of :mod:`flightsim.constants`)."""
-        cmd = np.clip(np.asarray(pwm, dtype=np.float64).T, C.PWM_MIN, C.PWM_MAX)
-        _step(np.ascontiguousarray(cmd), self.substeps, self.dt, *self._arrays())
+        cmd = np.ascontiguousarray(np.clip(np.asarray(pwm, dtype=np.float64).T, C.PWM_MIN, C.PWM_MAX))
+        caller = numba.get_num_threads()
+        numba.set_num_threads(self.threads)
+        try:
+            _step(cmd, self.substeps, self.dt, *self._arrays()[:-1], self._works)
+        finally:
+            numba.set_num_threads(caller)
 
     def _arrays(self) -> tuple:
         """The state, history and parameter arrays, in the kernels' argument order."""
@@ -373,36 +394,51 @@ def _entry(work, n, slot, ux, uy, uz, lx, ly, lz, lo, hi, value):
     return n + 1
 
 
-@njit(cache=True, error_model="numpy")
-def _step(cmd, substeps, dt, pos, vel, quat, rates, v1, v2, acc, acc1, wdot, pwm, ta, tb, tc, yaw, mass, inertia,
-          gyro, alpha, drag, force, lam, work):
-    """One control period of every vehicle: ``substeps`` JSBSim substeps each (see the module
-    docstring), the motors lagging toward ``cmd`` ((4, N)) where ``alpha`` > 0."""
+@njit(cache=True, inline="always", error_model="numpy")
+def _step_one(i, cmd, substeps, dt, pos, vel, quat, rates, v1, v2, acc, acc1, wdot, pwm, ta, tb, tc, yaw, mass,
+              inertia, gyro, alpha, drag, force, lam, work):
+    """Vehicle i's control period: ``substeps`` JSBSim substeps (see the module docstring), its
+    motors lagging toward ``cmd[:, i]`` where ``alpha`` > 0; ``work``: the friction solver's scratch."""
     h = dt
-    for i in range(pos.shape[1]):
-        for _ in range(substeps):
-            a = alpha[i]
-            for k in range(4):
-                pwm[k, i] = cmd[k, i] + (pwm[k, i] - cmd[k, i]) * a
-            # integrate with the derivatives of the previous substep (JSBSim's FGPropagate first)
-            w, x, y, z = quat[0, i], quat[1, i], quat[2, i], quat[3, i]
-            p, q, r = 0.5 * h * rates[0, i], 0.5 * h * rates[1, i], 0.5 * h * rates[2, i]
-            qw = w - (x * p + y * q + z * r)
-            qx = x + (w * p + y * r - z * q)
-            qy = y + (w * q + z * p - x * r)
-            qz = z + (w * r + x * q - y * p)
-            norm = np.sqrt(qw * qw + qx * qx + qy * qy + qz * qz)
-            quat[0, i], quat[1, i], quat[2, i], quat[3, i] = qw / norm, qx / norm, qy / norm, qz / norm
-            for k in range(3):
-                rates[k, i] += h * wdot[k, i]
-                v = vel[k, i]
-                pos[k, i] += (23.0 * h / 12.0) * v - (16.0 * h / 12.0) * v1[k, i] + (5.0 * h / 12.0) * v2[k, i]
-                v2[k, i] = v1[k, i]
-                v1[k, i] = v
-                vel[k, i] = v + (1.5 * h) * acc[k, i] - (0.5 * h) * acc1[k, i]
-                acc1[k, i] = acc[k, i]
-            _derivatives(i, dt, pos, vel, quat, rates, acc, wdot, pwm, ta, tb, tc, yaw, mass, inertia, gyro, drag,
-                         force, lam, work)
+    for _ in range(substeps):
+        a = alpha[i]
+        for k in range(4):
+            pwm[k, i] = cmd[k, i] + (pwm[k, i] - cmd[k, i]) * a
+        # integrate with the derivatives of the previous substep (JSBSim's FGPropagate first)
+        w, x, y, z = quat[0, i], quat[1, i], quat[2, i], quat[3, i]
+        p, q, r = 0.5 * h * rates[0, i], 0.5 * h * rates[1, i], 0.5 * h * rates[2, i]
+        qw = w - (x * p + y * q + z * r)
+        qx = x + (w * p + y * r - z * q)
+        qy = y + (w * q + z * p - x * r)
+        qz = z + (w * r + x * q - y * p)
+        norm = np.sqrt(qw * qw + qx * qx + qy * qy + qz * qz)
+        quat[0, i], quat[1, i], quat[2, i], quat[3, i] = qw / norm, qx / norm, qy / norm, qz / norm
+        for k in range(3):
+            rates[k, i] += h * wdot[k, i]
+            v = vel[k, i]
+            pos[k, i] += (23.0 * h / 12.0) * v - (16.0 * h / 12.0) * v1[k, i] + (5.0 * h / 12.0) * v2[k, i]
+            v2[k, i] = v1[k, i]
+            v1[k, i] = v
+            vel[k, i] = v + (1.5 * h) * acc[k, i] - (0.5 * h) * acc1[k, i]
+            acc1[k, i] = acc[k, i]
+        _derivatives(i, dt, pos, vel, quat, rates, acc, wdot, pwm, ta, tb, tc, yaw, mass, inertia, gyro, drag,
+                     force, lam, work)
+
+
+@njit(cache=True, parallel=True, error_model="numpy")
+def _step(cmd, substeps, dt, pos, vel, quat, rates, v1, v2, acc, acc1, wdot, pwm, ta, tb, tc, yaw, mass, inertia,
+          gyro, alpha, drag, force, lam, works):
+    """One control period of every vehicle (:func:`_step_one`), the batch cut into ``len(works)``
+    contiguous slices, one per thread, each with its own scratch; each vehicle's arithmetic is the
+    same whatever the slices.  Compiled as a parallel loop even for one slice: measured on the
+    2-core host, one thread ran 3.9M vehicle steps/s at N = 4096 this way against 0.87M for the
+    same loop compiled plainly (bit-identical results; 266k against 230k at N = 16)."""
+    n, chunks = pos.shape[1], works.shape[0]
+    for c in prange(chunks):
+        work = works[c]
+        for i in range(n * c // chunks, n * (c + 1) // chunks):
+            _step_one(i, cmd, substeps, dt, pos, vel, quat, rates, v1, v2, acc, acc1, wdot, pwm, ta, tb, tc, yaw,
+                      mass, inertia, gyro, alpha, drag, force, lam, work)
 
 
 @njit(cache=True, error_model="numpy")

@@ -198,6 +198,36 @@ def test_reset_of_some_vehicles_leaves_the_others():
     assert abs(twin.pos[2, 1] + 3.0) < 0.02  # 10 % heavier, hover PWM: sinks, slowly
 
 
+def test_the_batch_steps_the_same_on_every_core_as_on_one():
+    """The twin's slices over the cores change no figure, in flight and on the floor (each slice
+    has its own friction scratch; a shared one would mix two vehicles' contacts)."""
+    import numba
+
+    rng = np.random.default_rng(5)
+    n, steps = 301, 30  # slices of uneven length
+    pos = np.c_[rng.uniform(-1, 1, (n, 2)), -rng.uniform(0.1, 8.0, n)]  # some land within the steps
+    euler, vel, rates = rng.uniform(-0.8, 0.8, (n, 3)), rng.uniform(-2, 2, (n, 3)), rng.uniform(-2, 2, (n, 3))
+    starts = [state_at(*s) for s in zip(pos, euler, vel, rates, strict=True)]
+    cmd = rng.uniform(10, 70, (steps, n, 4))
+    options = [ModelOptions(mass_scale=float(m)) for m in rng.uniform(0.8, 1.2, n)]
+    blocks, touched = [], []
+    for threads in (1, numba.config.NUMBA_NUM_THREADS):
+        twin = Twin(n, threads=threads)
+        twin.reset_states(np.arange(n), starts, options)
+        ground = np.zeros(n, dtype=bool)
+        for c in cmd:
+            twin.step(c)
+            ground |= twin.on_ground()
+        blocks.append(twin._block.copy())
+        touched.append(ground)
+    assert numba.config.NUMBA_NUM_THREADS > 1, "one core: nothing to compare"
+    assert 0.2 < touched[0].mean() < 0.9 and np.array_equal(touched[0], touched[1])
+    assert np.array_equal(blocks[0], blocks[1])
+    assert Twin(4096).threads == numba.config.NUMBA_NUM_THREADS and Twin(16).threads == 1
+    with pytest.raises(ValueError, match="threads must be in"):
+        Twin(8, threads=0)
+
+
 if __name__ == "__main__":
     import json
 
