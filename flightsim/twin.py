@@ -73,6 +73,11 @@ _NEAR_GROUND_M = float(np.abs(CONTACTS_FRD_M).max() * np.sqrt(3.0))
 _ROW_WIDTH = 64
 """Values per vehicle in :attr:`Twin._block` (60 used: state, histories, parameters)."""
 
+if "NUMBA_THREADING_LAYER" not in __import__("os").environ:
+    numba.config.THREADING_LAYER = "workqueue"
+    """numba's own thread pool: its OpenMP layer shares torch's runtime, so setting the twin's
+    threads set torch's too (a one-thread training ran on two, slower and off its recorded figures)."""
+
 THREADS_MIN_N = 1024
 """Batches at least this large step on every core (:func:`_step_threads`); smaller ones in one
 thread, where waking the others costs more than it gives (and training's torch has the cores)."""

@@ -228,6 +228,21 @@ def test_the_batch_steps_the_same_on_every_core_as_on_one():
         Twin(8, threads=0)
 
 
+def test_the_twins_threads_leave_torchs_alone():
+    """A one-thread training steps the twin on every core and stays one thread (numba's OpenMP
+    layer shares torch's runtime: setting one set the other)."""
+    import torch
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        for n in (16, 2048):
+            Twin(n).step(np.full((n, 4), C.HOVER_PWM))
+            assert torch.get_num_threads() == 1
+    finally:
+        torch.set_num_threads(before)
+
+
 if __name__ == "__main__":
     import json
 
