@@ -78,9 +78,11 @@ if "NUMBA_THREADING_LAYER" not in __import__("os").environ:
     """numba's own thread pool: its OpenMP layer shares torch's runtime, so setting the twin's
     threads set torch's too (a one-thread training ran on two, slower and off its recorded figures)."""
 
-THREADS_MIN_N = 1024
+THREADS_MIN_N = 512
 """Batches at least this large step on every core (:func:`_step_threads`); smaller ones in one
-thread, where waking the others costs more than it gives (and training's torch has the cores)."""
+thread, where waking the others costs more than it gives.  Measured on the 2-core host (vehicle
+steps/s, two threads against one): N = 16 0.42x, 128 1.02x, 256 1.26x, 512 1.53x, 1024 2.3x,
+4096 7.2x (the one-thread kernel's arrays may alias; see _step_threads)."""
 
 
 class Twin:
@@ -192,10 +194,13 @@ class Twin:
         """Advance every vehicle one control period holding its PWM command ((N, 4), clipped to
         [0, 100]; motor order of :mod:`flightsim.constants`)."""
         cmd = np.ascontiguousarray(np.clip(np.asarray(pwm, dtype=np.float64).T, C.PWM_MIN, C.PWM_MAX))
+        if self.threads == 1:
+            _step(cmd, self.substeps, self.dt, *self._arrays())
+            return
         caller = numba.get_num_threads()
         numba.set_num_threads(self.threads)
         try:
-            _step(cmd, self.substeps, self.dt, *self._arrays()[:-1], self._works)
+            _step_threads(cmd, self.substeps, self.dt, *self._arrays()[:-1], self._works)
         finally:
             numba.set_num_threads(caller)
 
@@ -430,14 +435,24 @@ def _step_one(i, cmd, substeps, dt, pos, vel, quat, rates, v1, v2, acc, acc1, wd
                      force, lam, work)
 
 
-@njit(cache=True, parallel=True, error_model="numpy")
+@njit(cache=True, error_model="numpy")
 def _step(cmd, substeps, dt, pos, vel, quat, rates, v1, v2, acc, acc1, wdot, pwm, ta, tb, tc, yaw, mass, inertia,
-          gyro, alpha, drag, force, lam, works):
-    """One control period of every vehicle (:func:`_step_one`), the batch cut into ``len(works)``
-    contiguous slices, one per thread, each with its own scratch; each vehicle's arithmetic is the
-    same whatever the slices.  Compiled as a parallel loop even for one slice: measured on the
-    2-core host, one thread ran 3.9M vehicle steps/s at N = 4096 this way against 0.87M for the
-    same loop compiled plainly (bit-identical results; 266k against 230k at N = 16)."""
+          gyro, alpha, drag, force, lam, work):
+    """One control period of every vehicle, one after the other (:func:`_step_one`)."""
+    for i in range(pos.shape[1]):
+        _step_one(i, cmd, substeps, dt, pos, vel, quat, rates, v1, v2, acc, acc1, wdot, pwm, ta, tb, tc, yaw, mass,
+                  inertia, gyro, alpha, drag, force, lam, work)
+
+
+@njit(cache=True, parallel=True, error_model="numpy")
+def _step_threads(cmd, substeps, dt, pos, vel, quat, rates, v1, v2, acc, acc1, wdot, pwm, ta, tb, tc, yaw, mass,
+                  inertia, gyro, alpha, drag, force, lam, works):
+    """:func:`_step` with the batch cut into ``len(works)`` contiguous slices, one per thread, each
+    with its own scratch; each vehicle's arithmetic is the same whatever the slices.  numba compiles
+    a parallel loop's body with its arrays marked as not aliasing, which the plain kernel's are not:
+    measured on the 2-core host, this kernel on one thread ran 3.9M vehicle steps/s at N = 4096
+    against the plain one's 0.87M, bit for bit the same.  Waking the pool costs 50-150 us a call,
+    so small batches step on the plain kernel (Twin.threads 1)."""
     n, chunks = pos.shape[1], works.shape[0]
     for c in prange(chunks):
         work = works[c]
