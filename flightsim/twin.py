@@ -37,6 +37,7 @@ NED world, FRD body, Hamilton quaternions scalar first.
 
 from __future__ import annotations
 
+import os
 from collections.abc import Sequence
 
 import numba
@@ -73,10 +74,10 @@ _NEAR_GROUND_M = float(np.abs(CONTACTS_FRD_M).max() * np.sqrt(3.0))
 _ROW_WIDTH = 64
 """Values per vehicle in :attr:`Twin._block` (60 used: state, histories, parameters)."""
 
-if "NUMBA_THREADING_LAYER" not in __import__("os").environ:
+# numba's own thread pool unless told otherwise: its OpenMP layer shares torch's runtime, and
+# setting the twin's threads set torch's too (a one-thread training ran on two, off its figures).
+if "NUMBA_THREADING_LAYER" not in os.environ:
     numba.config.THREADING_LAYER = "workqueue"
-    """numba's own thread pool: its OpenMP layer shares torch's runtime, so setting the twin's
-    threads set torch's too (a one-thread training ran on two, slower and off its recorded figures)."""
 
 THREADS_MIN_N = 512
 """Batches at least this large step on every core (:func:`_step_threads`); smaller ones in one
@@ -92,7 +93,9 @@ class Twin:
     def __init__(self, n: int, physics_dt_s: float = C.PHYSICS_DT_S, control_dt_s: float = C.CONTROL_DT_S,
                  threads: int | None = None):
         """``threads``: how many cores :meth:`step` uses (None: all numba has from
-        ``THREADS_MIN_N`` vehicles up, else one); the figures are the same whatever it is."""
+        ``THREADS_MIN_N`` vehicles up, else one); the figures are the same whatever it is.  More
+        than one: step from one Python thread at a time (numba's workqueue pool allows no two
+        parallel launches at once)."""
         substeps = control_dt_s / physics_dt_s
         if abs(substeps - round(substeps)) > 1e-9 or round(substeps) < 1:
             raise ValueError("control_dt_s must be a whole multiple of physics_dt_s")
