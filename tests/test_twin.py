@@ -203,6 +203,7 @@ def test_the_batch_steps_the_same_on_every_core_as_on_one():
     has its own friction scratch; a shared one would mix two vehicles' contacts)."""
     import numba
 
+    assert numba.config.NUMBA_NUM_THREADS > 1, "one core: nothing to compare"
     rng = np.random.default_rng(5)
     n, steps = 301, 30  # slices of uneven length
     pos = np.c_[rng.uniform(-1, 1, (n, 2)), -rng.uniform(0.1, 8.0, n)]  # some land within the steps
@@ -220,7 +221,6 @@ def test_the_batch_steps_the_same_on_every_core_as_on_one():
             ground |= twin.on_ground()
         blocks.append(twin._block.copy())
         touched.append(ground)
-    assert numba.config.NUMBA_NUM_THREADS > 1, "one core: nothing to compare"
     assert 0.2 < touched[0].mean() < 0.9 and np.array_equal(touched[0], touched[1])
     assert np.array_equal(blocks[0], blocks[1])
     assert Twin(4096).threads == numba.config.NUMBA_NUM_THREADS and Twin(16).threads == 1

@@ -209,7 +209,7 @@ def anchor_gate(obs: torch.Tensor, radius_m: float, floor: float = 0.0) -> torch
     floor + (1 - floor) exp(-(d / radius)^2) with d the distance to the target, the
     observation's position - target."""
     bump = torch.exp(-(obs[:, OBSERVATION_LAYOUT["relative_position_ned"]] ** 2).sum(1) / (radius_m * radius_m))
-    return bump if not floor else floor + (1.0 - floor) * bump
+    return floor + (1.0 - floor) * bump  # floor 0: the bump itself, bit for bit
 
 
 class SAC:
