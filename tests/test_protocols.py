@@ -52,3 +52,18 @@ def test_recovery_start():
     assert np.allclose(s.position_ned_m, [0, 0, -6])
     r, p, y = quaternion_to_euler(s.quaternion_wxyz)
     assert abs(abs(p) - np.pi / 2) < 1e-6
+
+
+def test_the_mean_distance_by_time_splits_each_episodes_mean_into_windows_that_add_up():
+    from training.evaluate import EpisodeResult, mean_distance_by_time
+
+    long = EpisodeResult(True, 100, np.arange(100, dtype=float), 0.0)  # 50 ms steps: 5 s
+    crashed = EpisodeResult(False, 4, np.array([2.0, 2.0, 2.0, 2.0]), 0.0)  # ends in the first window
+    shares = mean_distance_by_time([long, crashed], edges_s=(0.0, 0.5, 2.0))
+    assert list(shares) == ["0-0.5 s", "0.5-2 s", "2 s-end"]
+    assert shares["0-0.5 s"] == pytest.approx((sum(range(10)) / 100 + 2.0) / 2)  # steps 0-9; all four of the crash
+    assert shares["0.5-2 s"] == pytest.approx(sum(range(10, 40)) / 100 / 2)
+    assert shares["2 s-end"] == pytest.approx(sum(range(40, 100)) / 100 / 2)
+    assert sum(shares.values()) == pytest.approx(np.mean([long.mean_distance_m, crashed.mean_distance_m]))
+    with pytest.raises(ValueError, match="no episodes"):
+        mean_distance_by_time([])

@@ -32,7 +32,8 @@ def acceptance_figures(agent, simulator: str = "twin", envelope_episodes: int = 
     """One controller's figures on every row of issue #23's acceptance."""
     out: dict = {}
     rob, _ = E.robustness(agent, simulator=simulator)
-    out["nominal"] = {k: rob[k] for k in ("survived", "mean_distance_m", "median_final_distance_m")}
+    out["nominal"] = {k: rob[k] for k in ("survived", "mean_distance_m", "median_final_distance_m",
+                                          "mean_distance_by_time_m")}
     errors = E.model_error(agent, names=["delay 1 step", "delay 2 steps", *MODEL_ERROR_ROWS], simulator=simulator)
     out["model_error"] = errors
     trajs, _ = E.trajectories(agent, simulator=simulator)
@@ -85,6 +86,13 @@ def markdown(figures: dict[str, dict]) -> str:
         lines.append(row(f"216, {k}: survived / mean / median final [m]", lambda f, k=k: "{} / {:.4f} / {:.4f}".format(
             f["model_error"][k]["survived"], f["model_error"][k]["mean_distance_m"],
             f["model_error"][k]["median_final_distance_m"])))
+    for label, get in (("216 nominal", lambda f: f["nominal"]),
+                       ("216, delay 1 step", lambda f: f["model_error"]["delay 1 step"])):
+        windows = get(first).get("mean_distance_by_time_m")
+        if windows:  # where in time the mean comes from (training.evaluate.mean_distance_by_time)
+            lines.append(row(f"{label}: the mean's share by time, {' / '.join(windows)} [m]",
+                             lambda f, get=get: " / ".join(
+                                 f"{v:.4f}" for v in get(f).get("mean_distance_by_time_m", {}).values())))
     for t in first["trajectories"]:
         lines.append(row(f"{t} mean distance [m]", lambda f, t=t: f"{f['trajectories'][t]:.4f}"))
     lines.append(row("envelope survived of 1000", lambda f: str(f["envelope_survived"])))

@@ -224,6 +224,7 @@ def robustness(agent, record: bool = False, parallel: int = 24, env_pool=None,
         "median_eval_return": float(np.median(rets)),
         "std_eval_return": float(np.std(rets)),
         "min_eval_return": float(np.min(rets)),
+        "mean_distance_by_time_m": mean_distance_by_time(res),
     }
     return summary, res
 
@@ -283,10 +284,31 @@ def model_errors() -> dict[str, Perturbations]:
     return out
 
 
+TIME_WINDOWS_S = (0.0, 0.5, 1.0, 2.0, 4.0)
+"""Edges of :func:`mean_distance_by_time`'s windows (the last runs to the episode's end)."""
+
+
+def mean_distance_by_time(res: list[EpisodeResult], edges_s=TIME_WINDOWS_S) -> dict[str, float]:
+    """Where in time the protocol's mean distance comes from: each window's share of it (the
+    mean over episodes of the distance summed over the window's steps, divided by the episode's
+    steps), so the shares add up to the mean distance.  On the paper's 216 starts the first
+    second is ~90 % of it (the flight from 2.2 m away), the rest the approach's tail."""
+    if not res:
+        raise ValueError("no episodes")
+    bounds = [round(e / C.CONTROL_DT_S) for e in edges_s] + [None]
+    out = {}
+    for i, (a, b) in enumerate(zip(bounds, bounds[1:], strict=False)):
+        label = f"{edges_s[i]:g}-{edges_s[i + 1]:g} s" if b is not None else f"{edges_s[i]:g} s-end"
+        out[label] = float(np.mean([r.distances[a:b].sum() / len(r.distances) if len(r.distances) else 0.0
+                                    for r in res]))
+    return out
+
+
 def _summary(res: list[EpisodeResult]) -> dict:
     return {"episodes": len(res), "survived": int(sum(r.survived for r in res)),
             "mean_distance_m": float(np.mean([r.mean_distance_m for r in res])),
-            "median_final_distance_m": float(np.median([r.final_distance_m for r in res]))}
+            "median_final_distance_m": float(np.median([r.final_distance_m for r in res])),
+            "mean_distance_by_time_m": mean_distance_by_time(res)}
 
 
 def model_error(agent, parallel: int = 27, names: list[str] | None = None,
