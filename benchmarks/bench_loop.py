@@ -19,6 +19,11 @@
 - ``*_no_warm_up``: the real-time figures with the firmware's and the companion's rehearsal
   off (``--no-warm-up``: mavlink_links.rehearsal_due), what it gains;
 - ``inference_us_p50``: one observation through the shipped actor, in process.
+- ``companion_step_cpu_us``: the companion's whole step (``Companion.on_odometry``: observe, act,
+  plan, encode and send one command) in process, CPU time p50 / p99, three ways: back to back
+  (``hot``), each after a 50 ms sleep as in real time (``after_sleep``), and each after a sleep
+  with the rehearsal 1.5 ms before it (``rehearsed``): the same code, so the gap between the first
+  two is what sleeping between states costs on this host (caches and the kernel's paths gone cold).
 Medians over ``repeats`` timed windows (the latencies: percentiles over the firmware's window
 of recent samples).  ``policy``: the shipped policy (or weights path) the SAC companion flies and
 the inference times (any observation layout: the sample has the actor's size).
@@ -28,6 +33,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import select
 import shutil
 import socket
@@ -168,6 +174,57 @@ def inference_us(repeats: int = 20000, policy: str = "default") -> float:
     return statistics.median(samples)
 
 
+def companion_step_cpu_us(policy: str = "default", steps: int = 100) -> dict[str, list[float]]:
+    """:data:`run`'s ``companion_step_cpu_us``: [p50, p99] of one companion step's CPU time,
+    hot, after a sleep of one control period, and rehearsed (module docstring)."""
+    from mavlink_links import quiet_gc
+    from mavlink_links.udp import REHEARSAL_LEAD_S
+    from policy.actor import load_actor
+    from policy.companion import Companion
+
+    sink = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)  # the commands' receiver, as the firmware is
+    sink.bind(("127.0.0.1", 0))
+    sink.setblocking(False)
+    companion = Companion(load_actor(policy), free_udp_port(), warm_up=False)
+    try:
+        companion.target = ((0.0, 0.0, -1.7), None, None)
+        companion.link.peer = sink.getsockname()
+        quiet_gc()
+        time_usec = [0]
+
+        def step() -> float:
+            time_usec[0] += int(CONTROL_DT_S * 1e6)
+            msg = mavlink.MAVLink_odometry_message(
+                time_usec[0], 1, 12, 0.1, 0.2, -1.6, [1.0, 0.01, 0.02, 0.0], 0.1, 0.0, 0.05, 0.01, 0.02, 0.0,
+                [math.nan] * 21, [math.nan] * 21, 0, 0, 0)
+            t = time.thread_time()
+            companion.on_odometry(msg)
+            cpu = (time.thread_time() - t) * 1e6
+            try:
+                while True:
+                    sink.recv(512)
+            except BlockingIOError:
+                pass
+            return cpu
+
+        out = {}
+        for way in ("hot", "after_sleep", "rehearsed"):
+            samples = []
+            for _ in range(steps):
+                if way == "after_sleep":
+                    time.sleep(CONTROL_DT_S)
+                elif way == "rehearsed":
+                    time.sleep(CONTROL_DT_S - REHEARSAL_LEAD_S)
+                    companion.warm()  # the real-time loop's rehearsal of the latest state (changes nothing)
+                    time.sleep(REHEARSAL_LEAD_S)
+                samples.append(step())
+            out[way] = [round(float(np.percentile(samples, q)), 1) for q in (50, 99)]
+        return out
+    finally:
+        companion.link.close()
+        sink.close()
+
+
 def run(window_s: float = 3.0, repeats: int = 3, policy: str = "default") -> dict:
     if window_s <= 0 or repeats < 1:
         raise ValueError(f"window_s must be > 0 and repeats >= 1 (got {window_s}, {repeats})")
@@ -218,6 +275,7 @@ def run(window_s: float = 3.0, repeats: int = 3, policy: str = "default") -> dic
         "lockstep_latency_p99_ms": _r(lock_sac["lat99"]),
         "realtime_steps_per_s": round(rt_sac["steps_per_s"], 1),
         "inference_us_p50": round(inference_us(policy=policy), 1),
+        "companion_step_cpu_us": companion_step_cpu_us(policy, steps=max(20, int(40 * window_s))),
         "still_flying": bool(lock_echo["flying"] and lock_sac["flying"] and lock_sac_free["flying"]
                              and rt_sac["flying"] and rt_sac_no_plan["flying"] and rt_sac_cold["flying"]),
         "window_s": window_s, "repeats": repeats,

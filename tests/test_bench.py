@@ -57,7 +57,8 @@ LOOP_FIGURES = {"lockstep_steps_per_s", "lockstep_steps_per_s_sac", "lockstep_st
                 "processing_p99_ms_companion_no_plan", "latency_p50_ms_no_warm_up", "latency_p99_ms_no_warm_up",
                 "processing_p99_ms_no_warm_up", "lockstep_latency_p50_ms", "lockstep_latency_p99_ms",
                 "realtime_steps_per_s", "inference_us_p50", "window_s"}
-LOOP_KEYS = LOOP_FIGURES | {"benchmark", "policy", "layout", "bars", "still_flying", "repeats"}
+LOOP_KEYS = LOOP_FIGURES | {"benchmark", "policy", "layout", "bars", "still_flying", "repeats", "companion_step_cpu_us"}
+STEP_WAYS = {"hot", "after_sleep", "rehearsed"}
 LOOP_BARS = {"processing_p99_ms<=0.5", "latency_p50_ms<=floor_p50+0.3", "latency_p99_ms<=floor_p99+0.5"}
 HAS_SB3 = importlib.util.find_spec("stable_baselines3") is not None
 
@@ -146,4 +147,8 @@ def test_bench_loop_flies_each_shipped_policy(runs, policy):
     assert set(r) == LOOP_KEYS and r["benchmark"] == "loop" and r["policy"] == policy
     _positive(r, LOOP_FIGURES | {"repeats"})
     assert set(r["bars"]) == LOOP_BARS and all(isinstance(v, bool) for v in r["bars"].values())
+    steps = r["companion_step_cpu_us"]
+    assert set(steps) == STEP_WAYS, steps
+    for p50, p99 in steps.values():
+        assert 0 < p50 <= p99 and math.isfinite(p99), steps
     assert r["still_flying"] is True
