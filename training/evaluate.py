@@ -292,7 +292,8 @@ def mean_distance_by_time(res: list[EpisodeResult], edges_s=TIME_WINDOWS_S) -> d
     """Where in time the protocol's mean distance comes from: each window's share of it (the
     mean over episodes of the distance summed over the window's steps, divided by the episode's
     steps), so the shares add up to the mean distance.  On the paper's 216 starts the first
-    second is ~90 % of it (the flight from 2.2 m away), the rest the approach's tail."""
+    second is 87 % of the best classical controller's (0.122 of 0.1405 m: the flight from 2.2 m
+    away), the rest the approach's tail (docs/results.md, "Where the mean distance goes")."""
     if not res:
         raise ValueError("no episodes")
     bounds = [round(e / C.CONTROL_DT_S) for e in edges_s] + [None]
