@@ -159,10 +159,7 @@ def _fly(companion_cmd: list[str], lockstep: bool, window_s: float, repeats: int
             "companion_proc99": None if companion_loop_p99_us is None else companion_loop_p99_us / 1e3}
 
 
-def inference_us(repeats: int = 20000, policy: str = "default") -> float:
-    from policy.actor import load_actor
-
-    actor = load_actor(policy)
+def inference_us(actor, repeats: int = 20000) -> float:
     obs = np.random.default_rng(0).normal(size=actor.obs_size).astype(np.float32) * 0.3  # the actor's layout
     for _ in range(200):
         actor.act(obs)
@@ -174,18 +171,17 @@ def inference_us(repeats: int = 20000, policy: str = "default") -> float:
     return statistics.median(samples)
 
 
-def companion_step_cpu_us(policy: str = "default", steps: int = 100) -> dict[str, list[float]]:
+def companion_step_cpu_us(actor, steps: int = 100) -> dict[str, list[float]]:
     """:data:`run`'s ``companion_step_cpu_us``: [p50, p99] of one companion step's CPU time,
     hot, after a sleep of one control period, and rehearsed (module docstring)."""
     from mavlink_links import quiet_gc
     from mavlink_links.udp import REHEARSAL_LEAD_S
-    from policy.actor import load_actor
     from policy.companion import Companion
 
     sink = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)  # the commands' receiver, as the firmware is
     sink.bind(("127.0.0.1", 0))
     sink.setblocking(False)
-    companion = Companion(load_actor(policy), free_udp_port(), warm_up=False)
+    companion = Companion(actor, free_udp_port(), warm_up=False)
     try:
         companion.target = ((0.0, 0.0, -1.7), None, None)
         companion.link.peer = sink.getsockname()
@@ -228,6 +224,9 @@ def companion_step_cpu_us(policy: str = "default", steps: int = 100) -> dict[str
 def run(window_s: float = 3.0, repeats: int = 3, policy: str = "default") -> dict:
     if window_s <= 0 or repeats < 1:
         raise ValueError(f"window_s must be > 0 and repeats >= 1 (got {window_s}, {repeats})")
+    from policy.actor import load_actor
+
+    actor = load_actor(policy)  # once, for the in-process timings (and a bad policy fails before any flight)
     echo = [sys.executable, "-m", "benchmarks.bench_loop", "--echo-companion"]
     sac = UAV + ["companion", "--policy", str(policy), "--report-every", "0", "--port"]
     # the loop is a strictly sequential ping-pong: on this VM a cross-core wake-up costs ~0.1 ms,
@@ -274,8 +273,8 @@ def run(window_s: float = 3.0, repeats: int = 3, policy: str = "default") -> dic
         "lockstep_latency_p50_ms": _r(lock_sac["lat50"]),
         "lockstep_latency_p99_ms": _r(lock_sac["lat99"]),
         "realtime_steps_per_s": round(rt_sac["steps_per_s"], 1),
-        "inference_us_p50": round(inference_us(policy=policy), 1),
-        "companion_step_cpu_us": companion_step_cpu_us(policy, steps=max(20, int(40 * window_s))),
+        "inference_us_p50": round(inference_us(actor), 1),
+        "companion_step_cpu_us": companion_step_cpu_us(actor, steps=max(20, int(40 * window_s))),
         "still_flying": bool(lock_echo["flying"] and lock_sac["flying"] and lock_sac_free["flying"]
                              and rt_sac["flying"] and rt_sac_no_plan["flying"] and rt_sac_cold["flying"]),
         "window_s": window_s, "repeats": repeats,

@@ -136,7 +136,6 @@ class Twin:
         self.threads = int(threads)
         self._works = np.zeros((self.threads, 2 * _CONTACTS.shape[1], 16 + 2 * _CONTACTS.shape[1]))
         """The friction solver's scratch, one per thread (a thread steps one vehicle at a time)."""
-        self._work = self._works[0]
         self.set_options(np.arange(self.n), None)
 
     # -- parameters ----------------------------------------------------------------
@@ -211,7 +210,7 @@ class Twin:
         """The state, history and parameter arrays, in the kernels' argument order."""
         return (self.pos, self.vel, self.quat, self.rates, self._v1, self._v2, self._acc, self._acc1, self._wdot,
                 self.pwm, self._ta, self._tb, self._tc, self._yaw, self._mass, self._inertia, self._gyro,
-                self._alpha, self._drag, self.external_force, self._friction, self._work)
+                self._alpha, self._drag, self.external_force, self._friction, self._works[0])
 
     # -- state ---------------------------------------------------------------------
     def attitude(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

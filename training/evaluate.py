@@ -216,15 +216,11 @@ def robustness(agent, record: bool = False, parallel: int = 24, env_pool=None,
     res = run_episodes(agent, specs, parallel=parallel, record=record, env_pool=env_pool, simulator=simulator)
     rets = np.array([r.eval_return for r in res])
     summary = {
-        "episodes": len(res),
-        "survived": int(sum(r.survived for r in res)),
-        "mean_distance_m": float(np.mean([r.mean_distance_m for r in res])),
-        "median_final_distance_m": float(np.median([r.final_distance_m for r in res])),
+        **_summary(res),
         "mean_eval_return": float(np.mean(rets)),
         "median_eval_return": float(np.median(rets)),
         "std_eval_return": float(np.std(rets)),
         "min_eval_return": float(np.min(rets)),
-        "mean_distance_by_time_m": mean_distance_by_time(res),
     }
     return summary, res
 

@@ -5,23 +5,14 @@ the twin.  ``python docs/history/pid_caps.py`` (about 2 minutes on the 2-core ho
 import dataclasses
 import math
 
-import numpy as np
-
 from firmware_bridge.controller import DEFAULT_GAINS
 from firmware_bridge.pid_agents import BEST_CLASSICAL_COLLECTIVE_I, BEST_CLASSICAL_POSITION_I, ObservationPidAgent
 from training import evaluate as E
-from training import protocols as P
 
 
 def figures(agent) -> str:
-    out = []
-    for name in ("nominal", "delay 1 step"):
-        options = dict(E.PAPER_EPISODE)
-        if name != "nominal":
-            options["perturbations"] = E.model_errors()[name]
-        res = E.run_episodes(agent, [E.EpisodeSpec(s, options) for s in P.robustness_start_states()],
-                             simulator="twin")
-        out.append(f"{name} {sum(r.survived for r in res)} {np.mean([r.mean_distance_m for r in res]):.4f}")
+    rows = E.model_error(agent, names=["nominal", "delay 1 step"], simulator="twin")
+    out = [f"{name} {r['survived']} {r['mean_distance_m']:.4f}" for name, r in rows.items()]
     paths, _ = E.trajectories(agent, simulator="twin", speeds=(1.5,))
     out.append("1.5 m/s " + " / ".join(f"{t['mean_distance_m']:.4f}" for t in paths))
     return " | ".join(out)
