@@ -192,6 +192,19 @@ class Twin:
                    [s.quaternion_wxyz for s in states], [s.body_rates_radps for s in states],
                    [s.motor_pwm for s in states], options)
 
+    def copy_from(self, other: Twin, repeats: int = 1) -> None:
+        """Make this twin's vehicles copies of ``other``'s, each ``repeats`` times in a row
+        (vehicle i of ``other`` becomes ``i * repeats`` to ``(i + 1) * repeats - 1``): state,
+        integrator histories, model parameters, external force and the floor's friction
+        memory, so each copy steps on exactly as the original would (a planner's rollouts).
+        Needs ``self.n == other.n * repeats`` and the same integration steps."""
+        if self.n != other.n * repeats:
+            raise ValueError(f"{self.n} vehicles cannot hold {repeats} copies of {other.n}")
+        if (self.dt, self.substeps) != (other.dt, other.substeps):
+            raise ValueError("the two twins integrate with different steps")
+        np.copyto(self._block, np.repeat(other._block, repeats, axis=0))
+        np.copyto(self._friction, np.repeat(other._friction, repeats, axis=0))
+
     def step(self, pwm) -> None:
         """Advance every vehicle one control period holding its PWM command ((N, 4), clipped to
         [0, 100]; motor order of :mod:`flightsim.constants`)."""

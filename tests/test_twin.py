@@ -198,6 +198,33 @@ def test_reset_of_some_vehicles_leaves_the_others():
     assert abs(twin.pos[2, 1] + 3.0) < 0.02  # 10 % heavier, hover PWM: sinks, slowly
 
 
+def test_copies_of_vehicles_step_on_as_their_originals():
+    """Twin.copy_from (a planner's rollouts): each copy flies the original's next steps bit for
+    bit, on the floor as well (the friction memory comes along), with its model options."""
+    rng = np.random.default_rng(11)
+    n, repeats = 5, 3
+    pos = np.c_[rng.uniform(-1, 1, (n, 2)), [-0.2, -0.4, -3.0, -4.0, -5.0]]
+    vel = np.c_[rng.uniform(-1, 1, (n, 2)), [2.0, 2.0, 0.0, 0.0, 0.0]]  # the low two strike the floor
+    starts = [state_at(p, rng.uniform(-0.2, 0.2, 3), v, rng.uniform(-1, 1, 3)) for p, v in zip(pos, vel, strict=True)]
+    original = Twin(n)
+    original.reset_states(np.arange(n), starts, [ModelOptions(mass_scale=float(m), motor_time_constant_s=0.05)
+                                                 for m in rng.uniform(0.8, 1.2, n)])
+    cmd = C.HOVER_PWM + rng.uniform(-4, 4, (40, n, 4))
+    for c in cmd[:20]:  # a history, and some on the floor
+        original.step(c)
+    copies = Twin(n * repeats)
+    copies.copy_from(original, repeats)
+    ground = np.zeros(n, dtype=bool)
+    for c in cmd[20:]:
+        original.step(c)
+        copies.step(np.repeat(c, repeats, axis=0))
+        ground |= original.on_ground()
+    assert ground.any() and not ground.all()
+    assert np.array_equal(copies._block, np.repeat(original._block, repeats, axis=0))
+    with pytest.raises(ValueError, match="cannot hold"):
+        Twin(7).copy_from(original, 2)
+
+
 def test_the_batch_steps_the_same_on_every_core_as_on_one():
     """The twin's slices over the cores change no figure, in flight and on the floor (each slice
     has its own friction scratch; a shared one would mix two vehicles' contacts)."""

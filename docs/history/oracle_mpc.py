@@ -1,0 +1,140 @@
+"""How far the best classical controller is from what full knowledge can fly (docs/results.md,
+"Where the mean distance goes"; issue #23's margins): an oracle that plans on exact copies of
+the twin's vehicles (true state, true model, the action delay it knows) and flies the 216 starts
+in the twin's own environment, which measures them.
+
+For the first ``--switch`` control steps it is sampling model-predictive control (MPPI, Williams
+et al. 2017, kept greedy): each step it rolls out ``--samples`` perturbations of its plan over
+``--horizon`` steps on ``flightsim.twin.Twin.copy_from`` copies, ``--iters`` times with the
+noise halved each time, scores each by the distance to the target summed over the horizon (the
+last step weighted ``--terminal``; leaving 6.5 m or touching the floor scores 10 m a step),
+flies the first action of their weighted mean and shifts the plan.  The plan starts as the best
+classical controller's own flight (recorded first), so sample 0 is that flight.  The noise is in
+the mixer's basis (collective, roll, pitch, yaw), held over ``--knot`` steps.  After the switch
+the best classical controller flies on, from its observation.  Not a controller: it needs the
+true state and model, and ~10^7 simulated vehicle steps per control step.
+
+``python docs/history/oracle_mpc.py --error "delay 1 step"`` (about 6 minutes on the 2-core
+host); ``--replay`` flies the recorded flight back (the teacher's figures, to the last digit).
+"""
+
+import argparse
+import json
+import time
+
+import numpy as np
+
+from firmware_bridge.pid_agents import best_classical_agent
+from flightsim import constants as C
+from flightsim.twin import Twin
+from training import evaluate as E
+from training.protocols import robustness_start_states
+from training.twin_env import TwinGoToTargetVectorEnv
+
+MIX = 0.5 * np.array([[1, 1, 1, 1], [-1, 1, 1, -1], [1, 1, -1, -1], C.MOTOR_YAW_SIGN])
+"""Rows: collective, roll, pitch and yaw as four motor actions (motor order of flightsim.constants)."""
+
+
+class Recorder:
+    """An agent that flies ``agent`` and keeps each vehicle's actions."""
+
+    def __init__(self, agent, n: int, steps: int):
+        self.agent, self.observation, self.name = agent, agent.observation, agent.name
+        self.actions = np.zeros((n, steps, C.ACTION_SIZE))
+        self.t = np.zeros(n, dtype=int)
+
+    def reset(self, index: int, env) -> None:
+        self.agent.reset(index, env)
+
+    def act(self, obs, envs, slots=None):
+        out = self.agent.act(obs, envs, slots)
+        for k, s in enumerate(slots):
+            if self.t[s] < self.actions.shape[1]:
+                self.actions[s, self.t[s]] = out[k]
+                self.t[s] += 1
+        return out
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--error", default="nominal", help="a training.evaluate.model_errors() name")
+    p.add_argument("--samples", type=int, default=512)
+    p.add_argument("--horizon", type=int, default=25)
+    p.add_argument("--iters", type=int, default=4)
+    p.add_argument("--sigma", type=float, default=0.05)
+    p.add_argument("--knot", type=int, default=3)
+    p.add_argument("--temperature", type=float, default=0.01, help="of the weights, in cost standard deviations")
+    p.add_argument("--terminal", type=float, default=5.0)
+    p.add_argument("--switch", type=int, default=40, help="control steps of planning, then the teacher")
+    p.add_argument("--starts", type=int, default=216, help="the first this many of the 216")
+    p.add_argument("--replay", action="store_true")
+    p.add_argument("--seed", type=int, default=0)
+    a = p.parse_args()
+    starts = robustness_start_states()[:a.starts]
+    n, K, H, T = len(starts), a.samples, a.horizon, E.PAPER_EPISODE["max_steps"]
+    perturbations = E.model_errors()[a.error]
+    episode = {**E.PAPER_EPISODE, "perturbations": perturbations}
+    teacher = best_classical_agent()
+    rec = Recorder(teacher, n, T)
+    taught = E.run_episodes_on_twin(rec, [E.EpisodeSpec(s, dict(episode)) for s in starts])
+    plan_of_flight = np.concatenate([rec.actions, np.repeat(rec.actions[:, -1:], H, 1)], 1)
+
+    env = TwinGoToTargetVectorEnv(n, observation=teacher.observation)
+    obs, _ = env.reset(seed=0, options={"start_states": starts, "vehicles": [dict(episode) for _ in starts]})
+    target = np.repeat(env.target_ned, K, axis=0)
+    rollouts = Twin(n * K)
+    rng = np.random.default_rng(a.seed)
+    plan = plan_of_flight[:, :H].copy()
+    in_flight = [np.zeros((n, C.ACTION_SIZE))] * perturbations.action_delay_steps  # the link starts at zero
+    knots = np.arange(H) // a.knot
+    dists: list[list[float]] = [[] for _ in range(n)]
+    live = np.ones(n, dtype=bool)
+    t0 = time.perf_counter()
+    for step in range(T):
+        planning = not a.replay and step < a.switch
+        for it in range(a.iters if planning else 0):
+            rollouts.copy_from(env.twin, K)
+            z = rng.normal(0.0, a.sigma * 0.5 ** it, (n, K, knots[-1] + 1, C.ACTION_SIZE))
+            z[:, 0] = 0.0
+            candidates = np.clip(plan[:, None] + (z @ MIX)[:, :, knots], -1.0, 1.0)
+            for sent in in_flight:
+                rollouts.step(C.action_to_pwm(np.repeat(sent, K, axis=0)))
+            cost, out = np.zeros(n * K), np.zeros(n * K, dtype=bool)
+            for h in range(H):
+                rollouts.step(C.action_to_pwm(candidates[:, :, h].reshape(n * K, C.ACTION_SIZE)))
+                d = np.linalg.norm(rollouts.pos.T - target, axis=1)
+                out |= (d > E.PAPER_EPISODE["termination_distance_m"]) | (rollouts.ground_clearance_m() <= 0.0)
+                cost += (a.terminal if h == H - 1 else 1.0) * np.where(out, 10.0, d)
+            cost = np.where(np.isfinite(cost), cost, 1e9).reshape(n, K)
+            excess = cost - cost.min(1, keepdims=True)
+            w = np.exp(-excess / (a.temperature * (excess.std(1, keepdims=True) + 1e-12)))
+            plan = np.einsum("nk,nkha->nha", w / w.sum(1, keepdims=True), candidates)
+        if planning or a.replay:
+            action = plan[:, 0].astype(np.float32)
+        else:
+            action = teacher.act(obs, None, list(range(n)))
+        if in_flight:
+            in_flight = in_flight[1:] + [action.astype(np.float64)]
+        nxt = min(step + H + 1, T + H - 1)
+        plan = (np.concatenate([plan[:, 1:], plan_of_flight[:, nxt:nxt + 1]], 1) if not a.replay
+                else plan_of_flight[:, step + 1:step + 1 + H])
+        obs, _, term, trunc, info = env.step(action)
+        for i in np.flatnonzero(live):
+            dists[i].append(float(info["distance_m"][i]))
+        live &= ~(term | trunc)
+    res = [E.EpisodeResult(survived=len(d) == T, steps=len(d), distances=np.array(d), eval_return=0.0)
+           for d in dists]
+    print(json.dumps({
+        "args": vars(a), "wall_s": round(time.perf_counter() - t0, 1),
+        "best_classical": {"survived": sum(r.survived for r in taught),
+                           "mean_distance_m": float(np.mean([r.mean_distance_m for r in taught])),
+                           "by_time": E.mean_distance_by_time(taught)},
+        "oracle": {"survived": sum(r.survived for r in res),
+                   "mean_distance_m": float(np.mean([r.mean_distance_m for r in res])),
+                   "median_final_distance_m": float(np.median([r.final_distance_m for r in res])),
+                   "by_time": E.mean_distance_by_time(res)},
+    }))
+
+
+if __name__ == "__main__":
+    main()
