@@ -14,8 +14,9 @@ the mixer's basis (collective, roll, pitch, yaw), held over ``--knot`` steps.  A
 the best classical controller flies on, from its observation.  Not a controller: it needs the
 true state and model, and ~10^7 simulated vehicle steps per control step.
 
-``python docs/history/oracle_mpc.py --error "delay 1 step"`` (about 6 minutes on the 2-core
-host); ``--replay`` flies the recorded flight back (the teacher's figures, to the last digit).
+``python docs/history/oracle_mpc.py --error "delay 1 step"`` (about 4 minutes on the 2-core
+host; ``--paths 1.5 --switch 100000`` 20 s); ``--replay`` flies the recorded flight back (the
+teacher's figures, to the last digit).
 """
 
 import argparse
@@ -26,9 +27,10 @@ import numpy as np
 
 from firmware_bridge.pid_agents import best_classical_agent
 from flightsim import constants as C
+from flightsim.paper import PATHS, TARGET_NED, trajectory
 from flightsim.twin import Twin
 from training import evaluate as E
-from training.protocols import robustness_start_states
+from training.protocols import TRAJECTORY_ABORT_DISTANCE_M, robustness_start_states, trajectory_start_state
 from training.twin_env import TwinGoToTargetVectorEnv
 
 MIX = 0.5 * np.array([[1, 1, 1, 1], [-1, 1, 1, -1], [1, 1, -1, -1], C.MOTOR_YAW_SIGN])
@@ -58,6 +60,8 @@ class Recorder:
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--error", default="nominal", help="a training.evaluate.model_errors() name")
+    p.add_argument("--paths", type=float, default=None, metavar="SPEED",
+                   help="fly the moving targets (line, square, sine) at this speed instead of the 216 starts")
     p.add_argument("--samples", type=int, default=512)
     p.add_argument("--horizon", type=int, default=25)
     p.add_argument("--iters", type=int, default=4)
@@ -70,23 +74,36 @@ def main() -> None:
     p.add_argument("--replay", action="store_true")
     p.add_argument("--seed", type=int, default=0)
     a = p.parse_args()
-    starts = robustness_start_states()[:a.starts]
-    n, K, H, T = len(starts), a.samples, a.horizon, E.PAPER_EPISODE["max_steps"]
     perturbations = E.model_errors()[a.error]
-    episode = {**E.PAPER_EPISODE, "perturbations": perturbations}
+    if a.paths is None:
+        starts = robustness_start_states()[:a.starts]
+        episodes = [{**E.PAPER_EPISODE, "perturbations": perturbations}] * len(starts)
+        paths = [np.repeat(np.array([TARGET_NED]), E.PAPER_EPISODE["max_steps"] + 1, axis=0)] * len(starts)
+    else:
+        trajs = [trajectory(name, a.paths) for name in PATHS]
+        starts = [trajectory_start_state(t) for t in trajs]
+        episodes = [{"target_path_ned": t.positions_ned, "target_velocity_ned": t.velocities_ned, "max_steps": t.steps,
+                     "termination_distance_m": TRAJECTORY_ABORT_DISTANCE_M, "perturbations": perturbations}
+                    for t in trajs]
+        paths = [t.positions_ned for t in trajs]
+    n, K, H = len(starts), a.samples, a.horizon
+    T = max(e["max_steps"] for e in episodes)
+    # the target after each step of the longest flight and a horizon beyond (the last point held)
+    targets = np.stack([np.concatenate([path, np.repeat(path[-1:], T + H + 2 - len(path), 0)])[:T + H + 2]
+                        for path in paths])
     teacher = best_classical_agent()
     rec = Recorder(teacher, n, T)
-    taught = E.run_episodes_on_twin(rec, [E.EpisodeSpec(s, dict(episode)) for s in starts])
+    taught = E.run_episodes_on_twin(rec, [E.EpisodeSpec(s, dict(e)) for s, e in zip(starts, episodes, strict=True)])
     plan_of_flight = np.concatenate([rec.actions, np.repeat(rec.actions[:, -1:], H, 1)], 1)
 
     env = TwinGoToTargetVectorEnv(n, observation=teacher.observation)
-    obs, _ = env.reset(seed=0, options={"start_states": starts, "vehicles": [dict(episode) for _ in starts]})
-    target = np.repeat(env.target_ned, K, axis=0)
+    obs, _ = env.reset(seed=0, options={"start_states": starts, "vehicles": [dict(e) for e in episodes]})
     rollouts = Twin(n * K)
     rng = np.random.default_rng(a.seed)
     plan = plan_of_flight[:, :H].copy()
     in_flight = [np.zeros((n, C.ACTION_SIZE))] * perturbations.action_delay_steps  # the link starts at zero
     knots = np.arange(H) // a.knot
+    abort = np.repeat([e['termination_distance_m'] for e in episodes], K)
     dists: list[list[float]] = [[] for _ in range(n)]
     live = np.ones(n, dtype=bool)
     t0 = time.perf_counter()
@@ -102,8 +119,9 @@ def main() -> None:
             cost, out = np.zeros(n * K), np.zeros(n * K, dtype=bool)
             for h in range(H):
                 rollouts.step(C.action_to_pwm(candidates[:, :, h].reshape(n * K, C.ACTION_SIZE)))
-                d = np.linalg.norm(rollouts.pos.T - target, axis=1)
-                out |= (d > E.PAPER_EPISODE["termination_distance_m"]) | (rollouts.ground_clearance_m() <= 0.0)
+                when = min(step + len(in_flight) + h + 1, T + H + 1)
+                d = np.linalg.norm(rollouts.pos.T - np.repeat(targets[:, when], K, axis=0), axis=1)
+                out |= (d > abort) | (rollouts.ground_clearance_m() <= 0.0)
                 cost += (a.terminal if h == H - 1 else 1.0) * np.where(out, 10.0, d)
             cost = np.where(np.isfinite(cost), cost, 1e9).reshape(n, K)
             excess = cost - cost.min(1, keepdims=True)
@@ -122,17 +140,19 @@ def main() -> None:
         for i in np.flatnonzero(live):
             dists[i].append(float(info["distance_m"][i]))
         live &= ~(term | trunc)
-    res = [E.EpisodeResult(survived=len(d) == T, steps=len(d), distances=np.array(d), eval_return=0.0)
-           for d in dists]
+    res = [E.EpisodeResult(survived=len(d) == e["max_steps"], steps=len(d), distances=np.array(d), eval_return=0.0)
+           for d, e in zip(dists, episodes, strict=True)]
     print(json.dumps({
         "args": vars(a), "wall_s": round(time.perf_counter() - t0, 1),
         "best_classical": {"survived": sum(r.survived for r in taught),
                            "mean_distance_m": float(np.mean([r.mean_distance_m for r in taught])),
-                           "by_time": E.mean_distance_by_time(taught)},
+                           "by_time": E.mean_distance_by_time(taught),
+                           "each_mean_distance_m": [r.mean_distance_m for r in taught] if a.paths else None},
         "oracle": {"survived": sum(r.survived for r in res),
                    "mean_distance_m": float(np.mean([r.mean_distance_m for r in res])),
                    "median_final_distance_m": float(np.median([r.final_distance_m for r in res])),
-                   "by_time": E.mean_distance_by_time(res)},
+                   "by_time": E.mean_distance_by_time(res),
+                   "each_mean_distance_m": [r.mean_distance_m for r in res] if a.paths else None},
     }))
 
 
