@@ -32,6 +32,7 @@ the inference times (any observation layout: the sample has the actor's size).
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import math
 import select
@@ -171,11 +172,12 @@ def inference_us(actor, repeats: int = 20000) -> float:
     return statistics.median(samples)
 
 
-def companion_step_cpu_us(actor, steps: int = 100) -> dict[str, list[float]]:
-    """:data:`run`'s ``companion_step_cpu_us``: [p50, p99] of one companion step's CPU time,
-    hot, after a sleep of one control period, and rehearsed (module docstring)."""
+@contextlib.contextmanager
+def companion_in_process(actor):
+    """A companion (``policy.companion.Companion``, no rehearsal of its own) holding a hover
+    target, its commands to a local socket, and ``step()``: one state through its whole step
+    (``Companion.on_odometry``), returning the step's CPU time in µs; yields (companion, step)."""
     from mavlink_links import quiet_gc
-    from mavlink_links.udp import REHEARSAL_LEAD_S
     from policy.companion import Companion
 
     sink = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)  # the commands' receiver, as the firmware is
@@ -203,6 +205,18 @@ def companion_step_cpu_us(actor, steps: int = 100) -> dict[str, list[float]]:
                 pass
             return cpu
 
+        yield companion, step
+    finally:
+        companion.link.close()
+        sink.close()
+
+
+def companion_step_cpu_us(actor, steps: int = 100) -> dict[str, list[float]]:
+    """:data:`run`'s ``companion_step_cpu_us``: [p50, p99] of one companion step's CPU time,
+    hot, after a sleep of one control period, and rehearsed (module docstring)."""
+    from mavlink_links.udp import REHEARSAL_LEAD_S
+
+    with companion_in_process(actor) as (companion, step):
         out = {}
         for way in ("hot", "after_sleep", "rehearsed"):
             samples = []
@@ -216,9 +230,6 @@ def companion_step_cpu_us(actor, steps: int = 100) -> dict[str, list[float]]:
                 samples.append(step())
             out[way] = [round(float(np.percentile(samples, q)), 1) for q in (50, 99)]
         return out
-    finally:
-        companion.link.close()
-        sink.close()
 
 
 def run(window_s: float = 3.0, repeats: int = 3, policy: str = "default") -> dict:
