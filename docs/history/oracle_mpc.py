@@ -12,7 +12,7 @@ flies the first action of their weighted mean and shifts the plan.  The plan sta
 classical controller's own flight (recorded first), so sample 0 is that flight.  The noise is in
 the mixer's basis (collective, roll, pitch, yaw), held over ``--knot`` steps.  After the switch
 the best classical controller flies on, from its observation.  Not a controller: it needs the
-true state and model, and ~10^7 simulated vehicle steps per control step.
+true state and model, and ~5 × 10^4 simulated steps per vehicle and control step.
 
 ``python docs/history/oracle_mpc.py --error "delay 1 step"`` (about 4 minutes on the 2-core
 host; ``--paths 1.5 --switch 100000`` 20 s); ``--replay`` flies the recorded flight back (the
