@@ -216,7 +216,7 @@ def robustness(agent, record: bool = False, parallel: int = 24, env_pool=None,
     res = run_episodes(agent, specs, parallel=parallel, record=record, env_pool=env_pool, simulator=simulator)
     rets = np.array([r.eval_return for r in res])
     summary = {
-        **_summary(res),
+        **episodes_summary(res),
         "mean_eval_return": float(np.mean(rets)),
         "median_eval_return": float(np.median(rets)),
         "std_eval_return": float(np.std(rets)),
@@ -301,7 +301,8 @@ def mean_distance_by_time(res: list[EpisodeResult], edges_s=TIME_WINDOWS_S) -> d
     return out
 
 
-def _summary(res: list[EpisodeResult]) -> dict:
+def episodes_summary(res: list[EpisodeResult]) -> dict:
+    """A protocol's figures over its episodes (every summary here starts from these)."""
     return {"episodes": len(res), "survived": int(sum(r.survived for r in res)),
             "mean_distance_m": float(np.mean([r.mean_distance_m for r in res])),
             "median_final_distance_m": float(np.median([r.final_distance_m for r in res])),
@@ -317,7 +318,7 @@ def model_error(agent, parallel: int = 27, names: list[str] | None = None,
             continue
         specs = [EpisodeSpec(s, {**PAPER_EPISODE, "perturbations": pert})
                  for s in P.robustness_start_states()]
-        out[name] = _summary(run_episodes(agent, specs, parallel=parallel, simulator=simulator))
+        out[name] = episodes_summary(run_episodes(agent, specs, parallel=parallel, simulator=simulator))
     return out
 
 
@@ -343,7 +344,7 @@ def envelope(agent, n: int = 1000, seed: int = 0, parallel: int = 32,
         tilt = math.degrees(math.acos(max(-1.0, min(1.0, math.cos(roll) * math.cos(pitch)))))
         rows.append({"survived": r.survived, "heading_deg": abs(math.degrees(yaw)), "tilt_deg": tilt,
                      "final_distance_m": r.final_distance_m, "mean_distance_m": r.mean_distance_m})
-    summary = _summary(res)
+    summary = episodes_summary(res)
     summary["survival_rate"] = summary["survived"] / summary["episodes"]
 
     def binned(key: str, edges) -> list[dict]:

@@ -33,8 +33,10 @@ from training import evaluate as E
 from training.protocols import TRAJECTORY_ABORT_DISTANCE_M, robustness_start_states, trajectory_start_state
 from training.twin_env import TwinGoToTargetVectorEnv
 
-MIX = 0.5 * np.array([[1, 1, 1, 1], [-1, 1, 1, -1], [1, 1, -1, -1], C.MOTOR_YAW_SIGN])
-"""Rows: collective, roll, pitch and yaw as four motor actions (motor order of flightsim.constants)."""
+MIX = 0.5 * np.stack([np.ones(C.ACTION_SIZE), -np.sign(C.MOTOR_POSITIONS_FRD_M[:, 1]),
+                      np.sign(C.MOTOR_POSITIONS_FRD_M[:, 0]), C.MOTOR_YAW_SIGN])
+"""Rows: collective, roll, pitch and yaw as four motor actions, by the motors' places and spins
+in flightsim.constants (thrust on the right rolls left, in front pitches up)."""
 
 
 class Recorder:
@@ -106,6 +108,7 @@ def main() -> None:
     abort = np.repeat([e['termination_distance_m'] for e in episodes], K)
     dists: list[list[float]] = [[] for _ in range(n)]
     live = np.ones(n, dtype=bool)
+    survived = np.zeros(n, dtype=bool)
     t0 = time.perf_counter()
     for step in range(T):
         planning = not a.replay and step < a.switch
@@ -139,20 +142,14 @@ def main() -> None:
         obs, _, term, trunc, info = env.step(action)
         for i in np.flatnonzero(live):
             dists[i].append(float(info["distance_m"][i]))
+        survived |= live & trunc
         live &= ~(term | trunc)
-    res = [E.EpisodeResult(survived=len(d) == e["max_steps"], steps=len(d), distances=np.array(d), eval_return=0.0)
-           for d, e in zip(dists, episodes, strict=True)]
+    res = [E.EpisodeResult(survived=bool(ok), steps=len(d), distances=np.array(d), eval_return=0.0)
+           for d, ok in zip(dists, survived, strict=True)]
     print(json.dumps({
         "args": vars(a), "wall_s": round(time.perf_counter() - t0, 1),
-        "best_classical": {"survived": sum(r.survived for r in taught),
-                           "mean_distance_m": float(np.mean([r.mean_distance_m for r in taught])),
-                           "by_time": E.mean_distance_by_time(taught),
-                           "each_mean_distance_m": [r.mean_distance_m for r in taught] if a.paths else None},
-        "oracle": {"survived": sum(r.survived for r in res),
-                   "mean_distance_m": float(np.mean([r.mean_distance_m for r in res])),
-                   "median_final_distance_m": float(np.median([r.final_distance_m for r in res])),
-                   "by_time": E.mean_distance_by_time(res),
-                   "each_mean_distance_m": [r.mean_distance_m for r in res] if a.paths else None},
+        **{who: {**E.episodes_summary(r), "each_mean_distance_m": [e.mean_distance_m for e in r] if a.paths else None}
+           for who, r in (("best_classical", taught), ("oracle", res))},
     }))
 
 
