@@ -59,6 +59,38 @@ class Recorder:
         return out
 
 
+def improve_plan(plan: np.ndarray, twin: Twin, rollouts: Twin, in_flight: list[np.ndarray], step: int,
+                 targets: np.ndarray, abort_m: np.ndarray, a: argparse.Namespace,
+                 rng: np.random.Generator) -> np.ndarray:
+    """MPPI's iterations at one control step: ``plan`` ((n, horizon, 4) actions from this step
+    on, the commands already ``in_flight`` before them) improved on ``rollouts`` (``a.samples``
+    copies of each of ``twin``'s n vehicles); ``targets`` (n, >= step + delay + horizon + 1, 3)
+    the target after each step, ``abort_m`` each vehicle's termination distance."""
+    n, H = plan.shape[:2]
+    K = rollouts.n // n
+    knots = np.arange(H) // a.knot
+    abort = np.repeat(abort_m, K)
+    for it in range(a.iters):
+        rollouts.copy_from(twin, K)
+        z = rng.normal(0.0, a.sigma * 0.5 ** it, (n, K, knots[-1] + 1, C.ACTION_SIZE))
+        z[:, 0] = 0.0
+        candidates = np.clip(plan[:, None] + (z @ MIX)[:, :, knots], -1.0, 1.0)
+        for sent in in_flight:
+            rollouts.step(C.action_to_pwm(np.repeat(sent, K, axis=0)))
+        cost, out = np.zeros(n * K), np.zeros(n * K, dtype=bool)
+        for h in range(H):
+            rollouts.step(C.action_to_pwm(candidates[:, :, h].reshape(n * K, C.ACTION_SIZE)))
+            when = min(step + len(in_flight) + h + 1, targets.shape[1] - 1)
+            d = np.linalg.norm(rollouts.pos.T - np.repeat(targets[:, when], K, axis=0), axis=1)
+            out |= (d > abort) | (rollouts.ground_clearance_m() <= 0.0)
+            cost += (a.terminal if h == H - 1 else 1.0) * np.where(out, 10.0, d)
+        cost = np.where(np.isfinite(cost), cost, 1e9).reshape(n, K)
+        excess = cost - cost.min(1, keepdims=True)
+        w = np.exp(-excess / (a.temperature * (excess.std(1, keepdims=True) + 1e-12)))
+        plan = np.einsum("nk,nkha->nha", w / w.sum(1, keepdims=True), candidates)
+    return plan
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--error", default="nominal", help="a training.evaluate.model_errors() name")
@@ -104,32 +136,15 @@ def main() -> None:
     rng = np.random.default_rng(a.seed)
     plan = plan_of_flight[:, :H].copy()
     in_flight = [np.zeros((n, C.ACTION_SIZE))] * perturbations.action_delay_steps  # the link starts at zero
-    knots = np.arange(H) // a.knot
-    abort = np.repeat([e['termination_distance_m'] for e in episodes], K)
+    abort = np.array([e['termination_distance_m'] for e in episodes])
     dists: list[list[float]] = [[] for _ in range(n)]
     live = np.ones(n, dtype=bool)
     survived = np.zeros(n, dtype=bool)
     t0 = time.perf_counter()
     for step in range(T):
         planning = not a.replay and step < a.switch
-        for it in range(a.iters if planning else 0):
-            rollouts.copy_from(env.twin, K)
-            z = rng.normal(0.0, a.sigma * 0.5 ** it, (n, K, knots[-1] + 1, C.ACTION_SIZE))
-            z[:, 0] = 0.0
-            candidates = np.clip(plan[:, None] + (z @ MIX)[:, :, knots], -1.0, 1.0)
-            for sent in in_flight:
-                rollouts.step(C.action_to_pwm(np.repeat(sent, K, axis=0)))
-            cost, out = np.zeros(n * K), np.zeros(n * K, dtype=bool)
-            for h in range(H):
-                rollouts.step(C.action_to_pwm(candidates[:, :, h].reshape(n * K, C.ACTION_SIZE)))
-                when = min(step + len(in_flight) + h + 1, T + H + 1)
-                d = np.linalg.norm(rollouts.pos.T - np.repeat(targets[:, when], K, axis=0), axis=1)
-                out |= (d > abort) | (rollouts.ground_clearance_m() <= 0.0)
-                cost += (a.terminal if h == H - 1 else 1.0) * np.where(out, 10.0, d)
-            cost = np.where(np.isfinite(cost), cost, 1e9).reshape(n, K)
-            excess = cost - cost.min(1, keepdims=True)
-            w = np.exp(-excess / (a.temperature * (excess.std(1, keepdims=True) + 1e-12)))
-            plan = np.einsum("nk,nkha->nha", w / w.sum(1, keepdims=True), candidates)
+        if planning:
+            plan = improve_plan(plan, env.twin, rollouts, in_flight, step, targets, abort, a, rng)
         if planning or a.replay:
             action = plan[:, 0].astype(np.float32)
         else:

@@ -1,0 +1,183 @@
+"""Can a network fly what the oracle flies? (docs/results.md, "What full knowledge flies";
+issue #23's nominal mean.)  DAgger (Ross, Gordon & Bagnell 2011) with ``oracle_mpc.py``'s planner
+as the expert: round 0 the oracle flies ``--starts`` random starts of the paper's training
+distribution (training.env.sample_paper_start; not the 216), later rounds the network; every
+state is labelled with the planner's action in an episode's first ``--switch`` steps and the best
+classical controller's after (the oracle hands over to it there too), and after each round the
+network (the ``history`` observation, ``--hidden``) is fitted to all labels so far.  Each round's
+network then flies the 216 starts alone on the twin, beside the best classical controller.
+
+``python docs/history/oracle_clone.py`` (about 5 minutes a round on the 2-core host).
+"""
+
+import argparse
+import json
+import time
+
+import numpy as np
+import torch
+from oracle_mpc import Recorder, improve_plan
+
+from firmware_bridge.pid_agents import best_classical_agent
+from flightsim.paper import TARGET_NED
+from flightsim.twin import Twin
+from training import evaluate as E
+from training.env import sample_paper_start
+from training.protocols import robustness_start_states
+from training.sac import Actor
+from training.twin_env import TwinGoToTargetVectorEnv
+
+
+class Clone:
+    """The network as an evaluation agent: its mean action, on the ``history`` observation."""
+
+    name, observation = "oracle clone", "history"
+
+    def __init__(self, actor: Actor):
+        self.actor = actor
+
+    def reset(self, index: int, env) -> None:
+        pass
+
+    def act(self, obs, envs=None, slots=None) -> np.ndarray:
+        with torch.no_grad():
+            return torch.tanh(self.actor(torch.as_tensor(obs, dtype=torch.float32))[0]).numpy()
+
+
+class CloneThenTeacher(Clone):
+    """The network for an episode's first ``switch`` steps, then the best classical controller
+    (as the oracle flies): what the network's approach is worth alone."""
+
+    name = "oracle clone, then the best classical controller"
+
+    def __init__(self, actor: Actor, switch: int, n: int):
+        super().__init__(actor)
+        self.switch, self.teacher, self.t = switch, best_classical_agent(), np.zeros(n, dtype=int)
+
+    def act(self, obs, envs=None, slots=None) -> np.ndarray:
+        slots = np.arange(len(obs)) if slots is None else np.asarray(slots)
+        out = super().act(obs)
+        late = self.t[slots] >= self.switch
+        if late.any():
+            out[late] = self.teacher.act(obs[late], None)
+        self.t[slots] += 1
+        return out
+
+
+def init_from(actor: Actor, name: str) -> None:
+    """Copy a shipped policy's layers (policy.actor.load_actor) into ``actor``'s net and mean."""
+    from policy.actor import load_actor
+
+    layers = load_actor(name).layers
+    linears = [m for m in actor.net if isinstance(m, torch.nn.Linear)] + [actor.mean]
+    if [tuple(m.weight.shape[::-1]) for m in linears] != [w.shape for w, _ in layers]:
+        raise ValueError(f"{name}'s layers {[w.shape for w, _ in layers]} do not fit --hidden {list(actor.net)}")
+    with torch.no_grad():
+        for m, (w, b) in zip(linears, layers, strict=True):
+            m.weight.copy_(torch.as_tensor(w.T))
+            m.bias.copy_(torch.as_tensor(b))
+
+
+def fly_and_label(starts, learner: Clone | None, a: argparse.Namespace, rng: np.random.Generator):
+    """Fly ``starts`` for ``a.steps`` control steps (the oracle where ``learner`` is None):
+    (observations, labels) of every state flown before an episode ended."""
+    n, H, T = len(starts), a.horizon, a.steps
+    episodes = [dict(E.PAPER_EPISODE)] * n
+    teacher = best_classical_agent()
+    rec = Recorder(teacher, n, T)
+    E.run_episodes_on_twin(rec, [E.EpisodeSpec(s, dict(e)) for s, e in zip(starts, episodes, strict=True)])
+    plan_of_flight = np.concatenate([rec.actions, np.repeat(rec.actions[:, -1:], H, 1)], 1)
+    targets = np.broadcast_to(np.asarray(TARGET_NED), (n, T + H + 2, 3))
+    abort = np.full(n, E.PAPER_EPISODE["termination_distance_m"])
+    env = TwinGoToTargetVectorEnv(n, observation="history")
+    obs, _ = env.reset(seed=0, options={"start_states": starts, "vehicles": [dict(e) for e in episodes]})
+    rollouts = Twin(n * a.samples)
+    plan = plan_of_flight[:, :H].copy()
+    live = np.ones(n, dtype=bool)
+    seen, labels = [], []
+    for step in range(T):
+        if step < a.switch:
+            plan = improve_plan(plan, env.twin, rollouts, [], step, targets, abort, a, rng)
+            label = plan[:, 0].astype(np.float32)
+        else:
+            label = teacher.act(obs, None)
+        seen.append(obs[live].copy())
+        labels.append(label[live])
+        action = label if learner is None else learner.act(obs)
+        plan = np.concatenate([plan[:, 1:], plan_of_flight[:, min(step + H + 1, T + H - 1)][:, None]], 1)
+        obs, _, term, trunc, _ = env.step(action)
+        live &= ~(term | trunc)
+    return np.concatenate(seen), np.concatenate(labels)
+
+
+def fit(actor: Actor, obs: np.ndarray, labels: np.ndarray, a: argparse.Namespace, gen: torch.Generator) -> float:
+    """Adam on the mean squared distance of tanh(mean) to the labels; the last 200 batches' loss."""
+    o, y = torch.as_tensor(obs), torch.as_tensor(labels)
+    opt = torch.optim.Adam([*actor.net.parameters(), *actor.mean.parameters()], lr=a.lr)
+    losses = []
+    for update in range(a.updates):
+        for group in opt.param_groups:
+            group["lr"] = a.lr * 0.5 * (1 + np.cos(np.pi * update / a.updates))
+        i = torch.randint(len(o), (a.batch,), generator=gen)
+        loss = ((torch.tanh(actor(o[i])[0]) - y[i]) ** 2).sum(1).mean()
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        losses.append(loss.item())
+    return float(np.mean(losses[-200:]))
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--rounds", type=int, default=3)
+    p.add_argument("--starts", type=int, default=256, help="random training starts a round")
+    p.add_argument("--steps", type=int, default=120, help="control steps flown and labelled a start")
+    p.add_argument("--switch", type=int, default=40, help="control steps the oracle labels, then the teacher")
+    p.add_argument("--samples", type=int, default=512)
+    p.add_argument("--horizon", type=int, default=25)
+    p.add_argument("--iters", type=int, default=4)
+    p.add_argument("--sigma", type=float, default=0.05)
+    p.add_argument("--knot", type=int, default=3)
+    p.add_argument("--temperature", type=float, default=0.01)
+    p.add_argument("--terminal", type=float, default=5.0)
+    p.add_argument("--hidden", type=int, nargs="+", default=[256, 256])
+    p.add_argument("--updates", type=int, default=6000, help="Adam steps a round (from the last round's network)")
+    p.add_argument("--batch", type=int, default=1024)
+    p.add_argument("--lr", type=float, default=1e-3)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--init", default=None, help="start from this shipped policy's network (its sizes)")
+    p.add_argument("--resume", default=None, help="start from this --save file's network, flying it from round 0")
+    p.add_argument("--save", default=None, help="write each round's network's state_dict to SAVE.roundK.pt")
+    a = p.parse_args()
+    rng = np.random.default_rng(a.seed)
+    gen = torch.Generator().manual_seed(a.seed)
+    torch.manual_seed(a.seed)
+    actor = Actor(tuple(a.hidden), obs_size=46)
+    if a.init:
+        init_from(actor, a.init)
+    if a.resume:
+        actor.load_state_dict(torch.load(a.resume))
+    test = [E.EpisodeSpec(s, dict(E.PAPER_EPISODE)) for s in robustness_start_states()]
+    teacher = E.episodes_summary(E.run_episodes_on_twin(best_classical_agent(), test))
+    print(json.dumps({"args": vars(a), "best_classical_216": teacher}), flush=True)
+    data_obs, data_labels = [], []
+    for round_ in range(a.rounds):
+        t0 = time.perf_counter()
+        starts = [sample_paper_start(rng) for _ in range(a.starts)]
+        o, y = fly_and_label(starts, None if round_ == 0 and not a.resume else Clone(actor), a, rng)
+        data_obs.append(o)
+        data_labels.append(y)
+        t_label = time.perf_counter() - t0
+        loss = fit(actor, np.concatenate(data_obs), np.concatenate(data_labels), a, gen)
+        res = E.run_episodes_on_twin(Clone(actor), test)
+        handed = E.run_episodes_on_twin(CloneThenTeacher(actor, a.switch, len(test)), test)
+        if a.save:
+            torch.save(actor.state_dict(), f"{a.save}.round{round_}.pt")
+        print(json.dumps({"round": round_, "labels": int(sum(len(x) for x in data_obs)), "label_s": round(t_label, 1),
+                          "fit_s": round(time.perf_counter() - t0 - t_label, 1), "loss": round(loss, 5),
+                          "clone_216": E.episodes_summary(res),
+                          "clone_then_teacher_216": E.episodes_summary(handed)}), flush=True)
+
+
+if __name__ == "__main__":
+    main()
