@@ -64,6 +64,16 @@ class CloneThenTeacher(Clone):
         return out
 
 
+def export(actor: Actor, path: str, a: argparse.Namespace) -> None:
+    """The network as policy.actor flies it (``uav eval`` / training.ablation take the path)."""
+    from policy.actor import actor_from_state_dict
+    from policy.observation import OBSERVATION_VERSIONS
+
+    meta = {"observation_layout": "history", "observation_version": OBSERVATION_VERSIONS["history"],
+            "trained_by": "DAgger on the oracle's planner (docs/history/oracle_clone.py)", "args": vars(a)}
+    actor_from_state_dict(actor.state_dict(), meta).save(path)
+
+
 def init_from(actor: Actor, name: str) -> None:
     """Copy a shipped policy's layers (policy.actor.load_actor) into ``actor``'s net and mean."""
     from policy.actor import load_actor
@@ -140,14 +150,17 @@ def main() -> None:
     p.add_argument("--knot", type=int, default=3)
     p.add_argument("--temperature", type=float, default=0.01)
     p.add_argument("--terminal", type=float, default=5.0)
+    p.add_argument("--test-starts", type=int, default=216, help="fly the first this many of the 216 after each round")
     p.add_argument("--hidden", type=int, nargs="+", default=[256, 256])
     p.add_argument("--updates", type=int, default=6000, help="Adam steps a round (from the last round's network)")
     p.add_argument("--batch", type=int, default=1024)
     p.add_argument("--lr", type=float, default=1e-3)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--init", default=None, help="start from this shipped policy's network (its sizes)")
-    p.add_argument("--resume", default=None, help="start from this --save file's network, flying it from round 0")
-    p.add_argument("--save", default=None, help="write each round's network's state_dict to SAVE.roundK.pt")
+    p.add_argument("--resume", default=None, metavar="SAVE.roundK",
+                   help="go on from this --save run's network and labels, flying the network from round 0")
+    p.add_argument("--save", default=None, help="write each round's network to SAVE.roundK.pt (its state_dict) "
+                                                "and SAVE.roundK.npz (policy.actor's file)")
     a = p.parse_args()
     rng = np.random.default_rng(a.seed)
     gen = torch.Generator().manual_seed(a.seed)
@@ -155,12 +168,14 @@ def main() -> None:
     actor = Actor(tuple(a.hidden), obs_size=46)
     if a.init:
         init_from(actor, a.init)
-    if a.resume:
-        actor.load_state_dict(torch.load(a.resume))
-    test = [E.EpisodeSpec(s, dict(E.PAPER_EPISODE)) for s in robustness_start_states()]
-    teacher = E.episodes_summary(E.run_episodes_on_twin(best_classical_agent(), test))
-    print(json.dumps({"args": vars(a), "best_classical_216": teacher}), flush=True)
     data_obs, data_labels = [], []
+    if a.resume:
+        actor.load_state_dict(torch.load(f"{a.resume}.pt"))
+        with np.load(f"{a.resume.rsplit('.round', 1)[0]}.data.npz") as d:
+            data_obs, data_labels = [d["obs"]], [d["labels"]]
+    test = [E.EpisodeSpec(s, dict(E.PAPER_EPISODE)) for s in robustness_start_states()[:a.test_starts]]
+    teacher = E.episodes_summary(E.run_episodes_on_twin(best_classical_agent(), test))
+    print(json.dumps({"args": vars(a), "best_classical": teacher}), flush=True)
     for round_ in range(a.rounds):
         t0 = time.perf_counter()
         starts = [sample_paper_start(rng) for _ in range(a.starts)]
@@ -173,10 +188,12 @@ def main() -> None:
         handed = E.run_episodes_on_twin(CloneThenTeacher(actor, a.switch, len(test)), test)
         if a.save:
             torch.save(actor.state_dict(), f"{a.save}.round{round_}.pt")
+            export(actor, f"{a.save}.round{round_}.npz", a)
+            np.savez(f"{a.save}.data.npz", obs=np.concatenate(data_obs), labels=np.concatenate(data_labels))
         print(json.dumps({"round": round_, "labels": int(sum(len(x) for x in data_obs)), "label_s": round(t_label, 1),
                           "fit_s": round(time.perf_counter() - t0 - t_label, 1), "loss": round(loss, 5),
-                          "clone_216": E.episodes_summary(res),
-                          "clone_then_teacher_216": E.episodes_summary(handed)}), flush=True)
+                          "clone": E.episodes_summary(res),
+                          "clone_then_teacher": E.episodes_summary(handed)}), flush=True)
 
 
 if __name__ == "__main__":

@@ -1,0 +1,60 @@
+"""The oracle of docs/history (oracle_mpc.py: sampling MPC on copies of the twin's vehicles) and its
+DAgger (oracle_clone.py), which docs/results.md quotes: each run as a script, as the docs say, on
+a few starts with little compute."""
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+HISTORY = Path(__file__).resolve().parents[1] / "docs" / "history"
+
+
+def _script(name: str, *args: str) -> list[dict]:
+    out = subprocess.run([sys.executable, str(HISTORY / name), *args], capture_output=True, text=True, timeout=600,
+                         check=True)
+    return [json.loads(line) for line in out.stdout.splitlines() if line.startswith("{")]
+
+
+def test_the_oracles_replay_flies_the_best_classical_controllers_flight_back():
+    (run,) = _script("oracle_mpc.py", "--replay", "--starts", "4")
+    assert run["oracle"] == run["best_classical"]  # every figure, to the last digit
+    assert run["oracle"]["survived"] == 4
+
+
+def test_the_oracle_flies_closer_than_the_flight_it_starts_from():
+    """Its plan starts as the best classical controller's flight (sample 0): planning must gain."""
+    (run,) = _script("oracle_mpc.py", "--starts", "4", "--samples", "64", "--iters", "2", "--switch", "10")
+    assert run["oracle"]["survived"] == 4
+    assert run["oracle"]["mean_distance_m"] < run["best_classical"]["mean_distance_m"] - 0.002
+
+
+def test_the_oracles_dagger_starts_from_the_shipped_network_and_saves_one_that_flies(tmp_path):
+    sys.path.insert(0, str(HISTORY))
+    try:
+        from oracle_clone import Clone, init_from
+    finally:
+        sys.path.remove(str(HISTORY))
+    from policy.actor import load_actor
+    from training.sac import Actor
+
+    actor = Actor((256, 256), obs_size=46)
+    init_from(actor, "delay_clone")
+    obs = np.random.default_rng(0).normal(0.0, 0.5, (8, 46)).astype(np.float32)
+    np.testing.assert_allclose(Clone(actor).act(obs), load_actor("delay_clone").act_batch(obs), atol=1e-5)
+    with pytest.raises(ValueError, match="do not fit"):
+        init_from(Actor((64, 64), obs_size=46), "delay_clone")
+
+    save = tmp_path / "run"
+    rounds = _script("oracle_clone.py", "--rounds", "2", "--starts", "4", "--steps", "12", "--switch", "4",
+                     "--samples", "16", "--iters", "1", "--updates", "20", "--batch", "64", "--test-starts", "4",
+                     "--init", "delay_clone", "--save", str(save))
+    assert [r.get("round") for r in rounds] == [None, 0, 1]
+    assert rounds[0]["best_classical"]["episodes"] == 4
+    assert rounds[2]["labels"] > rounds[1]["labels"] > 0
+    net = load_actor(f"{save}.round1.npz")
+    assert net.observation == "history" and "oracle" in net.trained_by
+    assert np.all(np.abs(net.act_batch(obs)) <= 1.0)
