@@ -120,6 +120,19 @@ def fly_and_label(starts, learner: Clone | None, a: argparse.Namespace, rng: np.
     return np.concatenate(seen), np.concatenate(labels)
 
 
+def fly_anchor(vec, learner: Clone, anchor: Clone, steps: int) -> tuple[np.ndarray, np.ndarray]:
+    """The learner flies ``vec`` (the start's own training environments) ``steps`` steps, each
+    state labelled by the network it started from (frozen): what keeps it what it was away from
+    the oracle's states."""
+    obs = vec.reset()
+    seen, labels = [], []
+    for _ in range(steps):
+        seen.append(obs.copy())
+        labels.append(anchor.act(obs))
+        obs, *_ = vec.step(learner.act(obs))
+    return np.concatenate(seen), np.concatenate(labels)
+
+
 def fit(actor: Actor, obs: np.ndarray, labels: np.ndarray, a: argparse.Namespace, gen: torch.Generator) -> float:
     """Adam on the mean squared distance of tanh(mean) to the labels; the last 200 batches' loss."""
     o, y = torch.as_tensor(obs), torch.as_tensor(labels)
@@ -157,6 +170,11 @@ def main() -> None:
     p.add_argument("--lr", type=float, default=1e-3)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--init", default=None, help="start from this shipped policy's network (its sizes)")
+    p.add_argument("--anchor-config", default=None, metavar="C.json",
+                   help="each round also fly this training config's environments (uav train --config), the states "
+                        "labelled by the --init network: it stays itself away from the oracle's states")
+    p.add_argument("--anchor-envs", type=int, default=256)
+    p.add_argument("--anchor-steps", type=int, default=250)
     p.add_argument("--resume", default=None, metavar="SAVE.roundK",
                    help="go on from this --save run's network and labels, flying the network from round 0")
     p.add_argument("--save", default=None, help="write each round's network to SAVE.roundK.pt (its state_dict) "
@@ -168,6 +186,18 @@ def main() -> None:
     actor = Actor(tuple(a.hidden), obs_size=46)
     if a.init:
         init_from(actor, a.init)
+    anchor_vec = anchor = None
+    if a.anchor_config:
+        from training.sac_config import SACConfig
+        from training.trainer import make_training_envs
+
+        if not a.init:
+            raise SystemExit("--anchor-config needs --init (the network whose own actions anchor it)")
+        with open(a.anchor_config) as f:
+            cfg = SACConfig.from_dict(json.load(f), {"num_envs": a.anchor_envs})
+        anchor_vec = make_training_envs(cfg, a.seed)
+        anchor = Clone(Actor(tuple(a.hidden), obs_size=46))
+        anchor.actor.load_state_dict(actor.state_dict())
     data_obs, data_labels = [], []
     if a.resume:
         actor.load_state_dict(torch.load(f"{a.resume}.pt"))
@@ -182,6 +212,10 @@ def main() -> None:
         o, y = fly_and_label(starts, None if round_ == 0 and not a.resume else Clone(actor), a, rng)
         data_obs.append(o)
         data_labels.append(y)
+        if anchor is not None:
+            o, y = fly_anchor(anchor_vec, Clone(actor), anchor, a.anchor_steps)
+            data_obs.append(o)
+            data_labels.append(y)
         t_label = time.perf_counter() - t0
         loss = fit(actor, np.concatenate(data_obs), np.concatenate(data_labels), a, gen)
         res = E.run_episodes_on_twin(Clone(actor), test)
