@@ -51,10 +51,12 @@ def test_the_oracles_dagger_starts_from_the_shipped_network_and_saves_one_that_f
     save = tmp_path / "run"
     rounds = _script("oracle_clone.py", "--rounds", "2", "--starts", "4", "--steps", "12", "--switch", "4",
                      "--samples", "16", "--iters", "1", "--updates", "20", "--batch", "64", "--test-starts", "4",
-                     "--init", "delay_clone", "--save", str(save))
+                     "--init", "delay_clone", "--save", str(save),
+                     "--anchor-config", str(HISTORY / "clone_delay_dC.json"), "--anchor-envs", "8",
+                     "--anchor-steps", "10")
     assert [r.get("round") for r in rounds] == [None, 0, 1]
     assert rounds[0]["best_classical"]["episodes"] == 4
-    assert rounds[2]["labels"] > rounds[1]["labels"] > 0
+    assert rounds[2]["labels"] > rounds[1]["labels"] > 8 * 10  # the anchor's 80 a round beside the oracle's
     net = load_actor(f"{save}.round1.npz")
     assert net.observation == "history" and "oracle" in net.trained_by
     assert np.all(np.abs(net.act_batch(obs)) <= 1.0)
