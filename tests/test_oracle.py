@@ -32,6 +32,15 @@ def test_the_oracle_flies_closer_than_the_flight_it_starts_from():
     assert run["oracle"]["mean_distance_m"] < run["best_classical"]["mean_distance_m"] - 0.002
 
 
+def test_the_oracle_plans_with_the_commands_already_in_flight():
+    """With one step of delay the command sent last is still to come: a planner that forgets it
+    flies these 4 starts at 0.661 m (3 survive) against the flight it starts from, 0.147 m."""
+    (run,) = _script("oracle_mpc.py", "--starts", "4", "--samples", "128", "--iters", "4", "--switch", "40",
+                     "--error", "delay 1 step")
+    assert run["oracle"]["survived"] == 4
+    assert run["oracle"]["mean_distance_m"] < run["best_classical"]["mean_distance_m"] - 0.005
+
+
 def test_the_oracles_dagger_starts_from_the_shipped_network_and_saves_one_that_flies(tmp_path):
     sys.path.insert(0, str(HISTORY))
     try:
@@ -53,10 +62,17 @@ def test_the_oracles_dagger_starts_from_the_shipped_network_and_saves_one_that_f
                      "--samples", "16", "--iters", "1", "--updates", "20", "--batch", "64", "--test-starts", "4",
                      "--init", "delay_clone", "--save", str(save),
                      "--anchor-config", str(HISTORY / "clone_delay_dC.json"), "--anchor-envs", "8",
-                     "--anchor-steps", "10")
+                     "--anchor-steps", "10", "--delays", "0", "1")
     assert [r.get("round") for r in rounds] == [None, 0, 1]
+    assert rounds[1]["clone_delay_1"]["episodes"] == 4 and "clone_delay_0" not in rounds[1]
     assert rounds[0]["best_classical"]["episodes"] == 4
     assert rounds[2]["labels"] > rounds[1]["labels"] > 8 * 10  # the anchor's 80 a round beside the oracle's
     net = load_actor(f"{save}.round1.npz")
     assert net.observation == "history" and "oracle" in net.trained_by
     assert np.all(np.abs(net.act_batch(obs)) <= 1.0)
+
+
+def test_the_oracles_dagger_refuses_a_delay_without_the_network_that_flies_it():
+    out = subprocess.run([sys.executable, str(HISTORY / "oracle_clone.py"), "--delays", "0", "2"],
+                         capture_output=True, text=True, timeout=120)
+    assert out.returncode != 0 and "--delays needs --init" in out.stderr

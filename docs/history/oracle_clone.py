@@ -6,6 +6,10 @@ state is labelled with the planner's action in an episode's first ``--switch`` s
 classical controller's after (the oracle hands over to it there too), and after each round the
 network (the ``history`` observation, ``--hidden``) is fitted to all labels so far.  Each round's
 network then flies the 216 starts alone on the twin, beside the best classical controller.
+``--delays 0 1 2`` shares a round's starts out over action delays: the planner plans with the
+commands already in flight, and a delayed flight's plan starts from, and its states after the
+switch are labelled by, the ``--init`` network (the best classical controller does not survive
+two steps of delay); each round's network then also flies the 216 with each nonzero delay.
 
 ``python docs/history/oracle_clone.py`` (about 5 minutes a round on the 2-core host).
 """
@@ -19,10 +23,12 @@ import torch
 from oracle_mpc import Recorder, improve_plan
 
 from firmware_bridge.pid_agents import best_classical_agent
+from flightsim import constants as C
 from flightsim.paper import TARGET_NED
 from flightsim.twin import Twin
 from training import evaluate as E
 from training.env import sample_paper_start
+from training.perturbations import Perturbations
 from training.protocols import robustness_start_states
 from training.sac import Actor
 from training.twin_env import TwinGoToTargetVectorEnv
@@ -88,12 +94,17 @@ def init_from(actor: Actor, name: str) -> None:
             m.bias.copy_(torch.as_tensor(b))
 
 
-def fly_and_label(starts, learner: Clone | None, a: argparse.Namespace, rng: np.random.Generator):
-    """Fly ``starts`` for ``a.steps`` control steps (the oracle where ``learner`` is None):
-    (observations, labels) of every state flown before an episode ended."""
+def fly_and_label(starts, learner: Clone | None, a: argparse.Namespace, rng: np.random.Generator,
+                  delay: int = 0, after: Clone | None = None):
+    """Fly ``starts`` for ``a.steps`` control steps (the oracle where ``learner`` is None), every
+    command ``delay`` control steps late (the planner knows it and the commands in flight):
+    (observations, labels) of every state flown before an episode ended.  With a delay the
+    labels after the switch, and the plan the planner starts from, are ``after``'s (the frozen
+    start network, which flies the delay) where given: the best classical controller does not
+    survive two steps of it."""
     n, H, T = len(starts), a.horizon, a.steps
-    episodes = [dict(E.PAPER_EPISODE)] * n
-    teacher = best_classical_agent()
+    episodes = [{**E.PAPER_EPISODE, "perturbations": Perturbations(action_delay_steps=delay)}] * n
+    teacher = best_classical_agent() if delay == 0 or after is None else after
     rec = Recorder(teacher, n, T)
     E.run_episodes_on_twin(rec, [E.EpisodeSpec(s, dict(e)) for s, e in zip(starts, episodes, strict=True)])
     plan_of_flight = np.concatenate([rec.actions, np.repeat(rec.actions[:, -1:], H, 1)], 1)
@@ -105,15 +116,18 @@ def fly_and_label(starts, learner: Clone | None, a: argparse.Namespace, rng: np.
     plan = plan_of_flight[:, :H].copy()
     live = np.ones(n, dtype=bool)
     seen, labels = [], []
+    in_flight = [np.zeros((n, C.ACTION_SIZE))] * delay  # the link starts at zero
     for step in range(T):
         if step < a.switch:
-            plan = improve_plan(plan, env.twin, rollouts, [], step, targets, abort, a, rng)
+            plan = improve_plan(plan, env.twin, rollouts, in_flight, step, targets, abort, a, rng)
             label = plan[:, 0].astype(np.float32)
         else:
             label = teacher.act(obs, None)
         seen.append(obs[live].copy())
         labels.append(label[live])
         action = label if learner is None else learner.act(obs)
+        if in_flight:
+            in_flight = in_flight[1:] + [np.asarray(action, dtype=np.float64)]
         plan = np.concatenate([plan[:, 1:], plan_of_flight[:, min(step + H + 1, T + H - 1)][:, None]], 1)
         obs, _, term, trunc, _ = env.step(action)
         live &= ~(term | trunc)
@@ -173,6 +187,9 @@ def main() -> None:
     p.add_argument("--anchor-config", default=None, metavar="C.json",
                    help="each round also fly this training config's environments (uav train --config), the states "
                         "labelled by the --init network: it stays itself away from the oracle's states")
+    p.add_argument("--delays", type=int, nargs="+", default=[0],
+                   help="the round's starts shared out over these action delays (control steps), each planned "
+                        "with it; a delayed flight's labels after the switch are the --init network's")
     p.add_argument("--anchor-envs", type=int, default=256)
     p.add_argument("--anchor-steps", type=int, default=250)
     p.add_argument("--resume", default=None, metavar="SAVE.roundK",
@@ -187,6 +204,11 @@ def main() -> None:
     if a.init:
         init_from(actor, a.init)
     anchor_vec = anchor = None
+    if a.init:
+        anchor = Clone(Actor(tuple(a.hidden), obs_size=46))
+        anchor.actor.load_state_dict(actor.state_dict())
+    if any(a.delays) and not a.init:
+        raise SystemExit("--delays needs --init (the network that labels a delayed flight after the switch)")
     if a.anchor_config:
         from training.sac_config import SACConfig
         from training.trainer import make_training_envs
@@ -196,8 +218,6 @@ def main() -> None:
         with open(a.anchor_config) as f:
             cfg = SACConfig.from_dict(json.load(f), {"num_envs": a.anchor_envs})
         anchor_vec = make_training_envs(cfg, a.seed)
-        anchor = Clone(Actor(tuple(a.hidden), obs_size=46))
-        anchor.actor.load_state_dict(actor.state_dict())
     data_obs, data_labels = [], []
     if a.resume:
         actor.load_state_dict(torch.load(f"{a.resume}.pt"))
@@ -209,10 +229,12 @@ def main() -> None:
     for round_ in range(a.rounds):
         t0 = time.perf_counter()
         starts = [sample_paper_start(rng) for _ in range(a.starts)]
-        o, y = fly_and_label(starts, None if round_ == 0 and not a.resume else Clone(actor), a, rng)
-        data_obs.append(o)
-        data_labels.append(y)
-        if anchor is not None:
+        for k, delay in enumerate(a.delays):
+            o, y = fly_and_label(starts[k::len(a.delays)], None if round_ == 0 and not a.resume else Clone(actor),
+                                 a, rng, delay, anchor)
+            data_obs.append(o)
+            data_labels.append(y)
+        if anchor_vec is not None:
             o, y = fly_anchor(anchor_vec, Clone(actor), anchor, a.anchor_steps)
             data_obs.append(o)
             data_labels.append(y)
@@ -220,6 +242,9 @@ def main() -> None:
         loss = fit(actor, np.concatenate(data_obs), np.concatenate(data_labels), a, gen)
         res = E.run_episodes_on_twin(Clone(actor), test)
         handed = E.run_episodes_on_twin(CloneThenTeacher(actor, a.switch, len(test)), test)
+        delayed = {f"clone_delay_{d}": E.episodes_summary(E.run_episodes_on_twin(Clone(actor), [
+            E.EpisodeSpec(t.start, {**t.options, "perturbations": Perturbations(action_delay_steps=d)}) for t in test]))
+            for d in a.delays if d}
         if a.save:
             torch.save(actor.state_dict(), f"{a.save}.round{round_}.pt")
             export(actor, f"{a.save}.round{round_}.npz", a)
@@ -227,7 +252,7 @@ def main() -> None:
         print(json.dumps({"round": round_, "labels": int(sum(len(x) for x in data_obs)), "label_s": round(t_label, 1),
                           "fit_s": round(time.perf_counter() - t0 - t_label, 1), "loss": round(loss, 5),
                           "clone": E.episodes_summary(res),
-                          "clone_then_teacher": E.episodes_summary(handed)}), flush=True)
+                          "clone_then_teacher": E.episodes_summary(handed), **delayed}), flush=True)
 
 
 if __name__ == "__main__":
