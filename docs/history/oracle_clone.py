@@ -201,10 +201,9 @@ def main() -> None:
     gen = torch.Generator().manual_seed(a.seed)
     torch.manual_seed(a.seed)
     actor = Actor(tuple(a.hidden), obs_size=46)
-    if a.init:
-        init_from(actor, a.init)
     anchor_vec = anchor = None
     if a.init:
+        init_from(actor, a.init)
         anchor = Clone(Actor(tuple(a.hidden), obs_size=46))
         anchor.actor.load_state_dict(actor.state_dict())
     if any(a.delays) and not a.init:
