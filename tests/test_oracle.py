@@ -76,3 +76,16 @@ def test_the_oracles_dagger_refuses_a_delay_without_the_network_that_flies_it():
     out = subprocess.run([sys.executable, str(HISTORY / "oracle_clone.py"), "--delays", "0", "2"],
                          capture_output=True, text=True, timeout=120)
     assert out.returncode != 0 and "--delays needs --init" in out.stderr
+
+
+def test_the_kept_network_of_the_delayed_run_flies_its_documented_rows_on_the_twin():
+    """docs/history/ablation_oracle_clone.md quotes this file's 216 nominal and two-step rows."""
+    from training import evaluate as E
+
+    agent = E.agent_for(str(HISTORY / "oracle_clone_d3.round4.npz"))
+    nominal, _ = E.robustness(agent, simulator="twin")
+    assert nominal["survived"] == 216
+    assert abs(nominal["mean_distance_m"] - 0.1400) < 5e-5
+    delayed = E.model_error(agent, names=["delay 2 steps"], simulator="twin")["delay 2 steps"]
+    assert delayed["survived"] == 215
+    assert abs(delayed["mean_distance_m"] - 0.2453) < 5e-5
