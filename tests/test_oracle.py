@@ -78,14 +78,18 @@ def test_the_oracles_dagger_refuses_a_delay_without_the_network_that_flies_it():
     assert out.returncode != 0 and "--delays needs --init" in out.stderr
 
 
-def test_the_kept_network_of_the_delayed_run_flies_its_documented_rows_on_the_twin():
-    """docs/history/ablation_oracle_clone.md quotes this file's 216 nominal and two-step rows."""
+@pytest.mark.parametrize(("name", "nominal_m", "two_step_m"), [
+    ("oracle_clone_d3.round4.npz", 0.1400, 0.2453),  # the DAgger on the oracle, with the delays
+    ("residual_sac_rOD1_best.npz", 0.1363, 0.2402),  # residual SAC on it, seed 1's kept actor
+])
+def test_the_kept_networks_fly_their_documented_rows_on_the_twin(name, nominal_m, two_step_m):
+    """docs/history/ablation_oracle_clone.md quotes these files' 216 nominal and two-step rows."""
     from training import evaluate as E
 
-    agent = E.agent_for(str(HISTORY / "oracle_clone_d3.round4.npz"))
+    agent = E.agent_for(str(HISTORY / name))
     nominal, _ = E.robustness(agent, simulator="twin")
     assert nominal["survived"] == 216
-    assert abs(nominal["mean_distance_m"] - 0.1400) < 5e-5
+    assert abs(nominal["mean_distance_m"] - nominal_m) < 5e-5
     delayed = E.model_error(agent, names=["delay 2 steps"], simulator="twin")["delay 2 steps"]
     assert delayed["survived"] == 215
-    assert abs(delayed["mean_distance_m"] - 0.2453) < 5e-5
+    assert abs(delayed["mean_distance_m"] - two_step_m) < 5e-5
