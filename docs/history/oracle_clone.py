@@ -20,7 +20,7 @@ import time
 
 import numpy as np
 import torch
-from oracle_mpc import Recorder, improve_plan
+from oracle_mpc import flight_as_plan, improve_plan
 
 from firmware_bridge.pid_agents import best_classical_agent
 from flightsim import constants as C
@@ -105,9 +105,7 @@ def fly_and_label(starts, learner: Clone | None, a: argparse.Namespace, rng: np.
     n, H, T = len(starts), a.horizon, a.steps
     episodes = [{**E.PAPER_EPISODE, "perturbations": Perturbations(action_delay_steps=delay)}] * n
     teacher = best_classical_agent() if delay == 0 or after is None else after
-    rec = Recorder(teacher, n, T)
-    E.run_episodes_on_twin(rec, [E.EpisodeSpec(s, dict(e)) for s, e in zip(starts, episodes, strict=True)])
-    plan_of_flight = np.concatenate([rec.actions, np.repeat(rec.actions[:, -1:], H, 1)], 1)
+    plan_of_flight, _ = flight_as_plan(teacher, starts, episodes, T, H)
     targets = np.broadcast_to(np.asarray(TARGET_NED), (n, T + H + 2, 3))
     abort = np.full(n, E.PAPER_EPISODE["termination_distance_m"])
     env = TwinGoToTargetVectorEnv(n, observation="history")

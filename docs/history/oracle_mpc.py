@@ -59,6 +59,14 @@ class Recorder:
         return out
 
 
+def flight_as_plan(agent, starts, episodes, steps: int, horizon: int) -> tuple[np.ndarray, list]:
+    """``agent``'s own flight of each start on the twin as a plan to start from: its ``steps``
+    actions, the last held ``horizon`` more; and the flight's episode results."""
+    rec = Recorder(agent, len(starts), steps)
+    flown = E.run_episodes_on_twin(rec, [E.EpisodeSpec(s, dict(e)) for s, e in zip(starts, episodes, strict=True)])
+    return np.concatenate([rec.actions, np.repeat(rec.actions[:, -1:], horizon, 1)], 1), flown
+
+
 def improve_plan(plan: np.ndarray, twin: Twin, rollouts: Twin, in_flight: list[np.ndarray], step: int,
                  targets: np.ndarray, abort_m: np.ndarray, a: argparse.Namespace,
                  rng: np.random.Generator) -> np.ndarray:
@@ -126,9 +134,7 @@ def main() -> None:
     targets = np.stack([np.concatenate([path, np.repeat(path[-1:], T + H + 2 - len(path), 0)])[:T + H + 2]
                         for path in paths])
     teacher = best_classical_agent()
-    rec = Recorder(teacher, n, T)
-    taught = E.run_episodes_on_twin(rec, [E.EpisodeSpec(s, dict(e)) for s, e in zip(starts, episodes, strict=True)])
-    plan_of_flight = np.concatenate([rec.actions, np.repeat(rec.actions[:, -1:], H, 1)], 1)
+    plan_of_flight, taught = flight_as_plan(teacher, starts, episodes, T, H)
 
     env = TwinGoToTargetVectorEnv(n, observation=teacher.observation)
     obs, _ = env.reset(seed=0, options={"start_states": starts, "vehicles": [dict(e) for e in episodes]})
