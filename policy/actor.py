@@ -27,6 +27,14 @@ own drawn action delay): the start of the 'delay' policy."""
 DELAY_WEIGHTS = PAPER_WEIGHTS.parent / "delay" / PAPER_WEIGHTS.name
 """Residual SAC on the delay clone (issue #23): flies through 100 ms of action delay, which no
 PID here survives; policy/weights/delay/TRAINING.md."""
+ORACLE_CLONE_WEIGHTS = PAPER_WEIGHTS.parent / "oracle_clone" / PAPER_WEIGHTS.name
+"""DAgger on the oracle's sampling planner (training.oracle_clone), from the delay clone, with
+action delays of 0-2 steps in its rounds: the start of the 'oracle' policy."""
+ORACLE_WEIGHTS = PAPER_WEIGHTS.parent / "oracle" / PAPER_WEIGHTS.name
+"""Residual SAC on the oracle clone (issue #23): the first shipped controller closer to the target
+than the best classical controller on the 216 nominal, and it flies through 100 ms of action
+delay; not the default (its 90-degree yaw step strays 0.116 m, issue #11's bar 0.1 m);
+policy/weights/oracle/TRAINING.md."""
 DEFAULT_WEIGHTS = DELAY_WEIGHTS
 """What ``--policy default`` flies."""
 
@@ -123,10 +131,12 @@ def trained_by(metadata: dict) -> str:
 
 
 SHIPPED = {"default": DEFAULT_WEIGHTS, "delay": DELAY_WEIGHTS, "delay_clone": DELAY_CLONE_WEIGHTS,
-           "clone": GENERAL_WEIGHTS, "general": GENERAL_WEIGHTS, "paper": PAPER_WEIGHTS,
+           "oracle": ORACLE_WEIGHTS, "oracle_clone": ORACLE_CLONE_WEIGHTS, "clone": GENERAL_WEIGHTS,
+           "general": GENERAL_WEIGHTS, "paper": PAPER_WEIGHTS,
            "wide": PAPER_WEIGHTS.parent / "wide" / PAPER_WEIGHTS.name, "sac": SAC_WEIGHTS}
 """Named shipped policies: 'delay' (the default) residual SAC on 'delay_clone', the clone of the
-delay demonstrator (both the 'history' observation); 'clone' (also 'general', the default
+delay demonstrator; 'oracle' residual SAC on 'oracle_clone', the DAgger of the oracle's planner
+(all four the 'history' observation); 'clone' (also 'general', the default
 before issue #23) the DAgger clone of the best classical controller, the 'general' recipe's
 policy; 'sac' residual SAC on 'clone' with LayerNorm critics (the 'history' observation;
 policy/weights/sac/TRAINING.md); 'paper' the paper-observation policy (the reproduction);

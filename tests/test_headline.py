@@ -81,3 +81,25 @@ def test_the_sac_policy_meets_its_recorded_figures_and_beats_its_start():
     assert summary["mean_distance_m"] == pytest.approx(documented["mean_distance_m"], rel=0.01)
     assert summary["median_final_distance_m"] <= 0.005
     assert summary["mean_distance_m"] < 0.95 * start["mean_distance_m"]
+
+
+def test_the_oracle_policy_is_closer_than_the_best_classical_controller_on_the_216():
+    """'oracle' (residual SAC on the oracle's DAgger, its frozen start 'oracle_clone'): flown here
+    through the 216 starts on JSBSim it comes out as its evaluation recorded, closer to the target
+    than its start and than the best classical controller flown beside it (issue #23's nominal bar,
+    which the default misses), with the median final under 5 mm."""
+    from firmware_bridge.pid_agents import best_classical_agent
+    from policy.actor import ORACLE_CLONE_WEIGHTS, ORACLE_WEIGHTS
+
+    recorded = json.loads((ORACLE_WEIGHTS.parent / "eval.json").read_text())
+    start = json.loads((ORACLE_CLONE_WEIGHTS.parent / "ablation_jsbsim.json").read_text())["oracle_clone"]["nominal"]
+    _quoted_everywhere(recorded["oracle"]["robustness"]["mean_distance_m"])
+
+    oracle, _ = robustness(PolicyAgent(load_actor("oracle")))
+    classical, _ = robustness(best_classical_agent())
+    for summary, name in ((oracle, "oracle"), (classical, "best-classical")):
+        assert summary["survived"] == 216
+        assert summary["mean_distance_m"] == pytest.approx(recorded[name]["robustness"]["mean_distance_m"], abs=1e-6)
+    assert oracle["mean_distance_m"] < classical["mean_distance_m"]
+    assert oracle["mean_distance_m"] < start["mean_distance_m"] - 0.003  # what SAC added: 0.1400 -> 0.1363 m
+    assert oracle["median_final_distance_m"] <= 0.005

@@ -1,6 +1,6 @@
-"""The oracle of docs/history (oracle_mpc.py: sampling MPC on copies of the twin's vehicles) and its
-DAgger (oracle_clone.py), which docs/results.md quotes: each run as a script, as the docs say, on
-a few starts with little compute."""
+"""The oracle (training.oracle_mpc: sampling MPC on copies of the twin's vehicles) and its DAgger
+(training.oracle_clone, which trained the start of the shipped 'oracle'), which docs/results.md quotes: each run
+as a module, as the docs say, on a few starts with little compute."""
 
 import json
 import subprocess
@@ -10,24 +10,26 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from training.oracle_clone import Clone, init_from
+
 HISTORY = Path(__file__).resolve().parents[1] / "docs" / "history"
 
 
-def _script(name: str, *args: str) -> list[dict]:
-    out = subprocess.run([sys.executable, str(HISTORY / name), *args], capture_output=True, text=True, timeout=600,
-                         check=True)
+def _script(module: str, *args: str) -> list[dict]:
+    out = subprocess.run([sys.executable, "-m", f"training.{module}", *args], capture_output=True, text=True,
+                         timeout=600, check=True)
     return [json.loads(line) for line in out.stdout.splitlines() if line.startswith("{")]
 
 
 def test_the_oracles_replay_flies_the_best_classical_controllers_flight_back():
-    (run,) = _script("oracle_mpc.py", "--replay", "--starts", "4")
+    (run,) = _script("oracle_mpc", "--replay", "--starts", "4")
     assert run["oracle"] == run["best_classical"]  # every figure, to the last digit
     assert run["oracle"]["survived"] == 4
 
 
 def test_the_oracle_flies_closer_than_the_flight_it_starts_from():
     """Its plan starts as the best classical controller's flight (sample 0): planning must gain."""
-    (run,) = _script("oracle_mpc.py", "--starts", "4", "--samples", "64", "--iters", "2", "--switch", "10")
+    (run,) = _script("oracle_mpc", "--starts", "4", "--samples", "64", "--iters", "2", "--switch", "10")
     assert run["oracle"]["survived"] == 4
     assert run["oracle"]["mean_distance_m"] < run["best_classical"]["mean_distance_m"] - 0.002
 
@@ -35,18 +37,13 @@ def test_the_oracle_flies_closer_than_the_flight_it_starts_from():
 def test_the_oracle_plans_with_the_commands_already_in_flight():
     """With one step of delay the command sent last is still to come: a planner that forgets it
     flies these 4 starts at 0.661 m (3 survive) against the flight it starts from, 0.147 m."""
-    (run,) = _script("oracle_mpc.py", "--starts", "4", "--samples", "128", "--iters", "4", "--switch", "40",
+    (run,) = _script("oracle_mpc", "--starts", "4", "--samples", "128", "--iters", "4", "--switch", "40",
                      "--error", "delay 1 step")
     assert run["oracle"]["survived"] == 4
     assert run["oracle"]["mean_distance_m"] < run["best_classical"]["mean_distance_m"] - 0.005
 
 
 def test_the_oracles_dagger_starts_from_the_shipped_network_and_saves_one_that_flies(tmp_path):
-    sys.path.insert(0, str(HISTORY))
-    try:
-        from oracle_clone import Clone, init_from
-    finally:
-        sys.path.remove(str(HISTORY))
     from policy.actor import load_actor
     from training.sac import Actor
 
@@ -58,7 +55,7 @@ def test_the_oracles_dagger_starts_from_the_shipped_network_and_saves_one_that_f
         init_from(Actor((64, 64), obs_size=46), "delay_clone")
 
     save = tmp_path / "run"
-    rounds = _script("oracle_clone.py", "--rounds", "2", "--starts", "4", "--steps", "12", "--switch", "4",
+    rounds = _script("oracle_clone", "--rounds", "2", "--starts", "4", "--steps", "12", "--switch", "4",
                      "--samples", "16", "--iters", "1", "--updates", "20", "--batch", "64", "--test-starts", "4",
                      "--init", "delay_clone", "--save", str(save),
                      "--anchor-config", str(HISTORY / "clone_delay_dC.json"), "--anchor-envs", "8",
@@ -73,20 +70,21 @@ def test_the_oracles_dagger_starts_from_the_shipped_network_and_saves_one_that_f
 
 
 def test_the_oracles_dagger_refuses_a_delay_without_the_network_that_flies_it():
-    out = subprocess.run([sys.executable, str(HISTORY / "oracle_clone.py"), "--delays", "0", "2"],
+    out = subprocess.run([sys.executable, "-m", "training.oracle_clone", "--delays", "0", "2"],
                          capture_output=True, text=True, timeout=120)
     assert out.returncode != 0 and "--delays needs --init" in out.stderr
 
 
 @pytest.mark.parametrize(("name", "nominal_m", "two_step_m"), [
-    ("oracle_clone_d3.round4.npz", 0.1400, 0.2453),  # the DAgger on the oracle, with the delays
-    ("residual_sac_rOD1_best.npz", 0.1363, 0.2402),  # residual SAC on it, seed 1's kept actor
+    ("oracle_clone", 0.1400, 0.2453),  # the DAgger on the oracle, with the delays ('oracle''s start)
+    ("oracle", 0.1363, 0.2402),  # residual SAC on it, seed 1's kept actor
 ])
-def test_the_kept_networks_fly_their_documented_rows_on_the_twin(name, nominal_m, two_step_m):
-    """docs/history/ablation_oracle_clone.md quotes these files' 216 nominal and two-step rows."""
+def test_the_shipped_networks_fly_their_documented_rows_on_the_twin(name, nominal_m, two_step_m):
+    """docs/history/ablation_oracle_clone.md quotes these networks' 216 nominal and two-step rows
+    on the twin (JSBSim's: tests/test_headline.py)."""
     from training import evaluate as E
 
-    agent = E.agent_for(str(HISTORY / name))
+    agent = E.agent_for(name)
     nominal, _ = E.robustness(agent, simulator="twin")
     assert nominal["survived"] == 216
     assert abs(nominal["mean_distance_m"] - nominal_m) < 5e-5

@@ -14,7 +14,7 @@ the mixer's basis (collective, roll, pitch, yaw), held over ``--knot`` steps.  A
 the best classical controller flies on, from its observation.  Not a controller: it needs the
 true state and model, and ~5 × 10^4 simulated steps per vehicle and control step.
 
-``python docs/history/oracle_mpc.py --error "delay 1 step"`` (about 4 minutes on the 2-core
+``python -m training.oracle_mpc --error "delay 1 step"`` (about 4 minutes on the 2-core
 host; ``--paths 1.5 --switch 100000`` 20 s); ``--replay`` flies the recorded flight back (the
 teacher's figures, to the last digit).
 """

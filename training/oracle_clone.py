@@ -1,17 +1,19 @@
-"""Can a network fly what the oracle flies? (docs/results.md, "What full knowledge flies";
-issue #23's nominal mean.)  DAgger (Ross, Gordon & Bagnell 2011) with ``oracle_mpc.py``'s planner
-as the expert: round 0 the oracle flies ``--starts`` random starts of the paper's training
-distribution (training.env.sample_paper_start; not the 216), later rounds the network; every
-state is labelled with the planner's action in an episode's first ``--switch`` steps and the best
-classical controller's after (the oracle hands over to it there too), and after each round the
-network (the ``history`` observation, ``--hidden``) is fitted to all labels so far.  Each round's
-network then flies the 216 starts alone on the twin, beside the best classical controller.
-``--delays 0 1 2`` shares a round's starts out over action delays: the planner plans with the
-commands already in flight, and a delayed flight's plan starts from, and its states after the
-switch are labelled by, the ``--init`` network (the best classical controller does not survive
-two steps of delay); each round's network then also flies the 216 with each nonzero delay.
+"""Can a network fly what the oracle flies? (docs/results.md, "What full knowledge flies"; issue
+#23's nominal mean; the start of the 'oracle' policy, policy/weights/oracle_clone.) DAgger (Ross,
+Gordon & Bagnell 2011) with ``training.oracle_mpc``'s planner as the expert: round 0 the oracle
+flies ``--starts`` random starts of the paper's training distribution
+(training.env.sample_paper_start; not the 216), later rounds the network; every state is labelled
+with the planner's action in an episode's first ``--switch`` steps and the best classical
+controller's after (the oracle hands over to it there too), and after each round the network (the
+``history`` observation, ``--hidden``) is fitted to all labels so far. Each round's network then
+flies the 216 starts alone on the twin, beside the best classical controller. ``--delays 0 1 2``
+shares a round's starts out over action delays: the planner plans with the commands already in
+flight, and a delayed flight's plan starts from, and its states after the switch are labelled by,
+the ``--init`` network (the best classical controller does not survive two steps of delay); each
+round's network then also flies the 216 with each nonzero delay.
 
-``python docs/history/oracle_clone.py`` (about 5 minutes a round on the 2-core host).
+``python -m training.oracle_clone`` (about 5 minutes a round on the 2-core host; the shipped
+``oracle_clone``: policy/weights/oracle_clone/TRAINING.md).
 """
 
 import argparse
@@ -20,7 +22,6 @@ import time
 
 import numpy as np
 import torch
-from oracle_mpc import flight_as_plan, improve_plan
 
 from firmware_bridge.pid_agents import best_classical_agent
 from flightsim import constants as C
@@ -28,6 +29,7 @@ from flightsim.paper import TARGET_NED
 from flightsim.twin import Twin
 from training import evaluate as E
 from training.env import sample_paper_start
+from training.oracle_mpc import flight_as_plan, improve_plan
 from training.perturbations import Perturbations
 from training.protocols import robustness_start_states
 from training.sac import Actor
@@ -76,7 +78,7 @@ def export(actor: Actor, path: str, a: argparse.Namespace) -> None:
     from policy.observation import OBSERVATION_VERSIONS
 
     meta = {"observation_layout": "history", "observation_version": OBSERVATION_VERSIONS["history"],
-            "trained_by": "DAgger on the oracle's planner (docs/history/oracle_clone.py)", "args": vars(a)}
+            "trained_by": "DAgger on the oracle's planner (training.oracle_clone)", "args": vars(a)}
     actor_from_state_dict(actor.state_dict(), meta).save(path)
 
 
