@@ -91,3 +91,17 @@ def test_the_shipped_networks_fly_their_documented_rows_on_the_twin(name, nomina
     delayed = E.model_error(agent, names=["delay 2 steps"], simulator="twin")["delay 2 steps"]
     assert delayed["survived"] == 215
     assert abs(delayed["mean_distance_m"] - two_step_m) < 5e-5
+
+
+def test_the_oracle_policys_documented_config_is_the_one_its_run_saved():
+    """policy/weights/oracle/TRAINING.md's command trains from docs/history/residual_sac_rOD.json: it
+    is the run's saved config but for the start's name (the file the run read ships as
+    'oracle_clone')."""
+    from policy.actor import ORACLE_WEIGHTS
+    from training.sac_config import SACConfig
+
+    documented = SACConfig.from_dict(json.loads((HISTORY / "residual_sac_rOD.json").read_text())).to_json()
+    saved = json.loads((ORACLE_WEIGHTS.parent / "train_config.json").read_text())
+    assert documented["residual_base"] == "oracle_clone"
+    assert saved["residual_base"] == "docs/history/oracle_clone_d3.round4.npz"
+    assert {**saved, "residual_base": "oracle_clone"} == documented
