@@ -1,6 +1,6 @@
 """The oracle (training.oracle_mpc: sampling MPC on copies of the twin's vehicles) and its DAgger
-(training.oracle_clone, which trained the start of the shipped 'oracle'), which docs/results.md quotes: each run
-as a module, as the docs say, on a few starts with little compute."""
+(training.oracle_clone, which trained the start of the shipped 'oracle'), which docs/results.md
+quotes: each run as a module, as the docs say, on a few starts with little compute."""
 
 import json
 import subprocess
@@ -65,7 +65,9 @@ def test_the_oracles_dagger_starts_from_the_shipped_network_and_saves_one_that_f
     assert rounds[0]["best_classical"]["episodes"] == 4
     assert rounds[2]["labels"] > rounds[1]["labels"] > 8 * 10  # the anchor's 80 a round beside the oracle's
     net = load_actor(f"{save}.round1.npz")
-    assert net.observation == "history" and "oracle" in net.trained_by
+    assert net.observation == "history" and net.trained_by == (
+        f"DAgger on the oracle's sampling planner (training.oracle_clone: 2 rounds from 'delay_clone', "
+        f"{rounds[2]['labels']} labels), no SAC step")
     assert np.all(np.abs(net.act_batch(obs)) <= 1.0)
 
 

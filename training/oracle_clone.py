@@ -72,13 +72,16 @@ class CloneThenTeacher(Clone):
         return out
 
 
-def export(actor: Actor, path: str, a: argparse.Namespace) -> None:
-    """The network as policy.actor flies it (``uav eval`` / training.ablation take the path)."""
+def export(actor: Actor, path: str, a: argparse.Namespace, rounds: int, labels: int) -> None:
+    """The network as policy.actor flies it (``uav eval`` / training.ablation take the path), saying
+    what trained it (policy.actor.trained_by) as the shipped ``oracle_clone`` does."""
     from policy.actor import actor_from_state_dict
     from policy.observation import OBSERVATION_VERSIONS
 
+    start = f" from {a.init!r}" if a.init else ""
     meta = {"observation_layout": "history", "observation_version": OBSERVATION_VERSIONS["history"],
-            "trained_by": "DAgger on the oracle's planner (training.oracle_clone)", "args": vars(a)}
+            "trained_by": f"DAgger on the oracle's sampling planner (training.oracle_clone: {rounds} rounds{start}, "
+                          f"{labels} labels), no SAC step", "args": vars(a)}
     actor_from_state_dict(actor.state_dict(), meta).save(path)
 
 
@@ -246,7 +249,7 @@ def main() -> None:
             for d in a.delays if d}
         if a.save:
             torch.save(actor.state_dict(), f"{a.save}.round{round_}.pt")
-            export(actor, f"{a.save}.round{round_}.npz", a)
+            export(actor, f"{a.save}.round{round_}.npz", a, round_ + 1, sum(len(x) for x in data_obs))
             np.savez(f"{a.save}.data.npz", obs=np.concatenate(data_obs), labels=np.concatenate(data_labels))
         print(json.dumps({"round": round_, "labels": int(sum(len(x) for x in data_obs)), "label_s": round(t_label, 1),
                           "fit_s": round(time.perf_counter() - t0 - t_label, 1), "loss": round(loss, 5),
