@@ -241,7 +241,8 @@ def main() -> None:
             data_obs.append(o)
             data_labels.append(y)
         t_label = time.perf_counter() - t0
-        loss = fit(actor, np.concatenate(data_obs), np.concatenate(data_labels), a, gen)
+        data_obs, data_labels = [np.concatenate(data_obs)], [np.concatenate(data_labels)]  # every label so far
+        loss = fit(actor, data_obs[0], data_labels[0], a, gen)
         res = E.run_episodes_on_twin(Clone(actor), test)
         handed = E.run_episodes_on_twin(CloneThenTeacher(actor, a.switch, len(test)), test)
         delayed = {f"clone_delay_{d}": E.episodes_summary(E.run_episodes_on_twin(Clone(actor), [
@@ -249,9 +250,9 @@ def main() -> None:
             for d in a.delays if d}
         if a.save:
             torch.save(actor.state_dict(), f"{a.save}.round{round_}.pt")
-            export(actor, f"{a.save}.round{round_}.npz", a, round_ + 1, sum(len(x) for x in data_obs))
-            np.savez(f"{a.save}.data.npz", obs=np.concatenate(data_obs), labels=np.concatenate(data_labels))
-        print(json.dumps({"round": round_, "labels": int(sum(len(x) for x in data_obs)), "label_s": round(t_label, 1),
+            export(actor, f"{a.save}.round{round_}.npz", a, round_ + 1, len(data_obs[0]))
+            np.savez(f"{a.save}.data.npz", obs=data_obs[0], labels=data_labels[0])
+        print(json.dumps({"round": round_, "labels": len(data_obs[0]), "label_s": round(t_label, 1),
                           "fit_s": round(time.perf_counter() - t0 - t_label, 1), "loss": round(loss, 5),
                           "clone": E.episodes_summary(res),
                           "clone_then_teacher": E.episodes_summary(handed), **delayed}), flush=True)

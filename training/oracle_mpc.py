@@ -25,6 +25,7 @@ import time
 
 import numpy as np
 
+from firmware_bridge.controller import MIXER
 from firmware_bridge.pid_agents import best_classical_agent
 from flightsim import constants as C
 from flightsim.paper import PATHS, TARGET_NED, trajectory
@@ -33,10 +34,9 @@ from training import evaluate as E
 from training.protocols import TRAJECTORY_ABORT_DISTANCE_M, robustness_start_states, trajectory_start_state
 from training.twin_env import TwinGoToTargetVectorEnv
 
-MIX = 0.5 * np.stack([np.ones(C.ACTION_SIZE), -np.sign(C.MOTOR_POSITIONS_FRD_M[:, 1]),
-                      np.sign(C.MOTOR_POSITIONS_FRD_M[:, 0]), C.MOTOR_YAW_SIGN])
-"""Rows: collective, roll, pitch and yaw as four motor actions, by the motors' places and spins
-in flightsim.constants (thrust on the right rolls left, in front pitches up)."""
+MIX = 0.5 * np.sign(MIXER)
+"""Rows: collective, roll, pitch and yaw as four motor actions: the signs of the firmware's mixer
+(firmware_bridge.controller.MIXER: thrust on the right rolls left, in front pitches up)."""
 
 
 class Recorder:
