@@ -29,7 +29,7 @@ from flightsim.paper import TARGET_NED
 from flightsim.twin import Twin
 from training import evaluate as E
 from training.env import sample_paper_start
-from training.oracle_mpc import flight_as_plan, improve_plan
+from training.oracle_mpc import add_planner_arguments, flight_as_plan, improve_plan
 from training.perturbations import Perturbations
 from training.protocols import robustness_start_states
 from training.sac import Actor
@@ -173,13 +173,7 @@ def main() -> None:
     p.add_argument("--starts", type=int, default=256, help="random training starts a round")
     p.add_argument("--steps", type=int, default=120, help="control steps flown and labelled a start")
     p.add_argument("--switch", type=int, default=40, help="control steps the oracle labels, then the teacher")
-    p.add_argument("--samples", type=int, default=512)
-    p.add_argument("--horizon", type=int, default=25)
-    p.add_argument("--iters", type=int, default=4)
-    p.add_argument("--sigma", type=float, default=0.05)
-    p.add_argument("--knot", type=int, default=3)
-    p.add_argument("--temperature", type=float, default=0.01)
-    p.add_argument("--terminal", type=float, default=5.0)
+    add_planner_arguments(p)
     p.add_argument("--test-starts", type=int, default=216, help="fly the first this many of the 216 after each round")
     p.add_argument("--hidden", type=int, nargs="+", default=[256, 256])
     p.add_argument("--updates", type=int, default=6000, help="Adam steps a round (from the last round's network)")

@@ -99,18 +99,23 @@ def improve_plan(plan: np.ndarray, twin: Twin, rollouts: Twin, in_flight: list[n
     return plan
 
 
+def add_planner_arguments(p: argparse.ArgumentParser) -> None:
+    """The planner's settings (``improve_plan`` reads them), for this script and the DAgger's."""
+    p.add_argument("--samples", type=int, default=512, help="rolled-out perturbations of the plan per vehicle")
+    p.add_argument("--horizon", type=int, default=25, help="control steps planned ahead")
+    p.add_argument("--iters", type=int, default=4, help="MPPI iterations a control step, the noise halved each")
+    p.add_argument("--sigma", type=float, default=0.05, help="the first iteration's noise, in the mixer's basis")
+    p.add_argument("--knot", type=int, default=3, help="control steps each noise sample is held")
+    p.add_argument("--temperature", type=float, default=0.01, help="of the weights, in cost standard deviations")
+    p.add_argument("--terminal", type=float, default=5.0, help="the horizon's last step's weight in the cost")
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--error", default="nominal", help="a training.evaluate.model_errors() name")
     p.add_argument("--paths", type=float, default=None, metavar="SPEED",
                    help="fly the moving targets (line, square, sine) at this speed instead of the 216 starts")
-    p.add_argument("--samples", type=int, default=512)
-    p.add_argument("--horizon", type=int, default=25)
-    p.add_argument("--iters", type=int, default=4)
-    p.add_argument("--sigma", type=float, default=0.05)
-    p.add_argument("--knot", type=int, default=3)
-    p.add_argument("--temperature", type=float, default=0.01, help="of the weights, in cost standard deviations")
-    p.add_argument("--terminal", type=float, default=5.0)
+    add_planner_arguments(p)
     p.add_argument("--switch", type=int, default=40, help="control steps of planning, then the teacher")
     p.add_argument("--starts", type=int, default=216, help="the first this many of the 216")
     p.add_argument("--replay", action="store_true")
