@@ -152,66 +152,69 @@ class Truth:
 
 
 class LossyRelay:
-    """A UDP relay that drops each datagram with probability ``loss`` (seeded), both ways.
+    """A UDP relay that drops datagrams with probability ``loss`` both ways, in its own process
+    (``tests.lossy_relay``: a pause of the test process does not stall the links, and the seed
+    pins which state and command messages are dropped).
 
-    Clients send to ``port``; the relay forwards to ``dest`` from its own socket and sends what
-    comes back to the last client (``client``: for a relay in front of the companion, the
-    address of the firmware's API link).
+    Clients send to ``port``; the relay forwards to ``dest_port`` from its own socket and sends
+    what comes back to the last client (``client``: for a relay in front of the companion, the
+    address of the firmware's API link).  ``close`` stops it; so does the end of this process.
     """
 
-    def __init__(self, dest_port: int, loss: float, seed: int = 0):
-        import random
-        import socket
-        import threading
-
-        from mavlink_links import free_udp_port
-
-        self.loss = loss
-        self.rng = random.Random(seed)
-        self.port = free_udp_port()
-        self.front = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        self.front.bind(("127.0.0.1", self.port))
-        self.back = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        self.back.bind(("127.0.0.1", 0))
-        self.dest = ("127.0.0.1", dest_port)
-        self.client = None
-        self.passed = 0
-        self.dropped = 0
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._run, daemon=True)
-        self._thread.start()
-
-    def _run(self) -> None:
+    def __init__(self, dest_port: int, loss: float, seed: int = 0, timeout_s: float = 10.0):
         import select
+        import sys
 
-        while not self._stop.is_set():
-            r, _, _ = select.select([self.front, self.back], [], [], 0.1)
-            for sock in r:
-                try:
-                    data, addr = sock.recvfrom(65535)
-                except OSError:
-                    continue
-                if sock is self.front:
-                    self.client = addr
-                    out, to = self.back, self.dest
-                else:
-                    out, to = self.front, self.client
-                if to is None:
-                    continue
-                if self.rng.random() < self.loss:
-                    self.dropped += 1
-                    continue
-                self.passed += 1
-                try:
-                    out.sendto(data, to)
-                except OSError:
-                    pass
+        self._proc = subprocess.Popen([sys.executable, "-m", "tests.lossy_relay", "--dest", str(dest_port),
+                                       "--loss", str(loss), "--seed", str(seed)], cwd=ROOT, text=True,
+                                      stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+        ready, _, _ = select.select([self._proc.stdout], [], [], timeout_s)
+        line = self._proc.stdout.readline() if ready else ""
+        if not line.startswith("ready "):
+            if self._proc.poll() is None:
+                self._proc.kill()
+            _, err = self._proc.communicate(timeout=5)
+            raise RuntimeError(f"the lossy relay did not start in {timeout_s:g} s: {line!r} {err[-2000:]!r}")
+        self.port = int(line.split()[1])
+        self._last = {"passed": 0, "dropped": 0, "client": None}
+
+    def stats(self) -> dict:
+        """{"passed", "dropped", "client"}: the relay's counts so far and its last client (once
+        closed, as they were then)."""
+        import json
+
+        if self._proc.poll() is None and not self._proc.stdin.closed:
+            self._proc.stdin.write("stats\n")
+            self._proc.stdin.flush()
+            self._last = json.loads(self._proc.stdout.readline())
+        return self._last
+
+    @property
+    def passed(self) -> int:
+        return self.stats()["passed"]
+
+    @property
+    def dropped(self) -> int:
+        return self.stats()["dropped"]
+
+    @property
+    def client(self) -> tuple[str, int] | None:
+        c = self.stats()["client"]
+        return None if c is None else (c[0], c[1])
 
     def close(self) -> None:
-        self._stop.set()
-        self._thread.join(timeout=2)
-        self.front.close()
-        self.back.close()
+        if self._proc.poll() is None:
+            try:
+                if hasattr(self, "_last"):
+                    self.stats()
+                self._proc.stdin.close()  # its end of file: it exits
+                self._proc.wait(timeout=2)
+            except (OSError, subprocess.TimeoutExpired):
+                self._proc.kill()
+                self._proc.wait()
+        for pipe in (self._proc.stdin, self._proc.stdout, self._proc.stderr):
+            if not pipe.closed:
+                pipe.close()
 
 
 def fuzz_datagram(rng, frames: list[bytes], intact_share: float) -> bytes:

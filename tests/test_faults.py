@@ -144,7 +144,9 @@ def _simulator_summary(stack) -> dict:
 def test_lossy_links_in_real_time(stack, loss, seeds):
     """5 % / 20 % of datagrams dropped on the HIL and API links, both ways: three drop patterns
     at 5 % (~19 % of the steps lose their command; the companion's plan flies most of them).
-    Seeds (1, 2) are the pattern that failed CI when lost steps held the last command."""
+    The relays are processes of their own (tests.lossy_relay): with them as threads of this
+    process, a pause of it (a full garbage collection of the suite's heap) stalled both links
+    past FS_TIMEOUT and tripped the failsafe, which is not the link loss under test."""
     truth_port = free_udp_port()
     hil_relay = LossyRelay(stack.hil, loss, seed=seeds[0])
     api_relay = LossyRelay(stack.api, loss, seed=seeds[1])
@@ -165,9 +167,10 @@ def test_lossy_links_in_real_time(stack, loss, seeds):
         err = _hover_error(truth, target, 10.0)
         c.pump(0.2)
         failsafe = any("failsafe" in t for t in c.snap.statustexts)
+        hil, api = hil_relay.stats(), api_relay.stats()
         print(f"loss {loss:.0%} (seeds {seeds}): hover max error {err:.3f} m, failsafe {failsafe}, "
-              f"HIL relay dropped {hil_relay.dropped}/{hil_relay.dropped + hil_relay.passed}, "
-              f"API relay {api_relay.dropped}/{api_relay.dropped + api_relay.passed}")
+              f"HIL relay dropped {hil['dropped']}/{hil['dropped'] + hil['passed']}, "
+              f"API relay {api['dropped']}/{api['dropped'] + api['passed']}")
         if loss <= 0.05:
             assert not failsafe and c.mode() == "AUTO.LOITER"
             steps = _simulator_summary(stack)
