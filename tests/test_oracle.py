@@ -59,8 +59,9 @@ def test_the_oracles_dagger_starts_from_the_shipped_network_and_saves_one_that_f
                      "--samples", "16", "--iters", "1", "--updates", "20", "--batch", "64", "--test-starts", "4",
                      "--init", "delay_clone", "--save", str(save),
                      "--anchor-config", str(HISTORY / "clone_delay_dC.json"), "--anchor-envs", "8",
-                     "--anchor-steps", "10", "--delays", "0", "1")
+                     "--anchor-steps", "10", "--delays", "0", "1", "--yaw-steps", "4")
     assert [r.get("round") for r in rounds] == [None, 0, 1]
+    assert rounds[1]["labels"] == 4 * 12 + 4 * 12 + 8 * 10  # the planner's, the yaw steps', the anchor's
     assert rounds[1]["clone_delay_1"]["episodes"] == 4 and "clone_delay_0" not in rounds[1]
     assert rounds[0]["best_classical"]["episodes"] == 4
     assert rounds[2]["labels"] > rounds[1]["labels"] > 8 * 10  # the anchor's 80 a round beside the oracle's
@@ -69,6 +70,19 @@ def test_the_oracles_dagger_starts_from_the_shipped_network_and_saves_one_that_f
         f"DAgger on the oracle's sampling planner (training.oracle_clone: 2 rounds from 'delay_clone', "
         f"{rounds[2]['labels']} labels), no SAC step")
     assert np.all(np.abs(net.act_batch(obs)) <= 1.0)
+
+
+def test_the_yaw_steps_labeller_turns_in_place():
+    """``--yaw-steps`` flights are labelled by the best classical controller: on JSBSim it turns
+    the 90° and the 162° step within 5° in 1.0 / 1.6 s, less than 1 mm from the target."""
+    import math
+
+    from firmware_bridge.pid_agents import best_classical_agent
+    from training.evaluate import yaw_step
+
+    for deg, seconds in ((90, 1.0), (162, 1.6)):
+        r = yaw_step(best_classical_agent(), math.radians(deg))
+        assert r["survived"] and r["reached_s"] <= seconds + 1e-9 and r["max_distance_m"] < 1e-3, r
 
 
 def test_the_oracles_dagger_refuses_a_delay_without_the_network_that_flies_it():

@@ -10,7 +10,10 @@ flies the 216 starts alone on the twin, beside the best classical controller. ``
 shares a round's starts out over action delays: the planner plans with the commands already in
 flight, and a delayed flight's plan starts from, and its states after the switch are labelled by,
 the ``--init`` network (the best classical controller does not survive two steps of delay); each
-round's network then also flies the 216 with each nonzero delay.
+round's network then also flies the 216 with each nonzero delay. ``--yaw-steps N`` adds N flights
+a round of issue #11's yaw step (hovering on the target, level, any heading, a target yaw drawn
+anywhere), every state labelled by the best classical controller, which turns in place (the 90°
+step in 1.0 s, 0.2 mm from the target): the planner's cost has no heading in it.
 
 ``python -m training.oracle_clone`` (about 5 minutes a round on the 2-core host; the shipped
 ``oracle_clone``: policy/weights/oracle_clone/TRAINING.md).
@@ -28,7 +31,7 @@ from flightsim import constants as C
 from flightsim.paper import TARGET_NED
 from flightsim.twin import Twin
 from training import evaluate as E
-from training.env import sample_paper_start
+from training.env import sample_envelope_start, sample_paper_start
 from training.oracle_mpc import add_planner_arguments, flight_as_plan, improve_plan
 from training.perturbations import Perturbations
 from training.protocols import robustness_start_states
@@ -137,6 +140,27 @@ def fly_and_label(starts, learner: Clone | None, a: argparse.Namespace, rng: np.
     return np.concatenate(seen), np.concatenate(labels)
 
 
+def fly_yaw_steps(n: int, learner: Clone | None, steps: int, rng: np.random.Generator):
+    """``n`` yaw steps flown ``steps`` control steps by ``learner`` (the best classical controller
+    where None), hovering on the target at any heading with a target yaw drawn anywhere: the
+    (observations, labels) of every state, labelled by the best classical controller."""
+    teacher = best_classical_agent()
+    starts = [sample_envelope_start(rng, TARGET_NED, position_m=0.0, tilt_rad=0.0, speed_mps=0.0, rate_radps=0.0)
+              for _ in range(n)]
+    episodes = [{**E.PAPER_EPISODE, "target_yaw_rad": float(rng.uniform(-np.pi, np.pi))} for _ in starts]
+    env = TwinGoToTargetVectorEnv(n, observation="history")
+    obs, _ = env.reset(seed=0, options={"start_states": starts, "vehicles": episodes})
+    live = np.ones(n, dtype=bool)
+    seen, labels = [], []
+    for _ in range(steps):
+        label = teacher.act(obs, None)
+        seen.append(obs[live].copy())
+        labels.append(label[live])
+        obs, _, term, trunc, _ = env.step(label if learner is None else learner.act(obs))
+        live &= ~(term | trunc)
+    return np.concatenate(seen), np.concatenate(labels)
+
+
 def fly_anchor(vec, learner: Clone, anchor: Clone, steps: int) -> tuple[np.ndarray, np.ndarray]:
     """The learner flies ``vec`` (the start's own training environments) ``steps`` steps, each
     state labelled by the network it started from (frozen): what keeps it what it was away from
@@ -187,6 +211,8 @@ def main() -> None:
     p.add_argument("--delays", type=int, nargs="+", default=[0],
                    help="the round's starts shared out over these action delays (control steps), each planned "
                         "with it; a delayed flight's labels after the switch are the --init network's")
+    p.add_argument("--yaw-steps", type=int, default=0,
+                   help="yaw steps at hover flown a round, labelled by the best classical controller")
     p.add_argument("--anchor-envs", type=int, default=256)
     p.add_argument("--anchor-steps", type=int, default=250)
     p.add_argument("--resume", default=None, metavar="SAVE.roundK",
@@ -228,6 +254,10 @@ def main() -> None:
         for k, delay in enumerate(a.delays):
             o, y = fly_and_label(starts[k::len(a.delays)], None if round_ == 0 and not a.resume else Clone(actor),
                                  a, rng, delay, anchor)
+            data_obs.append(o)
+            data_labels.append(y)
+        if a.yaw_steps:
+            o, y = fly_yaw_steps(a.yaw_steps, None if round_ == 0 and not a.resume else Clone(actor), a.steps, rng)
             data_obs.append(o)
             data_labels.append(y)
         if anchor_vec is not None:
