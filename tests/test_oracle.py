@@ -72,6 +72,17 @@ def test_the_oracles_dagger_starts_from_the_shipped_network_and_saves_one_that_f
     assert np.all(np.abs(net.act_batch(obs)) <= 1.0)
 
 
+def test_a_resumed_dagger_counts_the_rounds_it_went_on_from():
+    import argparse
+
+    from training.oracle_clone import trained_by
+
+    resumed = argparse.Namespace(init="delay_clone", yaw_steps=512, resume="runs/oclone/d3.round4")
+    assert trained_by(resumed, 1, 629760) == (
+        "DAgger on the oracle's sampling planner (training.oracle_clone: 5 rounds from 'delay_clone', then 1 "
+        "with 512 yaw steps a round labelled by the best classical controller, 629760 labels), no SAC step")
+
+
 def test_the_yaw_steps_labeller_turns_in_place():
     """``--yaw-steps`` flights are labelled by the best classical controller: on JSBSim it turns
     the 90° and the 162° step within 5° in 1.0 / 1.6 s, less than 1 mm from the target."""

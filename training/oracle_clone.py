@@ -75,16 +75,27 @@ class CloneThenTeacher(Clone):
         return out
 
 
+def trained_by(a: argparse.Namespace, rounds: int, labels: int) -> str:
+    """What trained a saved round, in the shipped ``oracle_clone``'s words; a ``--resume``d run
+    counts the rounds of the file it went on from (its name's round + 1) before its own."""
+    start = f" from {a.init!r}" if a.init else ""
+    yaw = f" with {a.yaw_steps} yaw steps a round labelled by the best classical controller" if a.yaw_steps else ""
+    if a.resume:
+        before = int(a.resume.rsplit(".round", 1)[1]) + 1
+        done = f"{before} rounds{start}, then {rounds}{yaw}"
+    else:
+        done = f"{rounds} rounds{start}{yaw}"
+    return f"DAgger on the oracle's sampling planner (training.oracle_clone: {done}, {labels} labels), no SAC step"
+
+
 def export(actor: Actor, path: str, a: argparse.Namespace, rounds: int, labels: int) -> None:
     """The network as policy.actor flies it (``uav eval`` / training.ablation take the path), saying
     what trained it (policy.actor.trained_by) as the shipped ``oracle_clone`` does."""
     from policy.actor import actor_from_state_dict
     from policy.observation import OBSERVATION_VERSIONS
 
-    start = f" from {a.init!r}" if a.init else ""
     meta = {"observation_layout": "history", "observation_version": OBSERVATION_VERSIONS["history"],
-            "trained_by": f"DAgger on the oracle's sampling planner (training.oracle_clone: {rounds} rounds{start}, "
-                          f"{labels} labels), no SAC step", "args": vars(a)}
+            "trained_by": trained_by(a, rounds, labels), "args": vars(a)}
     actor_from_state_dict(actor.state_dict(), meta).save(path)
 
 
