@@ -34,7 +34,7 @@ def test_the_paper_policy_meets_its_documented_robustness_figures():
 
 
 def test_the_default_policy_meets_the_robustness_figures_its_training_recorded():
-    """The default ('delay') policy's file records its figures on JSBSim at the checkpoint it is,
+    """The default ('oracle_yaw') policy's file records its figures on JSBSim at the checkpoint it is,
     and its evaluation (``eval.json`` beside it, every protocol) the same 216 starts; flown here
     through them they come out the same."""
     documented = json.loads(DEFAULT_WEIGHTS.with_suffix(".json").read_text())["eval_jsbsim"]
@@ -52,7 +52,8 @@ def test_the_default_policy_meets_the_robustness_figures_its_training_recorded()
 def test_the_default_flies_through_a_100_ms_delay_that_the_best_classical_controller_does_not():
     """Issue #23's headline: with every command applied two control steps (100 ms) late the
     default survives the 216 starts close to the target, and the best classical controller (the
-    teacher of its clone) falls from every one; its figures are those its evaluation recorded."""
+    labeller of its clone's late states and yaw steps) falls from every one; its figures are those its
+    evaluation recorded."""
     from firmware_bridge.pid_agents import best_classical_agent
     from training.evaluate import model_error
 

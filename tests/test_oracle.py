@@ -105,10 +105,12 @@ def test_the_oracles_dagger_refuses_a_delay_without_the_network_that_flies_it():
 @pytest.mark.parametrize(("name", "nominal_m", "two_step_m"), [
     ("oracle_clone", 0.1400, 0.2453),  # the DAgger on the oracle, with the delays ('oracle''s start)
     ("oracle", 0.1363, 0.2402),  # residual SAC on it, seed 1's kept actor
+    ("oracle_yaw_clone", 0.13935, 0.24465),  # one more round with yaw steps (the default's start)
+    ("oracle_yaw", 0.13510, 0.23991),  # residual SAC on it, seed 1's kept actor: the default
 ])
 def test_the_shipped_networks_fly_their_documented_rows_on_the_twin(name, nominal_m, two_step_m):
-    """docs/history/ablation_oracle_clone.md quotes these networks' 216 nominal and two-step rows
-    on the twin (JSBSim's: tests/test_headline.py)."""
+    """docs/history/ablation_oracle_clone.md and the TRAINING.md files quote these networks' 216
+    nominal and two-step rows (JSBSim's, within 3e-6 m of the twin's: tests/test_headline.py)."""
     from training import evaluate as E
 
     agent = E.agent_for(name)
@@ -132,3 +134,19 @@ def test_the_oracle_policys_documented_config_is_the_one_its_run_saved():
     assert documented["residual_base"] == "oracle_clone"
     assert saved["residual_base"] == "docs/history/oracle_clone_d3.round4.npz"
     assert {**saved, "residual_base": "oracle_clone"} == documented
+
+
+def test_the_default_policys_documented_config_is_the_one_its_run_saved():
+    """policy/weights/oracle_yaw/TRAINING.md's command trains from docs/history/residual_sac_rOY.json:
+    the run's saved config but for the start's name, and `oracle`'s config but for its start."""
+    from policy.actor import DEFAULT_WEIGHTS, ORACLE_YAW_WEIGHTS
+    from training.sac_config import SACConfig
+
+    assert DEFAULT_WEIGHTS == ORACLE_YAW_WEIGHTS
+    documented = SACConfig.from_dict(json.loads((HISTORY / "residual_sac_rOY.json").read_text())).to_json()
+    saved = json.loads((ORACLE_YAW_WEIGHTS.parent / "train_config.json").read_text())
+    oracle = SACConfig.from_dict(json.loads((HISTORY / "residual_sac_rOD.json").read_text())).to_json()
+    assert documented["residual_base"] == "oracle_yaw_clone"
+    assert saved["residual_base"] == "/work/runs/oclone/y1.round0.npz"
+    start = {"residual_base": "oracle_yaw_clone"}
+    assert {**saved, **start} == documented == {**oracle, **start}

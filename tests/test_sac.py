@@ -445,8 +445,8 @@ def test_residual_sac_starts_as_its_base_keeps_it_and_trains_only_the_branch(man
 def test_each_saved_actor_says_what_trained_it(tmp_path):
     """Issue #23 item 6: a run's saved actor records its imitation and SAC env steps and says in one
     line what trained it (the companion prints it, the demo's JSON carries it); the shipped default
-    says it is residual SAC on the delay clone and names the clone's DAgger ('oracle' the same of
-    the oracle clone), the clones say they have no SAC step, the paper's policy SAC from scratch;
+    says it is residual SAC on the yaw-step oracle clone and names the clone's DAgger ('oracle' and
+    'delay' the same of theirs), the clones say they have no SAC step, the paper's policy SAC from scratch;
     the run's last actor is saved beside its best."""
     from policy.actor import load_actor
     from training.trainer import train, trained_by
@@ -469,12 +469,16 @@ def test_each_saved_actor_says_what_trained_it(tmp_path):
     assert trained_by(residual, 0, 1600) == (
         "residual SAC on the frozen 'clone' (DAgger (8 rounds, 320000 env steps) from the observation_pid "
         "demonstrator, no SAC step), 1600 env steps (anchor 5)")
-    assert load_actor("default").trained_by == (
+    assert load_actor("default").trained_by == load_actor("oracle_yaw").trained_by == (
+        "residual SAC on the frozen 'oracle_yaw_clone' (DAgger on the oracle's sampling planner "
+        "(training.oracle_clone: 5 rounds from 'delay_clone', then 1 with 512 yaw steps a round labelled by the "
+        "best classical controller, 629760 labels), no SAC step), 120000 env steps (anchor 10)")
+    assert load_actor("delay").trained_by == (
         "residual SAC on the frozen 'delay_clone' (DAgger (8 rounds, 320000 env steps) from the delay_pid "
         "demonstrator, no SAC step), 200000 env steps (anchor 10)")
     assert load_actor("oracle").trained_by == (
         "residual SAC on the frozen 'oracle_clone' (DAgger on the oracle's sampling planner (training.oracle_clone: "
         "5 rounds from 'delay_clone', 473600 labels), no SAC step), 120000 env steps (anchor 10)")
-    for clone in ("clone", "delay_clone", "oracle_clone"):
+    for clone in ("clone", "delay_clone", "oracle_clone", "oracle_yaw_clone"):
         assert "no SAC step" in load_actor(clone).trained_by
     assert load_actor("paper").trained_by.startswith("SAC from scratch")
