@@ -28,7 +28,7 @@ _FIRST_NAME: dict = {}
 for _name, _path in SHIPPED.items():
     _FIRST_NAME.setdefault(_path, _name)
 POLICIES = list(_FIRST_NAME.values())
-"""Each shipped policy once, by its first name ('default' for the delay policy, 'clone' for the general one)."""
+"""Each shipped policy once, by its first name ('default' for oracle_yaw, 'clone' for the general one)."""
 
 RUNS = {
     "env": ["env", "--steps", "64", "--repeats", "1"],
