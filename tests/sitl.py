@@ -205,11 +205,10 @@ class LossyRelay:
     def close(self) -> None:
         if self._proc.poll() is None:
             try:
-                if hasattr(self, "_last"):
-                    self.stats()
+                self.stats()  # the counts as they are now, for after
                 self._proc.stdin.close()  # its end of file: it exits
                 self._proc.wait(timeout=2)
-            except (OSError, subprocess.TimeoutExpired):
+            except (OSError, ValueError, subprocess.TimeoutExpired):  # it died meanwhile, or hangs
                 self._proc.kill()
                 self._proc.wait()
         for pipe in (self._proc.stdin, self._proc.stdout, self._proc.stderr):

@@ -67,8 +67,8 @@ def test_the_oracles_dagger_starts_from_the_shipped_network_and_saves_one_that_f
     assert rounds[2]["labels"] > rounds[1]["labels"] > 8 * 10  # the anchor's 80 a round beside the oracle's
     net = load_actor(f"{save}.round1.npz")
     assert net.observation == "history" and net.trained_by == (
-        f"DAgger on the oracle's sampling planner (training.oracle_clone: 2 rounds from 'delay_clone', "
-        f"{rounds[2]['labels']} labels), no SAC step")
+        f"DAgger on the oracle's sampling planner (training.oracle_clone: 2 rounds from 'delay_clone' with 4 yaw "
+        f"steps a round labelled by the best classical controller, {rounds[2]['labels']} labels), no SAC step")
     assert np.all(np.abs(net.act_batch(obs)) <= 1.0)
 
 
