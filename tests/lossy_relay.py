@@ -17,13 +17,15 @@ import select
 import socket
 import sys
 
+from mavlink_links.codec import frame_msgid
+
 FORWARD, BACK = "forward", "back"
 
 
 def message_id(datagram: bytes) -> int:
     """The MAVLink message id of a datagram's first frame (v2 or v1); -1 for anything else."""
     if len(datagram) >= 10 and datagram[0] == 0xFD:
-        return int.from_bytes(datagram[7:10], "little")
+        return frame_msgid(datagram)
     if len(datagram) >= 6 and datagram[0] == 0xFE:
         return datagram[5]
     return -1
