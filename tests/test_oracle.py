@@ -59,17 +59,32 @@ def test_the_oracles_dagger_starts_from_the_shipped_network_and_saves_one_that_f
                      "--samples", "16", "--iters", "1", "--updates", "20", "--batch", "64", "--test-starts", "4",
                      "--init", "delay_clone", "--save", str(save),
                      "--anchor-config", str(HISTORY / "clone_delay_dC.json"), "--anchor-envs", "8",
-                     "--anchor-steps", "10", "--delays", "0", "1", "--yaw-steps", "4")
+                     "--anchor-steps", "10", "--delays", "0", "1", "--yaw-steps", "4", "--path-flights", "3",
+                     "--path-steps", "10")
     assert [r.get("round") for r in rounds] == [None, 0, 1]
-    assert rounds[1]["labels"] == 4 * 12 + 4 * 12 + 8 * 10  # the planner's, the yaw steps', the anchor's
+    # the planner's, the yaw steps', the moving-target flights', the anchor's
+    assert rounds[1]["labels"] == 4 * 12 + 4 * 12 + 3 * 10 + 8 * 10
+    paths = {f"{p} {v}" for p in ("line", "square", "sine") for v in (0.2, 1.5)}
+    assert set(rounds[0]["best_classical_paths"]) == set(rounds[1]["clone_paths"]) == paths
     assert rounds[1]["clone_delay_1"]["episodes"] == 4 and "clone_delay_0" not in rounds[1]
     assert rounds[0]["best_classical"]["episodes"] == 4
     assert rounds[2]["labels"] > rounds[1]["labels"] > 8 * 10  # the anchor's 80 a round beside the oracle's
     net = load_actor(f"{save}.round1.npz")
     assert net.observation == "history" and net.trained_by == (
         f"DAgger on the oracle's sampling planner (training.oracle_clone: 2 rounds from 'delay_clone' with 4 yaw "
-        f"steps a round labelled by the best classical controller, {rounds[2]['labels']} labels), no SAC step")
+        f"steps and 3 moving-target flights a round labelled by the best classical controller, "
+        f"{rounds[2]['labels']} labels), no SAC step")
     assert np.all(np.abs(net.act_batch(obs)) <= 1.0)
+
+    # went on from round 1: its file's own words name the rounds before
+    more = _script("oracle_clone", "--rounds", "1", "--starts", "4", "--steps", "12", "--switch", "4",
+                   "--samples", "16", "--iters", "1", "--updates", "20", "--batch", "64", "--test-starts", "4",
+                   "--init", "delay_clone", "--resume", f"{save}.round1", "--save", str(tmp_path / "more"))
+    assert more[1]["labels"] == rounds[2]["labels"] + 4 * 12
+    assert load_actor(tmp_path / "more.round0.npz").trained_by == (
+        f"DAgger on the oracle's sampling planner (training.oracle_clone: 2 rounds from 'delay_clone' with 4 yaw "
+        f"steps and 3 moving-target flights a round labelled by the best classical controller, then 1, "
+        f"{more[1]['labels']} labels), no SAC step")
 
 
 def test_a_resumed_dagger_counts_the_rounds_it_went_on_from():
@@ -77,10 +92,26 @@ def test_a_resumed_dagger_counts_the_rounds_it_went_on_from():
 
     from training.oracle_clone import trained_by
 
-    resumed = argparse.Namespace(init="delay_clone", yaw_steps=512, resume="runs/oclone/d3.round4")
+    resumed = argparse.Namespace(init="delay_clone", yaw_steps=512, path_flights=0, resume="runs/oclone/d3.round4")
     assert trained_by(resumed, 1, 629760) == (
         "DAgger on the oracle's sampling planner (training.oracle_clone: 5 rounds from 'delay_clone', then 1 "
         "with 512 yaw steps a round labelled by the best classical controller, 629760 labels), no SAC step")
+
+
+def test_the_moving_target_flights_follow_the_path_labelled_by_the_best_classical_controller():
+    """``--path-flights``: the best classical controller's own flights after a moving target stay
+    on it, the target moves (its velocity in the observation), and each label is that
+    controller's action for the state seen."""
+    from firmware_bridge.pid_agents import best_classical_agent
+    from policy.observation import OBSERVATION_LAYOUT as L
+    from training.oracle_clone import fly_path_flights
+
+    obs, labels = fly_path_flights(16, None, 60, np.random.default_rng(0))
+    assert obs.shape == (16 * 60, 46) and labels.shape == (16 * 60, 4)  # nobody lost the target
+    np.testing.assert_allclose(labels, best_classical_agent().act(obs, None), atol=1e-6)
+    speeds = np.linalg.norm(obs[:, L["target_velocity_ned"]], axis=1)
+    assert np.median(speeds) > 0.2 and 1.5 < speeds.max() <= 2.0 + 1e-6  # 0.2-2 m/s (0 where a path ended)
+    assert np.median(np.linalg.norm(obs[:, L["relative_position_ned"]], axis=1)) < 0.2
 
 
 def test_the_yaw_steps_labeller_turns_in_place():

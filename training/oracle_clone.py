@@ -14,6 +14,11 @@ round's network then also flies the 216 with each nonzero delay. ``--yaw-steps N
 a round of issue #11's yaw step (hovering on the target, level, any heading, a target yaw drawn
 anywhere), every state labelled by the best classical controller, which turns in place (the 90°
 step in 1.0 s, 0.2 mm from the target): the planner's cost has no heading in it.
+``--path-flights N`` adds N flights a round after a moving target (one of the paper's paths, a
+random speed of 0.2-2 m/s and heading, from rest on its start; training.env.paper_shape_path),
+every state labelled by the best classical controller, whose feed-forward of the target's velocity
+the planner's flights (a fixed target) never show; each round's network then also flies the
+paper's paths at 0.2 and 1.5 m/s on the twin.
 
 ``python -m training.oracle_clone`` (about 5 minutes a round on the 2-core host; the shipped
 ``oracle_clone``: policy/weights/oracle_clone/TRAINING.md).
@@ -21,6 +26,7 @@ step in 1.0 s, 0.2 mm from the target): the planner's cost has no heading in it.
 
 import argparse
 import json
+import re
 import time
 
 import numpy as np
@@ -31,10 +37,10 @@ from flightsim import constants as C
 from flightsim.paper import TARGET_NED
 from flightsim.twin import Twin
 from training import evaluate as E
-from training.env import sample_envelope_start, sample_paper_start
+from training.env import paper_shape_path, sample_envelope_start, sample_paper_start
 from training.oracle_mpc import add_planner_arguments, flight_as_plan, improve_plan
 from training.perturbations import Perturbations
-from training.protocols import robustness_start_states
+from training.protocols import TRAJECTORY_ABORT_DISTANCE_M, robustness_start_states
 from training.sac import Actor
 from training.twin_env import TwinGoToTargetVectorEnv
 
@@ -75,27 +81,48 @@ class CloneThenTeacher(Clone):
         return out
 
 
-def trained_by(a: argparse.Namespace, rounds: int, labels: int) -> str:
+TRAINED_BY = re.compile(r"DAgger on the oracle's sampling planner \(training\.oracle_clone: (.*), \d+ labels\), "
+                        r"no SAC step")
+"""A saved round's ``trained_by``: group 1 says which rounds trained it."""
+
+
+def trained_by(a: argparse.Namespace, rounds: int, labels: int, before: str | None = None) -> str:
     """What trained a saved round, in the shipped ``oracle_clone``'s words; a ``--resume``d run
-    counts the rounds of the file it went on from (its name's round + 1) before its own."""
+    names the rounds of the file it went on from (``before``: what that file's own ``trained_by``
+    says of them, or else its name's round + 1) before its own."""
     start = f" from {a.init!r}" if a.init else ""
-    yaw = f" with {a.yaw_steps} yaw steps a round labelled by the best classical controller" if a.yaw_steps else ""
+    extra = [f"{n} {what}" for n, what in ((a.yaw_steps, "yaw steps"), (a.path_flights, "moving-target flights")) if n]
+    yaw = f" with {' and '.join(extra)} a round labelled by the best classical controller" if extra else ""
     if a.resume:
-        before = int(a.resume.rsplit(".round", 1)[1]) + 1
-        done = f"{before} rounds{start}, then {rounds}{yaw}"
+        before = before or f"{int(a.resume.rsplit('.round', 1)[1]) + 1} rounds{start}"
+        done = f"{before}, then {rounds}{yaw}"
     else:
         done = f"{rounds} rounds{start}{yaw}"
     return f"DAgger on the oracle's sampling planner (training.oracle_clone: {done}, {labels} labels), no SAC step"
 
 
-def export(actor: Actor, path: str, a: argparse.Namespace, rounds: int, labels: int) -> None:
+def resumed_rounds(resume: str) -> str | None:
+    """What the ``--resume``d round's own file says trained it (:data:`TRAINED_BY`'s group), if it
+    says so: the rounds before it, for :func:`trained_by`."""
+    from policy.actor import load_actor
+
+    try:
+        said = load_actor(f"{resume}.npz").trained_by
+    except (OSError, ValueError):
+        return None
+    m = TRAINED_BY.fullmatch(said or "")
+    return m.group(1) if m else None
+
+
+def export(actor: Actor, path: str, a: argparse.Namespace, rounds: int, labels: int,
+           before: str | None = None) -> None:
     """The network as policy.actor flies it (``uav eval`` / training.ablation take the path), saying
     what trained it (policy.actor.trained_by) as the shipped ``oracle_clone`` does."""
     from policy.actor import actor_from_state_dict
     from policy.observation import OBSERVATION_VERSIONS
 
     meta = {"observation_layout": "history", "observation_version": OBSERVATION_VERSIONS["history"],
-            "trained_by": trained_by(a, rounds, labels), "args": vars(a)}
+            "trained_by": trained_by(a, rounds, labels, before), "args": vars(a)}
     actor_from_state_dict(actor.state_dict(), meta).save(path)
 
 
@@ -172,6 +199,40 @@ def fly_yaw_steps(n: int, learner: Clone | None, steps: int, rng: np.random.Gene
     return np.concatenate(seen), np.concatenate(labels)
 
 
+def fly_path_flights(n: int, learner: Clone | None, steps: int, rng: np.random.Generator):
+    """``n`` flights of ``steps`` control steps by ``learner`` (the best classical controller where
+    None) after a moving target on one of the paper's paths (training.env.paper_shape_path: a
+    random speed of 0.2-2 m/s and heading, from a target anywhere in the general task's fence), each
+    from rest, level, on the path's start at any heading: the (observations, labels) of every state,
+    labelled by the best classical controller (its feed-forward of the target's velocity)."""
+    teacher = best_classical_agent()
+    starts, episodes = [], []
+    for _ in range(n):
+        target = np.array([rng.uniform(-3, 3), rng.uniform(-3, 3), -rng.uniform(1.5, 3.5)])
+        pos, vel = paper_shape_path(rng, target, steps)
+        starts.append(sample_envelope_start(rng, pos[0], position_m=0.0, tilt_rad=0.0, speed_mps=0.0,
+                                            rate_radps=0.0))
+        episodes.append({"target_path_ned": pos, "target_velocity_ned": vel, "max_steps": steps,
+                         "termination_distance_m": TRAJECTORY_ABORT_DISTANCE_M})
+    env = TwinGoToTargetVectorEnv(n, observation="history")
+    obs, _ = env.reset(seed=0, options={"start_states": starts, "vehicles": episodes})
+    live = np.ones(n, dtype=bool)
+    seen, labels = [], []
+    for _ in range(steps):
+        label = teacher.act(obs, env)
+        seen.append(obs[live].copy())
+        labels.append(label[live])
+        obs, _, term, trunc, _ = env.step(label if learner is None else learner.act(obs))
+        live &= ~(term | trunc)
+    return np.concatenate(seen), np.concatenate(labels)
+
+
+def paths_summary(agent) -> dict[str, float]:
+    """The paper's paths at 0.2 and 1.5 m/s on the twin: mean distance [m] by path and speed."""
+    rows, _ = E.trajectories(agent, simulator="twin")
+    return {f"{r['path']} {r['speed_mps']}": round(r["mean_distance_m"], 4) for r in rows}
+
+
 def fly_anchor(vec, learner: Clone, anchor: Clone, steps: int) -> tuple[np.ndarray, np.ndarray]:
     """The learner flies ``vec`` (the start's own training environments) ``steps`` steps, each
     state labelled by the network it started from (frozen): what keeps it what it was away from
@@ -224,6 +285,10 @@ def main() -> None:
                         "with it; a delayed flight's labels after the switch are the --init network's")
     p.add_argument("--yaw-steps", type=int, default=0,
                    help="yaw steps at hover flown a round, labelled by the best classical controller")
+    p.add_argument("--path-flights", type=int, default=0,
+                   help="moving-target flights (the paper's paths, 0.2-2 m/s) a round, labelled by the best "
+                        "classical controller")
+    p.add_argument("--path-steps", type=int, default=240, help="control steps a moving-target flight")
     p.add_argument("--anchor-envs", type=int, default=256)
     p.add_argument("--anchor-steps", type=int, default=250)
     p.add_argument("--resume", default=None, metavar="SAVE.roundK",
@@ -252,13 +317,15 @@ def main() -> None:
             cfg = SACConfig.from_dict(json.load(f), {"num_envs": a.anchor_envs})
         anchor_vec = make_training_envs(cfg, a.seed)
     data_obs, data_labels = [], []
+    before = resumed_rounds(a.resume) if a.resume else None
     if a.resume:
         actor.load_state_dict(torch.load(f"{a.resume}.pt"))
         with np.load(f"{a.resume.rsplit('.round', 1)[0]}.data.npz") as d:
             data_obs, data_labels = [d["obs"]], [d["labels"]]
     test = [E.EpisodeSpec(s, dict(E.PAPER_EPISODE)) for s in robustness_start_states()[:a.test_starts]]
     teacher = E.episodes_summary(E.run_episodes_on_twin(best_classical_agent(), test))
-    print(json.dumps({"args": vars(a), "best_classical": teacher}), flush=True)
+    paths = {"best_classical_paths": paths_summary(best_classical_agent())} if a.path_flights else {}
+    print(json.dumps({"args": vars(a), "best_classical": teacher, **paths}), flush=True)
     for round_ in range(a.rounds):
         t0 = time.perf_counter()
         starts = [sample_paper_start(rng) for _ in range(a.starts)]
@@ -269,6 +336,11 @@ def main() -> None:
             data_labels.append(y)
         if a.yaw_steps:
             o, y = fly_yaw_steps(a.yaw_steps, None if round_ == 0 and not a.resume else Clone(actor), a.steps, rng)
+            data_obs.append(o)
+            data_labels.append(y)
+        if a.path_flights:
+            o, y = fly_path_flights(a.path_flights, None if round_ == 0 and not a.resume else Clone(actor),
+                                    a.path_steps, rng)
             data_obs.append(o)
             data_labels.append(y)
         if anchor_vec is not None:
@@ -283,9 +355,11 @@ def main() -> None:
         delayed = {f"clone_delay_{d}": E.episodes_summary(E.run_episodes_on_twin(Clone(actor), [
             E.EpisodeSpec(t.start, {**t.options, "perturbations": Perturbations(action_delay_steps=d)}) for t in test]))
             for d in a.delays if d}
+        if a.path_flights:
+            delayed["clone_paths"] = paths_summary(Clone(actor))
         if a.save:
             torch.save(actor.state_dict(), f"{a.save}.round{round_}.pt")
-            export(actor, f"{a.save}.round{round_}.npz", a, round_ + 1, len(data_obs[0]))
+            export(actor, f"{a.save}.round{round_}.npz", a, round_ + 1, len(data_obs[0]), before)
             np.savez(f"{a.save}.data.npz", obs=data_obs[0], labels=data_labels[0])
         print(json.dumps({"round": round_, "labels": len(data_obs[0]), "label_s": round(t_label, 1),
                           "fit_s": round(time.perf_counter() - t0 - t_label, 1), "loss": round(loss, 5),
