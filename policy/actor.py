@@ -42,6 +42,12 @@ ORACLE_YAW_WEIGHTS = PAPER_WEIGHTS.parent / "oracle_yaw" / PAPER_WEIGHTS.name
 """Residual SAC on the yaw-step oracle clone (issue #23), the default: closer to the target than the
 best classical controller on the 216, through 100 ms of action delay, and a 90-degree yaw step
 within issue #11's 0.1 m; policy/weights/oracle_yaw/TRAINING.md."""
+ORACLE_PATH_CLONE_WEIGHTS = PAPER_WEIGHTS.parent / "oracle_path_clone" / PAPER_WEIGHTS.name
+"""The yaw-step oracle clone after two more DAgger rounds with moving-target flights on the paper's
+paths, labelled by the best classical controller (its feed-forward of the target's velocity): the
+start of the 'oracle_path' policy."""
+ORACLE_PATH_WEIGHTS = PAPER_WEIGHTS.parent / "oracle_path" / PAPER_WEIGHTS.name
+"""Residual SAC on the moving-target oracle clone (issue #23); policy/weights/oracle_path/TRAINING.md."""
 DEFAULT_WEIGHTS = ORACLE_YAW_WEIGHTS
 """What ``--policy default`` flies."""
 
@@ -138,6 +144,7 @@ def trained_by(metadata: dict) -> str:
 
 
 SHIPPED = {"default": DEFAULT_WEIGHTS, "oracle_yaw": ORACLE_YAW_WEIGHTS, "oracle_yaw_clone": ORACLE_YAW_CLONE_WEIGHTS,
+           "oracle_path": ORACLE_PATH_WEIGHTS, "oracle_path_clone": ORACLE_PATH_CLONE_WEIGHTS,
            "delay": DELAY_WEIGHTS, "delay_clone": DELAY_CLONE_WEIGHTS,
            "oracle": ORACLE_WEIGHTS, "oracle_clone": ORACLE_CLONE_WEIGHTS, "clone": GENERAL_WEIGHTS,
            "general": GENERAL_WEIGHTS, "paper": PAPER_WEIGHTS,
