@@ -39,16 +39,18 @@ ORACLE_YAW_CLONE_WEIGHTS = PAPER_WEIGHTS.parent / "oracle_yaw_clone" / PAPER_WEI
 """The oracle clone after one more DAgger round with yaw steps at hover, labelled by the best
 classical controller (the planner's cost has no heading): the start of the 'oracle_yaw' policy."""
 ORACLE_YAW_WEIGHTS = PAPER_WEIGHTS.parent / "oracle_yaw" / PAPER_WEIGHTS.name
-"""Residual SAC on the yaw-step oracle clone (issue #23), the default: closer to the target than the
-best classical controller on the 216, through 100 ms of action delay, and a 90-degree yaw step
-within issue #11's 0.1 m; policy/weights/oracle_yaw/TRAINING.md."""
+"""Residual SAC on the yaw-step oracle clone (issue #23), the default until 'oracle_path': closer to
+the target than the best classical controller on the 216, through 100 ms of action delay, and a
+90-degree yaw step within issue #11's 0.1 m; policy/weights/oracle_yaw/TRAINING.md."""
 ORACLE_PATH_CLONE_WEIGHTS = PAPER_WEIGHTS.parent / "oracle_path_clone" / PAPER_WEIGHTS.name
 """The yaw-step oracle clone after two more DAgger rounds with moving-target flights on the paper's
 paths, labelled by the best classical controller (its feed-forward of the target's velocity): the
 start of the 'oracle_path' policy."""
 ORACLE_PATH_WEIGHTS = PAPER_WEIGHTS.parent / "oracle_path" / PAPER_WEIGHTS.name
-"""Residual SAC on the moving-target oracle clone (issue #23); policy/weights/oracle_path/TRAINING.md."""
-DEFAULT_WEIGHTS = ORACLE_YAW_WEIGHTS
+"""Residual SAC on the moving-target oracle clone (issue #23), the default: 'oracle_yaw''s SAC config
+and seed on a start that also learnt the best classical controller's moving-target flights;
+policy/weights/oracle_path/TRAINING.md."""
+DEFAULT_WEIGHTS = ORACLE_PATH_WEIGHTS
 """What ``--policy default`` flies."""
 
 
@@ -143,16 +145,17 @@ def trained_by(metadata: dict) -> str:
     return f"SAC from scratch, {steps} env steps (recipe {config.get('recipe')!r})"
 
 
-SHIPPED = {"default": DEFAULT_WEIGHTS, "oracle_yaw": ORACLE_YAW_WEIGHTS, "oracle_yaw_clone": ORACLE_YAW_CLONE_WEIGHTS,
-           "oracle_path": ORACLE_PATH_WEIGHTS, "oracle_path_clone": ORACLE_PATH_CLONE_WEIGHTS,
+SHIPPED = {"default": DEFAULT_WEIGHTS, "oracle_path": ORACLE_PATH_WEIGHTS, "oracle_path_clone": ORACLE_PATH_CLONE_WEIGHTS,
+           "oracle_yaw": ORACLE_YAW_WEIGHTS, "oracle_yaw_clone": ORACLE_YAW_CLONE_WEIGHTS,
            "delay": DELAY_WEIGHTS, "delay_clone": DELAY_CLONE_WEIGHTS,
            "oracle": ORACLE_WEIGHTS, "oracle_clone": ORACLE_CLONE_WEIGHTS, "clone": GENERAL_WEIGHTS,
            "general": GENERAL_WEIGHTS, "paper": PAPER_WEIGHTS,
            "wide": PAPER_WEIGHTS.parent / "wide" / PAPER_WEIGHTS.name, "sac": SAC_WEIGHTS}
-"""Named shipped policies: 'oracle_yaw' (the default) residual SAC on 'oracle_yaw_clone', the
-DAgger of the oracle's planner with yaw steps; 'oracle' residual SAC on 'oracle_clone', the same
+"""Named shipped policies: 'oracle_path' (the default) residual SAC on 'oracle_path_clone', the
+DAgger of the oracle's planner with yaw steps and moving targets; 'oracle_yaw' the same on
+'oracle_yaw_clone', that DAgger with yaw steps only; 'oracle' residual SAC on 'oracle_clone', the same
 DAgger without them; 'delay' (the default until 2026-12-25) residual SAC on 'delay_clone', the clone
-of the delay demonstrator (all six the 'history' observation); 'clone' (also 'general', the default
+of the delay demonstrator (all eight the 'history' observation); 'clone' (also 'general', the default
 before issue #23) the DAgger clone of the best classical controller, the 'general' recipe's
 policy; 'sac' residual SAC on 'clone' with LayerNorm critics (the 'history' observation;
 policy/weights/sac/TRAINING.md); 'paper' the paper-observation policy (the reproduction);
@@ -160,7 +163,7 @@ policy/weights/sac/TRAINING.md); 'paper' the paper-observation policy (the repro
 
 
 def shipped_names() -> str:
-    """The shipped names for a CLI's help, aliases together: 'default = oracle_yaw, oracle_yaw_clone, ...'."""
+    """The shipped names for a CLI's help, aliases together: 'default = oracle_path, oracle_yaw, ...'."""
     by_path: dict[Path, list[str]] = {}
     for name, path in SHIPPED.items():
         by_path.setdefault(path, []).append(name)

@@ -1,7 +1,7 @@
 """The benchmarks can't break unnoticed: every ``uav bench`` command runs as a real process
 at a tiny size, prints its one JSON line on stdout, and that line has every key, with the
-figures finite and positive where they must be.  ``uav bench loop`` flies each shipped policy
-(each observation layout).
+figures finite and positive where they must be.  ``uav bench loop`` flies one shipped policy of
+each kind the companion can meet: each observation layout and network shape.
 
 The runs start together (one module fixture) and each test waits for its own: most of a
 loop run is processes coming up, so together they take about as long as the longest alone.
@@ -21,14 +21,17 @@ import time
 import pytest
 
 from mavlink_links.launch import ProcessGroup
-from policy.actor import SHIPPED
+from policy.actor import SHIPPED, load_actor
 from tests.sitl import ROOT, UAV
 
 _FIRST_NAME: dict = {}
-for _name, _path in SHIPPED.items():
-    _FIRST_NAME.setdefault(_path, _name)
+for _name in SHIPPED:
+    _actor = load_actor(_name)
+    _FIRST_NAME.setdefault((_actor.observation, tuple(w.shape for w, _ in _actor.layers)), _name)
 POLICIES = list(_FIRST_NAME.values())
-"""Each shipped policy once, by its first name ('default' for oracle_yaw, 'clone' for the general one)."""
+"""One shipped policy of each observation layout and network shape, by its first name: 'default'
+(the residual actors), 'oracle_path_clone' (the history-layout clones), 'clone', 'paper'.  (Every
+shipped name at once, 13 loop runs, missed the deadline on a loaded host.)"""
 
 RUNS = {
     "env": ["env", "--steps", "64", "--repeats", "1"],

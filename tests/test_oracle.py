@@ -133,13 +133,15 @@ def test_the_oracles_dagger_refuses_a_delay_without_the_network_that_flies_it():
     assert out.returncode != 0 and "--delays needs --init" in out.stderr
 
 
-@pytest.mark.parametrize(("name", "nominal_m", "two_step_m"), [
-    ("oracle_clone", 0.1400, 0.2453),  # the DAgger on the oracle, with the delays ('oracle''s start)
-    ("oracle", 0.1363, 0.2402),  # residual SAC on it, seed 1's kept actor
-    ("oracle_yaw_clone", 0.13935, 0.24465),  # one more round with yaw steps (the default's start)
-    ("oracle_yaw", 0.13510, 0.23991),  # residual SAC on it, seed 1's kept actor: the default
+@pytest.mark.parametrize(("name", "nominal_m", "two_step_m", "two_step_survived"), [
+    ("oracle_clone", 0.1400, 0.2453, 215),  # the DAgger on the oracle, with the delays ('oracle''s start)
+    ("oracle", 0.1363, 0.2402, 215),  # residual SAC on it, seed 1's kept actor
+    ("oracle_yaw_clone", 0.13935, 0.24465, 215),  # one more round with yaw steps
+    ("oracle_yaw", 0.13510, 0.23991, 215),  # residual SAC on it, seed 1's kept actor
+    ("oracle_path_clone", 0.13886, 0.23535, 216),  # two more rounds with moving targets (the default's start)
+    ("oracle_path", 0.13450, 0.23972, 215),  # residual SAC on it, seed 1's kept actor: the default
 ])
-def test_the_shipped_networks_fly_their_documented_rows_on_the_twin(name, nominal_m, two_step_m):
+def test_the_shipped_networks_fly_their_documented_rows_on_the_twin(name, nominal_m, two_step_m, two_step_survived):
     """docs/history/ablation_oracle_clone.md and the TRAINING.md files quote these networks' 216
     nominal and two-step rows (JSBSim's, within 3e-6 m of the twin's: tests/test_headline.py)."""
     from training import evaluate as E
@@ -149,7 +151,7 @@ def test_the_shipped_networks_fly_their_documented_rows_on_the_twin(name, nomina
     assert nominal["survived"] == 216
     assert abs(nominal["mean_distance_m"] - nominal_m) < 5e-5
     delayed = E.model_error(agent, names=["delay 2 steps"], simulator="twin")["delay 2 steps"]
-    assert delayed["survived"] == 215
+    assert delayed["survived"] == two_step_survived
     assert abs(delayed["mean_distance_m"] - two_step_m) < 5e-5
 
 
@@ -167,13 +169,12 @@ def test_the_oracle_policys_documented_config_is_the_one_its_run_saved():
     assert {**saved, "residual_base": "oracle_clone"} == documented
 
 
-def test_the_default_policys_documented_config_is_the_one_its_run_saved():
+def test_the_oracle_yaw_policys_documented_config_is_the_one_its_run_saved():
     """policy/weights/oracle_yaw/TRAINING.md's command trains from docs/history/residual_sac_rOY.json:
     the run's saved config but for the start's name, and `oracle`'s config but for its start."""
-    from policy.actor import DEFAULT_WEIGHTS, ORACLE_YAW_WEIGHTS
+    from policy.actor import ORACLE_YAW_WEIGHTS
     from training.sac_config import SACConfig
 
-    assert DEFAULT_WEIGHTS == ORACLE_YAW_WEIGHTS
     documented = SACConfig.from_dict(json.loads((HISTORY / "residual_sac_rOY.json").read_text())).to_json()
     saved = json.loads((ORACLE_YAW_WEIGHTS.parent / "train_config.json").read_text())
     oracle = SACConfig.from_dict(json.loads((HISTORY / "residual_sac_rOD.json").read_text())).to_json()
@@ -181,3 +182,37 @@ def test_the_default_policys_documented_config_is_the_one_its_run_saved():
     assert saved["residual_base"] == "/work/runs/oclone/y1.round0.npz"
     start = {"residual_base": "oracle_yaw_clone"}
     assert {**saved, **start} == documented == {**oracle, **start}
+
+
+def test_the_default_policys_documented_config_is_the_one_its_run_saved():
+    """policy/weights/oracle_path/TRAINING.md's command trains from docs/history/residual_sac_rOP.json:
+    the run's saved config but for the start's name, and `oracle_yaw`'s config but for its start."""
+    from policy.actor import DEFAULT_WEIGHTS, ORACLE_PATH_WEIGHTS
+    from training.sac_config import SACConfig
+
+    assert DEFAULT_WEIGHTS == ORACLE_PATH_WEIGHTS
+    documented = SACConfig.from_dict(json.loads((HISTORY / "residual_sac_rOP.json").read_text())).to_json()
+    saved = json.loads((ORACLE_PATH_WEIGHTS.parent / "train_config.json").read_text())
+    yaw = SACConfig.from_dict(json.loads((HISTORY / "residual_sac_rOY.json").read_text())).to_json()
+    assert documented["residual_base"] == "oracle_path_clone"
+    assert saved["residual_base"] == "/work/runs/oclone/p1.round1.npz"
+    start = {"residual_base": "oracle_path_clone"}
+    assert {**saved, **start} == documented == {**yaw, **start}
+
+
+def test_the_default_policys_start_is_the_file_its_run_read():
+    """The start ships as 'oracle_path_clone': the default (one network, training.sac.residual_actor)
+    holds its weights, frozen, in the base's blocks of every layer, and its units read nothing of
+    the branch's."""
+    from policy.actor import load_actor
+
+    start, default = load_actor("oracle_path_clone"), load_actor("default")
+    assert default.trained_by.startswith(f"residual SAC on the frozen 'oracle_path_clone' ({start.trained_by})")
+    rows = start.layers[0][0].shape[0]
+    for (w, b), (ws, bs) in zip(default.layers[:-1], start.layers[:-1], strict=True):
+        units = ws.shape[1]
+        np.testing.assert_array_equal(w[:rows, :units], ws)
+        np.testing.assert_array_equal(b[:units], bs)
+        assert not w[rows:, :units].any()  # the base's units read only the base's inputs
+        rows = units
+    np.testing.assert_array_equal(default.layers[-1][0][:rows], start.layers[-1][0])  # the mean's base part

@@ -469,7 +469,12 @@ def test_each_saved_actor_says_what_trained_it(tmp_path):
     assert trained_by(residual, 0, 1600) == (
         "residual SAC on the frozen 'clone' (DAgger (8 rounds, 320000 env steps) from the observation_pid "
         "demonstrator, no SAC step), 1600 env steps (anchor 5)")
-    assert load_actor("default").trained_by == load_actor("oracle_yaw").trained_by == (
+    assert load_actor("default").trained_by == load_actor("oracle_path").trained_by == (
+        "residual SAC on the frozen 'oracle_path_clone' (DAgger on the oracle's sampling planner "
+        "(training.oracle_clone: 5 rounds from 'delay_clone', then 1 with 512 yaw steps a round labelled by the "
+        "best classical controller, then 2 with 512 yaw steps and 1024 moving-target flights a round labelled by "
+        "the best classical controller, 1433600 labels), no SAC step), 120000 env steps (anchor 10)")
+    assert load_actor("oracle_yaw").trained_by == (
         "residual SAC on the frozen 'oracle_yaw_clone' (DAgger on the oracle's sampling planner "
         "(training.oracle_clone: 5 rounds from 'delay_clone', then 1 with 512 yaw steps a round labelled by the "
         "best classical controller, 629760 labels), no SAC step), 120000 env steps (anchor 10)")
@@ -479,6 +484,21 @@ def test_each_saved_actor_says_what_trained_it(tmp_path):
     assert load_actor("oracle").trained_by == (
         "residual SAC on the frozen 'oracle_clone' (DAgger on the oracle's sampling planner (training.oracle_clone: "
         "5 rounds from 'delay_clone', 473600 labels), no SAC step), 120000 env steps (anchor 10)")
-    for clone in ("clone", "delay_clone", "oracle_clone", "oracle_yaw_clone"):
+    for clone in ("clone", "delay_clone", "oracle_clone", "oracle_yaw_clone", "oracle_path_clone"):
         assert "no SAC step" in load_actor(clone).trained_by
     assert load_actor("paper").trained_by.startswith("SAC from scratch")
+
+
+def test_every_shipped_policy_loads_says_what_trained_it_and_reads_its_layout():
+    """Each name of policy.actor.SHIPPED (the companion's and `uav eval`'s --policy): its file loads,
+    says what trained it, reads its observation layout's size and acts in [-1, 1]."""
+    from policy.actor import SHIPPED
+    from policy.observation import OBSERVATION_SIZES
+
+    for name in SHIPPED:
+        actor = load_actor(name)
+        assert actor.trained_by, name
+        size = OBSERVATION_SIZES[actor.observation]
+        assert actor.layers[0][0].shape[0] == size, name
+        obs = np.random.default_rng(0).normal(size=(8, size)).astype(np.float32)
+        assert np.all(np.abs(actor.act_batch(obs)) <= 1.0), name
