@@ -13,7 +13,7 @@ from training.report import bars_table
 SHIPPED_EVAL = GENERAL_WEIGHTS.parent / "eval.json"
 """The clone's evaluation (the default before issue #23), beside the PIDs of its day."""
 DEFAULT_EVAL = DEFAULT_WEIGHTS.parent / "eval.json"
-"""The default's ('oracle_yaw'), beside the best classical controller and the firmware PID of the same code."""
+"""The default's ('oracle_path'), beside the best classical controller and the firmware PID of the same code."""
 
 
 def _uav(*args: str) -> subprocess.CompletedProcess:
@@ -47,9 +47,9 @@ def test_the_bars_of_the_default_are_the_ones_the_results_page_claims():
     # the best classical controller meets issue #11's "1.5 m/s <= the PID's"
     assert rows["default"].endswith("| 8/9 |") and rows["best-classical"].endswith("| 8/9 |")
     assert rows["pid"].endswith("| 9/9 |")
-    fast = "0.127 / 0.377 / 0.401 m"  # the default's 1.5 m/s paths
+    fast = "0.102 / 0.368 / 0.363 m"  # the default's 1.5 m/s paths
     assert fast in rows["default"] and fast in (ROOT / "docs" / "results.md").read_text()
-    assert "1.00 s, 0.069 m" in rows["default"]  # the 90° yaw step: issue #11's bar 0.1 m
+    assert "1.00 s, 0.035 m" in rows["default"]  # the 90° yaw step: issue #11's bar 0.1 m
     assert "the 'pid' entry of these files" in r.stdout
 
 

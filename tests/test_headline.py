@@ -34,7 +34,7 @@ def test_the_paper_policy_meets_its_documented_robustness_figures():
 
 
 def test_the_default_policy_meets_the_robustness_figures_its_training_recorded():
-    """The default ('oracle_yaw') policy's file records its figures on JSBSim at the checkpoint it is,
+    """The default ('oracle_path') policy's file records its figures on JSBSim at the checkpoint it is,
     and its evaluation (``eval.json`` beside it, every protocol) the same 216 starts; flown here
     through them they come out the same."""
     documented = json.loads(DEFAULT_WEIGHTS.with_suffix(".json").read_text())["eval_jsbsim"]
