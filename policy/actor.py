@@ -145,7 +145,8 @@ def trained_by(metadata: dict) -> str:
     return f"SAC from scratch, {steps} env steps (recipe {config.get('recipe')!r})"
 
 
-SHIPPED = {"default": DEFAULT_WEIGHTS, "oracle_path": ORACLE_PATH_WEIGHTS, "oracle_path_clone": ORACLE_PATH_CLONE_WEIGHTS,
+SHIPPED = {"default": DEFAULT_WEIGHTS,
+           "oracle_path": ORACLE_PATH_WEIGHTS, "oracle_path_clone": ORACLE_PATH_CLONE_WEIGHTS,
            "oracle_yaw": ORACLE_YAW_WEIGHTS, "oracle_yaw_clone": ORACLE_YAW_CLONE_WEIGHTS,
            "delay": DELAY_WEIGHTS, "delay_clone": DELAY_CLONE_WEIGHTS,
            "oracle": ORACLE_WEIGHTS, "oracle_clone": ORACLE_CLONE_WEIGHTS, "clone": GENERAL_WEIGHTS,
