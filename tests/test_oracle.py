@@ -169,35 +169,29 @@ def test_the_oracle_policys_documented_config_is_the_one_its_run_saved():
     assert {**saved, "residual_base": "oracle_clone"} == documented
 
 
-def test_the_oracle_yaw_policys_documented_config_is_the_one_its_run_saved():
-    """policy/weights/oracle_yaw/TRAINING.md's command trains from docs/history/residual_sac_rOY.json:
-    the run's saved config but for the start's name, and `oracle`'s config but for its start."""
-    from policy.actor import ORACLE_YAW_WEIGHTS
+@pytest.mark.parametrize(("name", "config", "saved_start", "sibling"), [
+    ("oracle_yaw", "residual_sac_rOY.json", "/work/runs/oclone/y1.round0.npz", "residual_sac_rOD.json"),
+    ("oracle_path", "residual_sac_rOP.json", "/work/runs/oclone/p1.round1.npz", "residual_sac_rOY.json"),
+])
+def test_a_residual_policys_documented_config_is_the_one_its_run_saved(name, config, saved_start, sibling):
+    """policy/weights/NAME/TRAINING.md's command trains from docs/history/CONFIG: the run's saved
+    config but for the start's name (the file the run read ships as NAME_clone), and its sibling's
+    config (the same SAC) but for its start."""
+    from policy.actor import SHIPPED
     from training.sac_config import SACConfig
 
-    documented = SACConfig.from_dict(json.loads((HISTORY / "residual_sac_rOY.json").read_text())).to_json()
-    saved = json.loads((ORACLE_YAW_WEIGHTS.parent / "train_config.json").read_text())
-    oracle = SACConfig.from_dict(json.loads((HISTORY / "residual_sac_rOD.json").read_text())).to_json()
-    assert documented["residual_base"] == "oracle_yaw_clone"
-    assert saved["residual_base"] == "/work/runs/oclone/y1.round0.npz"
-    start = {"residual_base": "oracle_yaw_clone"}
-    assert {**saved, **start} == documented == {**oracle, **start}
+    documented = SACConfig.from_dict(json.loads((HISTORY / config).read_text())).to_json()
+    saved = json.loads((SHIPPED[name].parent / "train_config.json").read_text())
+    same_sac = SACConfig.from_dict(json.loads((HISTORY / sibling).read_text())).to_json()
+    start = {"residual_base": f"{name}_clone"}
+    assert documented["residual_base"] == start["residual_base"] and saved["residual_base"] == saved_start
+    assert {**saved, **start} == documented == {**same_sac, **start}
 
 
-def test_the_default_policys_documented_config_is_the_one_its_run_saved():
-    """policy/weights/oracle_path/TRAINING.md's command trains from docs/history/residual_sac_rOP.json:
-    the run's saved config but for the start's name, and `oracle_yaw`'s config but for its start."""
+def test_the_default_is_oracle_path():
     from policy.actor import DEFAULT_WEIGHTS, ORACLE_PATH_WEIGHTS
-    from training.sac_config import SACConfig
 
     assert DEFAULT_WEIGHTS == ORACLE_PATH_WEIGHTS
-    documented = SACConfig.from_dict(json.loads((HISTORY / "residual_sac_rOP.json").read_text())).to_json()
-    saved = json.loads((ORACLE_PATH_WEIGHTS.parent / "train_config.json").read_text())
-    yaw = SACConfig.from_dict(json.loads((HISTORY / "residual_sac_rOY.json").read_text())).to_json()
-    assert documented["residual_base"] == "oracle_path_clone"
-    assert saved["residual_base"] == "/work/runs/oclone/p1.round1.npz"
-    start = {"residual_base": "oracle_path_clone"}
-    assert {**saved, **start} == documented == {**yaw, **start}
 
 
 def test_the_default_policys_start_is_the_file_its_run_read():

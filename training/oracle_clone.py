@@ -178,17 +178,14 @@ def fly_and_label(starts, learner: Clone | None, a: argparse.Namespace, rng: np.
     return np.concatenate(seen), np.concatenate(labels)
 
 
-def fly_yaw_steps(n: int, learner: Clone | None, steps: int, rng: np.random.Generator):
-    """``n`` yaw steps flown ``steps`` control steps by ``learner`` (the best classical controller
-    where None), hovering on the target at any heading with a target yaw drawn anywhere: the
-    (observations, labels) of every state, labelled by the best classical controller."""
+def fly_labelled_by_the_best_classical(starts, episodes: list[dict], learner: Clone | None, steps: int):
+    """Fly ``episodes`` from ``starts`` for ``steps`` control steps on the twin, by ``learner`` (the
+    best classical controller where None): the (observations, labels) of every state flown before
+    an episode ended, each labelled by the best classical controller."""
     teacher = best_classical_agent()
-    starts = [sample_envelope_start(rng, TARGET_NED, position_m=0.0, tilt_rad=0.0, speed_mps=0.0, rate_radps=0.0)
-              for _ in range(n)]
-    episodes = [{**E.PAPER_EPISODE, "target_yaw_rad": float(rng.uniform(-np.pi, np.pi))} for _ in starts]
-    env = TwinGoToTargetVectorEnv(n, observation="history")
+    env = TwinGoToTargetVectorEnv(len(starts), observation="history")
     obs, _ = env.reset(seed=0, options={"start_states": starts, "vehicles": episodes})
-    live = np.ones(n, dtype=bool)
+    live = np.ones(len(starts), dtype=bool)
     seen, labels = [], []
     for _ in range(steps):
         label = teacher.act(obs, None)
@@ -199,13 +196,22 @@ def fly_yaw_steps(n: int, learner: Clone | None, steps: int, rng: np.random.Gene
     return np.concatenate(seen), np.concatenate(labels)
 
 
+def fly_yaw_steps(n: int, learner: Clone | None, steps: int, rng: np.random.Generator):
+    """``n`` yaw steps flown ``steps`` control steps by ``learner`` (the best classical controller
+    where None), hovering on the target at any heading with a target yaw drawn anywhere: the
+    (observations, labels) of every state, labelled by the best classical controller."""
+    starts = [sample_envelope_start(rng, TARGET_NED, position_m=0.0, tilt_rad=0.0, speed_mps=0.0, rate_radps=0.0)
+              for _ in range(n)]
+    episodes = [{**E.PAPER_EPISODE, "target_yaw_rad": float(rng.uniform(-np.pi, np.pi))} for _ in starts]
+    return fly_labelled_by_the_best_classical(starts, episodes, learner, steps)
+
+
 def fly_path_flights(n: int, learner: Clone | None, steps: int, rng: np.random.Generator):
     """``n`` flights of ``steps`` control steps by ``learner`` (the best classical controller where
     None) after a moving target on one of the paper's paths (training.env.paper_shape_path: a
     random speed of 0.2-2 m/s and heading, from a target anywhere in the general task's fence), each
     from rest, level, on the path's start at any heading: the (observations, labels) of every state,
     labelled by the best classical controller (its feed-forward of the target's velocity)."""
-    teacher = best_classical_agent()
     starts, episodes = [], []
     for _ in range(n):
         target = np.array([rng.uniform(-3, 3), rng.uniform(-3, 3), -rng.uniform(1.5, 3.5)])
@@ -214,17 +220,7 @@ def fly_path_flights(n: int, learner: Clone | None, steps: int, rng: np.random.G
                                             rate_radps=0.0))
         episodes.append({"target_path_ned": pos, "target_velocity_ned": vel, "max_steps": steps,
                          "termination_distance_m": TRAJECTORY_ABORT_DISTANCE_M})
-    env = TwinGoToTargetVectorEnv(n, observation="history")
-    obs, _ = env.reset(seed=0, options={"start_states": starts, "vehicles": episodes})
-    live = np.ones(n, dtype=bool)
-    seen, labels = [], []
-    for _ in range(steps):
-        label = teacher.act(obs, env)
-        seen.append(obs[live].copy())
-        labels.append(label[live])
-        obs, _, term, trunc, _ = env.step(label if learner is None else learner.act(obs))
-        live &= ~(term | trunc)
-    return np.concatenate(seen), np.concatenate(labels)
+    return fly_labelled_by_the_best_classical(starts, episodes, learner, steps)
 
 
 def paths_summary(agent) -> dict[str, float]:
