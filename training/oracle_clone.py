@@ -92,12 +92,12 @@ def trained_by(a: argparse.Namespace, rounds: int, labels: int, before: str | No
     says of them, or else its name's round + 1) before its own."""
     start = f" from {a.init!r}" if a.init else ""
     extra = [f"{n} {what}" for n, what in ((a.yaw_steps, "yaw steps"), (a.path_flights, "moving-target flights")) if n]
-    yaw = f" with {' and '.join(extra)} a round labelled by the best classical controller" if extra else ""
+    by_classical = f" with {' and '.join(extra)} a round labelled by the best classical controller" if extra else ""
     if a.resume:
         before = before or f"{int(a.resume.rsplit('.round', 1)[1]) + 1} rounds{start}"
-        done = f"{before}, then {rounds}{yaw}"
+        done = f"{before}, then {rounds}{by_classical}"
     else:
-        done = f"{rounds} rounds{start}{yaw}"
+        done = f"{rounds} rounds{start}{by_classical}"
     return f"DAgger on the oracle's sampling planner (training.oracle_clone: {done}, {labels} labels), no SAC step"
 
 
